@@ -1,0 +1,100 @@
+"""Reference integration on the sphere, used as the oracle in tests and benchmarks.
+
+Two families of rules, both returning `(dirs [N, 3], weights [N])` with `Σ weights = area`:
+
+- `fibonacci(n)`: equal-weight spiral points, for quick Monte-Carlo-like checks.
+- `product_rule(n_theta, n_phi, pole, lam)`: Gauss–Legendre in the polar variable × the
+  trapezoid rule in azimuth around `pole` (spectrally accurate for smooth periodic integrands).
+  With `lam > 0` the polar nodes follow the distribution of a spherical Gaussian of sharpness
+  `lam` around `pole`, so integrands that contain such a lobe are resolved even for λ = 1e7.
+  `hemisphere=True` restricts the rule to pole·ω ≥ 0.
+
+`integrate(f, ...)` refines a product rule until two successive estimates agree.
+Everything is float64 by default: these are references, not fast paths.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+import torch
+from jaxtyping import Float
+from torch import Tensor
+
+from relight.sphere.directions import frame, from_spherical
+
+
+def fibonacci(n: int, dtype: torch.dtype = torch.float64) -> tuple[Tensor, Tensor]:
+    """`n` spiral points of equal weight 4π/n (z = 1 − (2i+1)/n, golden-angle azimuth)."""
+    i = torch.arange(n, dtype=torch.float64)
+    z = 1.0 - (2.0 * i + 1.0) / n
+    phi = i * math.pi * (3.0 - math.sqrt(5.0))
+    dirs = from_spherical(z, phi)
+    return dirs.to(dtype), torch.full((n,), 4.0 * math.pi / n, dtype=dtype)
+
+
+def product_rule(
+    n_theta: int,
+    n_phi: int,
+    pole: Float[Tensor, "3"] | None = None,
+    lam: float = 0.0,
+    hemisphere: bool = False,
+    dtype: torch.dtype = torch.float64,
+) -> tuple[Float[Tensor, "N 3"], Float[Tensor, "N"]]:
+    """Gauss–Legendre (polar) × trapezoid (azimuth) rule around `pole` (default +Y).
+
+    With `lam > 0`, the polar variable is t = 1 − pole·ω mapped through the cumulative
+    distribution of e^{−λt} on [0, t_max], so each Gauss node carries equal lobe mass;
+    the weights include the Jacobian of that map. t_max is 2 (sphere) or 1 (hemisphere).
+    """
+    pole = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64) if pole is None else pole
+    pole = pole.to(torch.float64)
+    t_max = 1.0 if hemisphere else 2.0
+    x, w = np.polynomial.legendre.leggauss(n_theta)
+    s = torch.from_numpy((x + 1.0) / 2.0)  # Gauss nodes on [0, 1]
+    ws = torch.from_numpy(w / 2.0)
+    if lam > 0.0:
+        # s = (1 − e^{−λt}) / (1 − e^{−λ t_max})  ⇒  t = −log1p(−s·m)/λ, dt/ds = m / (λ e^{−λt})
+        m = -math.expm1(-lam * t_max)
+        t = -torch.log1p(-s * m) / lam
+        dt_ds = m / (lam * (1.0 - s * m))
+    else:
+        t = s * t_max
+        dt_ds = torch.full_like(s, t_max)
+    phi = (torch.arange(n_phi, dtype=torch.float64) + 0.5) * (2.0 * math.pi / n_phi)
+    local = from_spherical((1.0 - t)[:, None].expand(-1, n_phi), phi[None, :].expand(n_theta, -1))
+    dirs = (local.reshape(-1, 3) @ frame(pole).T).contiguous()
+    weights = (ws * dt_ds)[:, None].expand(-1, n_phi).reshape(-1) * (2.0 * math.pi / n_phi)
+    return dirs.to(dtype), weights.to(dtype)
+
+
+def integrate(
+    f: Callable[[Tensor], Tensor],
+    pole: Float[Tensor, "3"] | None = None,
+    lam: float = 0.0,
+    hemisphere: bool = False,
+    rtol: float = 1e-10,
+    atol: float = 0.0,
+    start: int = 32,
+    max_nodes: int = 4_000_000,
+) -> Tensor:
+    """∫ f(ω) dω by product rules of doubling size until two estimates agree to rtol/atol.
+
+    `f` maps directions `[N, 3]` (float64) to values `[N, ...]`. Raises RuntimeError when the
+    node budget runs out before convergence, rather than returning an unconverged value.
+    """
+    n = start
+    previous = None
+    while 2 * n * n <= max_nodes:
+        dirs, w = product_rule(n, 2 * n, pole=pole, lam=lam, hemisphere=hemisphere)
+        values = f(dirs)
+        estimate = torch.einsum("n,n...->...", w, values)
+        if previous is not None:
+            err = (estimate - previous).abs()
+            if bool((err <= atol + rtol * estimate.abs()).all()):
+                return estimate
+        previous = estimate
+        n *= 2
+    raise RuntimeError(f"quadrature did not converge within {max_nodes} nodes")
