@@ -14,10 +14,15 @@ Numerics (the stiff cases are tested against mpmath, λ from 1e-6 to 1e7):
 - (1 − e^{−x})/x uses a series below x = 0.1 and the plain form above; both branches of every
   `torch.where` are finite, so gradients stay finite, and no `expm1`/`log1p`/`erfc` is used
   (ONNX lowers them to forms that lose up to 100 % in float32, DESIGN.md).
-- Value results multiply the amplitudes and the exponential in float64 when the inputs are
-  float32, so amplitudes spanning 1e-30..1e30 neither overflow nor underflow on the way; the
-  result is cast back. float16/bfloat16 inputs are computed and returned in float32 (their
-  range cannot hold an HDR triple product). The `log_` APIs never leave log space.
+- Value results that carry an exponent (`evaluate`, `product`, `inner_product`,
+  `triple_product`) are computed in float64 and cast back to the input dtype, saturating at
+  its largest finite value: in float32 an exponent near −80 alone carries 80·eps ≈ 1e-5
+  relative error, and amplitudes spanning 1e-30..1e30 would overflow on the way. The
+  `log_` APIs stay in the input dtype and never leave log space (their error scales with
+  the magnitude of the logs); `integral` and the hemispherical approximations have no
+  exponent to lose and also stay in the input dtype.
+- float16/bfloat16 inputs are computed and returned in float32 (their range cannot hold an
+  HDR triple product).
 """
 
 from __future__ import annotations
@@ -41,38 +46,65 @@ __all__ = [
     "log_inner_product",
     "triple_product",
     "log_triple_product",
+    "hemisphere_integral",
+    "clamped_cosine_integral",
     "rotate",
     "one_minus_exp_neg_over_x",
 ]
 
 LOG_2PI = math.log(2.0 * math.pi)
 
-# Taylor coefficients of (1 − e^{−x})/x = Σ_k (−x)^k / (k+1)!, k = 0..8: below x = 0.1 the
-# truncation error is < 3e-17 relative, above it the plain form loses < eps/x ≤ 1e-15 (float64).
-_SERIES = [(-1.0) ** k / math.factorial(k + 1) for k in range(9)]
+def _series_or_direct(x: Tensor, coeffs: list[float], direct, threshold: float) -> Tensor:
+    """Σ coeffs[k]·x^k below `threshold`, `direct(x)` above; both branches get safe inputs.
+
+    The direct forms used here cancel catastrophically near 0; the series take over there.
+    The branch not taken is evaluated at a harmless argument, so `torch.where` leaks no NaN
+    or Inf into gradients.
+    """
+    small = x < threshold
+    xs = torch.where(small, x, torch.zeros_like(x))
+    series = torch.full_like(x, coeffs[-1])
+    for c in reversed(coeffs[:-1]):
+        series = series * xs + c
+    return torch.where(small, series, direct(torch.where(small, torch.full_like(x, threshold), x)))
+
+
+# (1 − e^{−x})/x = Σ_k (−x)^k/(k+1)!. Below x = 0.1 ten terms leave < 1e-19 relative error;
+# above it the direct form loses < 2·eps/x, i.e. ≤ 1.2e-6 in float32 and 4e-15 in float64.
+_PHI1 = [(-1.0) ** k / math.factorial(k + 1) for k in range(10)]
+# (e^{−x} − 1 + x)/x² = Σ_k (−x)^k/(k+2)!.
+_PHI2 = [(-1.0) ** k / math.factorial(k + 2) for k in range(10)]
+# (1 − (1 + x)e^{−x})/x² = Σ_k (−1)^k (k+1) x^k/(k+2)!.
+_PSI2 = [(-1.0) ** k * (k + 1) / math.factorial(k + 2) for k in range(10)]
 _SERIES_MAX_X = 0.1
 
 
 def one_minus_exp_neg_over_x(x: Tensor) -> Tensor:
-    """(1 − e^{−x}) / x for x ≥ 0, accurate to a few ulp everywhere, 1 at x = 0.
-
-    Export-safe (no expm1): Horner series for x < 0.1, the direct form elsewhere; the branch
-    not taken is fed a safe argument so no NaN reaches the gradient.
-    """
-    small = x < _SERIES_MAX_X
-    xs = torch.where(small, x, torch.zeros_like(x))
-    series = torch.full_like(x, _SERIES[-1])
-    for c in reversed(_SERIES[:-1]):
-        series = series * (-xs) + c
-    xl = torch.where(small, torch.ones_like(x), x)
-    direct = (1.0 - torch.exp(-xl)) / xl
-    return torch.where(small, series, direct)
+    """(1 − e^{−x})/x for x ≥ 0, 1 at x = 0. Export-safe: no `expm1` (see module notes)."""
+    return _series_or_direct(x, _PHI1, lambda x: (1.0 - torch.exp(-x)) / x, _SERIES_MAX_X)
 
 
-def _working_dtype(*tensors: Tensor) -> torch.dtype:
-    dtype = tensors[0].dtype
-    for t in tensors[1:]:
-        dtype = torch.promote_types(dtype, t.dtype)
+def _exp_neg_minus_one_plus_x_over_x2(x: Tensor) -> Tensor:
+    """(e^{−x} − 1 + x)/x² for x ≥ 0 (½ at 0)."""
+    return _series_or_direct(
+        x, _PHI2, lambda x: (1.0 - one_minus_exp_neg_over_x(x)) / x, _SERIES_MAX_X
+    )
+
+
+def _one_minus_one_plus_x_exp_neg_over_x2(x: Tensor) -> Tensor:
+    """(1 − (1 + x)e^{−x})/x² for x ≥ 0 (½ at 0)."""
+    return _series_or_direct(
+        x, _PSI2, lambda x: (one_minus_exp_neg_over_x(x) - torch.exp(-x)) / x, _SERIES_MAX_X
+    )
+
+
+def _working_dtype(*values) -> torch.dtype:
+    """Promoted floating dtype of the tensor arguments (Python numbers do not promote);
+    float16/bfloat16 and integer inputs give float32."""
+    dtypes = [v.dtype for v in values if isinstance(v, Tensor)]
+    dtype = dtypes[0] if dtypes else torch.get_default_dtype()
+    for d in dtypes[1:]:
+        dtype = torch.promote_types(dtype, d)
     if not dtype.is_floating_point or torch.finfo(dtype).bits < 32:
         dtype = torch.float32
     return dtype
@@ -110,27 +142,43 @@ def _log_kernel(xis: list[Tensor], lams: list[Tensor]) -> tuple[Tensor, Tensor]:
     return d, r
 
 
-def _channel_aligned(batch_ndim: int, values: list[Tensor]) -> list[Tensor]:
-    """Append a unit channel dim to the non-channel values when any value has one."""
-    if not any(v.dim() > batch_ndim for v in values):
-        return values
-    return [v if v.dim() > batch_ndim else v[..., None] for v in values]
+def _aligned_amplitudes(lobes: list[tuple]) -> tuple[list[Tensor], bool]:
+    """Amplitudes of `lobes` [(xi or None, lam, mu)], aligned for broadcasting.
+
+    An amplitude carries a trailing channel dim when it has one dim more than its own lobe
+    (the broadcast shape of its axis and sharpness, not counting query directions). When any
+    amplitude has channels, the others get a unit channel dim, and so must the kernel.
+    """
+    flags = []
+    for xi, lam, mu in lobes:
+        shape = lam.shape if xi is None else torch.broadcast_shapes(xi.shape[:-1], lam.shape)
+        flags.append(mu.dim() == len(shape) + 1)
+    channels = any(flags)
+    mus = [mu if flag or not channels else mu[..., None] for (_, _, mu), flag in zip(lobes, flags)]
+    return mus, channels
 
 
-def _scaled(exponent: Tensor, factor: Tensor, mus: list[Tensor], dtype: torch.dtype) -> Tensor:
-    """factor · e^{exponent} · Π μ, the product formed in float64 for lower precisions."""
-    wide = torch.float64 if dtype != torch.float64 else dtype
-    batch_ndim = max(exponent.dim(), factor.dim())
-    parts = _channel_aligned(batch_ndim, [exponent, factor, *mus])
-    value = parts[1].to(wide) * torch.exp(parts[0].to(wide))
-    for mu in parts[2:]:
+def _scaled(
+    exponent: Tensor, factor: Tensor, lobes: list[tuple], dtype: torch.dtype
+) -> Tensor:
+    """factor · e^{exponent} · Π μ formed in float64, cast to `dtype` (saturating)."""
+    mus, channels = _aligned_amplitudes(lobes)
+    wide = torch.float64
+    value = factor.to(wide) * torch.exp(exponent.to(wide))
+    if channels:
+        value = value[..., None]
+    for mu in mus:
         value = value * mu.to(wide)
+    if dtype != wide:  # saturate what the narrow dtype cannot hold instead of returning ±inf
+        big = torch.finfo(dtype).max
+        value = value.clamp(-big, big)
     return value.to(dtype)
 
 
-def _log_summed(log_kernel: Tensor, log_mus: list[Tensor]) -> Tensor:
-    parts = _channel_aligned(log_kernel.dim(), [log_kernel, *log_mus])
-    return sum(parts)
+def _log_summed(log_kernel: Tensor, lobes: list[tuple]) -> Tensor:
+    """log_kernel + Σ log μ, with the channel alignment of `_aligned_amplitudes`."""
+    log_mus, channels = _aligned_amplitudes(lobes)
+    return sum(log_mus, log_kernel[..., None] if channels else log_kernel)
 
 
 def evaluate(
@@ -141,10 +189,9 @@ def evaluate(
 ) -> Float[Tensor, "*B"] | Float[Tensor, "*B C"]:
     """G(ω) = μ exp(−λ‖ω − ξ‖²/2) for unit `dirs` (renormalised, as are the axes)."""
     dtype = _working_dtype(dirs, xi, lam, mu)
-    dirs, xi, lam, mu = _as(dtype, dirs, xi, lam, mu)
-    diff = normalize(dirs) - normalize(xi)
-    exponent = -0.5 * lam * (diff * diff).sum(-1)
-    return _scaled(exponent, torch.ones_like(exponent), [mu], dtype)
+    dirs, xi, lam, mu = _as(torch.float64, dirs, xi, lam, mu)
+    exponent = -0.5 * lam * _normalized_dist2(dirs, xi)
+    return _scaled(exponent, torch.ones_like(exponent), [(xi, lam, mu)], dtype)
 
 
 def log_evaluate(
@@ -156,18 +203,19 @@ def log_evaluate(
     """log G(ω) = log μ − λ‖ω − ξ‖²/2."""
     dtype = _working_dtype(dirs, xi, lam, log_mu)
     dirs, xi, lam, log_mu = _as(dtype, dirs, xi, lam, log_mu)
-    diff = normalize(dirs) - normalize(xi)
-    return _log_summed(-0.5 * lam * (diff * diff).sum(-1), [log_mu])
+    return _log_summed(-0.5 * lam * _normalized_dist2(dirs, xi), [(xi, lam, log_mu)])
 
 
 def _product_lobe(xi1, lam1, xi2, lam2):
     """Axis, sharpness and log-amplitude factor of G(ξ1, λ1, 1) · G(ξ2, λ2, 1)."""
     v = lam1[..., None] * normalize(xi1) + lam2[..., None] * normalize(xi2)
     tiny = torch.finfo(v.dtype).tiny
-    lam = torch.sqrt((v * v).sum(-1).clamp_min(tiny))
-    # d = λ − λ1 − λ2 written without cancellation; λ = 0 (equal, opposite lobes) is a constant.
+    v2 = (v * v).sum(-1)
+    # λ = 0 (equal sharpness, opposite axes) is a constant function: exact zero, zero axis.
+    lam = torch.where(v2 > tiny, torch.sqrt(v2.clamp_min(tiny)), torch.zeros_like(v2))
+    # d = λ − λ1 − λ2 written without cancellation.
     d = -lam1 * lam2 * _normalized_dist2(xi1, xi2) / (lam + lam1 + lam2).clamp_min(tiny)
-    return normalize(v), torch.where(lam > tiny, lam, torch.zeros_like(lam)), d
+    return normalize(v), lam, d
 
 
 def product(
@@ -184,9 +232,10 @@ def product(
     Equal sharpness with opposite axes gives λ = 0 and a zero axis (a constant function).
     """
     dtype = _working_dtype(xi1, lam1, mu1, xi2, lam2, mu2)
-    xi1, lam1, mu1, xi2, lam2, mu2 = _as(dtype, xi1, lam1, mu1, xi2, lam2, mu2)
+    xi1, lam1, mu1, xi2, lam2, mu2 = _as(torch.float64, xi1, lam1, mu1, xi2, lam2, mu2)
     xi, lam, d = _product_lobe(xi1, lam1, xi2, lam2)
-    return xi, lam, _scaled(d, torch.ones_like(d), [mu1, mu2], dtype)
+    mu = _scaled(d, torch.ones_like(d), [(xi1, lam1, mu1), (xi2, lam2, mu2)], dtype)
+    return xi.to(dtype), lam.to(dtype), mu
 
 
 def log_product(
@@ -201,7 +250,7 @@ def log_product(
     dtype = _working_dtype(xi1, lam1, log_mu1, xi2, lam2, log_mu2)
     xi1, lam1, log_mu1, xi2, lam2, log_mu2 = _as(dtype, xi1, lam1, log_mu1, xi2, lam2, log_mu2)
     xi, lam, d = _product_lobe(xi1, lam1, xi2, lam2)
-    return xi, lam, _log_summed(d, [log_mu1, log_mu2])
+    return xi, lam, _log_summed(d, [(xi1, lam1, log_mu1), (xi2, lam2, log_mu2)])
 
 
 def integral(
@@ -211,7 +260,7 @@ def integral(
     dtype = _working_dtype(lam, mu)
     lam, mu = _as(dtype, lam, mu)
     factor = 4.0 * math.pi * one_minus_exp_neg_over_x(2.0 * lam)
-    return _scaled(torch.zeros_like(lam), factor, [mu], dtype)
+    return _scaled(torch.zeros_like(lam), factor, [(None, lam, mu)], dtype)
 
 
 def log_integral(
@@ -221,18 +270,24 @@ def log_integral(
     dtype = _working_dtype(lam, log_mu)
     lam, log_mu = _as(dtype, lam, log_mu)
     log_kernel = LOG_2PI + math.log(2.0) + torch.log(one_minus_exp_neg_over_x(2.0 * lam))
-    return _log_summed(log_kernel, [log_mu])
+    return _log_summed(log_kernel, [(None, lam, log_mu)])
 
 
-def _multi_integral(xis, lams, mus, dtype):
-    d, r = _log_kernel(xis, lams)
-    return _scaled(d, 4.0 * math.pi * one_minus_exp_neg_over_x(2.0 * r), mus, dtype)
+def _multi_integral(lobes: list[tuple], dtype: torch.dtype) -> Tensor:
+    d, r = _log_kernel([xi for xi, _, _ in lobes], [lam for _, lam, _ in lobes])
+    return _scaled(d, 4.0 * math.pi * one_minus_exp_neg_over_x(2.0 * r), lobes, dtype)
 
 
-def _log_multi_integral(xis, lams, log_mus):
-    d, r = _log_kernel(xis, lams)
+def _log_multi_integral(lobes: list[tuple]) -> Tensor:
+    d, r = _log_kernel([xi for xi, _, _ in lobes], [lam for _, lam, _ in lobes])
     log_kernel = LOG_2PI + math.log(2.0) + d + torch.log(one_minus_exp_neg_over_x(2.0 * r))
-    return _log_summed(log_kernel, log_mus)
+    return _log_summed(log_kernel, lobes)
+
+
+def _lobes(dtype: torch.dtype, *args) -> list[tuple]:
+    """(xi, lam, mu) triples of the flat argument list, converted to `dtype`."""
+    args = _as(dtype, *args)
+    return [tuple(args[i : i + 3]) for i in range(0, len(args), 3)]
 
 
 def inner_product(
@@ -244,9 +299,8 @@ def inner_product(
     mu2: Float[Tensor, "*B"] | Float[Tensor, "*B C"],
 ) -> Float[Tensor, "*B"] | Float[Tensor, "*B C"]:
     """∫ G1 G2 dω = 2π μ1μ2 e^{d} (1 − e^{−2r}) / r, r = ‖λ1ξ1 + λ2ξ2‖, d = r − λ1 − λ2."""
-    dtype = _working_dtype(xi1, lam1, mu1, xi2, lam2, mu2)
-    xi1, lam1, mu1, xi2, lam2, mu2 = _as(dtype, xi1, lam1, mu1, xi2, lam2, mu2)
-    return _multi_integral([xi1, xi2], [lam1, lam2], [mu1, mu2], dtype)
+    args = (xi1, lam1, mu1, xi2, lam2, mu2)
+    return _multi_integral(_lobes(torch.float64, *args), _working_dtype(*args))
 
 
 def log_inner_product(
@@ -258,9 +312,8 @@ def log_inner_product(
     log_mu2: Float[Tensor, "*B"] | Float[Tensor, "*B C"],
 ) -> Float[Tensor, "*B"] | Float[Tensor, "*B C"]:
     """log of `inner_product`, taking log-amplitudes."""
-    dtype = _working_dtype(xi1, lam1, log_mu1, xi2, lam2, log_mu2)
-    xi1, lam1, log_mu1, xi2, lam2, log_mu2 = _as(dtype, xi1, lam1, log_mu1, xi2, lam2, log_mu2)
-    return _log_multi_integral([xi1, xi2], [lam1, lam2], [log_mu1, log_mu2])
+    args = (xi1, lam1, log_mu1, xi2, lam2, log_mu2)
+    return _log_multi_integral(_lobes(_working_dtype(*args), *args))
 
 
 def triple_product(
@@ -279,9 +332,8 @@ def triple_product(
     r = ‖Σ λᵢξᵢ‖, d = r − Σλᵢ = −Σ_{i<j} λᵢλⱼ‖ξᵢ − ξⱼ‖² / (r + Σλᵢ). The textbook form
     4π Πμᵢ e^{−Λ} sinh(r)/r overflows to NaN for Λ ≳ 88 in float32; this one cannot.
     """
-    dtype = _working_dtype(xi1, lam1, mu1, xi2, lam2, mu2, xi3, lam3, mu3)
-    args = _as(dtype, xi1, lam1, mu1, xi2, lam2, mu2, xi3, lam3, mu3)
-    return _multi_integral(list(args[0::3]), list(args[1::3]), list(args[2::3]), dtype)
+    args = (xi1, lam1, mu1, xi2, lam2, mu2, xi3, lam3, mu3)
+    return _multi_integral(_lobes(torch.float64, *args), _working_dtype(*args))
 
 
 def log_triple_product(
@@ -296,9 +348,152 @@ def log_triple_product(
     log_mu3: Float[Tensor, "*B"] | Float[Tensor, "*B C"],
 ) -> Float[Tensor, "*B"] | Float[Tensor, "*B C"]:
     """log of `triple_product`, taking log-amplitudes."""
-    dtype = _working_dtype(xi1, lam1, log_mu1, xi2, lam2, log_mu2, xi3, lam3, log_mu3)
-    args = _as(dtype, xi1, lam1, log_mu1, xi2, lam2, log_mu2, xi3, lam3, log_mu3)
-    return _log_multi_integral(list(args[0::3]), list(args[1::3]), list(args[2::3]))
+    args = (xi1, lam1, log_mu1, xi2, lam2, log_mu2, xi3, lam3, log_mu3)
+    return _log_multi_integral(_lobes(_working_dtype(*args), *args))
+
+
+# -- Hemispherical and clamped-cosine integrals ------------------------------------------
+# Neither has a closed form; both interpolate between the exact values for an axis at the
+# pole (c = 1) and at the antipode (c = −1) with a factor that is exact in the limits λ → 0
+# and λ → ∞ (a Gaussian cut by the horizon), with fitted λ-dependent steepness:
+# hemisphere — Tokuyoshi 2022 ("Accurate diffuse lighting from spherical Gaussian lights");
+# clamped cosine — Tokuyoshi et al. 2024 ("Hierarchical light sampling with accurate spherical
+# Gaussian lighting"). Errors measured against the exact 1-D integral (azimuth done
+# analytically with a Bessel I0) over λ ∈ [0.01, 1e4] and all angles are in the docstrings;
+# `experiments/sg_hemisphere_error.py` reproduces them.
+
+_INV_SQRT_PI = 1.0 / math.sqrt(math.pi)
+# Chebyshev fit of erfcx(y) = e^{y²} erfc(y) for y ≥ 0 (Numerical Recipes `erfcc`),
+# relative error < 1.2e-7: written with exp only, so it survives ONNX export.
+_ERFCX = [-1.26551223, 1.00002368, 0.37409196, 0.09678418, -0.18628806,
+          0.27886807, -1.13520398, 1.48851587, -0.82215223, 0.17087277]  # fmt: skip
+
+
+def _erfcx(y: Tensor) -> Tensor:
+    """e^{y²} erfc(y) for y ≥ 0 (relative error < 1.2e-7)."""
+    t = 1.0 / (1.0 + 0.5 * y)
+    poly = torch.full_like(y, _ERFCX[-1])
+    for c in reversed(_ERFCX[:-1]):
+        poly = poly * t + c
+    return t * torch.exp(poly)
+
+
+def _gaussian_tail(y: Tensor) -> Tensor:
+    """h(y) = e^{−y²}/√π − y·erfc(y) ≥ 0 for y ≥ 0, without cancellation (h' = −erfc).
+
+    Written e^{−y²}·q(y) with q = 1/√π − y·erfcx(y); q cancels for large y, where its
+    asymptotic series (1/√π)Σ (−1)^{k+1} (2k−1)!!/(2y²)^k takes over (y ≥ 6: < 6e-6 relative).
+    """
+    large = y >= 6.0
+    yd = torch.where(large, torch.zeros_like(y), y)
+    q_direct = _INV_SQRT_PI - yd * _erfcx(yd)
+    ya = torch.where(large, y, torch.full_like(y, 6.0))
+    w = 0.5 / (ya * ya)
+    q_asym = torch.zeros_like(y)
+    for c in (-10395.0, 945.0, -105.0, 15.0, -3.0, 1.0):  # Σ (−1)^{k+1} (2k−1)!! w^k
+        q_asym = (q_asym + c) * w
+    q_asym = _INV_SQRT_PI * q_asym
+    return torch.exp(-y * y) * torch.where(large, q_asym, q_direct)
+
+
+def _rational_sqrt(lam: Tensor, num: list[float], den: list[float], scale: float) -> Tensor:
+    """λ·sqrt(scale · P(λ)/Q(λ)), P and Q monic with coefficients `num`, `den` (highest
+    first), evaluated in powers of 1/λ above λ = 1 so that λ up to 1e30 does not overflow."""
+
+    def horner(x: Tensor, coeffs: list[float], reverse: bool) -> Tensor:
+        cs = [1.0, *coeffs]
+        if reverse:
+            cs = cs[::-1]
+        acc = torch.full_like(x, cs[0])
+        for c in cs[1:]:
+            acc = acc * x + c
+        return acc
+
+    big = lam > 1.0
+    lo = torch.where(big, torch.ones_like(lam), lam)
+    hi_inv = 1.0 / torch.where(big, lam, torch.ones_like(lam))
+    ratio_lo = horner(lo, num, False) / horner(lo, den, False)
+    # P(λ)/Q(λ) = λ^{deg P − deg Q} · P̃(1/λ)/Q̃(1/λ) with reversed coefficients.
+    degree_gap = len(num) - len(den)
+    ratio_hi = horner(hi_inv, num, True) / horner(hi_inv, den, True) * hi_inv ** (-degree_gap)
+    return lam * torch.sqrt(scale * torch.where(big, ratio_hi, ratio_lo))
+
+
+def _cosine_to_normal(xi: Tensor, normal: Tensor) -> Tensor:
+    return (normalize(xi) * normalize(normal)).sum(-1).clamp(-1.0, 1.0)
+
+
+def hemisphere_integral(
+    xi: Float[Tensor, "*B 3"],
+    lam: Float[Tensor, "*B"],
+    mu: Float[Tensor, "*B"] | Float[Tensor, "*B C"],
+    normal: Float[Tensor, "*B 3"],
+) -> Float[Tensor, "*B"] | Float[Tensor, "*B C"]:
+    """∫_{n·ω > 0} G dω, approximated (Tokuyoshi 2022).
+
+    `∫G · (e + f·(1 − e)) / (1 + e)` with e = e^{−λ} and f = ½ + ½ erf(s·c)/erf(s),
+    c = ξ·n, s(λ) a fitted rational: exact at λ → 0, λ → ∞ and c = ±1. Measured error
+    (λ ∈ [0.01, 1e4], 37 angles): ≤ 0.45 % relative for lobes above the horizon (c ≥ 0),
+    ≤ 0.44 % of the lobe's total integral for any c; in relative terms it degrades for lobes
+    far below the horizon, where the value itself is < 1e-3 of the total.
+    """
+    dtype = _working_dtype(xi, lam, mu, normal)
+    xi, lam, mu, normal = _as(dtype, xi, lam, mu, normal)
+    c = _cosine_to_normal(xi, normal)
+    s = _rational_sqrt(lam, [2 * 0.6517328826907056], [1.3418280033141288, 7.221668779895671], 0.5)
+    tiny = s < 1e-12  # erf(s·c)/erf(s) → c as s → 0
+    s_safe = torch.where(tiny, torch.ones_like(s), s)
+    f = torch.where(tiny, c, torch.erf(s_safe * c) / torch.erf(s_safe))
+    f = (0.5 + 0.5 * f).clamp(0.0, 1.0)
+    e = torch.exp(-lam)
+    factor = 4.0 * math.pi * one_minus_exp_neg_over_x(2.0 * lam) * (e + f * (1.0 - e)) / (1.0 + e)
+    return _scaled(torch.zeros_like(factor), factor, [(xi, lam, mu)], dtype)
+
+
+def clamped_cosine_integral(
+    xi: Float[Tensor, "*B 3"],
+    lam: Float[Tensor, "*B"],
+    mu: Float[Tensor, "*B"] | Float[Tensor, "*B C"],
+    normal: Float[Tensor, "*B 3"],
+) -> Float[Tensor, "*B"] | Float[Tensor, "*B C"]:
+    """∫ G(ω) max(0, n·ω) dω, approximated (Tokuyoshi et al. 2024).
+
+    `2π (L + f·(U − L))` with the exact values U = (λ − 1 + e^{−λ})/λ² (c = 1) and
+    L = e^{−λ}(1 − (1 + λ)e^{−λ})/λ² (c = −1), and f = max(c, 0) + (h(t|c|) − h(t))/(2t),
+    h(y) = e^{−y²}/√π − y·erfc(y), t(λ) a fitted rational — the clamped mean of a Gaussian of
+    mean c, written so that no term cancels (a series in t below t = 0.5).
+    Measured error (λ ∈ [0.01, 1e4], 37 angles): ≤ 0.64 % relative for c ≥ 0 (worst near
+    λ ≈ 10, ≤ 0.01 % for λ ≤ 1 and λ ≥ 500), ≤ 0.13 % of the lobe's total integral for any c;
+    like every such fit it is not relatively accurate far below the horizon.
+    The classic single-SG cosine lobe (λ ≈ 2.133) is 8–20 % off by comparison.
+    """
+    dtype = _working_dtype(xi, lam, mu, normal)
+    xi, lam, mu, normal = _as(dtype, xi, lam, mu, normal)
+    c = _cosine_to_normal(xi, normal)
+    t = _rational_sqrt(
+        lam,
+        [2.7360831611272558, 17.021297781741875],
+        [4.010082672851042, 15.21915626314721, 76.08789627236074],
+        0.5,
+    )
+    a = c.abs()
+    # (h(t|c|) − h(t)) / (2t): direct for t ≥ 0.5, else its series
+    # (1 − |c|)/2 + (1/√π) Σ_n (−1)^n t^{2n+1} (|c|^{2n+2} − 1) / (n! (2n+1)(2n+2)).
+    small = t < 0.5
+    ts = torch.where(small, t, torch.zeros_like(t))
+    series = 0.5 * (1.0 - a)
+    power_t, power_a = ts, a * a
+    for n in range(9):
+        coef = (-1.0) ** n / (math.factorial(n) * (2 * n + 1) * (2 * n + 2))
+        series = series + _INV_SQRT_PI * coef * power_t * (power_a - 1.0)
+        power_t, power_a = power_t * ts * ts, power_a * a * a
+    tl = torch.where(small, torch.ones_like(t), t)
+    direct = (_gaussian_tail(tl * a) - _gaussian_tail(tl)) / (2.0 * tl)
+    f = (c.clamp_min(0.0) + torch.where(small, series, direct)).clamp(0.0, 1.0)
+    upper = _exp_neg_minus_one_plus_x_over_x2(lam)
+    lower = torch.exp(-lam) * _one_minus_one_plus_x_exp_neg_over_x2(lam)
+    factor = 2.0 * math.pi * (lower + f * (upper - lower))
+    return _scaled(torch.zeros_like(factor), factor, [(xi, lam, mu)], dtype)
 
 
 def rotate(xi: Float[Tensor, "*B 3"], R: Float[Tensor, "*B 3 3"]) -> Float[Tensor, "*B 3"]:

@@ -1,0 +1,26 @@
+"""Run the main job on a built-in default scene.
+
+Until the renderer lands, the default scene is the spherical-Gaussian core itself: the stable
+vs naive triple-product benchmark on the stiff grid (`relight bench sphere`, small batch).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default="experiments/results", help="results folder")
+    parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+
+def run(args: argparse.Namespace) -> dict:
+    from relight.bench import sphere
+
+    args.batch = 200_000
+    args.repeats = 3
+    return sphere.run(args)
+
+
+def summarize(result: dict) -> str:
+    return result["table"]
