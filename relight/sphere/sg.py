@@ -114,31 +114,38 @@ def _as(dtype: torch.dtype, *tensors) -> list[Tensor]:
     return [torch.as_tensor(t).to(dtype) for t in tensors]
 
 
-def _normalized_dist2(xi_a: Tensor, xi_b: Tensor) -> Tensor:
+def _inv_norm(xi: Tensor) -> Tensor:
+    """1/‖ξ‖ with a trailing unit dim (zero axes give a large finite value, not Inf)."""
+    return torch.rsqrt((xi * xi).sum(-1, keepdim=True).clamp_min(torch.finfo(xi.dtype).tiny))
+
+
+def _normalized_dist2(
+    xi_a: Tensor, xi_b: Tensor, s_a: Tensor | None = None, s_b: Tensor | None = None
+) -> Tensor:
     """‖ξ̂a − ξ̂b‖² for raw axes, without rounding the normalised axes first.
 
-    ξ̂a − ξ̂b = s_a(ξa − ξb) + (s_a − s_b)ξb with s = 1/‖ξ‖: the first term carries the tangent
-    difference at full relative precision; the second is nearly radial and only enters the
-    square at second order.
+    ξ̂a − ξ̂b = s_a(ξa − ξb) + (s_a − s_b)ξb with s = 1/‖ξ‖ (pass them if known): the first
+    term carries the tangent difference at full relative precision; the second is nearly
+    radial and only enters the square at second order.
     """
-    tiny = torch.finfo(xi_a.dtype).tiny
-    s_a = torch.rsqrt((xi_a * xi_a).sum(-1, keepdim=True).clamp_min(tiny))
-    s_b = torch.rsqrt((xi_b * xi_b).sum(-1, keepdim=True).clamp_min(tiny))
+    s_a = _inv_norm(xi_a) if s_a is None else s_a
+    s_b = _inv_norm(xi_b) if s_b is None else s_b
     w = s_a * (xi_a - xi_b) + (s_a - s_b) * xi_b
     return (w * w).sum(-1)
 
 
 def _log_kernel(xis: list[Tensor], lams: list[Tensor]) -> tuple[Tensor, Tensor]:
     """(d, r) for ∫ Π_i exp(λᵢ(ω·ξᵢ − 1)) dω = 2π e^{d} (1 − e^{−2r})/r, d = r − Λ ≤ 0."""
-    v = sum(lam[..., None] * normalize(xi) for xi, lam in zip(xis, lams))
+    inv = [_inv_norm(xi) for xi in xis]
+    v = sum(lam[..., None] * s * xi for xi, lam, s in zip(xis, lams, inv))
     tiny = torch.finfo(v.dtype).tiny
     r = torch.sqrt((v * v).sum(-1).clamp_min(tiny))
-    big_lambda = sum(lams)
     pair_sum = 0.0
     for i in range(len(xis)):
         for j in range(i + 1, len(xis)):
-            pair_sum = pair_sum + lams[i] * lams[j] * _normalized_dist2(xis[i], xis[j])
-    d = -pair_sum / (r + big_lambda).clamp_min(tiny)
+            dist2 = _normalized_dist2(xis[i], xis[j], inv[i], inv[j])
+            pair_sum = pair_sum + lams[i] * lams[j] * dist2
+    d = -pair_sum / (r + sum(lams)).clamp_min(tiny)
     return d, r
 
 
