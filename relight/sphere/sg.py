@@ -440,8 +440,8 @@ def hemisphere_integral(
 
     `∫G · (e + f·(1 − e)) / (1 + e)` with e = e^{−λ} and f = ½ + ½ erf(s·c)/erf(s),
     c = ξ·n, s(λ) a fitted rational: exact at λ → 0, λ → ∞ and c = ±1. Measured error
-    (λ ∈ [0.01, 1e4], 37 angles): ≤ 0.45 % relative for lobes above the horizon (c ≥ 0),
-    ≤ 0.44 % of the lobe's total integral for any c; in relative terms it degrades for lobes
+    (λ ∈ [0.01, 1e4] × 91 angles): ≤ 0.51 % relative for lobes above the horizon (c ≥ 0),
+    ≤ 0.49 % of the lobe's total integral for any c; in relative terms it degrades for lobes
     far below the horizon, where the value itself is < 1e-3 of the total.
     """
     dtype = _working_dtype(xi, lam, mu, normal)
@@ -469,10 +469,10 @@ def clamped_cosine_integral(
     L = e^{−λ}(1 − (1 + λ)e^{−λ})/λ² (c = −1), and f = max(c, 0) + (h(t|c|) − h(t))/(2t),
     h(y) = e^{−y²}/√π − y·erfc(y), t(λ) a fitted rational — the clamped mean of a Gaussian of
     mean c, written so that no term cancels (a series in t below t = 0.5).
-    Measured error (λ ∈ [0.01, 1e4], 37 angles): ≤ 0.64 % relative for c ≥ 0 (worst near
-    λ ≈ 10, ≤ 0.01 % for λ ≤ 1 and λ ≥ 500), ≤ 0.13 % of the lobe's total integral for any c;
-    like every such fit it is not relatively accurate far below the horizon.
-    The classic single-SG cosine lobe (λ ≈ 2.133) is 8–20 % off by comparison.
+    Measured error (λ ∈ [0.01, 1e4] × 91 angles): ≤ 0.64 % relative for c ≥ 0 (worst near
+    λ ≈ 10, ≤ 0.01 % for λ ≤ 1 and λ ≥ 300), ≤ 0.13 % of the lobe's total integral for any
+    c; like every such fit it is not relatively accurate far below the horizon. The classic
+    single-SG cosine lobe (λ = 2.133, μ = 1.17) is off by up to 17 % of the lobe integral.
     """
     dtype = _working_dtype(xi, lam, mu, normal)
     xi, lam, mu, normal = _as(dtype, xi, lam, mu, normal)
