@@ -1,12 +1,13 @@
 """Reference integration on the sphere, used as the oracle in tests and benchmarks.
 
-Two families of rules, both returning `(dirs [N, 3], weights [N])` with `Σ weights = area`:
+Two families of rules, both returning `(dirs [N, 3], weights [N])`:
 
 - `fibonacci(n)`: equal-weight spiral points, for quick Monte-Carlo-like checks.
 - `product_rule(n_theta, n_phi, pole, lam)`: Gauss–Legendre in the polar variable × the
   trapezoid rule in azimuth around `pole` (spectrally accurate for smooth periodic integrands).
   With `lam > 0` the polar nodes follow the distribution of a spherical Gaussian of sharpness
-  `lam` around `pole`, so integrands that contain such a lobe are resolved even for λ = 1e7.
+  `lam` around `pole`, so integrands that contain such a lobe are resolved even for λ = 1e7
+  (the weights then integrate f·lobe-like integrands; they no longer sum to the area).
   `hemisphere=True` restricts the rule to pole·ω ≥ 0.
 
 `integrate(f, ...)` refines a product rule until two successive estimates agree.
