@@ -18,23 +18,9 @@ import time
 
 import numpy as np
 import torch
-from scipy import integrate, special
-
 from relight.bench.report import machine, write_results
 from relight.sphere import sg
-
-
-def exact(lam: float, c: float, cosine: bool) -> float:
-    s = math.sqrt(max(0.0, 1.0 - c * c))
-
-    def f(z):
-        x = lam * s * math.sqrt(max(0.0, 1.0 - z * z))
-        return (z if cosine else 1.0) * math.exp(lam * (c * z - 1.0) + x) * special.i0e(x)
-
-    w = 1.0 / math.sqrt(lam) if lam > 1 else 1.0
-    points = sorted({p for p in (c - 8 * w * s, c - 2 * w * s, c, c + 2 * w * s, c + 8 * w * s) if 0 < p < 1})
-    value, _ = integrate.quad(f, 0.0, 1.0, points=points or None, limit=800, epsabs=0.0, epsrel=1e-12)
-    return 2.0 * math.pi * value
+from relight.sphere.quadrature import sg_hemisphere_reference
 
 
 def main() -> None:
@@ -58,7 +44,7 @@ def main() -> None:
                 approx = sg.inner_product(axes, lam_t, 1.0, *cos_lobe).numpy()
             else:
                 approx = fn(axes, lam_t, 1.0, normal).numpy()
-            want = np.array([exact(float(lam), math.cos(t), cosine) for t in theta])
+            want = np.array([sg_hemisphere_reference(float(lam), math.cos(t), cosine) for t in theta])
             total = 2 * math.pi * -math.expm1(-2 * lam) / lam
             up = np.cos(theta) >= 0
             rel_up = float(np.max(np.abs(approx - want)[up] / want[up]))

@@ -99,3 +99,29 @@ def integrate(
         previous = estimate
         n *= 2
     raise RuntimeError(f"quadrature did not converge within {max_nodes} nodes")
+
+
+def sg_hemisphere_reference(lam: float, cos_axis: float, cosine_weighted: bool) -> float:
+    """Exact ∫_{n·ω>0} (n·ω)^k e^{λ(ω·ξ − 1)} dω, k = 1 if `cosine_weighted` else 0 (float64).
+
+    With z = n·ω and c = ξ·n the azimuth integrates analytically to a Bessel I0:
+    2π ∫_0^1 z^k e^{λ(cz−1)} I0(λ√(1−c²)√(1−z²)) dz, evaluated with scaled `i0e` (no
+    overflow at λ = 1e7) by adaptive quadrature with breakpoints around the lobe's peak
+    (relative tolerance 1e-12). The oracle for the hemispherical SG approximations.
+    """
+    from scipy import integrate, special
+
+    s = math.sqrt(max(0.0, 1.0 - cos_axis * cos_axis))
+
+    def f(z: float) -> float:
+        x = lam * s * math.sqrt(max(0.0, 1.0 - z * z))
+        weight = z if cosine_weighted else 1.0
+        return weight * math.exp(lam * (cos_axis * z - 1.0) + x) * special.i0e(x)
+
+    w = s / math.sqrt(lam) if lam > 1.0 else 1.0
+    peaks = (cos_axis + k * w for k in (-8, -2, 0, 2, 8))
+    points = sorted({p for p in peaks if 0.0 < p < 1.0})
+    value, _ = integrate.quad(
+        f, 0.0, 1.0, points=points or None, limit=800, epsabs=0.0, epsrel=1e-12
+    )
+    return 2.0 * math.pi * value

@@ -365,7 +365,7 @@ def log_triple_product(
 # and λ → ∞ (a Gaussian cut by the horizon), with fitted λ-dependent steepness:
 # hemisphere — Tokuyoshi 2022 ("Accurate diffuse lighting from spherical Gaussian lights");
 # clamped cosine — Tokuyoshi et al. 2024 ("Hierarchical light sampling with accurate spherical
-# Gaussian lighting"). Errors measured against the exact 1-D integral (azimuth done
+# Gaussian lighting"), with t(λ) refitted here. Errors measured against the exact 1-D integral (azimuth done
 # analytically with a Bessel I0) over λ ∈ [0.01, 1e4] and all angles are in the docstrings;
 # `experiments/sg_hemisphere_error.py` reproduces them.
 
@@ -469,18 +469,21 @@ def clamped_cosine_integral(
     L = e^{−λ}(1 − (1 + λ)e^{−λ})/λ² (c = −1), and f = max(c, 0) + (h(t|c|) − h(t))/(2t),
     h(y) = e^{−y²}/√π − y·erfc(y), t(λ) a fitted rational — the clamped mean of a Gaussian of
     mean c, written so that no term cancels (a series in t below t = 0.5).
-    Measured error (λ ∈ [0.01, 1e4] × 91 angles): ≤ 0.64 % relative for c ≥ 0 (worst near
-    λ ≈ 10, ≤ 0.01 % for λ ≤ 1 and λ ≥ 300), ≤ 0.13 % of the lobe's total integral for any
-    c; like every such fit it is not relatively accurate far below the horizon. The classic
-    single-SG cosine lobe (λ = 2.133, μ = 1.17) is off by up to 17 % of the lobe integral.
+    Measured error (λ ∈ [0.01, 1e4] × 91 angles): ≤ 0.30 % relative for c ≥ 0 (worst near
+    λ ≈ 7; ≤ 0.03 % for λ ≤ 1 and λ ≥ 300), ≤ 0.15 % of the lobe's total integral for any
+    c; like every such fit it is not relatively accurate far below the horizon. With the
+    published t(λ) the same measurement gives 0.64 %; the classic single-SG cosine lobe
+    (λ = 2.133, μ = 1.17) is off by up to 17 % of the lobe integral.
     """
     dtype = _working_dtype(xi, lam, mu, normal)
     xi, lam, mu, normal = _as(dtype, xi, lam, mu, normal)
     c = _cosine_to_normal(xi, normal)
+    # t(λ) in the published form, coefficients refitted for the smallest worst-case error
+    # against the exact integral (tools/fit_clamped_cosine.py): 0.29 % instead of 0.64 %.
     t = _rational_sqrt(
         lam,
-        [2.7360831611272558, 17.021297781741875],
-        [4.010082672851042, 15.21915626314721, 76.08789627236074],
+        [2.754684878975884, 17.13209484305243],
+        [4.198903940472726, 14.714954449817098, 77.39831044042295],
         0.5,
     )
     a = c.abs()

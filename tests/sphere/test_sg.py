@@ -306,7 +306,7 @@ HEMI_ANGLES = [0.0, 30.0, 60.0, 80.0, 89.0, 90.0, 91.0, 100.0, 135.0, 180.0]
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize(
     "fn,cosine,rel_tol,abs_tol",
-    [(sg.clamped_cosine_integral, True, 6.5e-3, 1.3e-3), (sg.hemisphere_integral, False, 5.2e-3, 5.0e-3)],
+    [(sg.clamped_cosine_integral, True, 3.1e-3, 1.5e-3), (sg.hemisphere_integral, False, 5.2e-3, 5.0e-3)],
 )
 def test_hemispherical_approximations_within_stated_error(dtype, fn, cosine, rel_tol, abs_tol):
     normal = torch.tensor([0.0, 1.0, 0.0], dtype=dtype)
