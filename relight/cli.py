@@ -23,6 +23,7 @@ from relight.errors import UserError
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("relight.demo", "run the main job on a built-in default scene"),
     "bench": ("relight.bench", "run a benchmark; writes experiments/results/<name>.{md,json}"),
+    "fit-light": ("relight.lighting.cli", "fit an SRBF light (light.json) to an HDR environment map"),
 }
 
 

@@ -13,6 +13,7 @@ import importlib
 
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "sphere": ("relight.bench.sphere", "stable vs naive SG triple product: throughput, failures"),
+    "light": ("relight.bench.light", "SRBF light fit over HDR maps: error vs time, peaks, SH"),
 }
 
 

@@ -158,8 +158,8 @@ def _aligned_amplitudes(lobes: list[tuple]) -> tuple[list[Tensor], bool]:
     """
     flags = []
     for xi, lam, mu in lobes:
-        shape = lam.shape if xi is None else torch.broadcast_shapes(xi.shape[:-1], lam.shape)
-        flags.append(mu.dim() == len(shape) + 1)
+        lobe_ndim = lam.dim() if xi is None else max(xi.dim() - 1, lam.dim())
+        flags.append(mu.dim() == lobe_ndim + 1)
     channels = any(flags)
     mus = [mu if flag or not channels else mu[..., None] for (_, _, mu), flag in zip(lobes, flags)]
     return mus, channels

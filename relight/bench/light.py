@@ -1,0 +1,222 @@
+"""SRBF light fitting over a folder of HDR maps: error against fit time, peaks, SH baseline.
+
+For every map: levels 0..L−1 for L = 1..`--max-levels` (12, 60, 252, 1020, 4092 grid lobes),
+with peaks `on` and `off` (and `auto` at L = 4, the default), and real spherical harmonics with
+about the same number of coefficients per channel (bands 3, 8, 16, 32, 64 → 9 … 4096),
+projected by pixel quadrature. Errors are those of `relight.lighting.fit.errors` on the map
+box-filtered to 512 × 256: (a) relative L2, (b) irradiance, (c) GGX-prefiltered α = 0.1, 0.3,
+over 256 Fibonacci directions, each the mean over directions of the per-direction relative
+error. Fit times are wall-clock seconds per map with the grid caches warm (Gram matrices and
+design matrices are built once per process; that setup time is reported separately). "Sun
+maps" are the maps where `peaks=auto` finds a peak at L = 4.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+log = logging.getLogger(__name__)
+
+SH_BANDS = {1: 3, 2: 8, 3: 16, 4: 32, 5: 64, 6: 128}
+DIRECTIONS = 256
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--maps", default="../shared/data/hdri", help="folder of .hdr/.exr maps (%(default)s)"
+    )
+    parser.add_argument("--max-levels", type=int, default=5, help="largest L (levels 0..L−1)")
+    parser.add_argument("--limit", type=int, default=0, help="only the first N maps (0: all)")
+    parser.add_argument("--no-sh", action="store_true", help="skip the SH baseline")
+
+
+def _sh_light_map(image: torch.Tensor, bands: int, h: int, w: int) -> tuple[torch.Tensor, float]:
+    """Project onto SH on a grid with ≥ 2·bands rows, reconstruct on h × w; returns (map, s)."""
+    from relight.lighting import envmap
+    from relight.sphere import sh
+
+    start = time.perf_counter()
+    factor = 1
+    while image.shape[0] // (2 * factor) >= max(2 * bands, 64) and image.shape[0] % (2 * factor) == 0:
+        factor *= 2
+    grid = envmap.downsample(image.to(torch.float64), factor)
+    gh, gw = grid.shape[:2]
+    coeffs = sh.project_samples(
+        envmap.directions(gh, gw).reshape(-1, 3), envmap.solid_angles(gh, gw).reshape(-1),
+        grid.reshape(-1, 3), bands,
+    )
+    seconds = time.perf_counter() - start
+    dirs = envmap.directions(h, w).reshape(-1, 3)
+    out = torch.cat([sh.reconstruct(coeffs, d, bands) for d in dirs.split(8192)])
+    return out.reshape(h, w, 3), seconds
+
+
+def _plot(path: Path, series: dict[str, list[tuple[float, float]]]) -> None:
+    """Error-vs-time plot drawn with OpenCV (matplotlib is not a dependency): log-log axes."""
+    import cv2
+
+    width, height, margin = 900, 600, 80
+    canvas = np.full((height, width, 3), 255, np.uint8)
+    points = [p for pts in series.values() for p in pts if p[0] > 0 and p[1] > 0]
+    if not points:
+        return
+    xs, ys = np.log10([p[0] for p in points]), np.log10([p[1] for p in points])
+    x0, x1 = math.floor(xs.min()), math.ceil(xs.max())
+    y0, y1 = math.floor(ys.min()), math.ceil(ys.max())
+    x1, y1 = max(x1, x0 + 1), max(y1, y0 + 1)
+
+    def to_px(t, e):
+        px = margin + (math.log10(t) - x0) / (x1 - x0) * (width - 2 * margin)
+        py = height - margin - (math.log10(e) - y0) / (y1 - y0) * (height - 2 * margin)
+        return int(px), int(py)
+
+    cv2.rectangle(canvas, (margin, margin), (width - margin, height - margin), (0, 0, 0), 1)
+    for k in range(x0, x1 + 1):
+        cv2.putText(canvas, f"1e{k}", to_px(10.0**k, 10.0**y0)[0:1] + (height - margin + 25,), 0, 0.5, (0, 0, 0))
+    for k in range(y0, y1 + 1):
+        cv2.putText(canvas, f"1e{k}", (10, to_px(10.0**x0, 10.0**k)[1]), 0, 0.5, (0, 0, 0))
+    cv2.putText(canvas, "fit time per map [s] (log)", (width // 2 - 120, height - 20), 0, 0.6, (0, 0, 0))
+    cv2.putText(canvas, "mean GGX a=0.3 rel. error (log)", (margin, margin - 20), 0, 0.6, (0, 0, 0))
+    colours = [(200, 0, 0), (0, 150, 0), (0, 0, 220), (150, 0, 150), (0, 130, 200)]
+    for k, (name, pts) in enumerate(series.items()):
+        colour = colours[k % len(colours)]
+        pixels = [to_px(t, e) for t, e in pts if t > 0 and e > 0]
+        for a, b in zip(pixels, pixels[1:]):
+            cv2.line(canvas, a, b, colour, 2)
+        for p in pixels:
+            cv2.circle(canvas, p, 5, colour, -1)
+        cv2.putText(canvas, name, (width - margin - 200, margin + 25 + 22 * k), 0, 0.6, colour, 2)
+    cv2.imwrite(str(path), canvas)
+
+
+def run(args: argparse.Namespace) -> dict:
+    from relight.bench.report import machine, write_results
+    from relight.errors import UserError
+    from relight.lighting import envmap, fit
+
+    folder = Path(args.maps)
+    files = sorted(p for p in folder.glob("*") if p.suffix.lower() in (".hdr", ".exr"))
+    if not files:
+        raise UserError(f"{folder}: no .hdr/.exr maps")
+    if args.limit:
+        files = files[: args.limit]
+    levels_list = list(range(1, args.max_levels + 1))
+    main_levels = min(4, args.max_levels)  # the per-map table: 1020 lobes, the thesis budget
+
+    # Build the grid caches once, outside the timings (a video or a batch pays this once).
+    setup = {}
+    probe = torch.from_numpy(envmap.read(files[0]))
+    for levels in levels_list:
+        start = time.perf_counter()
+        fit.fit(probe, levels=levels, peaks="off")
+        setup[levels] = time.perf_counter() - start
+
+    rows = []
+    for path in files:
+        image = torch.from_numpy(envmap.read(path))
+        reference = fit.metric_grid(image)
+        mh, mw = reference.shape[:2]
+        configs = [(levels, peaks) for levels in levels_list for peaks in ("on", "off")]
+        configs.append((main_levels, "auto"))
+        for levels, peaks in configs:
+            light = fit.fit(image, levels=levels, peaks=peaks)
+            errs = fit.errors(reference, fit.render(light, mh, mw), n_directions=DIRECTIONS)
+            rows.append({
+                "map": path.stem, "method": f"srbf peaks={peaks}", "levels": levels,
+                "coefficients": len(light), "peaks": len(light.meta["peaks"]),
+                "time_s": light.meta["time_s"], **errs,
+            })
+        if not args.no_sh:
+            for levels in levels_list:
+                bands = SH_BANDS[levels]
+                approx, seconds = _sh_light_map(image, bands, mh, mw)
+                errs = fit.errors(reference, approx, n_directions=DIRECTIONS)
+                rows.append({
+                    "map": path.stem, "method": "sh", "levels": levels,
+                    "coefficients": bands * bands, "peaks": 0, "time_s": seconds, **errs,
+                })
+        log.info("%s: done", path.stem)
+
+    def pick(name, method, levels=main_levels):
+        return next(r for r in rows if r["map"] == name and r["method"] == method and r["levels"] == levels)
+
+    names = [p.stem for p in files]
+    sun = [n for n in names if pick(n, "srbf peaks=auto")["peaks"] > 0]
+    lines = [
+        "| map | peaks (auto) | fit s | irr. err (auto) | GGX 0.1 | GGX 0.3 | GGX 0.3 off |"
+        " GGX 0.1 off | SH32 GGX 0.3 | SH32 GGX 0.1 |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for n in names:
+        a, off = pick(n, "srbf peaks=auto"), pick(n, "srbf peaks=off")
+        sh_row = pick(n, "sh") if not args.no_sh else None
+        sh_cells = (
+            f"{100 * sh_row['glossy_rel_err_0.3']:.2f} % | {100 * sh_row['glossy_rel_err_0.1']:.2f} %"
+            if sh_row else "– | –"
+        )
+        lines.append(
+            f"| {n} | {a['peaks']} | {a['time_s']:.2f} | {100 * a['irradiance_rel_err']:.2f} % |"
+            f" {100 * a['glossy_rel_err_0.1']:.2f} % | {100 * a['glossy_rel_err_0.3']:.2f} % |"
+            f" {100 * off['glossy_rel_err_0.3']:.2f} % | {100 * off['glossy_rel_err_0.1']:.2f} % | {sh_cells} |"
+        )
+    table = "\n".join(lines)
+
+    sweep = ["| method | L | coefficients | mean fit s | mean irr. err | mean GGX 0.1 | mean GGX 0.3 | mean rel L2 |",
+             "|---|---|---|---|---|---|---|---|"]
+    series: dict[str, list[tuple[float, float]]] = {}
+    for method in ["srbf peaks=on", "srbf peaks=off"] + ([] if args.no_sh else ["sh"]):
+        for levels in levels_list:
+            sel = [r for r in rows if r["method"] == method and r["levels"] == levels]
+            mean = {k: float(np.mean([r[k] for r in sel])) for k in
+                    ("time_s", "irradiance_rel_err", "glossy_rel_err_0.1", "glossy_rel_err_0.3", "rel_l2", "coefficients")}
+            sweep.append(
+                f"| {method} | {levels} | {mean['coefficients']:.0f} | {mean['time_s']:.3f} |"
+                f" {100 * mean['irradiance_rel_err']:.2f} % | {100 * mean['glossy_rel_err_0.1']:.2f} % |"
+                f" {100 * mean['glossy_rel_err_0.3']:.2f} % | {mean['rel_l2']:.3f} |"
+            )
+            series.setdefault(method, []).append((mean["time_s"], mean["glossy_rel_err_0.3"]))
+    sweep_table = "\n".join(sweep)
+
+    auto = [pick(n, "srbf peaks=auto") for n in names]
+    targets = {
+        "max_fit_s_L4": max(r["time_s"] for r in auto),
+        "mean_irradiance_err_L4": float(np.mean([r["irradiance_rel_err"] for r in auto])),
+        "worst_map_irradiance_err_L4": max(r["irradiance_rel_err"] for r in auto),
+        "sun_maps": sun,
+        "worst_sun_ggx03_err_L4": max((pick(n, "srbf peaks=auto")["glossy_rel_err_0.3"] for n in sun), default=None),
+        "peaks_on_beats_off_irradiance": all(
+            pick(n, "srbf peaks=on")["irradiance_rel_err"] < pick(n, "srbf peaks=off")["irradiance_rel_err"] for n in sun),
+        "min_on_off_ratio_ggx": min(
+            (min(pick(n, "srbf peaks=off")[f"glossy_rel_err_{a}"] / max(pick(n, "srbf peaks=on")[f"glossy_rel_err_{a}"], 1e-12)
+                 for a in ("0.1", "0.3")) for n in sun), default=None),
+    }
+    if not args.no_sh:
+        targets["beats_sh_ggx03_every_map_L4"] = all(
+            pick(n, "srbf peaks=auto")["glossy_rel_err_0.3"] < pick(n, "sh")["glossy_rel_err_0.3"] for n in names)
+        targets["beats_sh_ggx01_every_map_L4"] = all(
+            pick(n, "srbf peaks=auto")["glossy_rel_err_0.1"] < pick(n, "sh")["glossy_rel_err_0.1"] for n in names)
+
+    info = machine()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    _plot(out / "light.png", {f"{m} (mean over maps)": pts for m, pts in series.items()})
+    setup_line = ", ".join(f"L={k}: {v:.2f} s" for k, v in setup.items())
+    markdown = (
+        "# SRBF lighting fit: error against time\n\n"
+        f"Machine: {info['cpu']}, {info['cores']} cores ({info['torch_threads']} torch threads),"
+        f" GPU: {info['gpu'] or 'none'}; torch {info['torch']}. Maps: {len(files)} from `{folder}`.\n\n"
+        f"Per map at L = 4 (levels 0–3, 1020 grid lobes + peaks; SH32 = 1024 coefficients):\n\n{table}\n\n"
+        f"Sweep (means over maps):\n\n{sweep_table}\n\n"
+        f"Targets: `{targets}`\n\nOne-time grid setup (first fit in a process): {setup_line}.\n\n"
+        f"![error vs time](light.png)\n\n{__doc__}\n"
+    )
+    data = {"machine": info, "setup_s": setup, "targets": targets, "rows": rows}
+    paths = write_results(out, "light", data, markdown)
+    return {"table": table + "\n\n" + sweep_table, "targets": targets, "files": paths + [str(out / "light.png")]}

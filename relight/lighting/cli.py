@@ -1,0 +1,77 @@
+"""Fit an SRBF light (spherical Gaussians on HEALPix levels, plus peak lobes) to an HDR map.
+
+Writes light.json (`{"lobes": [{"axis", "sharpness", "amplitude"}], "meta"}`, world axes +Y
+up, radiance in the map's units) and optionally a preview map of the fitted light. `--json`
+prints lobe count, levels, peaks, fit time and the errors against the map: relative L2 of the
+map, diffuse irradiance and GGX-prefiltered (α = 0.1, 0.3) relative errors over 256 directions.
+
+Example: relight fit-light ../shared/data/hdri/noon_grass_1k.hdr --out light.json --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from relight.cli import add_json_flag
+
+    parser.add_argument("input", help="lat-long environment map (.exr, .hdr, .png, .jpg)")
+    parser.add_argument(
+        "--levels", type=int, default=4, help="HEALPix levels 0..L−1 (default 4: 1020 lobes)"
+    )
+    parser.add_argument(
+        "--peaks", choices=("auto", "on", "off"), default="auto",
+        help="peak lobes for compact bright sources: auto = only where the map has one",
+    )
+    parser.add_argument("--no-refine", action="store_true", help="skip the joint refinement")
+    parser.add_argument("--out", default="light.json", help="output light (default %(default)s)")
+    parser.add_argument("--preview", help="also write the fitted light as a map (.exr/.hdr/.png)")
+    parser.add_argument(
+        "--nonfinite", choices=("error", "zero"), default="error",
+        help="NaN/Inf pixels: refuse the file (default) or replace them with 0",
+    )
+    add_json_flag(parser)
+
+
+def run(args: argparse.Namespace) -> dict:
+    import torch
+
+    from relight.errors import UserError
+    from relight.lighting import envmap, fit
+
+    if not 1 <= args.levels <= 6:
+        raise UserError(f"--levels: must be in 1..6, got {args.levels}")
+    image = torch.from_numpy(envmap.read(args.input, nonfinite=args.nonfinite))
+    light = fit.fit(image, levels=args.levels, peaks=args.peaks, refine=not args.no_refine)
+    light.meta["source"] = str(args.input)
+    fit.save(args.out, light)
+    reference = fit.metric_grid(image)
+    errors = fit.errors(reference, fit.render(light, *reference.shape[:2]))
+    if args.preview:
+        envmap.write(args.preview, fit.render(light, *image.shape[:2]).float())
+    log.info("%s: %d lobes in %.2f s -> %s", args.input, len(light), light.meta["time_s"], args.out)
+    return {
+        "lobes": len(light),
+        "levels": args.levels,
+        "peaks": len(light.meta["peaks"]),
+        "peaks_mode": args.peaks,
+        "left_out": light.meta["left_out"],
+        "time_s": light.meta["time_s"],
+        **errors,
+        "glossy_rel_err": errors["glossy_rel_err_0.3"],
+        "out": str(args.out),
+        "preview": args.preview,
+    }
+
+
+def summarize(result: dict) -> str:
+    return (
+        f"{result['lobes']} lobes ({result['peaks']} peaks) in {result['time_s']:.2f} s -> "
+        f"{result['out']}; rel L2 {result['rel_l2']:.3f}, irradiance "
+        f"{100 * result['irradiance_rel_err']:.2f} %, glossy α=0.3 "
+        f"{100 * result['glossy_rel_err_0.3']:.2f} %"
+    )

@@ -1,0 +1,612 @@
+"""Environment map → SRBF light: peak detection, multi-scale residual SG fit, light.json.
+
+A light is a sum of spherical Gaussians `L(ω) = Σ_k μ_k exp(λ_k(ω·ξ_k − 1))` (DESIGN.md) with
+non-negative RGB amplitudes μ_k in the map's radiance units and world axes ξ_k (+Y up).
+
+Fit (Michiels' multi-scale residual transform on a fixed grid):
+1. Peaks (optional). Connected components (OpenCV, 8-connected, wrapping in u) of the pixels
+   whose luminance exceeds `T = max(1000 · median, max / 100)`. A component is a peak when it
+   is compact — smaller than a quarter of a finest-level HEALPix cell, so the grid cannot
+   resolve it — and, with `peaks="auto"`, holds ≥ 1 % of the map's energy. Each peak becomes one
+   SG that conserves the energy taken out of the map exactly (per channel) and its
+   energy-weighted direction; its sharpness matches the component's angular spread
+   (`λ = 1/(1 − ‖m‖)`, m the energy-weighted mean direction, the von Mises–Fisher moment
+   relation, plus the spread inside the pixels so a one-pixel sun stays finite). The peak's
+   pixels are lowered to the mean luminance of the ring around it, keeping their colour; the
+   energy removed is what the lobe carries.
+2. Levels ℓ = 0 .. levels−1, coarse to fine: lobes on the HEALPix centres of `nside = 2^ℓ`
+   with `λ_ℓ = c / spacing_ℓ²`. Each level is the non-negative least-squares fit of the
+   residual left by the coarser ones: normal equations `A μ = b` with the analytic Gram
+   matrix `A_kl = ∫ G_k G_l` (`sg.inner_product`) and `b_k = Σ_p R(ω_p) G_k(ω_p) ΔΩ_p` over the
+   pixels of the map box-filtered (energy-preserving) to a grid with ≥ 5 rows per spacing of
+   the finest level (256 × 128 for levels 0–3).
+3. Joint refinement (optional, on by default): the same NNLS over all grid lobes at once,
+   warm-started from step 2. It is needed: non-negative finer lobes cannot take back a coarse
+   level's overshoot, and the pure residual scheme measured +60 % energy on a studio map.
+
+The objective is not the plain L2 of the map but `‖K ⊛ (light − map)‖²`, K a unit-mass SG
+blur of sharpness `FIT_BLUR · λ_finest`: a plain L2 fit of a detail narrower than the lobes
+with non-negative lobes overshoots its energy (up to 2× for one lobe on a point), and that
+bias goes straight into irradiance (3.6 % → 0.34 % on brown_photostudio_01). Convolving SGs
+uses `1/λ' = 1/λ + 1/λ_K` with the integral kept, so the Gram is still analytic and the
+right-hand side is the map against the twice-blurred lobes. Because the residual's right-hand
+side is `b − A_{ℓ,<ℓ} μ_{<ℓ}`, the map is read once, not once per level.
+
+NNLS is accelerated projected gradient (FISTA with adaptive restart) in float64 with step
+`1/max row sum(A)` (≥ the largest eigenvalue: A is entrywise positive); a fixed iteration count
+keeps the time bounded — the Gram of overlapping Gaussians is ill-conditioned and early
+stopping acts as a regulariser. Large sharpness is safe throughout: exponents are formed as
+`λ(ω·ξ − 1) ≤ 0` and amplitudes are solved for in float64.
+
+Errors (`errors`), all by quadrature over the pixels of a metric grid (the map box-filtered to
+at most 512 × 256; the light is rendered there as pixel averages — lobes sharper than a pixel
+are deposited into the pixel of their axis with their exact integral): (a) the solid-angle-
+weighted relative L2 of the map, (b) diffuse irradiance `E(n) = ∫ L max(0, n·ω) dω`, (c) the
+map prefiltered with a GGX lobe (`ggx_prefilter`), over 256 Fibonacci directions. (b) and (c)
+report the mean over directions of `‖ΔE(n)‖ / ‖E(n)‖` (RGB norms; denominators floored at 1e-3
+of their mean so black directions do not divide by zero) and the worst direction.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from jaxtyping import Float
+from torch import Tensor
+
+from relight.errors import UserError
+from relight.lighting import envmap
+from relight.sphere import healpix, quadrature, sg
+from relight.sphere.directions import normalize
+
+__all__ = [
+    "SHARPNESS_C",
+    "Light",
+    "Peak",
+    "level_lobes",
+    "detect_peaks",
+    "nnls",
+    "fit",
+    "radiance",
+    "render",
+    "rotate",
+    "save",
+    "load",
+    "from_dict",
+    "ggx_prefilter",
+    "metric_grid",
+    "errors",
+]
+
+# λ_ℓ = SHARPNESS_C / spacing_ℓ²: each lobe's 1/e half-width is sqrt(2/c) = 0.5 spacings.
+# Measured on brown_photostudio_01 (levels 0–3, mean irradiance error): plain L2 with
+# c = 1, 2, 4: 4.6 %, 3.6 %, 2.9 %; blur 1 with c = 2, 4, 8: 0.78 %, 0.59 %, 0.52 %;
+# c = 8 with blur 0.5: 0.34 % (and 0.31 % on noon_grass), the defaults.
+SHARPNESS_C = 8.0
+LUMINANCE = (0.2126, 0.7152, 0.0722)  # Rec. 709 / sRGB primaries, as the maps
+PEAK_MEDIAN_FACTOR = 1000.0
+PEAK_MAX_FRACTION = 0.01
+PEAK_MIN_ENERGY = 0.01
+MAX_PEAKS = 8
+NNLS_ITERATIONS = 300
+# The fit minimises ‖K ⊛ (light − map)‖ with K an SG kernel of sharpness FIT_BLUR × the finest
+# level's λ (None: plain L2); see the module notes.
+FIT_BLUR = 0.5
+
+
+@dataclass
+class Light:
+    """SG lobes: `axes [K, 3]`, `sharpness [K]`, `amplitudes [K, 3]` (float64), and metadata."""
+
+    axes: Float[Tensor, "K 3"]
+    sharpness: Float[Tensor, "K"]
+    amplitudes: Float[Tensor, "K 3"]
+    meta: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return self.axes.shape[0]
+
+    def cat(self, other: "Light") -> "Light":
+        return Light(
+            torch.cat([self.axes, other.axes]),
+            torch.cat([self.sharpness, other.sharpness]),
+            torch.cat([self.amplitudes, other.amplitudes]),
+            {**self.meta, **other.meta},
+        )
+
+
+@dataclass
+class Peak:
+    """One detected peak: its lobe, the energy it carries (RGB, W·sr-units) and its pixels."""
+
+    axis: Float[Tensor, "3"]
+    sharpness: float
+    amplitude: Float[Tensor, "3"]
+    energy: Float[Tensor, "3"]
+    pixels: int
+    solid_angle: float
+
+
+def level_lobes(level: int, c: float = SHARPNESS_C) -> tuple[Tensor, Tensor]:
+    """Axes `[12·4^ℓ, 3]` (HEALPix RING order) and sharpness `[12·4^ℓ]` of level ℓ, float64."""
+    nside = healpix.nside_for_level(level)
+    axes = healpix.centers(nside)
+    lam = c / healpix.angular_spacing(nside) ** 2
+    return axes, torch.full((axes.shape[0],), lam, dtype=torch.float64)
+
+
+# --- peaks ------------------------------------------------------------------------------------
+
+
+def _components(mask: np.ndarray) -> tuple[int, np.ndarray]:
+    """8-connected components of a lat-long mask, merged across the u = 0/1 seam."""
+    import cv2
+
+    n, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    # Union the labels that touch across the seam (column 0 next to column W−1, rows ±1).
+    parent = list(range(n))
+
+    def root(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    left, right = labels[:, 0], labels[:, -1]
+    for shift in (-1, 0, 1):
+        r = np.roll(right, shift)
+        if shift == -1:
+            r[-1] = 0
+        elif shift == 1:
+            r[0] = 0
+        for a, b in zip(left[(left > 0) & (r > 0)], r[(left > 0) & (r > 0)]):
+            parent[root(a)] = root(b)
+    roots = np.array([root(a) for a in range(n)])
+    return n, roots[labels]
+
+
+def detect_peaks(
+    image: Float[Tensor, "H W 3"],
+    peaks: str = "auto",
+    finest_level: int = 3,
+    max_peaks: int = MAX_PEAKS,
+) -> tuple[list[Peak], Float[Tensor, "H W 3"]]:
+    """Find compact bright regions (module notes); returns them and the map without them.
+
+    `peaks="on"` keeps every compact component above the threshold (the brightest first, at
+    most `max_peaks`); `"auto"` keeps only those with ≥ 1 % of the energy; `"off"` none.
+    """
+    if peaks not in ("auto", "on", "off"):
+        raise ValueError(f"peaks must be 'auto', 'on' or 'off', got {peaks!r}")
+    h, w = image.shape[:2]
+    rgb = image.to(torch.float64)
+    if peaks == "off":
+        return [], rgb
+    lum = rgb @ torch.tensor(LUMINANCE, dtype=torch.float64)
+    omega = envmap.solid_angles(h, w)
+    total = float((lum * omega).sum())
+    peak_lum = float(lum.max())
+    if total <= 0.0:
+        return [], rgb
+    threshold = max(PEAK_MEDIAN_FACTOR * float(lum.median()), PEAK_MAX_FRACTION * peak_lum)
+    mask = (lum > threshold).numpy()
+    if not mask.any():
+        return [], rgb
+    n, labels = _components(mask)
+    labels_t = torch.from_numpy(labels)
+    max_area = healpix.pixel_solid_angle(healpix.nside_for_level(finest_level)) / 4.0
+    dirs = envmap.directions(h, w)
+    # Spread of the energy inside one pixel cell (a uniform a × b cell has mean squared
+    # angle (a² + b²)/12; 1 − cos ≈ angle²/2).
+    theta = math.pi * (torch.arange(h, dtype=torch.float64) + 0.5) / h
+    cell_var = ((math.pi / h) ** 2 + (2 * math.pi / w * torch.sin(theta)) ** 2) / 24.0
+    candidates = []
+    for label in torch.unique(labels_t[torch.from_numpy(mask)]).tolist():
+        inside = labels_t == label
+        area = float(omega[inside].sum())
+        energy = float((lum * omega)[inside].sum())
+        if area > max_area or (peaks == "auto" and energy < PEAK_MIN_ENERGY * total):
+            continue
+        candidates.append((energy, inside))
+    candidates.sort(key=lambda item: -item[0])
+    residual = rgb.clone()
+    found = []
+    for _, inside in candidates[:max_peaks]:
+        found.append(_take_peak(residual, lum, inside, omega, dirs, cell_var))
+    return found, residual
+
+
+def _take_peak(residual, lum, inside, omega, dirs, cell_var) -> Peak:
+    """Lower the peak's pixels to the ring's luminance in `residual`; return its lobe."""
+    import cv2
+
+    ring = cv2.dilate(inside.numpy().astype(np.uint8), np.ones((3, 3), np.uint8))
+    ring = torch.from_numpy(ring.astype(bool)) & ~inside
+    background = float(lum[ring].mean()) if bool(ring.any()) else 0.0
+    scale = torch.where(
+        lum > background, background / lum.clamp_min(1e-300), torch.ones_like(lum)
+    )
+    scale = torch.where(inside, scale, torch.ones_like(scale))
+    removed = residual * (1.0 - scale)[..., None]
+    residual.mul_(scale[..., None])
+    energy_rgb = (removed * omega[..., None]).sum((0, 1))
+    weight = (removed @ torch.tensor(LUMINANCE, dtype=torch.float64)) * omega
+    total = weight.sum()
+    m = (weight[..., None] * dirs).sum((0, 1)) / total
+    within = (weight * cell_var[:, None]).sum() / total
+    spread = (1.0 - torch.linalg.vector_norm(m)).clamp_min(0.0) + within
+    lam = float(1.0 / spread)
+    amplitude = energy_rgb / sg.integral(torch.tensor(lam, dtype=torch.float64), torch.tensor(1.0, dtype=torch.float64))
+    return Peak(normalize(m), lam, amplitude, energy_rgb, int(inside.sum()), float(omega[inside].sum()))
+
+
+# --- least squares ----------------------------------------------------------------------------
+
+
+def _columns(M: Tensor, X: Tensor) -> Tensor:
+    """M @ X one column at a time: matrix-vector products stay fast on few, shared cores,
+    where this torch build's multi-threaded GEMM with 2–16 columns runs up to 50× slower."""
+    return torch.stack([M @ X[:, j] for j in range(X.shape[1])], dim=1)
+
+
+def nnls(
+    A: Float[Tensor, "K K"],
+    b: Float[Tensor, "K C"],
+    x0: Float[Tensor, "K C"] | None = None,
+    iterations: int = NNLS_ITERATIONS,
+) -> Float[Tensor, "K C"]:
+    """argmin_{x ≥ 0} ½ xᵀAx − bᵀx for each column of b, by FISTA with adaptive restart.
+
+    `A` must be symmetric positive semi-definite with non-negative entries (a Gram matrix of
+    non-negative functions), which makes `max row sum` a bound on its largest eigenvalue.
+    Runs in A's dtype; returns b's dtype.
+    """
+    step = 1.0 / float(A.sum(1).max().clamp_min(torch.finfo(A.dtype).tiny))
+    out = []
+    for j in range(b.shape[1]):
+        bj = b[:, j].to(A.dtype)
+        x = torch.zeros_like(bj) if x0 is None else x0[:, j].to(A.dtype).clamp_min(0.0)
+        y, t = x, 1.0
+        for _ in range(iterations):
+            gradient = A @ y - bj
+            x_new = (y - step * gradient).clamp_min(0.0)
+            t_new = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * t * t))
+            # Restart the momentum when it points uphill (O'Donoghue & Candès 2015).
+            if float(torch.dot(x_new - x, gradient)) > 0.0:
+                t_new, y = 1.0, x_new
+            else:
+                y = x_new + ((t - 1.0) / t_new) * (x_new - x)
+            x, t = x_new, t_new
+        out.append(x)
+    return torch.stack(out, dim=1).to(b.dtype)
+
+
+def _blurred(lam: Tensor, blur: float) -> tuple[Tensor, Tensor]:
+    """Sharpness and amplitude of G(λ, μ=1) convolved with a unit-mass SG kernel of sharpness
+    `blur` (∞: no blur): 1/λ' = 1/λ + 1/blur (variances add), μ' keeps the integral."""
+    if math.isinf(blur):
+        return lam, torch.ones_like(lam)
+    lam_b = lam * blur / (lam + blur)
+    return lam_b, sg.one_minus_exp_neg_over_x(2 * lam) / sg.one_minus_exp_neg_over_x(2 * lam_b)
+
+
+@functools.lru_cache(maxsize=4)
+def _grid_lobes(levels: int, c: float, blur: float) -> tuple[Tensor, Tensor, Tensor, list[int]]:
+    """Axes, sharpness, float32 Gram matrix of levels 0..levels−1, and the level sizes.
+
+    The Gram is that of the blurred lobes K ⊛ G_k (`_blurred`), the analytic
+    `sg.inner_product`. Cached: the grid is fixed, so a video or a benchmark builds it once.
+    """
+    parts = [level_lobes(level, c) for level in range(levels)]
+    axes = torch.cat([a for a, _ in parts]) if parts else torch.zeros(0, 3, dtype=torch.float64)
+    lam = torch.cat([s for _, s in parts]) if parts else torch.zeros(0, dtype=torch.float64)
+    lam_b, mu_b = _blurred(lam, blur)
+    gram = sg.inner_product(axes[:, None], lam_b[:, None], mu_b[:, None], axes[None], lam_b[None], mu_b[None])
+    return axes, lam, gram.to(torch.float32), [a.shape[0] for a, _ in parts]
+
+
+def _design_rows(level: int, c: float, blur: float, h: int, w: int, rows: slice) -> Tensor:
+    """(K ⊛ K ⊛ G_k)(ω_p) `[k, P]` float32 for lobes `rows` of level ℓ at an h × w grid's pixels.
+
+    ∫ (K⊛G_k)(K⊛L) = ∫ (K⊛K⊛G_k) L, and K ⊛ K is the kernel of sharpness blur/2. λ(ξ·ω − 1)
+    through one product is accurate here (grid lobes have λ ≲ 1e5).
+    """
+    axes, lam = level_lobes(level, c)
+    axes, lam = axes[rows], lam[rows]
+    lam_b, mu_b = _blurred(lam, blur / 2)
+    dirs = envmap.directions(h, w).reshape(-1, 3).to(torch.float32)
+    cosine = torch.stack([dirs @ axes[k].to(torch.float32) for k in range(axes.shape[0])])
+    return mu_b.to(torch.float32)[:, None] * torch.exp(lam_b.to(torch.float32)[:, None] * (cosine - 1.0))
+
+
+@functools.lru_cache(maxsize=8)
+def _design(level: int, c: float, blur: float, h: int, w: int) -> Tensor:
+    """All of level ℓ's `_design_rows`, cached (≤ 130 MB: levels 0–3 on 256 × 128)."""
+    return _design_rows(level, c, blur, h, w, slice(None))
+
+
+_CACHED_DESIGN_ENTRIES = 4e7
+
+
+def _rhs(level: int, c: float, blur: float, h: int, w: int, target: Tensor) -> Tensor:
+    """Σ_p (K⊛K⊛G_k)(ω_p) target_p for level ℓ; large levels in lobe chunks, uncached."""
+    size = healpix.npix(healpix.nside_for_level(level))
+    if size * h * w <= _CACHED_DESIGN_ENTRIES:
+        return _columns(_design(level, c, blur, h, w), target)
+    chunk = max(1, int(_CACHED_DESIGN_ENTRIES // (4 * h * w)))
+    return torch.cat([
+        _columns(_design_rows(level, c, blur, h, w, slice(s, s + chunk)), target)
+        for s in range(0, size, chunk)
+    ])
+
+
+def _fit_grid(h: int, levels: int) -> int:
+    """Box-filter factor leaving ≥ 16·2^(levels−1) rows: ≥ 5 rows per finest-level spacing."""
+    rows = max(32, 16 * 2 ** max(levels - 1, 0))
+    factor = 1
+    while h % (2 * factor) == 0 and h // (2 * factor) >= rows:
+        factor *= 2
+    return factor
+
+
+def fit(
+    image: Float[Tensor, "H W 3"],
+    levels: int = 4,
+    peaks: str = "auto",
+    refine: bool = True,
+    c: float = SHARPNESS_C,
+    blur: float | None = FIT_BLUR,
+    warm_start: Light | None = None,
+    iterations: int = NNLS_ITERATIONS,
+) -> Light:
+    """Fit an SRBF light to a lat-long map (module notes). `levels=4` gives levels 0–3.
+
+    `c` sets the grid sharpness `λ_ℓ = c / spacing_ℓ²`, `blur` the fit's blur relative to the
+    finest level's λ (None: plain L2), `iterations` the NNLS iterations per solve.
+
+    `image` is `[H, W, 3]` linear radiance (any float dtype, CPU); the light is float64.
+    `warm_start` (a light fitted with the same `levels`, `c`, e.g. the previous video frame)
+    seeds the joint refinement, which then converges in fewer iterations to a nearby solution.
+    `meta` reports the levels, the peaks found and left out, and the fit time.
+    """
+    if not 1 <= levels <= 7:
+        raise ValueError(f"levels must be in 1..7, got {levels}")
+    start = time.perf_counter()
+    h, w = image.shape[:2]
+    found, residual = detect_peaks(image, peaks, finest_level=max(levels - 1, 0))
+    factor = _fit_grid(h, levels)
+    grid = envmap.downsample(residual, factor)
+    gh, gw = grid.shape[:2]
+    target = (grid.reshape(-1, 3) * envmap.solid_angles(gh, gw).reshape(-1, 1)).to(torch.float32)
+    finest = c / healpix.angular_spacing(2 ** (levels - 1)) ** 2
+    lam_blur = math.inf if blur is None else blur * finest
+    axes, lam, gram, sizes = _grid_lobes(levels, c, lam_blur)
+    # b_k = ∫ (K⊛G_k)(K⊛L); the residual of the coarser levels enters through the Gram
+    # (b − A_{ℓ,<ℓ} μ_{<ℓ} is the right-hand side of the residual), so the map is read once.
+    rhs = torch.cat([_rhs(ℓ, c, lam_blur, gh, gw, target) for ℓ in range(levels)])
+    warm = warm_start is not None and warm_start.meta.get("grid_lobes") == len(axes)
+    if warm:
+        amplitudes = warm_start.amplitudes[: len(axes)].to(torch.float32)
+    else:
+        amplitudes, offset = torch.zeros_like(rhs), 0
+        for size in sizes:
+            level = slice(offset, offset + size)
+            b = rhs[level] - _columns(gram[level, :offset], amplitudes[:offset])
+            amplitudes[level] = nnls(gram[level, level], b, iterations=iterations)
+            offset += size
+    if refine and (levels > 1 or warm):
+        amplitudes = nnls(gram, rhs, amplitudes, iterations)
+    light = Light(axes, lam, amplitudes.to(torch.float64))
+    grid_lobes = len(light)
+    if found:
+        light = light.cat(
+            Light(
+                torch.stack([p.axis for p in found]),
+                torch.tensor([p.sharpness for p in found], dtype=torch.float64),
+                torch.stack([p.amplitude for p in found]),
+            )
+        )
+    light.meta = {
+        "levels": levels,
+        "sharpness_c": c,
+        "fit_blur": blur,
+        "grid_lobes": grid_lobes,
+        "refine": refine,
+        "warm_start": warm,
+        "peaks_mode": peaks,
+        "peaks": [
+            {"pixels": p.pixels, "solid_angle_sr": p.solid_angle, "energy": p.energy.tolist()}
+            for p in found
+        ],
+        "left_out": [] if found or peaks == "off" else ["peaks: no compact peak in this map"],
+        "fit_grid": [gh, gw],
+        "time_s": time.perf_counter() - start,
+    }
+    return light
+
+
+# --- evaluation -------------------------------------------------------------------------------
+
+
+def radiance(light: Light, dirs: Float[Tensor, "*B 3"], chunk: int = 1 << 16) -> Float[Tensor, "*B 3"]:
+    """Σ_k G_k(ω) at unit directions, float64, chunked over directions."""
+    flat = dirs.reshape(-1, 3).to(torch.float64)
+    out = torch.empty(flat.shape[0], 3, dtype=torch.float64)
+    axes = normalize(light.axes)
+    for s in range(0, flat.shape[0], chunk):
+        d = flat[s : s + chunk]
+        # In float64 the rounding of ω·ξ costs λ·1e-16 in the exponent: nothing up to λ ~ 1e10.
+        exponent = light.sharpness * ((d @ axes.T).clamp(max=1.0) - 1.0)
+        out[s : s + chunk] = torch.exp(exponent) @ light.amplitudes
+    return out.reshape(*dirs.shape[:-1], 3)
+
+
+def render(light: Light, h: int, w: int) -> Float[Tensor, "H W 3"]:
+    """The light as an `h × w` map of pixel averages (float64).
+
+    Lobes wider than a pixel are sampled at the pixel centres. Sharper ones (whose samples
+    would miss or overshoot the lobe) are sampled too but rescaled so that their pixels hold
+    exactly the lobe's integral; a lobe that falls between all pixel centres goes into the
+    pixel of its axis.
+    """
+    omega = envmap.solid_angles(h, w)
+    dirs = envmap.directions(h, w)
+    sharp = light.sharpness * omega[h // 2, 0] > 0.5
+    image = radiance(Light(light.axes[~sharp], light.sharpness[~sharp], light.amplitudes[~sharp]), dirs)
+    flat = image.reshape(-1, 3)
+    for k in torch.nonzero(sharp).flatten().tolist():
+        lobe = Light(light.axes[k : k + 1], light.sharpness[k : k + 1], torch.ones(1, 3, dtype=torch.float64))
+        shape = radiance(lobe, dirs)[..., 0].reshape(-1)
+        energy = sg.integral(light.sharpness[k], light.amplitudes[k])
+        mass = float((shape * omega.reshape(-1)).sum())
+        if mass > 0.0:
+            flat += (shape / mass)[:, None] * energy
+        else:
+            uv = envmap.to_uv(light.axes[k])
+            i = min(int(uv[1] * h), h - 1)
+            j = min(int(uv[0] * w), w - 1)
+            flat[i * w + j] += energy / omega[i, j]
+    return image
+
+
+def rotate(light: Light, R: Float[Tensor, "3 3"]) -> Light:
+    """The light rotated by R (exact: axes rotate, sharpness and amplitudes do not change)."""
+    return Light(sg.rotate(light.axes, R.to(light.axes.dtype)), light.sharpness, light.amplitudes, dict(light.meta))
+
+
+# --- light.json -------------------------------------------------------------------------------
+
+
+def save(path: str | os.PathLike, light: Light) -> None:
+    """Write light.json: `{"lobes": [{"axis", "sharpness", "amplitude"}], "meta"}`."""
+    from relight.bench.report import atomic_write_text
+
+    lobes = [
+        {"axis": a.tolist(), "sharpness": float(s), "amplitude": m.tolist()}
+        for a, s, m in zip(light.axes, light.sharpness, light.amplitudes)
+    ]
+    atomic_write_text(path, json.dumps({"lobes": lobes, "meta": light.meta}, allow_nan=False) + "\n")
+
+
+def from_dict(data: dict, name: str = "light") -> Light:
+    """A light from the light.json structure; `UserError` naming `name` and the bad key."""
+    try:
+        lobes = data["lobes"]
+        axes = torch.tensor([lobe["axis"] for lobe in lobes], dtype=torch.float64).reshape(-1, 3)
+        lam = torch.tensor([lobe["sharpness"] for lobe in lobes], dtype=torch.float64)
+        amp = torch.tensor([lobe["amplitude"] for lobe in lobes], dtype=torch.float64).reshape(-1, 3)
+    except (KeyError, TypeError, ValueError, RuntimeError) as error:
+        raise UserError(f"{name}: not a light (lobes[*].axis/sharpness/amplitude: {error})") from None
+    if not (torch.isfinite(axes).all() and torch.isfinite(lam).all() and torch.isfinite(amp).all()):
+        raise UserError(f"{name}: lobes contain NaN/Inf")
+    if bool((lam < 0).any()) or bool((amp < 0).any()):
+        raise UserError(f"{name}: lobes need sharpness ≥ 0 and amplitudes ≥ 0")
+    return Light(normalize(axes), lam, amp, dict(data.get("meta", {})))
+
+
+def load(path: str | os.PathLike) -> Light:
+    """Read light.json (see `save`)."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise UserError(f"{path}: unreadable light.json ({error})") from None
+    return from_dict(data, str(path))
+
+
+# --- errors -----------------------------------------------------------------------------------
+
+
+def _ggx_kernel(directions: Tensor, dirs: Tensor, weights: Tensor, alpha: float) -> Tensor:
+    """Rows `p(ω_p | r) ΔΩ_p` of `ggx_prefilter`, normalised to sum to 1."""
+    cos = directions @ dirs.T
+    nh2 = (0.5 * (1.0 + cos)).clamp_min(0.0)  # (n·h)² with h = (ω + r)/‖ω + r‖
+    a2 = alpha * alpha
+    d = a2 / (math.pi * (nh2 * (a2 - 1.0) + 1.0) ** 2)
+    kernel = torch.where(cos > 0.0, d, torch.zeros_like(d)) * weights
+    return kernel / kernel.sum(1, keepdim=True)
+
+
+def ggx_prefilter(
+    image: Float[Tensor, "H W 3"], directions: Float[Tensor, "N 3"], alpha: float
+) -> Float[Tensor, "N 3"]:
+    """The map filtered with a GGX lobe around each direction r, by quadrature over pixels.
+
+    The kernel is the distribution of GGX-reflected directions for normal = view = r,
+    `p(ω) = D(h)/4` with `h = normalize(ω + r)` on the hemisphere r·ω > 0 (the pdf of
+    `D(h)(n·h)` sampling mapped to ω), normalised by its own quadrature — the "prefiltered
+    environment map" of split-sum rendering. A minimal stand-in until the BRDF library exists.
+    """
+    h, w = image.shape[:2]
+    dirs = envmap.directions(h, w).reshape(-1, 3)
+    weights = envmap.solid_angles(h, w).reshape(-1)
+    values = image.reshape(-1, 3).to(torch.float64)
+    return torch.cat(
+        [_columns(_ggx_kernel(r, dirs, weights, alpha), values) for r in directions.to(torch.float64).split(64)]
+    )
+
+
+@functools.lru_cache(maxsize=2)
+def _kernels(h: int, w: int, n_directions: int, alphas: tuple[float, ...]) -> dict[str, Tensor]:
+    """Quadrature rows of (b) and (c) on an h × w grid, float32 (cached across calls)."""
+    normals, _ = quadrature.fibonacci(n_directions)
+    dirs = envmap.directions(h, w).reshape(-1, 3)
+    weights = envmap.solid_angles(h, w).reshape(-1)
+    rows = {"irradiance": torch.cat([((n @ dirs.T).clamp_min(0.0) * weights).float() for n in normals.split(64)])}
+    for alpha in alphas:
+        rows[f"glossy_{alpha:g}"] = torch.cat(
+            [_ggx_kernel(n, dirs, weights, alpha).float() for n in normals.split(64)]
+        )
+    return rows
+
+
+def _relative(estimate: Tensor, reference: Tensor) -> tuple[float, float]:
+    num = torch.linalg.vector_norm(estimate - reference, dim=-1)
+    den = torch.linalg.vector_norm(reference, dim=-1)
+    den = den.clamp_min(max(1e-3 * float(den.mean()), torch.finfo(den.dtype).tiny))
+    rel = num / den
+    return float(rel.mean()), float(rel.max())
+
+
+def metric_grid(image: Float[Tensor, "H W 3"], max_width: int = 512) -> Tensor:
+    """The map box-filtered (energy-preserving) to at most `max_width` columns, float64."""
+    factor = 1
+    while image.shape[1] // factor > max_width and image.shape[0] % (2 * factor) == 0:
+        factor *= 2
+    return envmap.downsample(image.to(torch.float64), factor)
+
+
+def errors(
+    reference: Float[Tensor, "H W 3"],
+    approximation: Float[Tensor, "H W 3"],
+    n_directions: int = 256,
+    alphas: tuple[float, ...] = (0.1, 0.3),
+) -> dict:
+    """Errors (a)–(c) of the module notes between two maps on the same metric grid.
+
+    The quadrature rows are float32 (cached per grid); values are summed in float64 after a
+    per-map scale, so maps up to float32's range are measured without overflow.
+    """
+    h, w = reference.shape[:2]
+    omega = envmap.solid_angles(h, w)[..., None]
+    ref, approx = reference.to(torch.float64), approximation.to(torch.float64)
+    scale = float(ref.abs().max().clamp_min(torch.finfo(torch.float64).tiny))
+    num = float((((approx - ref) / scale) ** 2 * omega).sum().sqrt())
+    den = float(((ref / scale) ** 2 * omega).sum().sqrt())
+    result = {"rel_l2": num / den if den > 0 else 0.0}
+    ref32 = (ref / scale).reshape(-1, 3).float()
+    approx32 = (approx / scale).reshape(-1, 3).float()
+    for name, rows in _kernels(h, w, n_directions, tuple(alphas)).items():
+        mean, worst = _relative(_columns(rows, approx32).double(), _columns(rows, ref32).double())
+        key = "irradiance" if name == "irradiance" else f"glossy"
+        suffix = "" if name == "irradiance" else name[len("glossy") :]
+        result[f"{key}_rel_err{suffix}"], result[f"{key}_max_err{suffix}"] = mean, worst
+    return result
