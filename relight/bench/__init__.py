@@ -14,6 +14,7 @@ import importlib
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "sphere": ("relight.bench.sphere", "stable vs naive SG triple product: throughput, failures"),
     "light": ("relight.bench.light", "SRBF light fit over HDR maps: error vs time, peaks, SH"),
+    "wavelets": ("relight.bench.wavelets", "wavelet binding tensors: sparsity, algorithms, time"),
 }
 
 
