@@ -34,6 +34,17 @@ from jaxtyping import Float
 from torch import Tensor
 
 from relight.sphere.directions import normalize
+from relight.sphere.numerics import (
+    as_dtype,
+    inv_norm,
+    log_summed,
+    normalized_dist2,
+    one_minus_exp_neg_over_x,
+    scaled,
+    SERIES_MAX_X,
+    series_or_direct,
+    working_dtype,
+)
 
 __all__ = [
     "evaluate",
@@ -54,138 +65,39 @@ __all__ = [
 
 LOG_2PI = math.log(2.0 * math.pi)
 
-def _series_or_direct(x: Tensor, coeffs: list[float], direct, threshold: float) -> Tensor:
-    """Σ coeffs[k]·x^k below `threshold`, `direct(x)` above; both branches get safe inputs.
-
-    The direct forms used here cancel catastrophically near 0; the series take over there.
-    The branch not taken is evaluated at a harmless argument, so `torch.where` leaks no NaN
-    or Inf into gradients.
-    """
-    small = x < threshold
-    xs = torch.where(small, x, torch.zeros_like(x))
-    series = torch.full_like(x, coeffs[-1])
-    for c in reversed(coeffs[:-1]):
-        series = series * xs + c
-    return torch.where(small, series, direct(torch.where(small, torch.full_like(x, threshold), x)))
-
-
-# (1 − e^{−x})/x = Σ_k (−x)^k/(k+1)!. Below x = 0.1 ten terms leave < 1e-19 relative error;
-# above it the direct form loses < 2·eps/x, i.e. ≤ 1.2e-6 in float32 and 4e-15 in float64.
-_PHI1 = [(-1.0) ** k / math.factorial(k + 1) for k in range(10)]
 # (e^{−x} − 1 + x)/x² = Σ_k (−x)^k/(k+2)!.
 _PHI2 = [(-1.0) ** k / math.factorial(k + 2) for k in range(10)]
 # (1 − (1 + x)e^{−x})/x² = Σ_k (−1)^k (k+1) x^k/(k+2)!.
 _PSI2 = [(-1.0) ** k * (k + 1) / math.factorial(k + 2) for k in range(10)]
-_SERIES_MAX_X = 0.1
-
-
-def one_minus_exp_neg_over_x(x: Tensor) -> Tensor:
-    """(1 − e^{−x})/x for x ≥ 0, 1 at x = 0. Export-safe: no `expm1` (see module notes)."""
-    return _series_or_direct(x, _PHI1, lambda x: (1.0 - torch.exp(-x)) / x, _SERIES_MAX_X)
 
 
 def _exp_neg_minus_one_plus_x_over_x2(x: Tensor) -> Tensor:
     """(e^{−x} − 1 + x)/x² for x ≥ 0 (½ at 0)."""
-    return _series_or_direct(
-        x, _PHI2, lambda x: (1.0 - one_minus_exp_neg_over_x(x)) / x, _SERIES_MAX_X
+    return series_or_direct(
+        x, _PHI2, lambda x: (1.0 - one_minus_exp_neg_over_x(x)) / x, SERIES_MAX_X
     )
 
 
 def _one_minus_one_plus_x_exp_neg_over_x2(x: Tensor) -> Tensor:
     """(1 − (1 + x)e^{−x})/x² for x ≥ 0 (½ at 0)."""
-    return _series_or_direct(
-        x, _PSI2, lambda x: (one_minus_exp_neg_over_x(x) - torch.exp(-x)) / x, _SERIES_MAX_X
+    return series_or_direct(
+        x, _PSI2, lambda x: (one_minus_exp_neg_over_x(x) - torch.exp(-x)) / x, SERIES_MAX_X
     )
-
-
-def _working_dtype(*values) -> torch.dtype:
-    """Promoted floating dtype of the tensor arguments (Python numbers do not promote);
-    float16/bfloat16 and integer inputs give float32."""
-    dtypes = [v.dtype for v in values if isinstance(v, Tensor)]
-    dtype = dtypes[0] if dtypes else torch.get_default_dtype()
-    for d in dtypes[1:]:
-        dtype = torch.promote_types(dtype, d)
-    if not dtype.is_floating_point or torch.finfo(dtype).bits < 32:
-        dtype = torch.float32
-    return dtype
-
-
-def _as(dtype: torch.dtype, *tensors) -> list[Tensor]:
-    return [torch.as_tensor(t).to(dtype) for t in tensors]
-
-
-def _inv_norm(xi: Tensor) -> Tensor:
-    """1/‖ξ‖ with a trailing unit dim (zero axes give a large finite value, not Inf)."""
-    return torch.rsqrt((xi * xi).sum(-1, keepdim=True).clamp_min(torch.finfo(xi.dtype).tiny))
-
-
-def _normalized_dist2(
-    xi_a: Tensor, xi_b: Tensor, s_a: Tensor | None = None, s_b: Tensor | None = None
-) -> Tensor:
-    """‖ξ̂a − ξ̂b‖² for raw axes, without rounding the normalised axes first.
-
-    ξ̂a − ξ̂b = s_a(ξa − ξb) + (s_a − s_b)ξb with s = 1/‖ξ‖ (pass them if known): the first
-    term carries the tangent difference at full relative precision; the second is nearly
-    radial and only enters the square at second order.
-    """
-    s_a = _inv_norm(xi_a) if s_a is None else s_a
-    s_b = _inv_norm(xi_b) if s_b is None else s_b
-    w = s_a * (xi_a - xi_b) + (s_a - s_b) * xi_b
-    return (w * w).sum(-1)
 
 
 def _log_kernel(xis: list[Tensor], lams: list[Tensor]) -> tuple[Tensor, Tensor]:
     """(d, r) for ∫ Π_i exp(λᵢ(ω·ξᵢ − 1)) dω = 2π e^{d} (1 − e^{−2r})/r, d = r − Λ ≤ 0."""
-    inv = [_inv_norm(xi) for xi in xis]
+    inv = [inv_norm(xi) for xi in xis]
     v = sum(lam[..., None] * s * xi for xi, lam, s in zip(xis, lams, inv))
     tiny = torch.finfo(v.dtype).tiny
     r = torch.sqrt((v * v).sum(-1).clamp_min(tiny))
     pair_sum = 0.0
     for i in range(len(xis)):
         for j in range(i + 1, len(xis)):
-            dist2 = _normalized_dist2(xis[i], xis[j], inv[i], inv[j])
+            dist2 = normalized_dist2(xis[i], xis[j], inv[i], inv[j])
             pair_sum = pair_sum + lams[i] * lams[j] * dist2
     d = -pair_sum / (r + sum(lams)).clamp_min(tiny)
     return d, r
-
-
-def _aligned_amplitudes(lobes: list[tuple]) -> tuple[list[Tensor], bool]:
-    """Amplitudes of `lobes` [(xi or None, lam, mu)], aligned for broadcasting.
-
-    An amplitude carries a trailing channel dim when it has one dim more than its own lobe
-    (the broadcast shape of its axis and sharpness, not counting query directions). When any
-    amplitude has channels, the others get a unit channel dim, and so must the kernel.
-    """
-    flags = []
-    for xi, lam, mu in lobes:
-        lobe_ndim = lam.dim() if xi is None else max(xi.dim() - 1, lam.dim())
-        flags.append(mu.dim() == lobe_ndim + 1)
-    channels = any(flags)
-    mus = [mu if flag or not channels else mu[..., None] for (_, _, mu), flag in zip(lobes, flags)]
-    return mus, channels
-
-
-def _scaled(
-    exponent: Tensor, factor: Tensor, lobes: list[tuple], dtype: torch.dtype
-) -> Tensor:
-    """factor · e^{exponent} · Π μ formed in float64, cast to `dtype` (saturating)."""
-    mus, channels = _aligned_amplitudes(lobes)
-    wide = torch.float64
-    value = factor.to(wide) * torch.exp(exponent.to(wide))
-    if channels:
-        value = value[..., None]
-    for mu in mus:
-        value = value * mu.to(wide)
-    if dtype != wide:  # saturate what the narrow dtype cannot hold instead of returning ±inf
-        big = torch.finfo(dtype).max
-        value = value.clamp(-big, big)
-    return value.to(dtype)
-
-
-def _log_summed(log_kernel: Tensor, lobes: list[tuple]) -> Tensor:
-    """log_kernel + Σ log μ, with the channel alignment of `_aligned_amplitudes`."""
-    log_mus, channels = _aligned_amplitudes(lobes)
-    return sum(log_mus, log_kernel[..., None] if channels else log_kernel)
 
 
 def evaluate(
@@ -195,10 +107,10 @@ def evaluate(
     mu: Float[Tensor, "*B"] | Float[Tensor, "*B C"],
 ) -> Float[Tensor, "*B"] | Float[Tensor, "*B C"]:
     """G(ω) = μ exp(−λ‖ω − ξ‖²/2) for unit `dirs` (renormalised, as are the axes)."""
-    dtype = _working_dtype(dirs, xi, lam, mu)
-    dirs, xi, lam, mu = _as(torch.float64, dirs, xi, lam, mu)
-    exponent = -0.5 * lam * _normalized_dist2(dirs, xi)
-    return _scaled(exponent, torch.ones_like(exponent), [(xi, lam, mu)], dtype)
+    dtype = working_dtype(dirs, xi, lam, mu)
+    dirs, xi, lam, mu = as_dtype(torch.float64, dirs, xi, lam, mu)
+    exponent = -0.5 * lam * normalized_dist2(dirs, xi)
+    return scaled(exponent, torch.ones_like(exponent), [(xi, lam, mu)], dtype)
 
 
 def log_evaluate(
@@ -208,9 +120,9 @@ def log_evaluate(
     log_mu: Float[Tensor, "*B"] | Float[Tensor, "*B C"],
 ) -> Float[Tensor, "*B"] | Float[Tensor, "*B C"]:
     """log G(ω) = log μ − λ‖ω − ξ‖²/2."""
-    dtype = _working_dtype(dirs, xi, lam, log_mu)
-    dirs, xi, lam, log_mu = _as(dtype, dirs, xi, lam, log_mu)
-    return _log_summed(-0.5 * lam * _normalized_dist2(dirs, xi), [(xi, lam, log_mu)])
+    dtype = working_dtype(dirs, xi, lam, log_mu)
+    dirs, xi, lam, log_mu = as_dtype(dtype, dirs, xi, lam, log_mu)
+    return log_summed(-0.5 * lam * normalized_dist2(dirs, xi), [(xi, lam, log_mu)])
 
 
 def _product_lobe(xi1, lam1, xi2, lam2):
@@ -221,7 +133,7 @@ def _product_lobe(xi1, lam1, xi2, lam2):
     # λ = 0 (equal sharpness, opposite axes) is a constant function: exact zero, zero axis.
     lam = torch.where(v2 > tiny, torch.sqrt(v2.clamp_min(tiny)), torch.zeros_like(v2))
     # d = λ − λ1 − λ2 written without cancellation.
-    d = -lam1 * lam2 * _normalized_dist2(xi1, xi2) / (lam + lam1 + lam2).clamp_min(tiny)
+    d = -lam1 * lam2 * normalized_dist2(xi1, xi2) / (lam + lam1 + lam2).clamp_min(tiny)
     return normalize(v), lam, d
 
 
@@ -238,10 +150,10 @@ def product(
     ξ = v/‖v‖, λ = ‖v‖ with v = λ1ξ1 + λ2ξ2, μ = μ1μ2 exp(−λ1λ2‖ξ1 − ξ2‖² / (λ + λ1 + λ2)).
     Equal sharpness with opposite axes gives λ = 0 and a zero axis (a constant function).
     """
-    dtype = _working_dtype(xi1, lam1, mu1, xi2, lam2, mu2)
-    xi1, lam1, mu1, xi2, lam2, mu2 = _as(torch.float64, xi1, lam1, mu1, xi2, lam2, mu2)
+    dtype = working_dtype(xi1, lam1, mu1, xi2, lam2, mu2)
+    xi1, lam1, mu1, xi2, lam2, mu2 = as_dtype(torch.float64, xi1, lam1, mu1, xi2, lam2, mu2)
     xi, lam, d = _product_lobe(xi1, lam1, xi2, lam2)
-    mu = _scaled(d, torch.ones_like(d), [(xi1, lam1, mu1), (xi2, lam2, mu2)], dtype)
+    mu = scaled(d, torch.ones_like(d), [(xi1, lam1, mu1), (xi2, lam2, mu2)], dtype)
     return xi.to(dtype), lam.to(dtype), mu
 
 
@@ -254,46 +166,46 @@ def log_product(
     log_mu2: Float[Tensor, "*B"] | Float[Tensor, "*B C"],
 ) -> tuple[Float[Tensor, "*B 3"], Float[Tensor, "*B"], Tensor]:
     """`product` with log-amplitudes in and out: (ξ, λ, log μ)."""
-    dtype = _working_dtype(xi1, lam1, log_mu1, xi2, lam2, log_mu2)
-    xi1, lam1, log_mu1, xi2, lam2, log_mu2 = _as(dtype, xi1, lam1, log_mu1, xi2, lam2, log_mu2)
+    dtype = working_dtype(xi1, lam1, log_mu1, xi2, lam2, log_mu2)
+    xi1, lam1, log_mu1, xi2, lam2, log_mu2 = as_dtype(dtype, xi1, lam1, log_mu1, xi2, lam2, log_mu2)
     xi, lam, d = _product_lobe(xi1, lam1, xi2, lam2)
-    return xi, lam, _log_summed(d, [(xi1, lam1, log_mu1), (xi2, lam2, log_mu2)])
+    return xi, lam, log_summed(d, [(xi1, lam1, log_mu1), (xi2, lam2, log_mu2)])
 
 
 def integral(
     lam: Float[Tensor, "*B"], mu: Float[Tensor, "*B"] | Float[Tensor, "*B C"]
 ) -> Float[Tensor, "*B"] | Float[Tensor, "*B C"]:
     """∫_{S²} G dω = 2πμ (1 − e^{−2λ}) / λ (4πμ at λ = 0)."""
-    dtype = _working_dtype(lam, mu)
-    lam, mu = _as(dtype, lam, mu)
+    dtype = working_dtype(lam, mu)
+    lam, mu = as_dtype(dtype, lam, mu)
     factor = 4.0 * math.pi * one_minus_exp_neg_over_x(2.0 * lam)
-    return _scaled(torch.zeros_like(lam), factor, [(None, lam, mu)], dtype)
+    return scaled(torch.zeros_like(lam), factor, [(None, lam, mu)], dtype)
 
 
 def log_integral(
     lam: Float[Tensor, "*B"], log_mu: Float[Tensor, "*B"] | Float[Tensor, "*B C"]
 ) -> Float[Tensor, "*B"] | Float[Tensor, "*B C"]:
     """log ∫_{S²} G dω = log μ + log 4π + log((1 − e^{−2λ}) / (2λ))."""
-    dtype = _working_dtype(lam, log_mu)
-    lam, log_mu = _as(dtype, lam, log_mu)
+    dtype = working_dtype(lam, log_mu)
+    lam, log_mu = as_dtype(dtype, lam, log_mu)
     log_kernel = LOG_2PI + math.log(2.0) + torch.log(one_minus_exp_neg_over_x(2.0 * lam))
-    return _log_summed(log_kernel, [(None, lam, log_mu)])
+    return log_summed(log_kernel, [(None, lam, log_mu)])
 
 
 def _multi_integral(lobes: list[tuple], dtype: torch.dtype) -> Tensor:
     d, r = _log_kernel([xi for xi, _, _ in lobes], [lam for _, lam, _ in lobes])
-    return _scaled(d, 4.0 * math.pi * one_minus_exp_neg_over_x(2.0 * r), lobes, dtype)
+    return scaled(d, 4.0 * math.pi * one_minus_exp_neg_over_x(2.0 * r), lobes, dtype)
 
 
 def _log_multi_integral(lobes: list[tuple]) -> Tensor:
     d, r = _log_kernel([xi for xi, _, _ in lobes], [lam for _, lam, _ in lobes])
     log_kernel = LOG_2PI + math.log(2.0) + d + torch.log(one_minus_exp_neg_over_x(2.0 * r))
-    return _log_summed(log_kernel, lobes)
+    return log_summed(log_kernel, lobes)
 
 
 def _lobes(dtype: torch.dtype, *args) -> list[tuple]:
     """(xi, lam, mu) triples of the flat argument list, converted to `dtype`."""
-    args = _as(dtype, *args)
+    args = as_dtype(dtype, *args)
     return [tuple(args[i : i + 3]) for i in range(0, len(args), 3)]
 
 
@@ -307,7 +219,7 @@ def inner_product(
 ) -> Float[Tensor, "*B"] | Float[Tensor, "*B C"]:
     """∫ G1 G2 dω = 2π μ1μ2 e^{d} (1 − e^{−2r}) / r, r = ‖λ1ξ1 + λ2ξ2‖, d = r − λ1 − λ2."""
     args = (xi1, lam1, mu1, xi2, lam2, mu2)
-    return _multi_integral(_lobes(torch.float64, *args), _working_dtype(*args))
+    return _multi_integral(_lobes(torch.float64, *args), working_dtype(*args))
 
 
 def log_inner_product(
@@ -320,7 +232,7 @@ def log_inner_product(
 ) -> Float[Tensor, "*B"] | Float[Tensor, "*B C"]:
     """log of `inner_product`, taking log-amplitudes."""
     args = (xi1, lam1, log_mu1, xi2, lam2, log_mu2)
-    return _log_multi_integral(_lobes(_working_dtype(*args), *args))
+    return _log_multi_integral(_lobes(working_dtype(*args), *args))
 
 
 def triple_product(
@@ -340,7 +252,7 @@ def triple_product(
     4π Πμᵢ e^{−Λ} sinh(r)/r overflows to NaN for Λ ≳ 88 in float32; this one cannot.
     """
     args = (xi1, lam1, mu1, xi2, lam2, mu2, xi3, lam3, mu3)
-    return _multi_integral(_lobes(torch.float64, *args), _working_dtype(*args))
+    return _multi_integral(_lobes(torch.float64, *args), working_dtype(*args))
 
 
 def log_triple_product(
@@ -356,7 +268,7 @@ def log_triple_product(
 ) -> Float[Tensor, "*B"] | Float[Tensor, "*B C"]:
     """log of `triple_product`, taking log-amplitudes."""
     args = (xi1, lam1, log_mu1, xi2, lam2, log_mu2, xi3, lam3, log_mu3)
-    return _log_multi_integral(_lobes(_working_dtype(*args), *args))
+    return _log_multi_integral(_lobes(working_dtype(*args), *args))
 
 
 # -- Hemispherical and clamped-cosine integrals ------------------------------------------
@@ -444,8 +356,8 @@ def hemisphere_integral(
     ≤ 0.49 % of the lobe's total integral for any c; in relative terms it degrades for lobes
     far below the horizon, where the value itself is < 1e-3 of the total.
     """
-    dtype = _working_dtype(xi, lam, mu, normal)
-    xi, lam, mu, normal = _as(dtype, xi, lam, mu, normal)
+    dtype = working_dtype(xi, lam, mu, normal)
+    xi, lam, mu, normal = as_dtype(dtype, xi, lam, mu, normal)
     c = _cosine_to_normal(xi, normal)
     s = _rational_sqrt(lam, [2 * 0.6517328826907056], [1.3418280033141288, 7.221668779895671], 0.5)
     tiny = s < 1e-12  # erf(s·c)/erf(s) → c as s → 0
@@ -454,7 +366,7 @@ def hemisphere_integral(
     f = (0.5 + 0.5 * f).clamp(0.0, 1.0)
     e = torch.exp(-lam)
     factor = 4.0 * math.pi * one_minus_exp_neg_over_x(2.0 * lam) * (e + f * (1.0 - e)) / (1.0 + e)
-    return _scaled(torch.zeros_like(factor), factor, [(xi, lam, mu)], dtype)
+    return scaled(torch.zeros_like(factor), factor, [(xi, lam, mu)], dtype)
 
 
 def clamped_cosine_integral(
@@ -475,8 +387,8 @@ def clamped_cosine_integral(
     published t(λ) the same measurement gives 0.64 %; the classic single-SG cosine lobe
     (λ = 2.133, μ = 1.17) is off by up to 17 % of the lobe integral.
     """
-    dtype = _working_dtype(xi, lam, mu, normal)
-    xi, lam, mu, normal = _as(dtype, xi, lam, mu, normal)
+    dtype = working_dtype(xi, lam, mu, normal)
+    xi, lam, mu, normal = as_dtype(dtype, xi, lam, mu, normal)
     c = _cosine_to_normal(xi, normal)
     # t(λ) in the published form, coefficients refitted for the smallest worst-case error
     # against the exact integral (tools/fit_clamped_cosine.py): 0.29 % instead of 0.64 %.
@@ -503,7 +415,7 @@ def clamped_cosine_integral(
     upper = _exp_neg_minus_one_plus_x_over_x2(lam)
     lower = torch.exp(-lam) * _one_minus_one_plus_x_exp_neg_over_x2(lam)
     factor = 2.0 * math.pi * (lower + f * (upper - lower))
-    return _scaled(torch.zeros_like(factor), factor, [(xi, lam, mu)], dtype)
+    return scaled(torch.zeros_like(factor), factor, [(xi, lam, mu)], dtype)
 
 
 def rotate(xi: Float[Tensor, "*B 3"], R: Float[Tensor, "*B 3 3"]) -> Float[Tensor, "*B 3"]:

@@ -42,7 +42,7 @@ from torch import Tensor
 
 from relight.sphere.directions import frame, normalize
 from relight.sphere.quadrature import product_rule
-from relight.sphere.sg import _working_dtype
+from relight.sphere.numerics import working_dtype
 
 __all__ = [
     "num_coeffs",
@@ -91,7 +91,7 @@ def evaluate(dirs: Float[Tensor, "*B 3"], bands: int) -> Float[Tensor, "*B K"]:
     precisions), on its device; differentiable, with finite gradients everywhere.
     """
     _check_bands(bands)
-    dtype = _working_dtype(dirs)
+    dtype = working_dtype(dirs)
     d = normalize(dirs.to(dtype))
     pole = torch.tensor([0.0, 1.0, 0.0], dtype=dtype, device=d.device)
     x, y, z = (d @ frame(pole)).unbind(-1)  # local axes (d.x, −d.z, d.y)
@@ -129,7 +129,7 @@ def project_samples(
     `weights` are the samples' solid angles (a quadrature rule, or lat-long pixel solid angles
     `sin θ Δθ Δφ`); the result has the promoted dtype of the inputs (at least float32).
     """
-    dtype = _working_dtype(dirs, weights, values)
+    dtype = working_dtype(dirs, weights, values)
     basis = evaluate(dirs.to(dtype), bands) * weights.to(dtype)[:, None]
     flat = values.to(dtype).reshape(values.shape[0], -1)
     return (basis.T @ flat).reshape(basis.shape[1], *values.shape[1:])
@@ -157,7 +157,7 @@ def reconstruct(
 ) -> Float[Tensor, "*B *C"]:
     """Σ_i c_i Y_i(ω) at `dirs`: `[*B, *C]` for coefficients `[bands², *C]`."""
     _bands_of(coeffs, bands)
-    dtype = _working_dtype(coeffs, dirs)
+    dtype = working_dtype(coeffs, dirs)
     return torch.tensordot(evaluate(dirs.to(dtype), bands), coeffs.to(dtype), dims=1)
 
 
@@ -249,7 +249,7 @@ def triple_product(
     bands = _bands_of(a)
     _bands_of(b, bands)
     _bands_of(c, bands)
-    dtype = _working_dtype(a, b, c)
+    dtype = working_dtype(a, b, c)
     i, j, k, v = _gaunt_parts(C, bands, dtype, a.device)
     ndim = len(torch.broadcast_shapes(a.shape[1:], b.shape[1:], c.shape[1:]))
 
@@ -269,7 +269,7 @@ def product_matrix(a: Float[Tensor, "K *C"], C: Tensor | None = None) -> Float[T
     `c · M b` is `triple_product(a, b, c)`. M is symmetric. Differentiable in a.
     """
     bands = _bands_of(a)
-    dtype = _working_dtype(a)
+    dtype = working_dtype(a)
     i, j, k, v = _gaunt_parts(C, bands, dtype, a.device)
     a = a.to(dtype)
     n = bands * bands
