@@ -13,8 +13,9 @@ import importlib
 
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "sphere": ("relight.bench.sphere", "stable vs naive SG triple product: throughput, failures"),
-    "light": ("relight.bench.light", "SRBF light fit over HDR maps: error vs time, peaks, SH"),
+    "brdf": ("relight.bench.brdf", "BRDF slices as SGs: rendered error vs lobes vs time"),
     "wavelets": ("relight.bench.wavelets", "wavelet binding tensors: sparsity, algorithms, time"),
+    "light": ("relight.bench.light", "SRBF light fit over HDR maps: error vs time, peaks, SH"),
 }
 
 

@@ -1,0 +1,326 @@
+"""BRDF slices as spherical Gaussians: rendered error vs number of lobes vs evaluation time.
+
+For each model and parameter, view angle θv ∈ 0..85° and lobe count K = 1..4, the
+cosine-weighted slice `f(ωi, ωo)(n·ωi)⁺` (n = +Y, ωo at θv from n, at several azimuths) is
+compared with its SG approximation `to_sg(n, ωo, params, K)` (white colour parameters):
+- `l2`: relative L2 error over the sphere, √(∫(S − F)²/∫F²), by the same quadrature;
+- `rendered`: |∫L·S − ∫L·F| / ∫L·F for each environment map L of `../shared/data/hdri`
+  (max over RGB channels; the table shows the max over maps and azimuths). The SG lobes are
+  integrated over the whole sphere, as a triple-product renderer without horizon clipping
+  would; the exact slice is zero below the horizon.
+The integrals are sums over the map's pixel cells (the map is piecewise constant), each cell
+sampled at s × s points, s chosen so that the sharpest lobe spans ≥ 3 samples per σ.
+`to_sg_s_per_M`: wall time of `to_sg` for 1M random (n, ωo, parameter) points (float32),
+`exact_s_per_M`: wall time of the exact `evaluate` for 1M points, for comparison.
+The diffuse term is reported both as fitted lobes (`lambert`, K lobes) and through the
+clamped-cosine route (`lambert_radiance`, `lambert_radiance` rows): there each pixel cell of
+the map is one SG light (λ matched to the cell size, μ = L·ΔΩ/∫G), so the error is that of
+`sg.clamped_cosine_integral` against the exact ∫L(n·ω)⁺ over the same cells.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from relight.errors import UserError
+
+ALPHAS = [0.02, 0.05, 0.1, 0.2, 0.4, 0.8]
+EXPONENTS = [1.0, 10.0, 100.0, 1000.0]
+VIEWS = [0, 10, 20, 30, 40, 50, 60, 70, 75, 80, 85]
+LOBES = [1, 2, 3, 4]
+# model name -> (scalar parameter or None, values)
+SWEEP = {
+    "lambert": (None, [None]),
+    "ggx": ("alpha", ALPHAS),
+    "beckmann": ("alpha", ALPHAS),
+    "ward": ("alpha", ALPHAS),
+    "phong": ("exponent", EXPONENTS),
+    "blinn_phong": ("exponent", EXPONENTS),
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--data", default=None, help="folder of .hdr/.exr maps (default: <repo>/../shared/data/hdri)"
+    )
+    parser.add_argument("--maps", type=int, default=0, help="use only the first N maps (0: all)")
+    parser.add_argument("--downsample", type=int, default=2, help="map downsampling factor")
+    parser.add_argument("--azimuths", type=int, default=4, help="view azimuths per view angle")
+    parser.add_argument(
+        "--models", default=",".join(SWEEP), help="comma-separated models (default: %(default)s)"
+    )
+
+
+def default_data() -> Path:
+    return Path(__file__).resolve().parents[2].parent / "shared" / "data" / "hdri"
+
+
+def load_maps(folder: Path, limit: int = 0, downsample: int = 1) -> tuple[list[str], torch.Tensor]:
+    """Maps as one float64 tensor [H, W, M, 3] (solid-angle-preserving downsampling)."""
+    from relight.lighting import envmap
+
+    paths = sorted(p for p in Path(folder).glob("*") if p.suffix.lower() in envmap.HDR_SUFFIXES)
+    if not paths:
+        raise UserError(f"{folder}: no .hdr/.exr environment maps found")
+    if limit:
+        paths = paths[:limit]
+    images = [
+        envmap.downsample(torch.from_numpy(envmap.read(p)).double(), downsample) for p in paths
+    ]
+    return [p.stem for p in paths], torch.stack(images, dim=2)
+
+
+def cell_nodes(h: int, w: int, s: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """s × s sample directions per pixel cell [H, s, W, s, 3] and their solid angles [H, s, W, s]."""
+    from relight.lighting import envmap
+
+    v = (torch.arange(h * s, dtype=torch.float64) + 0.5) / (h * s)
+    u = (torch.arange(w * s, dtype=torch.float64) + 0.5) / (w * s)
+    vv, uu = torch.meshgrid(v, u, indexing="ij")
+    dirs = envmap.from_uv(torch.stack([uu, vv], -1))
+    area = envmap.solid_angles(h * s, w * s)
+    return dirs.reshape(h, s, w, s, 3), area.reshape(h, s, w, s)
+
+
+class Renderer:
+    """∫ L·F dω for every map at once, with F sampled s × s per pixel cell."""
+
+    def __init__(self, maps: torch.Tensor):
+        self.h, self.w, m, _ = maps.shape
+        self.light = maps.reshape(self.h * self.w, m * 3)
+        self.pixel = math.pi / self.h  # angular size of a row
+        self._nodes: dict[int, tuple] = {}
+
+    def nodes(self, s: int):
+        if s not in self._nodes:
+            self._nodes = {s: cell_nodes(self.h, self.w, s)}  # keep one set: they are large
+        return self._nodes[s]
+
+    def supersampling(self, lam_max: float) -> int:
+        sigma = 1.0 / math.sqrt(max(lam_max, 1e-12))
+        return int(min(4, max(1, math.ceil(3.0 * self.pixel / sigma))))
+
+    def integrate(self, fn, s: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(Σ_cells L·F·ΔΩ [R, M, 3], Σ F²ΔΩ [R]) for fn: dirs [N, 3] -> values [N, R]."""
+        dirs, area = self.nodes(s)
+        values = fn(dirs.reshape(-1, 3))  # [N, R]
+        weighted = (values * area.reshape(-1, 1)).reshape(self.h, s, self.w, s, -1).sum((1, 3))
+        rendered = weighted.reshape(self.h * self.w, -1).T @ self.light
+        l2 = (values.square() * area.reshape(-1, 1)).sum(0)
+        return rendered.reshape(values.shape[1], -1, 3), l2
+
+
+def _view(theta_deg: float, phi_deg: float) -> torch.Tensor:
+    t, p = math.radians(theta_deg), math.radians(phi_deg)
+    return torch.tensor([math.sin(t) * math.cos(p), math.cos(t), math.sin(t) * math.sin(p)], dtype=torch.float64)
+
+
+def _params(model, value, dtype=torch.float64, shape=()):
+    from relight.brdf import MODELS
+
+    params = {}
+    for p in MODELS[model].parameters:
+        if p.colour:
+            params[p.name] = torch.ones(*shape, 1, dtype=dtype)
+        else:
+            params[p.name] = torch.full(shape, float(value), dtype=dtype)
+    return params
+
+
+def slice_errors(
+    renderer: Renderer, model: str, value, view_deg: float, phi_deg: float, lobes: list[int]
+) -> dict:
+    """Rendered and L2 errors of K-lobe fits of one slice: {"rendered": [K, M], "l2": [K]}."""
+    from relight.brdf import MODELS
+    from relight.sphere import sg
+
+    brdf = MODELS[model]
+    n = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    wo = _view(view_deg, phi_deg)
+    params = _params(model, value)
+    fits = [brdf.to_sg(n, wo, params, k) for k in lobes]
+    lam_max = max(float(f[1].max()) for f in fits)
+
+    def values(dirs):
+        exact = brdf.evaluate(n, dirs, wo, params)[..., 0] * (dirs @ n).clamp_min(0.0)
+        approx = [sg.evaluate(dirs[:, None, :], xi, lam, mu[..., 0]).sum(-1) for xi, lam, mu in fits]
+        return torch.stack([exact, *[a - exact for a in approx]], dim=-1)
+
+    rendered, sq = renderer.integrate(values, renderer.supersampling(lam_max))
+    exact = rendered[0]
+    rel = (rendered[1:].abs() / exact.clamp_min(1e-300)).amax(-1)  # [K, M], max over RGB
+    return {"rendered": rel, "l2": torch.sqrt(sq[1:] / sq[0])}
+
+
+def _timings(model: str, lobes: list[int], value, size: int = 1_000_000) -> dict:
+    from relight.brdf import MODELS
+
+    brdf = MODELS[model]
+    g = torch.Generator().manual_seed(0)
+    n = torch.nn.functional.normalize(torch.randn(size, 3, generator=g), dim=-1)
+    wi = torch.nn.functional.normalize(torch.randn(size, 3, generator=g), dim=-1)
+    wo = torch.nn.functional.normalize(n + 0.9 * torch.randn(size, 3, generator=g), dim=-1)
+    params = _params(model, 1.0 if value is None else value, torch.float32, (size,))
+
+    def best(fn):
+        fn()
+        times = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        return min(times) * 1_000_000 / size
+
+    out = {"exact_s_per_M": best(lambda: brdf.evaluate(n, wi, wo, params))}
+    for k in lobes:
+        out[f"to_sg_K{k}_s_per_M"] = best(lambda: brdf.to_sg(n, wo, params, k))
+    return out
+
+
+def sweep(renderer: Renderer, models: list[str], views, azimuths: int, lobes=LOBES) -> list[dict]:
+    rows = []
+    for model in models:
+        name, values = SWEEP[model]
+        for value in values:
+            for view in views if model != "lambert" else [0]:
+                per = [
+                    slice_errors(renderer, model, value, view, 360.0 * j / azimuths, lobes)
+                    for j in range(azimuths)
+                ]
+                rendered = torch.stack([p["rendered"] for p in per])  # [A, K, M]
+                l2 = torch.stack([p["l2"] for p in per]).amax(0)
+                rows.append(
+                    {
+                        "model": model,
+                        "parameter": name,
+                        "value": value,
+                        "view_deg": view,
+                        "lobes": lobes,
+                        "rendered_max": rendered.amax((0, 2)).tolist(),
+                        "rendered_median": rendered.amax(0).median(-1).values.tolist(),
+                        "rendered_per_map_max": rendered.amax(0).T.tolist(),  # [M][K]
+                        "l2": l2.tolist(),
+                    }
+                )
+    return rows
+
+
+def lambert_radiance_errors(maps: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
+    """Relative error of `lambert_radiance` with every pixel cell as one SG light: [N, M]."""
+    from relight.brdf import lambert_radiance
+    from relight.lighting import envmap
+    from relight.sphere import sg
+
+    h, w, m, _ = maps.shape
+    dirs = envmap.directions(h, w).reshape(-1, 3)
+    area = envmap.solid_angles(h, w).reshape(-1)
+    lam = torch.full_like(area, 4.0 / (math.pi / h) ** 2)  # σ ≈ half a row
+    radiance = maps.reshape(h * w, m * 3) * (area / sg.integral(lam, torch.ones_like(lam)))[:, None]
+    out = []
+    for n in normals:
+        exact = (area * (dirs @ n).clamp_min(0.0)) @ maps.reshape(h * w, m * 3) / math.pi
+        got = lambert_radiance(n, torch.ones(m * 3, dtype=torch.float64), dirs, lam, radiance)
+        out.append(((got - exact).abs() / exact).reshape(m, 3).amax(-1))
+    return torch.stack(out)
+
+
+def _plot(rows: list[dict], path: Path) -> None:
+    """Max rendered error vs view angle, one panel per model, a line per parameter (K = 3)."""
+    import cv2
+
+    models = sorted({r["model"] for r in rows if r["model"] != "lambert"})
+    panel_w, panel_h, pad = 360, 260, 40
+    image = np.full((panel_h + 2 * pad, len(models) * (panel_w + pad) + pad, 3), 255, np.uint8)
+    colours = [(180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214), (189, 103, 148), (75, 86, 140)]
+    lo, hi = -4.0, 1.0  # log10 error range
+    for p, model in enumerate(models):
+        x0 = pad + p * (panel_w + pad)
+        cv2.rectangle(image, (x0, pad), (x0 + panel_w, pad + panel_h), (0, 0, 0), 1)
+        cv2.putText(image, f"{model} (K=3)", (x0 + 5, pad - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+        y3 = pad + int(panel_h * (hi - math.log10(0.03)) / (hi - lo))
+        cv2.line(image, (x0, y3), (x0 + panel_w, y3), (160, 160, 160), 1)  # the 3 % target
+        values = sorted({r["value"] for r in rows if r["model"] == model})
+        for c, value in enumerate(values):
+            pts = []
+            for r in sorted((r for r in rows if r["model"] == model and r["value"] == value), key=lambda r: r["view_deg"]):
+                k = r["lobes"].index(3) if 3 in r["lobes"] else -1
+                err = max(r["rendered_max"][k], 10**lo)
+                x = x0 + int(panel_w * r["view_deg"] / 90.0)
+                y = pad + int(panel_h * (hi - min(math.log10(err), hi)) / (hi - lo))
+                pts.append((x, y))
+            colour = colours[c % len(colours)]
+            cv2.polylines(image, [np.array(pts, np.int32)], False, colour, 2)
+            cv2.putText(image, f"{value:g}", (x0 + 5, pad + 15 + 14 * c), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1)
+    cv2.putText(image, "max rendered rel. error (log10 -4..1) vs view angle 0..90 deg; grey: 3 %",
+                (pad, panel_h + 2 * pad - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), image)
+
+
+def run(args: argparse.Namespace) -> dict:
+    from relight.bench.report import machine, write_results
+
+    models = [m.strip() for m in args.models.split(",") if m.strip()]
+    unknown = [m for m in models if m not in SWEEP]
+    if unknown:
+        raise UserError(f"--models: unknown model {unknown[0]!r} (choose from {', '.join(SWEEP)})")
+    data_dir = Path(args.data) if args.data else default_data()
+    if not data_dir.is_dir():
+        raise UserError(f"{data_dir}: no such folder (pass --data)")
+    names, maps = load_maps(data_dir, args.maps, args.downsample)
+    renderer = Renderer(maps)
+    t0 = time.perf_counter()
+    rows = sweep(renderer, models, VIEWS, args.azimuths)
+    normals = torch.tensor([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0]], dtype=torch.float64)
+    diffuse = lambert_radiance_errors(maps, normals)
+    timings = {m: _timings(m, LOBES, SWEEP[m][1][len(SWEEP[m][1]) // 2]) for m in models}
+    sweep_s = time.perf_counter() - t0
+
+    lines = [
+        "| model | param | view° | rendered max K=1 / 2 / 3 / 4 | rendered median (maps) K=3 | L2 K=1 / 3 |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        rm = " / ".join(f"{100 * e:.1f}%" for e in r["rendered_max"])
+        lines.append(
+            f"| {r['model']} | {r['parameter'] or ''}={r['value'] if r['value'] is not None else ''} |"
+            f" {r['view_deg']} | {rm} | {100 * r['rendered_median'][2]:.2f}% |"
+            f" {100 * r['l2'][0]:.1f}% / {100 * r['l2'][2]:.1f}% |"
+        )
+    lines.append(
+        f"| lambert_radiance (clamped cosine, SG light) | normals +Y,+X,−Y | – |"
+        f" max {100 * float(diffuse.max()):.3f}% | median {100 * float(diffuse.median()):.3f}% | – |"
+    )
+    time_lines = ["| model | exact evaluate s/1M | to_sg K=1 / 2 / 3 / 4 s/1M |", "|---|---|---|"]
+    for m, t in timings.items():
+        ks = " / ".join(f"{t[f'to_sg_K{k}_s_per_M']:.3f}" for k in LOBES)
+        time_lines.append(f"| {m} | {t['exact_s_per_M']:.3f} | {ks} |")
+    table = "\n".join(lines) + "\n\n" + "\n".join(time_lines)
+    info = machine()
+    markdown = (
+        "# BRDF slices as spherical Gaussians\n\n"
+        f"Machine: {info['cpu']}, {info['cores']} cores ({info['torch_threads']} torch threads),"
+        f" GPU: {info['gpu'] or 'none'}; torch {info['torch']}. Maps: {len(names)} from {data_dir}"
+        f" at {maps.shape[1]}×{maps.shape[0]}, {args.azimuths} view azimuths; sweep {sweep_s:.0f} s.\n\n"
+        f"{table}\n\n{__doc__}\n"
+    )
+    data = {
+        "machine": info,
+        "maps": names,
+        "downsample": args.downsample,
+        "azimuths": args.azimuths,
+        "rows": rows,
+        "lambert_radiance": {"normals": normals.tolist(), "rel_err": diffuse.tolist()},
+        "timings": timings,
+        "sweep_s": sweep_s,
+    }
+    paths = write_results(args.out, "brdf", data, markdown)
+    png = Path(args.out) / "brdf.png"
+    _plot(rows, png)
+    return {"table": table, "files": [*paths, str(png)], **data}

@@ -1,0 +1,31 @@
+"""Analytic BRDFs (exact references, importance sampling) and their spherical-Gaussian
+approximations. Conventions are in `relight.brdf.models`; the SG construction in
+`relight.brdf.sg_fit`; microfacet pieces in `relight.brdf.microfacet`."""
+
+from relight.brdf.models import (
+    BRDF,
+    DEFAULT,
+    MODELS,
+    BlinnPhong,
+    CookTorrance,
+    Lambert,
+    Parameter,
+    Phong,
+    Sum,
+    Ward,
+    lambert_radiance,
+)
+
+__all__ = [
+    "BRDF",
+    "DEFAULT",
+    "MODELS",
+    "BlinnPhong",
+    "CookTorrance",
+    "Lambert",
+    "Parameter",
+    "Phong",
+    "Sum",
+    "Ward",
+    "lambert_radiance",
+]
