@@ -19,7 +19,8 @@ from relight.errors import UserError
 
 # name -> (module, one-line help). A command module defines `add_arguments(parser)` and
 # `run(args) -> dict | None`, and optionally `summarize(result) -> str` for human output.
-# Command modules import their heavy dependencies inside `run`, so `relight --help` stays fast.
+# Only the module of the command being run is imported, so `relight --help` and light
+# commands do not pay for torch or other heavy imports.
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("relight.demo", "run the main job on a built-in default scene"),
     "bench": ("relight.bench", "run a benchmark; writes experiments/results/<name>.{md,json}"),
@@ -34,18 +35,32 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="relight", description=__doc__.splitlines()[0])
-    parser.add_argument("--version", action="version", version=f"relight {__version__}")
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    sub.required = True
-    for name, (module_name, help_text) in COMMANDS.items():
-        module = importlib.import_module(module_name)
-        command = sub.add_parser(name, help=help_text, description=module.__doc__)
-        module.add_arguments(command)
-        command.set_defaults(_module=module)
-    return parser
+def add_choice(parser: argparse.ArgumentParser, dest: str, registry: dict[str, tuple[str, str]]) -> None:
+    """A positional naming one entry of `registry`, followed by that entry's own arguments."""
+    listing = "\n".join(f"  {name:<12} {help_text}" for name, (_, help_text) in registry.items())
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.epilog = f"{dest}s:\n{listing}"
+    parser.add_argument(dest, metavar=dest.upper(), choices=list(registry), help=f"one of the {dest}s below")
+    parser.add_argument("options", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+
+
+def parse_entry(
+    registry: dict[str, tuple[str, str]], name: str, prog: str, options: list[str], common=None
+) -> tuple[object, argparse.Namespace]:
+    """Import `registry[name]`'s module and parse `options` with the arguments it declares.
+
+    `common(parser)` adds arguments shared by every entry of the registry.
+    """
+    module = importlib.import_module(registry[name][0])
+    parser = _Parser(
+        prog=f"{prog} {name}",
+        description=module.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    if common is not None:
+        common(parser)
+    module.add_arguments(parser)
+    return module, parser.parse_args(options)
 
 
 def add_json_flag(parser: argparse.ArgumentParser) -> None:
@@ -53,26 +68,35 @@ def add_json_flag(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
 
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="relight", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"relight {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
+    add_choice(parser, "command", COMMANDS)
+    return parser
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    top = build_parser().parse_args(argv)
+    module, args = parse_entry(COMMANDS, top.command, "relight", top.options)
     logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
+        level=logging.DEBUG if top.verbose else logging.INFO,
         format="%(message)s",
         stream=sys.stderr,
     )
     try:
-        result = args._module.run(args)
+        result = module.run(args)
     except UserError as error:
-        print(f"relight {args.command}: error: {error}", file=sys.stderr)
+        print(f"relight {top.command}: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"relight {args.command}: interrupted", file=sys.stderr)
+        print(f"relight {top.command}: interrupted", file=sys.stderr)
         return 130
     if result is not None:
         if getattr(args, "json", False):
             print(json.dumps(result, allow_nan=False))
-        elif hasattr(args._module, "summarize"):
-            print(args._module.summarize(result))
+        elif hasattr(module, "summarize"):
+            print(module.summarize(result))
     return 0
 
 

@@ -9,7 +9,6 @@ in `BENCHMARKS` (name -> module); a module defines `add_arguments(parser)` and
 from __future__ import annotations
 
 import argparse
-import importlib
 
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "sphere": ("relight.bench.sphere", "stable vs naive SG triple product: throughput, failures"),
@@ -20,23 +19,28 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from relight.cli import _Parser
+    from relight.cli import add_choice
 
-    sub = parser.add_subparsers(dest="benchmark", metavar="NAME", parser_class=_Parser)
-    sub.required = True
-    for name, (module_name, help_text) in BENCHMARKS.items():
-        module = importlib.import_module(module_name)
-        bench = sub.add_parser(name, help=help_text, description=module.__doc__)
-        bench.add_argument(
-            "--out", default="experiments/results", help="results folder (default: %(default)s)"
-        )
-        bench.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-        module.add_arguments(bench)
-        bench.set_defaults(_bench=module)
+    add_choice(parser, "benchmark", BENCHMARKS)
+
+
+def _common(parser: argparse.ArgumentParser) -> None:
+    from relight.cli import add_json_flag
+
+    parser.add_argument(
+        "--out", default="experiments/results", help="results folder (default: %(default)s)"
+    )
+    add_json_flag(parser)
 
 
 def run(args: argparse.Namespace) -> dict:
-    return args._bench.run(args)
+    from relight.cli import parse_entry
+
+    module, bench_args = parse_entry(
+        BENCHMARKS, args.benchmark, "relight bench", args.options, common=_common
+    )
+    args.json = bench_args.json
+    return module.run(bench_args)
 
 
 def summarize(result: dict) -> str:
