@@ -15,6 +15,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "brdf": ("relight.bench.brdf", "BRDF slices as SGs: rendered error vs lobes vs time"),
     "wavelets": ("relight.bench.wavelets", "wavelet binding tensors: sparsity, algorithms, time"),
     "light": ("relight.bench.light", "SRBF light fit over HDR maps: error vs time, peaks, SH"),
+    "bases": ("relight.bench.bases", "SH, Haar, D4 and SRBF lights at equal budgets: error vs time"),
 }
 
 
