@@ -9,13 +9,21 @@ over 256 Fibonacci directions, each the mean over directions of the per-directio
 error. Fit times are wall-clock seconds per map with the grid caches warm (Gram matrices and
 design matrices are built once per process; that setup time is reported separately). "Sun
 maps" are the maps where `peaks=auto` finds a peak at L = 4.
+
+Video coherence: a static sequence made of the first sun map (the first map if none) with 2 %
+per-pixel multiplicative noise, `VIDEO_FRAMES` frames, fitted warm-started
+(`relight.lighting.video`) and cold; reported: per-frame fit time, the irradiance change
+between consecutive frames of the fitted lights (the flicker) against that of the noisy maps
+themselves, and the irradiance difference between the warm and the cold fit of each frame.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import logging
 import math
+import os
 import time
 from pathlib import Path
 
@@ -26,6 +34,8 @@ log = logging.getLogger(__name__)
 
 SH_BANDS = {1: 3, 2: 8, 3: 16, 4: 32, 5: 64, 6: 128}
 DIRECTIONS = 256
+VIDEO_FRAMES = 8
+VIDEO_NOISE = 0.02
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -88,12 +98,44 @@ def _plot(path: Path, series: dict[str, list[tuple[float, float]]]) -> None:
     for k, (name, pts) in enumerate(series.items()):
         colour = colours[k % len(colours)]
         pixels = [to_px(t, e) for t, e in pts if t > 0 and e > 0]
-        for a, b in zip(pixels, pixels[1:]):
+        for a, b in itertools.pairwise(pixels):
             cv2.line(canvas, a, b, colour, 2)
         for p in pixels:
             cv2.circle(canvas, p, 5, colour, -1)
         cv2.putText(canvas, name, (width - margin - 200, margin + 25 + 22 * k), 0, 0.6, colour, 2)
     cv2.imwrite(str(path), canvas)
+
+
+def _video_coherence(image: torch.Tensor, levels: int) -> dict:
+    """Static noisy sequence of `image`: warm vs cold per-frame time, flicker (module notes)."""
+    from relight.lighting import fit, video
+
+    generator = torch.Generator().manual_seed(0)
+    maps = [
+        (image.double() * (1.0 + VIDEO_NOISE * torch.randn(image.shape, generator=generator, dtype=torch.float64)))
+        .clamp_min(0.0)
+        for _ in range(VIDEO_FRAMES)
+    ]
+    warm, cold, previous = [], [], None
+    for frame in maps:
+        cold.append(fit.fit(frame, levels=levels))
+        previous = fit.fit(frame, levels=levels, warm_start=previous)
+        warm.append(previous)
+    grids = [fit.metric_grid(frame) for frame in maps]
+
+    def changes(items, measure):
+        return [measure(a, b) for a, b in itertools.pairwise(items)]
+
+    data = changes(grids, lambda a, b: fit.errors(a, b, alphas=())["irradiance_rel_err"])
+    return {
+        "frames": VIDEO_FRAMES, "noise": VIDEO_NOISE,
+        "frame_time_s_warm": float(np.mean([l.meta["time_s"] for l in warm[1:]])),
+        "frame_time_s_cold": float(np.mean([l.meta["time_s"] for l in cold[1:]])),
+        "flicker_warm_mean": float(np.mean(changes(warm, video.irradiance_change))),
+        "flicker_cold_mean": float(np.mean(changes(cold, video.irradiance_change))),
+        "flicker_maps_mean": float(np.mean(data)),
+        "warm_vs_cold_max": max(video.irradiance_change(c, w) for c, w in zip(cold, warm)),
+    }
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -118,6 +160,7 @@ def run(args: argparse.Namespace) -> dict:
         fit.fit(probe, levels=levels, peaks="off")
         setup[levels] = time.perf_counter() - start
 
+    load_start = os.getloadavg()
     rows = []
     for path in files:
         image = torch.from_numpy(envmap.read(path))
@@ -203,7 +246,18 @@ def run(args: argparse.Namespace) -> dict:
         targets["beats_sh_ggx01_every_map_L4"] = all(
             pick(n, "srbf peaks=auto")["glossy_rel_err_0.1"] < pick(n, "sh")["glossy_rel_err_0.1"] for n in names)
 
-    info = machine()
+    first = next((p for p in files if p.stem in sun), files[0])
+    coherence = {"map": first.stem, **_video_coherence(torch.from_numpy(envmap.read(first)), main_levels)}
+    log.info("video coherence: %s", coherence)
+    coherence_line = (
+        f"Video (static `{first.stem}`, {VIDEO_FRAMES} frames, {100 * VIDEO_NOISE:g} % pixel noise):"
+        f" fit per frame {coherence['frame_time_s_warm']:.2f} s warm-started,"
+        f" {coherence['frame_time_s_cold']:.2f} s cold; irradiance change between frames"
+        f" {100 * coherence['flicker_warm_mean']:.3f} % (warm), {100 * coherence['flicker_cold_mean']:.3f} %"
+        f" (cold), {100 * coherence['flicker_maps_mean']:.3f} % for the noisy maps themselves;"
+        f" warm vs cold fit of a frame ≤ {100 * coherence['warm_vs_cold_max']:.4f} %."
+    )
+    info = {**machine(), "loadavg_start": list(load_start), "loadavg_end": list(os.getloadavg())}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     _plot(out / "light.png", {f"{m} (mean over maps)": pts for m, pts in series.items()})
@@ -211,12 +265,15 @@ def run(args: argparse.Namespace) -> dict:
     markdown = (
         "# SRBF lighting fit: error against time\n\n"
         f"Machine: {info['cpu']}, {info['cores']} cores ({info['torch_threads']} torch threads),"
-        f" GPU: {info['gpu'] or 'none'}; torch {info['torch']}. Maps: {len(files)} from `{folder}`.\n\n"
+        f" GPU: {info['gpu'] or 'none'}; torch {info['torch']}; load average (1/5/15 min)"
+        f" {'/'.join(f'{x:.1f}' for x in load_start)} at the start,"
+        f" {'/'.join(f'{x:.1f}' for x in info['loadavg_end'])} at the end (shared cores: timings are noisy)."
+        f" Maps: {len(files)} from `{folder}`.\n\n"
         f"Per map at L = 4 (levels 0–3, 1020 grid lobes + peaks; SH32 = 1024 coefficients):\n\n{table}\n\n"
         f"Sweep (means over maps):\n\n{sweep_table}\n\n"
-        f"Targets: `{targets}`\n\nOne-time grid setup (first fit in a process): {setup_line}.\n\n"
+        f"Targets: `{targets}`\n\n{coherence_line}\n\nOne-time grid setup (first fit in a process): {setup_line}.\n\n"
         f"![error vs time](light.png)\n\n{__doc__}\n"
     )
-    data = {"machine": info, "setup_s": setup, "targets": targets, "rows": rows}
+    data = {"machine": info, "setup_s": setup, "targets": targets, "video": coherence, "rows": rows}
     paths = write_results(out, "light", data, markdown)
-    return {"table": table + "\n\n" + sweep_table, "targets": targets, "files": paths + [str(out / "light.png")]}
+    return {"table": table + "\n\n" + sweep_table, "targets": targets, "video": coherence, "files": paths + [str(out / "light.png")]}

@@ -1,11 +1,17 @@
 """Fit an SRBF light (spherical Gaussians on HEALPix levels, plus peak lobes) to an HDR map.
 
-Writes light.json (`{"lobes": [{"axis", "sharpness", "amplitude"}], "meta"}`, world axes +Y
-up, radiance in the map's units) and optionally a preview map of the fitted light. `--json`
+INPUT is one map, or a sequence — a folder of frames or a video file — fitted frame by frame
+into lights.jsonl (`relight.lighting.video`: warm-started, resumable, per-frame time and
+irradiance change from the previous frame on stderr; `--json` prints the summary).
+
+For one map it writes light.json (`{"lobes": [{"axis", "sharpness", "amplitude"}],
+"meta"}`, world axes +Y up, radiance in the map's units) and optionally a preview map of the
+fitted light. `--json`
 prints lobe count, levels, peaks, fit time and the errors against the map: relative L2 of the
 map, diffuse irradiance and GGX-prefiltered (α = 0.1, 0.3) relative errors over 256 directions.
 
-Example: relight fit-light ../shared/data/hdri/noon_grass_1k.hdr --out light.json --json
+Examples: relight fit-light ../shared/data/hdri/noon_grass_1k.hdr --out light.json --json
+          relight fit-light frames/ --out lights.jsonl
 """
 
 from __future__ import annotations
@@ -19,7 +25,10 @@ log = logging.getLogger(__name__)
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from relight.cli import add_json_flag
 
-    parser.add_argument("input", help="lat-long environment map (.exr, .hdr, .png, .jpg)")
+    parser.add_argument(
+        "input",
+        help="lat-long map (.exr, .hdr, .png, .jpg), or a folder of them or a video file (a sequence)",
+    )
     parser.add_argument(
         "--levels", type=int, default=4, help="HEALPix levels 0..L−1 (default 4: 1020 lobes)"
     )
@@ -28,8 +37,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="peak lobes for compact bright sources: auto = only where the map has one",
     )
     parser.add_argument("--no-refine", action="store_true", help="skip the joint refinement")
-    parser.add_argument("--out", default="light.json", help="output light (default %(default)s)")
-    parser.add_argument("--preview", help="also write the fitted light as a map (.exr/.hdr/.png)")
+    parser.add_argument(
+        "--out", help="output light (default light.json; lights.jsonl for a sequence)"
+    )
+    parser.add_argument(
+        "--preview", help="also write the fitted light as a map (.exr/.hdr/.png); one map only"
+    )
+    parser.add_argument(
+        "--no-warm-start", action="store_true",
+        help="sequence: fit every frame from scratch instead of from the previous frame",
+    )
     parser.add_argument(
         "--nonfinite", choices=("error", "zero"), default="error",
         help="NaN/Inf pixels: refuse the file (default) or replace them with 0",
@@ -41,10 +58,18 @@ def run(args: argparse.Namespace) -> dict:
     import torch
 
     from relight.errors import UserError
-    from relight.lighting import envmap, fit
+    from relight.lighting import envmap, fit, video
 
     if not 1 <= args.levels <= 6:
         raise UserError(f"--levels: must be in 1..6, got {args.levels}")
+    if video.is_sequence(args.input):
+        if args.preview:
+            raise UserError("--preview: only for a single map, not a sequence")
+        return video.fit_sequence(
+            args.input, args.out or "lights.jsonl", levels=args.levels, peaks=args.peaks,
+            refine=not args.no_refine, nonfinite=args.nonfinite, warm=not args.no_warm_start,
+        )
+    args.out = args.out or "light.json"
     image = torch.from_numpy(envmap.read(args.input, nonfinite=args.nonfinite))
     light = fit.fit(image, levels=args.levels, peaks=args.peaks, refine=not args.no_refine)
     light.meta["source"] = str(args.input)
@@ -69,6 +94,13 @@ def run(args: argparse.Namespace) -> dict:
 
 
 def summarize(result: dict) -> str:
+    if "frames" in result:
+        change = result["irradiance_change_mean"]
+        return (
+            f"{result['frames']} frames ({result['skipped']} already done) -> {result['out']}"
+            + ("" if result["frame_time_s_mean"] is None else f"; {result['frame_time_s_mean']:.2f} s per frame")
+            + ("" if change is None else f", mean irradiance change {100 * change:.3f} %")
+        )
     return (
         f"{result['lobes']} lobes ({result['peaks']} peaks) in {result['time_s']:.2f} s -> "
         f"{result['out']}; rel L2 {result['rel_l2']:.3f}, irradiance "

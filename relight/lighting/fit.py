@@ -23,6 +23,15 @@ Fit (Michiels' multi-scale residual transform on a fixed grid):
 3. Joint refinement (optional, on by default): the same NNLS over all grid lobes at once,
    warm-started from step 2. It is needed: non-negative finer lobes cannot take back a coarse
    level's overshoot, and the pure residual scheme measured +60 % energy on a studio map.
+4. Energy (optional, on by default): the grid amplitudes are scaled per channel so that the
+   lobes carry exactly the energy of the map less its peaks. Even at the exact optimum the
+   non-negative fit of details finer than the lobes (lamps too large or too dim to be peaks)
+   overshoots their energy — +5.5 % on dancing_hall, +2.6 % on studio_small_05 — and the
+   excess is nearly all of the irradiance error. Over the 20 maps (levels 0–3, peaks auto)
+   the scale took the mean irradiance error from 1.14 % to 0.60 % and the worst map from
+   4.9 % to 1.7 % (GGX α = 0.3 better on 15 maps; it costs up to 0.3 points on the sun maps
+   noon_grass and modern_buildings, where the unscaled grid was 1–2 % above the residual's
+   energy and yet closer in irradiance — not yet explained).
 
 The objective is not the plain L2 of the map but `‖K ⊛ (light − map)‖²`, K a unit-mass SG
 blur of sharpness `FIT_BLUR · λ_finest`: a plain L2 fit of a detail narrower than the lobes
@@ -32,11 +41,13 @@ uses `1/λ' = 1/λ + 1/λ_K` with the integral kept, so the Gram is still analyt
 right-hand side is the map against the twice-blurred lobes. Because the residual's right-hand
 side is `b − A_{ℓ,<ℓ} μ_{<ℓ}`, the map is read once, not once per level.
 
-NNLS is accelerated projected gradient (FISTA with adaptive restart) in float64 with step
-`1/max row sum(A)` (≥ the largest eigenvalue: A is entrywise positive); a fixed iteration count
-keeps the time bounded — the Gram of overlapping Gaussians is ill-conditioned and early
-stopping acts as a regulariser. Large sharpness is safe throughout: exponents are formed as
-`λ(ω·ξ − 1) ≤ 0` and amplitudes are solved for in float64.
+NNLS is accelerated projected gradient (FISTA with adaptive restart) with a Jacobi scaling:
+`D = diag(A·1)` majorises the entrywise positive Gram, so each lobe steps by the inverse of
+its own row sum. With one global step (set by the broad level-0 lobes) 300 iterations left
+the fine levels under-converged; scaled, 100 reach the exact optimum (checked against
+`scipy.optimize.nnls`), and a warm start (video) lands where a cold fit does. The Gram and
+right-hand sides are float32 (relative precision is what the fit needs); lights are float64. Large sharpness is safe throughout: exponents are formed
+as `λ(ω·ξ − 1) ≤ 0`.
 
 Errors (`errors`), all by quadrature over the pixels of a metric grid (the map box-filtered to
 at most 512 × 256; the light is rendered there as pixel averages — lobes sharper than a pixel
@@ -78,6 +89,7 @@ __all__ = [
     "radiance",
     "render",
     "rotate",
+    "to_dict",
     "save",
     "load",
     "from_dict",
@@ -192,7 +204,8 @@ def detect_peaks(
         return [], rgb
     lum = rgb @ torch.tensor(LUMINANCE, dtype=torch.float64)
     omega = envmap.solid_angles(h, w)
-    total = float((lum * omega).sum())
+    weighted = lum * omega
+    total = float(weighted.sum())
     peak_lum = float(lum.max())
     if total <= 0.0:
         return [], rgb
@@ -201,34 +214,49 @@ def detect_peaks(
     if not mask.any():
         return [], rgb
     n, labels = _components(mask)
-    labels_t = torch.from_numpy(labels)
     max_area = healpix.pixel_solid_angle(healpix.nside_for_level(finest_level)) / 4.0
-    dirs = envmap.directions(h, w)
+    # Area, energy and row span of every component at once; each peak is then worked on in
+    # the slab of rows it spans (full width, so wrapping in u needs no special case) — a
+    # full-resolution pass per component cost ~0.2 s, 1.5 s on a map with 8 peaks.
+    rows, cols = np.nonzero(labels)
+    ids = labels[rows, cols]
+    omega_np, energy_np = omega.numpy(), weighted.numpy()
+    area = np.bincount(ids, omega_np[rows, cols], minlength=n)
+    energy = np.bincount(ids, energy_np[rows, cols], minlength=n)
+    first = np.full(n, h, np.int64)
+    last = np.full(n, -1, np.int64)
+    np.minimum.at(first, ids, rows)
+    np.maximum.at(last, ids, rows)
+    keep = (area > 0) & (area <= max_area)
+    if peaks == "auto":
+        keep &= energy >= PEAK_MIN_ENERGY * total
+    candidates = sorted(np.nonzero(keep)[0].tolist(), key=lambda label: -energy[label])[:max_peaks]
+    theta = math.pi * (torch.arange(h, dtype=torch.float64) + 0.5) / h
     # Spread of the energy inside one pixel cell (a uniform a × b cell has mean squared
     # angle (a² + b²)/12; 1 − cos ≈ angle²/2).
-    theta = math.pi * (torch.arange(h, dtype=torch.float64) + 0.5) / h
     cell_var = ((math.pi / h) ** 2 + (2 * math.pi / w * torch.sin(theta)) ** 2) / 24.0
-    candidates = []
-    for label in torch.unique(labels_t[torch.from_numpy(mask)]).tolist():
-        inside = labels_t == label
-        area = float(omega[inside].sum())
-        energy = float((lum * omega)[inside].sum())
-        if area > max_area or (peaks == "auto" and energy < PEAK_MIN_ENERGY * total):
-            continue
-        candidates.append((energy, inside))
-    candidates.sort(key=lambda item: -item[0])
+    dirs = envmap.directions(h, w)
     residual = rgb.clone()
     found = []
-    for _, inside in candidates[:max_peaks]:
-        found.append(_take_peak(residual, lum, inside, omega, dirs, cell_var))
+    for label in candidates:
+        slab = slice(max(int(first[label]) - 1, 0), min(int(last[label]) + 2, h))
+        inside = torch.from_numpy(labels[slab] == label)
+        found.append(
+            _take_peak(residual[slab], lum[slab], inside, omega[slab], dirs[slab], cell_var[slab])
+        )
     return found, residual
 
 
 def _take_peak(residual, lum, inside, omega, dirs, cell_var) -> Peak:
-    """Lower the peak's pixels to the ring's luminance in `residual`; return its lobe."""
+    """Lower the peak's pixels to the ring's luminance in `residual` (in place); return its lobe.
+
+    All arguments are the rows of the map around the peak (full width), `residual` a view.
+    """
     import cv2
 
-    ring = cv2.dilate(inside.numpy().astype(np.uint8), np.ones((3, 3), np.uint8))
+    # The 3 × 3 ring wraps in u: dilate a copy padded by one column on each side.
+    padded = np.pad(inside.numpy().astype(np.uint8), ((0, 0), (1, 1)), mode="wrap")
+    ring = cv2.dilate(padded, np.ones((3, 3), np.uint8))[:, 1:-1]
     ring = torch.from_numpy(ring.astype(bool)) & ~inside
     background = float(lum[ring].mean()) if bool(ring.any()) else 0.0
     scale = torch.where(
@@ -263,21 +291,25 @@ def nnls(
     x0: Float[Tensor, "K C"] | None = None,
     iterations: int = NNLS_ITERATIONS,
 ) -> Float[Tensor, "K C"]:
-    """argmin_{x ≥ 0} ½ xᵀAx − bᵀx for each column of b, by FISTA with adaptive restart.
+    """argmin_{x ≥ 0} ½ xᵀAx − bᵀx for each column of b, by Jacobi-scaled FISTA with restart.
 
     `A` must be symmetric positive semi-definite with non-negative entries (a Gram matrix of
-    non-negative functions), which makes `max row sum` a bound on its largest eigenvalue.
+    non-negative functions). Then `D = diag(A·1)` majorises A (D − A is diagonally dominant),
+    so FISTA runs on `z = D^½ x` — the same orthant — with unit step: every lobe gets the step
+    of its own row (one step `1/max row sum` is set by the broadest lobes; module notes).
     Runs in A's dtype; returns b's dtype.
     """
-    step = 1.0 / float(A.sum(1).max().clamp_min(torch.finfo(A.dtype).tiny))
+    tiny = torch.finfo(A.dtype).tiny
+    scale = A.sum(1).clamp_min(tiny).rsqrt()
+    A = scale[:, None] * A * scale[None, :]
     out = []
     for j in range(b.shape[1]):
-        bj = b[:, j].to(A.dtype)
-        x = torch.zeros_like(bj) if x0 is None else x0[:, j].to(A.dtype).clamp_min(0.0)
+        bj = b[:, j].to(A.dtype) * scale
+        x = torch.zeros_like(bj) if x0 is None else x0[:, j].to(A.dtype).clamp_min(0.0) / scale
         y, t = x, 1.0
         for _ in range(iterations):
             gradient = A @ y - bj
-            x_new = (y - step * gradient).clamp_min(0.0)
+            x_new = (y - gradient).clamp_min(0.0)
             t_new = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * t * t))
             # Restart the momentum when it points uphill (O'Donoghue & Candès 2015).
             if float(torch.dot(x_new - x, gradient)) > 0.0:
@@ -285,7 +317,7 @@ def nnls(
             else:
                 y = x_new + ((t - 1.0) / t_new) * (x_new - x)
             x, t = x_new, t_new
-        out.append(x)
+        out.append(x * scale)
     return torch.stack(out, dim=1).to(b.dtype)
 
 
@@ -327,9 +359,13 @@ def _design_rows(level: int, c: float, blur: float, h: int, w: int, rows: slice)
     return mu_b.to(torch.float32)[:, None] * torch.exp(lam_b.to(torch.float32)[:, None] * (cosine - 1.0))
 
 
-@functools.lru_cache(maxsize=8)
+@functools.lru_cache(maxsize=16)
 def _design(level: int, c: float, blur: float, h: int, w: int) -> Tensor:
-    """All of level ℓ's `_design_rows`, cached (≤ 130 MB: levels 0–3 on 256 × 128)."""
+    """All of level ℓ's `_design_rows`, cached (≤ 130 MB: levels 0–3 on 256 × 128).
+
+    Entries depend on the level count (the blur and the grid do): 16 hold L = 1..5 at once,
+    so a sweep over L does not evict and rebuild them (8 did: 1.8 s instead of 0.6 s at L = 4).
+    """
     return _design_rows(level, c, blur, h, w, slice(None))
 
 
@@ -366,6 +402,7 @@ def fit(
     blur: float | None = FIT_BLUR,
     warm_start: Light | None = None,
     iterations: int = NNLS_ITERATIONS,
+    conserve_energy: bool = True,
 ) -> Light:
     """Fit an SRBF light to a lat-long map (module notes). `levels=4` gives levels 0–3.
 
@@ -374,18 +411,22 @@ def fit(
 
     `image` is `[H, W, 3]` linear radiance (any float dtype, CPU); the light is float64.
     `warm_start` (a light fitted with the same `levels`, `c`, e.g. the previous video frame)
-    seeds the joint refinement, which then converges in fewer iterations to a nearby solution.
+    seeds the joint refinement, which converges to the same optimum as a cold fit (the NNLS
+    converges) in fewer iterations. `conserve_energy` rescales the grid amplitudes per channel
+    so that they carry the energy of the map less its peaks (module notes, step 4).
     `meta` reports the levels, the peaks found and left out, and the fit time.
     """
     if not 1 <= levels <= 7:
         raise ValueError(f"levels must be in 1..7, got {levels}")
     start = time.perf_counter()
-    h, w = image.shape[:2]
+    h = image.shape[0]
     found, residual = detect_peaks(image, peaks, finest_level=max(levels - 1, 0))
     factor = _fit_grid(h, levels)
     grid = envmap.downsample(residual, factor)
     gh, gw = grid.shape[:2]
-    target = (grid.reshape(-1, 3) * envmap.solid_angles(gh, gw).reshape(-1, 1)).to(torch.float32)
+    target = grid.reshape(-1, 3) * envmap.solid_angles(gh, gw).reshape(-1, 1)
+    energy = target.sum(0)  # float64; box filtering kept the residual's energy
+    target = target.to(torch.float32)
     finest = c / healpix.angular_spacing(2 ** (levels - 1)) ** 2
     lam_blur = math.inf if blur is None else blur * finest
     axes, lam, gram, sizes = _grid_lobes(levels, c, lam_blur)
@@ -404,7 +445,13 @@ def fit(
             offset += size
     if refine and (levels > 1 or warm):
         amplitudes = nnls(gram, rhs, amplitudes, iterations)
-    light = Light(axes, lam, amplitudes.to(torch.float64))
+    amplitudes = amplitudes.to(torch.float64)
+    scale = torch.ones(3, dtype=torch.float64)
+    if conserve_energy:
+        carried = sg.integral(lam[:, None], amplitudes).sum(0)
+        scale = torch.where(carried > 0, energy / carried.clamp_min(torch.finfo(torch.float64).tiny), scale)
+        amplitudes = amplitudes * scale
+    light = Light(axes, lam, amplitudes)
     grid_lobes = len(light)
     if found:
         light = light.cat(
@@ -421,6 +468,7 @@ def fit(
         "grid_lobes": grid_lobes,
         "refine": refine,
         "warm_start": warm,
+        "energy_scale": scale.tolist(),
         "peaks_mode": peaks,
         "peaks": [
             {"pixels": p.pixels, "solid_angle_sr": p.solid_angle, "energy": p.energy.tolist()}
@@ -485,15 +533,20 @@ def rotate(light: Light, R: Float[Tensor, "3 3"]) -> Light:
 # --- light.json -------------------------------------------------------------------------------
 
 
-def save(path: str | os.PathLike, light: Light) -> None:
-    """Write light.json: `{"lobes": [{"axis", "sharpness", "amplitude"}], "meta"}`."""
-    from relight.bench.report import atomic_write_text
-
+def to_dict(light: Light) -> dict:
+    """The light.json structure `{"lobes": [{"axis", "sharpness", "amplitude"}], "meta"}`."""
     lobes = [
         {"axis": a.tolist(), "sharpness": float(s), "amplitude": m.tolist()}
         for a, s, m in zip(light.axes, light.sharpness, light.amplitudes)
     ]
-    atomic_write_text(path, json.dumps({"lobes": lobes, "meta": light.meta}, allow_nan=False) + "\n")
+    return {"lobes": lobes, "meta": light.meta}
+
+
+def save(path: str | os.PathLike, light: Light) -> None:
+    """Write light.json (`to_dict`), atomically."""
+    from relight.bench.report import atomic_write_text
+
+    atomic_write_text(path, json.dumps(to_dict(light), allow_nan=False) + "\n")
 
 
 def from_dict(data: dict, name: str = "light") -> Light:
@@ -606,7 +659,7 @@ def errors(
     approx32 = (approx / scale).reshape(-1, 3).float()
     for name, rows in _kernels(h, w, n_directions, tuple(alphas)).items():
         mean, worst = _relative(_columns(rows, approx32).double(), _columns(rows, ref32).double())
-        key = "irradiance" if name == "irradiance" else f"glossy"
+        key = "irradiance" if name == "irradiance" else "glossy"
         suffix = "" if name == "irradiance" else name[len("glossy") :]
         result[f"{key}_rel_err{suffix}"], result[f"{key}_max_err{suffix}"] = mean, worst
     return result

@@ -10,7 +10,7 @@ import torch
 
 from relight.errors import UserError
 from relight.lighting import envmap, fit
-from relight.sphere import healpix
+from relight.sphere import healpix, sg
 
 F64 = torch.float64
 
@@ -100,7 +100,40 @@ def test_single_pixel_sun_and_seam():
     image = _sky(2 * h, 2 * w, (1.0, 1.0, 1.0))
     image[60, 0] = 1e6
     image[60, -1] = 1e6
-    assert len(fit.detect_peaks(image, "on")[0]) == 1
+    found, residual = fit.detect_peaks(image, "on")
+    assert len(found) == 1 and found[0].pixels == 2
+    # The ring around it wraps too: the halves drop to the sky's level, the energy is kept.
+    assert float(residual[60, 0, 0]) == pytest.approx(1.0) and float(residual[60, -1, 0]) == pytest.approx(1.0)
+    omega = envmap.solid_angles(2 * h, 2 * w)[..., None]
+    total = float((image * omega).sum())
+    assert float((residual * omega).sum() + found[0].energy.sum()) == pytest.approx(total, rel=1e-12)
+
+
+def test_nnls_reaches_the_optimum_on_the_multilevel_gram():
+    so = pytest.importorskip("scipy.optimize")
+    gram = fit._grid_lobes(3, fit.SHARPNESS_C, 100.0)[2]
+    A = gram.double()
+    rng = np.random.default_rng(1)
+    b = A @ torch.from_numpy(rng.exponential(size=(len(A), 1))) * torch.from_numpy(
+        rng.uniform(0.5, 1.5, size=(len(A), 1))
+    )
+    x = fit.nnls(A, b)
+    L = np.linalg.cholesky(A.numpy() + 1e-12 * np.eye(len(A)))
+    ref, _ = so.nnls(L.T, np.linalg.solve(L, b[:, 0].numpy()), maxiter=50 * len(A))
+    objective = lambda v: 0.5 * v @ A.numpy() @ v - b[:, 0].numpy() @ v
+    assert objective(x[:, 0].numpy()) - objective(ref) < 1e-4 * abs(objective(ref))
+
+
+def test_fit_conserves_energy():
+    image = _sun_map(64, 128, torch.tensor([0.3, 0.8, 0.5], dtype=F64), 0.03, 2e3, sky=0.2)
+    image[:20] *= 3.0
+    light = fit.fit(image, levels=3, peaks="auto")
+    assert len(light.meta["peaks"]) == 1
+    omega = envmap.solid_angles(64, 128)[..., None]
+    carried = sg.integral(light.sharpness[:, None], light.amplitudes).sum(0)
+    torch.testing.assert_close(carried, (image * omega).sum((0, 1)), rtol=1e-9, atol=0)
+    unscaled = fit.fit(image, levels=3, peaks="auto", conserve_energy=False)
+    assert unscaled.meta["energy_scale"] == [1.0, 1.0, 1.0] and light.meta["energy_scale"] != [1.0] * 3
 
 
 def test_auto_leaves_out_peaks_on_a_smooth_map():
@@ -187,5 +220,7 @@ def test_warm_start_reproduces_the_cold_fit():
     warm = fit.fit(image * 1.001, levels=2, peaks="off", warm_start=cold, iterations=50)
     assert warm.meta["warm_start"] and not cold.meta["warm_start"]
     ref = fit.render(cold, 64, 128) * 1.001
-    # Not bit-identical: the cold fit stops after a fixed iteration count, not at the optimum.
-    assert float((fit.render(warm, 64, 128) - ref).abs().max() / ref.max()) < 0.02
+    # Both reach the optimum of the blurred objective in what shading sees (Jacobi-scaled
+    # NNLS); detail finer than the blur lies in nearly flat directions and may differ more.
+    err = fit.errors(ref, fit.render(warm, 64, 128), n_directions=256, alphas=(0.3,))
+    assert err["irradiance_rel_err"] < 1e-3 and err["glossy_rel_err_0.3"] < 1e-3
