@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import itertools
 import logging
-import math
 import os
 import time
 from pathlib import Path
@@ -68,44 +67,6 @@ def _sh_light_map(image: torch.Tensor, bands: int, h: int, w: int) -> tuple[torc
     return out.reshape(h, w, 3), seconds
 
 
-def _plot(path: Path, series: dict[str, list[tuple[float, float]]]) -> None:
-    """Error-vs-time plot drawn with OpenCV (matplotlib is not a dependency): log-log axes."""
-    import cv2
-
-    width, height, margin = 900, 600, 80
-    canvas = np.full((height, width, 3), 255, np.uint8)
-    points = [p for pts in series.values() for p in pts if p[0] > 0 and p[1] > 0]
-    if not points:
-        return
-    xs, ys = np.log10([p[0] for p in points]), np.log10([p[1] for p in points])
-    x0, x1 = math.floor(xs.min()), math.ceil(xs.max())
-    y0, y1 = math.floor(ys.min()), math.ceil(ys.max())
-    x1, y1 = max(x1, x0 + 1), max(y1, y0 + 1)
-
-    def to_px(t, e):
-        px = margin + (math.log10(t) - x0) / (x1 - x0) * (width - 2 * margin)
-        py = height - margin - (math.log10(e) - y0) / (y1 - y0) * (height - 2 * margin)
-        return int(px), int(py)
-
-    cv2.rectangle(canvas, (margin, margin), (width - margin, height - margin), (0, 0, 0), 1)
-    for k in range(x0, x1 + 1):
-        cv2.putText(canvas, f"1e{k}", to_px(10.0**k, 10.0**y0)[0:1] + (height - margin + 25,), 0, 0.5, (0, 0, 0))
-    for k in range(y0, y1 + 1):
-        cv2.putText(canvas, f"1e{k}", (10, to_px(10.0**x0, 10.0**k)[1]), 0, 0.5, (0, 0, 0))
-    cv2.putText(canvas, "fit time per map [s] (log)", (width // 2 - 120, height - 20), 0, 0.6, (0, 0, 0))
-    cv2.putText(canvas, "mean GGX a=0.3 rel. error (log)", (margin, margin - 20), 0, 0.6, (0, 0, 0))
-    colours = [(200, 0, 0), (0, 150, 0), (0, 0, 220), (150, 0, 150), (0, 130, 200)]
-    for k, (name, pts) in enumerate(series.items()):
-        colour = colours[k % len(colours)]
-        pixels = [to_px(t, e) for t, e in pts if t > 0 and e > 0]
-        for a, b in itertools.pairwise(pixels):
-            cv2.line(canvas, a, b, colour, 2)
-        for p in pixels:
-            cv2.circle(canvas, p, 5, colour, -1)
-        cv2.putText(canvas, name, (width - margin - 200, margin + 25 + 22 * k), 0, 0.6, colour, 2)
-    cv2.imwrite(str(path), canvas)
-
-
 def _video_coherence(image: torch.Tensor, levels: int) -> dict:
     """Static noisy sequence of `image`: warm vs cold per-frame time, flicker (module notes)."""
     from relight.lighting import fit, video
@@ -139,7 +100,7 @@ def _video_coherence(image: torch.Tensor, levels: int) -> dict:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from relight.bench.report import machine, write_results
+    from relight.bench.report import machine, plot_panels, write_results
     from relight.errors import UserError
     from relight.lighting import envmap, fit
 
@@ -260,7 +221,14 @@ def run(args: argparse.Namespace) -> dict:
     info = {**machine(), "loadavg_start": list(load_start), "loadavg_end": list(os.getloadavg())}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    _plot(out / "light.png", {f"{m} (mean over maps)": pts for m, pts in series.items()})
+    plot_panels(
+        out / "light.png",
+        [(
+            "fit time per map [s]",
+            "mean GGX a=0.3 rel. error",
+            {f"{m} (mean over maps)": [(t, e, "") for t, e in pts] for m, pts in series.items()},
+        )],
+    )
     setup_line = ", ".join(f"L={k}: {v:.2f} s" for k, v in setup.items())
     markdown = (
         "# SRBF lighting fit: error against time\n\n"

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import itertools
 import json
+import math
 import os
 import platform
 import tempfile
@@ -55,3 +57,54 @@ def write_results(out_dir: str | os.PathLike, name: str, data: dict, markdown: s
     atomic_write_text(json_path, json.dumps(data, indent=2, allow_nan=False) + "\n")
     atomic_write_text(md_path, markdown)
     return [str(json_path), str(md_path)]
+
+
+def plot_panels(path: Path, panels: list[tuple[str, str, dict[str, list[tuple[float, float, str]]]]]) -> None:
+    """Log-log line plots drawn with OpenCV, two panels per row.
+
+    `panels`: (x label, y label, {series name: [(x, y, point label)]}); points with x or y ≤ 0
+    are skipped. matplotlib is not a dependency, hence OpenCV.
+    """
+    import cv2
+    import numpy as np
+
+    pw, ph, margin = 620, 460, 70
+    cols = min(2, len(panels))
+    rows_n = math.ceil(len(panels) / cols)
+    canvas = np.full((ph * rows_n, pw * cols, 3), 255, np.uint8)
+    colours = [(200, 0, 0), (0, 150, 0), (0, 0, 220), (150, 0, 150), (0, 130, 200), (90, 90, 90), (0, 200, 200)]
+    black = (0, 0, 0)
+    for p, (xlabel, ylabel, series) in enumerate(panels):
+        ox, oy = (p % cols) * pw, (p // cols) * ph
+        points = [(x, y) for pts in series.values() for x, y, _ in pts if x > 0 and y > 0]
+        if not points:
+            continue
+        xs, ys = np.log10([q[0] for q in points]), np.log10([q[1] for q in points])
+        x0, x1 = math.floor(xs.min()), math.ceil(xs.max())
+        y0, y1 = math.floor(ys.min()), math.ceil(ys.max())
+        x1, y1 = max(x1, x0 + 1), max(y1, y0 + 1)
+
+        def to_px(x, y, ox=ox, oy=oy, x0=x0, x1=x1, y0=y0, y1=y1):
+            px = ox + margin + (math.log10(x) - x0) / (x1 - x0) * (pw - 2 * margin)
+            py = oy + ph - margin - (math.log10(y) - y0) / (y1 - y0) * (ph - 2 * margin)
+            return int(px), int(py)
+
+        cv2.rectangle(canvas, (ox + margin, oy + margin), (ox + pw - margin, oy + ph - margin), black, 1)
+        for k in range(x0, x1 + 1):
+            cv2.putText(canvas, f"1e{k}", (to_px(10.0**k, 10.0**y0)[0] - 12, oy + ph - margin + 20), 0, 0.45, black)
+        for k in range(y0, y1 + 1):
+            cv2.putText(canvas, f"1e{k}", (ox + 15, to_px(10.0**x0, 10.0**k)[1] + 5), 0, 0.45, black)
+        cv2.putText(canvas, xlabel, (ox + margin, oy + ph - 20), 0, 0.5, black)
+        cv2.putText(canvas, ylabel, (ox + margin, oy + margin - 15), 0, 0.55, black)
+        for k, (name, pts) in enumerate(series.items()):
+            colour = colours[k % len(colours)]
+            pixels = [(to_px(x, y), label) for x, y, label in pts if x > 0 and y > 0]
+            for (a, _), (b, _) in itertools.pairwise(pixels):
+                cv2.line(canvas, a, b, colour, 2)
+            for q, label in pixels:
+                cv2.circle(canvas, q, 4, colour, -1)
+                cv2.putText(canvas, label, (q[0] + 5, q[1] - 5), 0, 0.35, colour)
+            if p == 0:  # legend in the lower left, where falling error curves leave room
+                legend_y = oy + ph - margin - 12 - 18 * (len(series) - 1 - k)
+                cv2.putText(canvas, name, (ox + margin + 10, legend_y), 0, 0.45, colour, 1)
+    cv2.imwrite(str(path), canvas)
