@@ -4,7 +4,8 @@ Throughput is measured on a batch of random lobes (float32 inputs, CPU; axes uni
 log-uniform in [0.1, 100], μ in [0.5, 1.5]) for
 - `naive`: the textbook 4π Πμ e^{−Λ} sinh(r)/r evaluated in float32,
 - `triple_product`: the stable value API (float32 in and out, float64 inside),
-- `log_triple_product`: the stable log API (float32 throughout).
+- `log_triple_product`: the stable log API (float32 throughout),
+and with `--compile` each of them fused by `torch.compile` (compile time not counted).
 Failures are counted on the stiff grid (λ ∈ {1e-6 … 1e7} for each of the three lobes × axes
 identical / opposite / 1e-4 rad apart / random): a result fails when it is not finite, or is
 off by more than 1e-3 relative from the mpmath value where that value is a normal float32
@@ -29,6 +30,9 @@ STIFF_LAMBDAS = [1e-6, 1e-3, 0.1, 1.0, 10.0, 88.0, 1e3, 1e5, 1e7]
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch", type=int, default=2_000_000, help="lobes per timed call")
     parser.add_argument("--repeats", type=int, default=5, help="timed calls (best is kept)")
+    parser.add_argument(
+        "--compile", action="store_true", help="also time each method under torch.compile"
+    )
 
 
 def naive_triple_product(xi1, lam1, mu1, xi2, lam2, mu2, xi3, lam3, mu3):
@@ -125,6 +129,8 @@ def run(args: argparse.Namespace) -> dict:
         "triple_product (stable)": (sg.triple_product, False),
         "log_triple_product (stable)": (sg.log_triple_product, True),
     }
+    if args.compile:  # fused kernels: what the extra operations of the stable forms cost
+        methods.update({f"{name}, compiled": (torch.compile(fn), is_log) for name, (fn, is_log) in methods.items()})
     torch.manual_seed(0)
     xis, lams, mus = _random_batch(args.batch)
     flat = [t for triple in zip(xis, lams, mus) for t in triple]
