@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import math
 import time
+import os
 from pathlib import Path
 
 import numpy as np
@@ -306,7 +307,7 @@ def run(args: argparse.Namespace) -> dict:
     markdown = (
         "# BRDF slices as spherical Gaussians\n\n"
         f"Machine: {info['cpu']}, {info['cores']} cores ({info['torch_threads']} torch threads),"
-        f" GPU: {info['gpu'] or 'none'}; torch {info['torch']}. Maps: {len(names)} from {data_dir}"
+        f" GPU: {info['gpu'] or 'none'}; torch {info['torch']}. Maps: {len(names)} from {os.path.relpath(data_dir)}"
         f" at {maps.shape[1]}×{maps.shape[0]}, {args.azimuths} view azimuths; sweep {sweep_s:.0f} s.\n\n"
         f"{table}\n\n{__doc__}\n"
     )
