@@ -264,11 +264,7 @@ def run(args: argparse.Namespace) -> dict:
     from relight.wavelets import bases as wavelet_bases
 
     folder = Path(args.maps)
-    files = sorted(p for p in folder.glob("*") if p.suffix.lower() in (".hdr", ".exr"))
-    if not files:
-        raise UserError(f"{folder}: no .hdr/.exr maps")
-    if args.limit:
-        files = files[: args.limit]
+    files = envmap.list_maps(folder, args.limit)
     budgets = _budgets(args.budgets)
     families = [f.strip() for f in args.families.split(",") if f.strip()]
     for name in families:

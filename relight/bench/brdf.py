@@ -66,11 +66,7 @@ def load_maps(folder: Path, limit: int = 0, downsample: int = 1) -> tuple[list[s
     """Maps as one float64 tensor [H, W, M, 3] (solid-angle-preserving downsampling)."""
     from relight.lighting import envmap
 
-    paths = sorted(p for p in Path(folder).glob("*") if p.suffix.lower() in envmap.HDR_SUFFIXES)
-    if not paths:
-        raise UserError(f"{folder}: no .hdr/.exr environment maps found")
-    if limit:
-        paths = paths[:limit]
+    paths = envmap.list_maps(folder, limit)
     images = [
         envmap.downsample(torch.from_numpy(envmap.read(p)).double(), downsample) for p in paths
     ]

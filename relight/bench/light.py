@@ -101,15 +101,10 @@ def _video_coherence(image: torch.Tensor, levels: int) -> dict:
 
 def run(args: argparse.Namespace) -> dict:
     from relight.bench.report import machine, plot_panels, write_results
-    from relight.errors import UserError
     from relight.lighting import envmap, fit
 
     folder = Path(args.maps)
-    files = sorted(p for p in folder.glob("*") if p.suffix.lower() in (".hdr", ".exr"))
-    if not files:
-        raise UserError(f"{folder}: no .hdr/.exr maps")
-    if args.limit:
-        files = files[: args.limit]
+    files = envmap.list_maps(folder, args.limit)
     levels_list = list(range(1, args.max_levels + 1))
     main_levels = min(4, args.max_levels)  # the per-map table: 1020 lobes, the thesis budget
 

@@ -61,6 +61,18 @@ HDR_SUFFIXES = (".exr", ".hdr")
 LDR_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
+def list_maps(folder: str | os.PathLike, limit: int = 0) -> list[Path]:
+    """The .hdr/.exr maps of `folder`, sorted by name (the first `limit` if > 0).
+
+    Raises UserError when the folder holds none.
+    """
+    folder = Path(folder)
+    paths = sorted(p for p in folder.glob("*") if p.suffix.lower() in HDR_SUFFIXES)
+    if not paths:
+        raise UserError(f"{folder}: no .hdr/.exr environment maps")
+    return paths[:limit] if limit else paths
+
+
 # --- colour ---------------------------------------------------------------------------------
 
 
