@@ -94,12 +94,15 @@ def aligned_amplitudes(lobes: list[tuple]) -> tuple[list[Tensor], bool]:
 
 
 def scaled(
-    exponent: Tensor, factor: Tensor, lobes: list[tuple], dtype: torch.dtype
+    exponent: Tensor | None, factor: Tensor, lobes: list[tuple], dtype: torch.dtype
 ) -> Tensor:
-    """factor · e^{exponent} · Π μ formed in float64, cast to `dtype` (saturating)."""
+    """factor · e^{exponent} · Π μ formed in float64, cast to `dtype` (saturating);
+    `exponent=None` means no exponential factor."""
     mus, channels = aligned_amplitudes(lobes)
     wide = torch.float64
-    value = factor.to(wide) * torch.exp(exponent.to(wide))
+    value = factor.to(wide)
+    if exponent is not None:
+        value = value * torch.exp(exponent.to(wide))
     if channels:
         value = value[..., None]
     for mu in mus:

@@ -179,7 +179,7 @@ def integral(
     dtype = working_dtype(lam, mu)
     lam, mu = as_dtype(dtype, lam, mu)
     factor = 4.0 * math.pi * one_minus_exp_neg_over_x(2.0 * lam)
-    return scaled(torch.zeros_like(lam), factor, [(None, lam, mu)], dtype)
+    return scaled(None, factor, [(None, lam, mu)], dtype)
 
 
 def log_integral(
@@ -366,7 +366,7 @@ def hemisphere_integral(
     f = (0.5 + 0.5 * f).clamp(0.0, 1.0)
     e = torch.exp(-lam)
     factor = 4.0 * math.pi * one_minus_exp_neg_over_x(2.0 * lam) * (e + f * (1.0 - e)) / (1.0 + e)
-    return scaled(torch.zeros_like(factor), factor, [(xi, lam, mu)], dtype)
+    return scaled(None, factor, [(xi, lam, mu)], dtype)
 
 
 def clamped_cosine_integral(
@@ -415,7 +415,7 @@ def clamped_cosine_integral(
     upper = _exp_neg_minus_one_plus_x_over_x2(lam)
     lower = torch.exp(-lam) * _one_minus_one_plus_x_exp_neg_over_x2(lam)
     factor = 2.0 * math.pi * (lower + f * (upper - lower))
-    return scaled(torch.zeros_like(factor), factor, [(xi, lam, mu)], dtype)
+    return scaled(None, factor, [(xi, lam, mu)], dtype)
 
 
 def rotate(xi: Float[Tensor, "*B 3"], R: Float[Tensor, "*B 3 3"]) -> Float[Tensor, "*B 3"]:

@@ -104,7 +104,7 @@ def _evaluate(kind: str, dirs: Tensor, c: Tensor, lam: Tensor, mu: Tensor) -> Te
     dtype = working_dtype(dirs, c, lam, mu)
     dirs, c, lam, mu = as_dtype(torch.float64, dirs, c, lam, mu)
     value = _profile(kind, normalized_dist2(dirs, c), lam)
-    return scaled(torch.zeros_like(value), value, [(c, lam, mu)], dtype)
+    return scaled(None, value, [(c, lam, mu)], dtype)
 
 
 def poisson_evaluate(
@@ -146,7 +146,7 @@ def poisson_integral(
     dtype = working_dtype(lam, mu)
     lam, mu = as_dtype(dtype, lam, mu)
     factor = torch.full_like(lam, 4.0 * math.pi)
-    return scaled(torch.zeros_like(factor), factor, [(None, lam, mu)], dtype)
+    return scaled(None, factor, [(None, lam, mu)], dtype)
 
 
 # asinh(x)/x = Σₙ (−1)ⁿ (2n)!/(4ⁿ (n!)² (2n+1)) x^{2n}, as a series in y = x²: below x = 0.1
@@ -175,7 +175,7 @@ def multiquadric_integral(
     dtype = working_dtype(lam, mu)
     lam, mu = as_dtype(dtype, lam, mu)
     factor = 2.0 * math.pi * (torch.sqrt(1.0 + lam * lam) + _asinh_over_x(lam))
-    return scaled(torch.zeros_like(factor), factor, [(None, lam, mu)], dtype)
+    return scaled(None, factor, [(None, lam, mu)], dtype)
 
 
 def hardy_integral(
@@ -189,7 +189,7 @@ def hardy_integral(
     lam, mu = as_dtype(dtype, lam, mu)
     m, n = lam.clamp_min(1.0), lam.clamp_max(1.0)
     factor = 4.0 * math.pi * (1.0 / m if inverse else m + n * n / (3.0 * m))
-    return scaled(torch.zeros_like(factor), factor, [(None, lam, mu)], dtype)
+    return scaled(None, factor, [(None, lam, mu)], dtype)
 
 
 def poisson_inner_product(
@@ -212,7 +212,7 @@ def poisson_inner_product(
     one_minus = (1.0 - lam1) + lam1 * (1.0 - lam2)
     dist2 = one_minus * one_minus + h * normalized_dist2(c1, c2)
     factor = 4.0 * math.pi * one_minus * (1.0 + h) / (dist2 * torch.sqrt(dist2))
-    return scaled(torch.zeros_like(factor), factor, [(c1, lam1, mu1), (c2, lam2, mu2)], dtype)
+    return scaled(None, factor, [(c1, lam1, mu1), (c2, lam2, mu2)], dtype)
 
 
 _EVALUATE = {
@@ -385,7 +385,7 @@ def product_integral(kernels: Sequence[Kernel], n: int = 12) -> Tensor:
         f = math.prod(values)
         total = total + (f / inv_share * weights).sum(-1)
     lobes = [(a, lam, k.mu) for a, lam, k in zip(axes, lams, kernels)]
-    return scaled(torch.zeros_like(total), total, lobes, dtype)
+    return scaled(None, total, lobes, dtype)
 
 
 def inner_product(a: Kernel, b: Kernel, n: int = 12) -> Tensor:
