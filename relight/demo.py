@@ -15,11 +15,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from relight.bench import sphere
+    from relight.bench import BENCHMARKS, add_common_arguments
+    from relight.cli import parse_entry
 
-    args.batch = 200_000
-    args.repeats = 3
-    return sphere.run(args)
+    options = ["--batch", "200000", "--repeats", "3", "--out", args.out]
+    module, bench_args = parse_entry(BENCHMARKS, "sphere", "relight bench", options, add_common_arguments)
+    return module.run(bench_args)
 
 
 def summarize(result: dict) -> str:

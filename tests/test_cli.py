@@ -55,3 +55,10 @@ def test_json_flag_prints_exactly_one_object(tmp_path):
     assert result["rows"][0]["stiff_failures"] > 0  # the naive formula does fail on the grid
     assert (tmp_path / "sphere.json").exists() and (tmp_path / "sphere.md").exists()
     assert json.loads((tmp_path / "sphere.json").read_text())["machine"]["cores"] >= 1
+
+
+def test_demo_runs_and_writes_its_results(tmp_path):
+    out = _relight("demo", "--out", str(tmp_path), "--json")
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["batch"] == 200_000
+    assert (tmp_path / "sphere.json").exists()

@@ -25,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_choice(parser, "benchmark", BENCHMARKS)
 
 
-def _common(parser: argparse.ArgumentParser) -> None:
+def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     from relight.cli import add_json_flag
 
     parser.add_argument(
@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> dict:
     from relight.cli import parse_entry
 
     module, bench_args = parse_entry(
-        BENCHMARKS, args.benchmark, "relight bench", args.options, common=_common
+        BENCHMARKS, args.benchmark, "relight bench", args.options, common=add_common_arguments
     )
     args.json = bench_args.json
     return module.run(bench_args)
