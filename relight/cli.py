@@ -25,6 +25,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("relight.demo", "run the main job on a built-in default scene"),
     "bench": ("relight.bench", "run a benchmark; writes experiments/results/<name>.{md,json}"),
     "fit-light": ("relight.lighting.cli", "fit an SRBF light (light.json) to an HDR environment map"),
+    "reconstruct": ("relight.geometry.cli", "capture folder -> scene: COLMAP cameras, mesh, UV atlas, G-buffers"),
+    "render": ("relight.render.cli", "render a mesh under HDR lights for COLMAP cameras (SG or Monte Carlo)"),
+    "intrinsic": ("relight.intrinsic.cli", "decompose one image into shape, reflectance and SRBF light"),
 }
 
 

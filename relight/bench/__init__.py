@@ -16,6 +16,9 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "wavelets": ("relight.bench.wavelets", "wavelet binding tensors: sparsity, algorithms, time"),
     "light": ("relight.bench.light", "SRBF light fit over HDR maps: error vs time, peaks, SH"),
     "bases": ("relight.bench.bases", "SH, Haar, D4 and SRBF lights at equal budgets: error vs time"),
+    "visibility": ("relight.bench.visibility", "lobe visibility: voxel cones vs embree rays, error vs time"),
+    "render": ("relight.bench.render", "SG renderer vs Monte Carlo and Mitsuba 3: error vs time"),
+    "intrinsic": ("relight.bench.intrinsic", "single-image decomposition on MIT intrinsic images: LMSE"),
 }
 
 
