@@ -1,0 +1,80 @@
+"""The YAML config layer: typed loading, overrides, clear errors, round trip."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal, Optional
+
+import pytest
+
+from relight import config
+from relight.errors import UserError
+
+
+@dataclass
+class Prior:
+    weight: float = 1.0
+    kind: Literal["l1", "l2"] = "l2"
+
+
+@dataclass
+class Run:
+    steps: int = 100
+    device: str = "auto"
+    verbose: bool = False
+    scales: tuple[float, ...] = (1.0, 0.5)
+    seed: Optional[int] = None
+    prior: Prior = field(default_factory=Prior)
+
+
+def test_defaults_file_and_overrides(tmp_path):
+    assert config.load(Run) == Run()
+    path = tmp_path / "run.yaml"
+    path.write_text("steps: 5\nprior:\n  weight: 2\nscales: [1, 0.25]\n")
+    run = config.load(Run, path, ["prior.kind=l1", "seed=7", "verbose=true"])
+    assert run == Run(steps=5, verbose=True, scales=(1.0, 0.25), seed=7, prior=Prior(2.0, "l1"))
+    assert isinstance(run.prior.weight, float)
+    config.save(run, tmp_path / "resolved.yaml")
+    assert config.load(Run, tmp_path / "resolved.yaml") == run
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["stpes=3"], "stpes: unknown config key"),
+        (["prior.wieght=3"], "prior.wieght: unknown config key"),
+        (["steps=3.5"], "steps: expected an integer"),
+        (["verbose=1"], "verbose: expected true or false"),
+        (["prior.kind=l3"], "prior.kind: expected one of"),
+        (["steps.x=1"], "steps.x: unknown config key|steps: is a value"),
+        (["prior=3"], "prior: expected a mapping"),
+        (["steps"], "steps: an override must be KEY=VALUE"),
+    ],
+)
+def test_bad_overrides_name_the_key(overrides, message):
+    with pytest.raises(UserError, match=message):
+        config.load(Run, None, overrides)
+
+
+def test_bad_files_name_the_file(tmp_path):
+    with pytest.raises(UserError, match="no such config file"):
+        config.load(Run, tmp_path / "missing.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("steps: [1,\n")
+    with pytest.raises(UserError, match="bad.yaml: cannot read config"):
+        config.load(Run, bad)
+    bad.write_text("- 1\n- 2\n")
+    with pytest.raises(UserError, match="bad.yaml: a config must be a mapping"):
+        config.load(Run, bad)
+    bad.write_text("prior:\n  weight: heavy\n")
+    with pytest.raises(UserError, match="bad.yaml: prior.weight: expected a number"):
+        config.load(Run, bad)
+
+
+def test_command_line_arguments():
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    config.add_config_arguments(parser)
+    args = parser.parse_args(["--set", "steps=2", "prior.weight=0.5"])
+    assert config.from_args(Run, args) == Run(steps=2, prior=Prior(weight=0.5))
