@@ -72,10 +72,11 @@ class RayCaster:
         n = len(o)
         dists = None
         if t_max is not None:
-            dists = np.broadcast_to(np.asarray(t_max, dtype=np.float32), (n,))
+            # a writable copy: embree refuses read-only buffers (broadcast views are)
+            dists = np.array(np.broadcast_to(np.asarray(t_max, dtype=np.float32), (n,)))
         for start in range(0, n, CHUNK):
             stop = min(start + CHUNK, n)
-            kwargs = {} if dists is None else {"dists": np.ascontiguousarray(dists[start:stop])}
+            kwargs = {} if dists is None else {"dists": dists[start:stop]}
             if query == "OCCLUDED":
                 yield start, stop, self._scene.run(o[start:stop], d[start:stop], query="OCCLUDED", **kwargs)
             else:

@@ -115,6 +115,9 @@ def test_offset_shadow_rays_do_not_self_intersect_and_occlusion_works():
     inward = caster.offset_origins(points, n, -d)
     assert caster.occluded(inward, -d).all()
     assert not caster.occluded(inward, -d, t_max=1e-6).any()
+    # per-ray limits: half the rays stop short of the far wall they would otherwise reach
+    limits = np.where(np.arange(len(d)) % 2 == 0, 1e-6, np.inf)
+    np.testing.assert_array_equal(caster.occluded(inward, -d, t_max=limits), np.arange(len(d)) % 2 == 1)
 
 
 def test_load_mesh_triangulates_and_rejects_bad_files(tmp_path):
