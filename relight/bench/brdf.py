@@ -10,8 +10,15 @@ compared with its SG approximation `to_sg(n, ωo, params, K)` (white colour para
   would; the exact slice is zero below the horizon.
 The integrals are sums over the map's pixel cells (the map is piecewise constant), each cell
 sampled at s × s points, s chosen so that the sharpest lobe spans ≥ 3 samples per σ.
-`to_sg_s_per_M`: wall time of `to_sg` for 1M random (n, ωo, parameter) points (float32),
-`exact_s_per_M`: wall time of the exact `evaluate` for 1M points, for comparison.
+- `peaks exact`: the same error when the map's compact bright peaks (`lighting.fit.detect_peaks`,
+  peaks="on": suns, lamps) are rendered with the exact slice and only the rest of the map with
+  the lobes, |∫R·(S − F)| / ∫L·F, R the map less its peaks: the route recommended to the
+  renderer where pure lobes miss (a peak deep in the slice's power-law tail);
+- `clipped`: the lobes integrated over the upper hemisphere only (the leak below the horizon
+  removed, as `sg.hemisphere_integral` of light × lobe products or visibility would do).
+Each map's error is its worst over the view azimuths; "max" is the worst map, "median" the
+median map. `to_sg_s_per_M`: wall time of `to_sg` for 1M random (n, ωo, parameter) points
+(float32; per million lobes: divided by K), `exact_s_per_M`: the exact `evaluate` for 1M points.
 The diffuse term is reported both as fitted lobes (`lambert`, K lobes) and through the
 clamped-cosine route (`lambert_radiance`, `lambert_radiance` rows): there each pixel cell of
 the map is one SG light (λ matched to the cell size, μ = L·ΔΩ/∫G), so the error is that of
@@ -23,6 +30,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -46,6 +54,10 @@ SWEEP = {
 }
 
 
+# The issue's target grid: GGX, α ≥ 0.1, views ≤ 70°, K ≤ 3 (`--target`).
+TARGET = {"models": "ggx", "alphas": "0.1,0.2,0.4,0.8", "views": "0,10,20,30,40,50,60,70", "lobes": "1,2,3"}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--data", default=None, help="folder of .hdr/.exr maps (default: <repo>/../shared/data/hdri)"
@@ -56,6 +68,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--models", default=",".join(SWEEP), help="comma-separated models (default: %(default)s)"
     )
+    parser.add_argument("--alphas", default=None, help=f"comma-separated α values (default: {ALPHAS})")
+    parser.add_argument("--exponents", default=None, help=f"comma-separated exponents (default: {EXPONENTS})")
+    parser.add_argument("--views", default=None, help=f"comma-separated view angles in degrees (default: {VIEWS})")
+    parser.add_argument("--lobes", default=None, help=f"comma-separated lobe counts K (default: {LOBES})")
+    parser.add_argument(
+        "--target", action="store_true",
+        help="the issue's target grid only: " + " ".join(f"--{k} {v}" for k, v in TARGET.items()),
+    )
+
+
+def _numbers(option: str, text: str | None, default: list, kind=float, low: float = 0.0, high: float = math.inf) -> list:
+    """A comma-separated option as a list of numbers in [low, high] (UserError otherwise)."""
+    if text is None:
+        return default
+    try:
+        values = [kind(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise UserError(f"--{option}: expected comma-separated numbers, got {text!r}") from None
+    bad = [v for v in values if not low <= v <= high]
+    if not values or bad:
+        raise UserError(f"--{option}: values must lie in [{low:g}, {high:g}], got {text!r}")
+    return values
 
 
 def default_data() -> Path:
@@ -85,10 +119,23 @@ def cell_nodes(h: int, w: int, s: int) -> tuple[torch.Tensor, torch.Tensor]:
     return dirs.reshape(h, s, w, s, 3), area.reshape(h, s, w, s)
 
 
-class Renderer:
-    """∫ L·F dω for every map at once, with F sampled s × s per pixel cell."""
+def peak_residuals(maps: torch.Tensor) -> torch.Tensor:
+    """The maps [H, W, M, 3] without their compact bright peaks (`lighting.fit.detect_peaks`,
+    peaks="on"): the light a renderer would still integrate against the SG lobes if it
+    evaluated the exact BRDF for the peaks (suns, lamps) and the lobes for the rest."""
+    from relight.lighting.fit import detect_peaks
 
-    def __init__(self, maps: torch.Tensor):
+    return torch.stack([detect_peaks(maps[:, :, i], peaks="on")[1] for i in range(maps.shape[2])], 2)
+
+
+class Renderer:
+    """∫ L·F dω for every map at once, with F sampled s × s per pixel cell. With `residual`
+    (maps less their peaks) the light also holds the residuals, as maps M..2M−1."""
+
+    def __init__(self, maps: torch.Tensor, residual: torch.Tensor | None = None):
+        self.maps = maps.shape[2]
+        if residual is not None:
+            maps = torch.cat([maps, residual], 2)
         self.h, self.w, m, _ = maps.shape
         self.light = maps.reshape(self.h * self.w, m * 3)
         self.pixel = math.pi / self.h  # angular size of a row
@@ -133,7 +180,10 @@ def _params(model, value, dtype=torch.float64, shape=()):
 def slice_errors(
     renderer: Renderer, model: str, value, view_deg: float, phi_deg: float, lobes: list[int]
 ) -> dict:
-    """Rendered and L2 errors of K-lobe fits of one slice: {"rendered": [K, M], "l2": [K]}."""
+    """Rendered and L2 errors of K-lobe fits of one slice: {"rendered": [K, M], "l2": [K]},
+    and, when the renderer holds residuals, "peaks_exact" [K, M]: the error when the peaks are
+    rendered with the exact slice and only the residual light with the lobes,
+    |∫ R·(S − F)| / ∫ L·F."""
     from relight.brdf import MODELS
     from relight.sphere import sg
 
@@ -147,12 +197,20 @@ def slice_errors(
     def values(dirs):
         exact = brdf.evaluate(n, dirs, wo, params)[..., 0] * (dirs @ n).clamp_min(0.0)
         approx = [sg.evaluate(dirs[:, None, :], xi, lam, mu[..., 0]).sum(-1) for xi, lam, mu in fits]
-        return torch.stack([exact, *[a - exact for a in approx]], dim=-1)
+        above = (dirs @ n > 0).to(exact.dtype)
+        return torch.stack([exact, *[a - exact for a in approx], *[a * above - exact for a in approx]], dim=-1)
 
     rendered, sq = renderer.integrate(values, renderer.supersampling(lam_max))
-    exact = rendered[0]
-    rel = (rendered[1:].abs() / exact.clamp_min(1e-300)).amax(-1)  # [K, M], max over RGB
-    return {"rendered": rel, "l2": torch.sqrt(sq[1:] / sq[0])}
+    m, k = renderer.maps, len(lobes)
+    exact = rendered[0, :m].clamp_min(1e-300)
+    out = {
+        "rendered": (rendered[1 : k + 1, :m].abs() / exact).amax(-1),  # [K, M], max over RGB
+        "horizon_clipped": (rendered[k + 1 :, :m].abs() / exact).amax(-1),
+        "l2": torch.sqrt(sq[1 : k + 1] / sq[0]),
+    }
+    if rendered.shape[1] > m:
+        out["peaks_exact"] = (rendered[1 : k + 1, m:].abs() / exact).amax(-1)
+    return out
 
 
 def _timings(model: str, lobes: list[int], value, size: int = 1_000_000) -> dict:
@@ -176,35 +234,33 @@ def _timings(model: str, lobes: list[int], value, size: int = 1_000_000) -> dict
 
     out = {"exact_s_per_M": best(lambda: brdf.evaluate(n, wi, wo, params))}
     for k in lobes:
-        out[f"to_sg_K{k}_s_per_M"] = best(lambda: brdf.to_sg(n, wo, params, k))
+        out[f"to_sg_K{k}_s_per_M"] = best(lambda k=k: brdf.to_sg(n, wo, params, k))
     return out
 
 
-def sweep(renderer: Renderer, models: list[str], views, azimuths: int, lobes=LOBES) -> list[dict]:
+def sweep(renderer: Renderer, models: list[str], values: dict, views, azimuths: int, lobes=LOBES) -> list[dict]:
+    """One row per (model, parameter value, view): errors for every K, max/median over maps
+    (each map's error is its worst over the view azimuths)."""
     rows = []
     for model in models:
-        name, values = SWEEP[model]
-        for value in values:
+        name = SWEEP[model][0]
+        for value in values[model]:
             for view in views if model != "lambert" else [0]:
                 per = [
                     slice_errors(renderer, model, value, view, 360.0 * j / azimuths, lobes)
                     for j in range(azimuths)
                 ]
-                rendered = torch.stack([p["rendered"] for p in per])  # [A, K, M]
-                l2 = torch.stack([p["l2"] for p in per]).amax(0)
-                rows.append(
-                    {
-                        "model": model,
-                        "parameter": name,
-                        "value": value,
-                        "view_deg": view,
-                        "lobes": lobes,
-                        "rendered_max": rendered.amax((0, 2)).tolist(),
-                        "rendered_median": rendered.amax(0).median(-1).values.tolist(),
-                        "rendered_per_map_max": rendered.amax(0).T.tolist(),  # [M][K]
-                        "l2": l2.tolist(),
-                    }
-                )
+                row = {"model": model, "parameter": name, "value": value, "view_deg": view, "lobes": lobes}
+                for key in ("rendered", "peaks_exact", "horizon_clipped"):
+                    if key in per[0]:
+                        per_map = torch.stack([p[key] for p in per]).amax(0)  # [K, M]
+                        row[f"{key}_max"] = per_map.amax(-1).tolist()
+                        row[f"{key}_median"] = per_map.median(-1).values.tolist()
+                        row[f"{key}_per_map_max"] = per_map.T.tolist()  # [M][K]
+                row["l2"] = torch.stack([p["l2"] for p in per]).amax(0).tolist()
+                rows.append(row)
+                print(f"{model} {name or ''}={value} view {view}°: rendered max "
+                      + " / ".join(f"{100 * e:.1f}%" for e in row["rendered_max"]), file=sys.stderr, flush=True)
     return rows
 
 
@@ -260,59 +316,118 @@ def _plot(rows: list[dict], path: Path) -> None:
     cv2.imwrite(str(path), image)
 
 
+def _percent(values: list[float]) -> str:
+    return " / ".join(f"{100 * e:.1f}%" for e in values)
+
+
+def target_summary(rows: list[dict]) -> list[dict]:
+    """Per K: the worst map error over the issue's target grid (GGX, α ≥ 0.1, view ≤ 70°),
+    with pure lobes and with the peaks rendered exactly, and where it occurs."""
+    grid = [r for r in rows if r["model"] == "ggx" and r["value"] >= 0.1 and r["view_deg"] <= 70]
+    out = []
+    for k_index, k in enumerate(grid[0]["lobes"] if grid else []):
+        entry = {"lobes": k}
+        for key in ("rendered", "peaks_exact", "horizon_clipped"):
+            if f"{key}_max" in grid[0]:
+                worst = max(grid, key=lambda r: r[f"{key}_max"][k_index])
+                entry[key] = {
+                    "max": worst[f"{key}_max"][k_index],
+                    "at": {"alpha": worst["value"], "view_deg": worst["view_deg"]},
+                    "median_of_medians": float(np.median([r[f"{key}_median"][k_index] for r in grid])),
+                }
+        out.append(entry)
+    return out
+
+
 def run(args: argparse.Namespace) -> dict:
     from relight.bench.report import machine, write_results
 
+    if args.target:
+        for key, value in TARGET.items():
+            setattr(args, key, value)
     models = [m.strip() for m in args.models.split(",") if m.strip()]
     unknown = [m for m in models if m not in SWEEP]
     if unknown:
         raise UserError(f"--models: unknown model {unknown[0]!r} (choose from {', '.join(SWEEP)})")
+    alphas = _numbers("alphas", args.alphas, ALPHAS, low=1e-4, high=1.0)
+    exponents = _numbers("exponents", args.exponents, EXPONENTS, low=1.0, high=1e6)
+    views = _numbers("views", args.views, VIEWS, low=0.0, high=89.9)
+    lobes = _numbers("lobes", args.lobes, LOBES, kind=int, low=1, high=4)
+    values = {m: {"alpha": alphas, "exponent": exponents, None: [None]}[SWEEP[m][0]] for m in models}
     data_dir = Path(args.data) if args.data else default_data()
     if not data_dir.is_dir():
         raise UserError(f"{data_dir}: no such folder (pass --data)")
     names, maps = load_maps(data_dir, args.maps, args.downsample)
-    renderer = Renderer(maps)
+    renderer = Renderer(maps, peak_residuals(maps))
     t0 = time.perf_counter()
-    rows = sweep(renderer, models, VIEWS, args.azimuths)
+    rows = sweep(renderer, models, values, views, args.azimuths, lobes)
     normals = torch.tensor([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0]], dtype=torch.float64)
     diffuse = lambert_radiance_errors(maps, normals)
-    timings = {m: _timings(m, LOBES, SWEEP[m][1][len(SWEEP[m][1]) // 2]) for m in models}
     sweep_s = time.perf_counter() - t0
+    timings = {m: _timings(m, lobes, values[m][len(values[m]) // 2]) for m in models}
+    summary = target_summary(rows)
+    load = os.getloadavg()
 
+    ks = " / ".join(str(k) for k in lobes)
     lines = [
-        "| model | param | view° | rendered max K=1 / 2 / 3 / 4 | rendered median (maps) K=3 | L2 K=1 / 3 |",
-        "|---|---|---|---|---|---|",
+        (
+            f"| model | param | view° | rendered max, K = {ks} | rendered median (maps) | peaks exact: max |"
+            f" peaks exact: median | clipped: max | L2 |"
+        ),
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        rm = " / ".join(f"{100 * e:.1f}%" for e in r["rendered_max"])
         lines.append(
             f"| {r['model']} | {r['parameter'] or ''}={r['value'] if r['value'] is not None else ''} |"
-            f" {r['view_deg']} | {rm} | {100 * r['rendered_median'][2]:.2f}% |"
-            f" {100 * r['l2'][0]:.1f}% / {100 * r['l2'][2]:.1f}% |"
+            f" {r['view_deg']} | {_percent(r['rendered_max'])} | {_percent(r['rendered_median'])} |"
+            f" {_percent(r['peaks_exact_max'])} | {_percent(r['peaks_exact_median'])} |"
+            f" {_percent(r['horizon_clipped_max'])} | {_percent(r['l2'])} |"
         )
     lines.append(
         f"| lambert_radiance (clamped cosine, SG light) | normals +Y,+X,−Y | – |"
-        f" max {100 * float(diffuse.max()):.3f}% | median {100 * float(diffuse.median()):.3f}% | – |"
+        f" max {100 * float(diffuse.max()):.3f}% | median {100 * float(diffuse.median()):.3f}% | – | – | – | – |"
     )
-    time_lines = ["| model | exact evaluate s/1M | to_sg K=1 / 2 / 3 / 4 s/1M |", "|---|---|---|"]
+    target_lines = [
+        (
+            "| K | worst map (at α, view°): pure lobes | peaks exact | lobes clipped at the horizon |"
+            " median of map medians: lobes / peaks exact / clipped |"
+        ),
+        "|---|---|---|---|---|",
+    ]
+    for entry in summary:
+        cells = [f"{100 * e['max']:.1f}% ({e['at']['alpha']:g}, {e['at']['view_deg']:g})"
+                 for e in (entry["rendered"], entry["peaks_exact"], entry["horizon_clipped"])]
+        medians = " / ".join(f"{100 * entry[key]['median_of_medians']:.2f}%"
+                             for key in ("rendered", "peaks_exact", "horizon_clipped"))
+        target_lines.append(f"| {entry['lobes']} | {' | '.join(cells)} | {medians} |")
+    time_lines = [
+        f"| model | exact evaluate s/1M points | to_sg s/1M points, K = {ks} | to_sg s/1M lobes |",
+        "|---|---|---|---|",
+    ]
     for m, t in timings.items():
-        ks = " / ".join(f"{t[f'to_sg_K{k}_s_per_M']:.3f}" for k in LOBES)
-        time_lines.append(f"| {m} | {t['exact_s_per_M']:.3f} | {ks} |")
+        per_point = " / ".join(f"{t[f'to_sg_K{k}_s_per_M']:.3f}" for k in lobes)
+        per_lobe = " / ".join(f"{t[f'to_sg_K{k}_s_per_M'] / k:.3f}" for k in lobes)
+        time_lines.append(f"| {m} | {t['exact_s_per_M']:.3f} | {per_point} | {per_lobe} |")
     table = "\n".join(lines) + "\n\n" + "\n".join(time_lines)
+    if summary:
+        table = "Target grid (GGX, α ≥ 0.1, view ≤ 70°, every map ≤ 3 %):\n\n" + "\n".join(target_lines) + "\n\n" + table
     info = machine()
     markdown = (
         "# BRDF slices as spherical Gaussians\n\n"
         f"Machine: {info['cpu']}, {info['cores']} cores ({info['torch_threads']} torch threads),"
-        f" GPU: {info['gpu'] or 'none'}; torch {info['torch']}. Maps: {len(names)} from {os.path.relpath(data_dir)}"
-        f" at {maps.shape[1]}×{maps.shape[0]}, {args.azimuths} view azimuths; sweep {sweep_s:.0f} s.\n\n"
-        f"{table}\n\n{__doc__}\n"
+        f" GPU: {info['gpu'] or 'none'}; torch {info['torch']}; load average {load[0]:.1f} / {load[1]:.1f}"
+        f" / {load[2]:.1f} (shared machine: timings are noisy). Maps: {len(names)} from"
+        f" {os.path.relpath(data_dir)} at {maps.shape[1]}×{maps.shape[0]}, {args.azimuths} view azimuths;"
+        f" sweep {sweep_s:.0f} s.\n\n{table}\n\n{__doc__}\n"
     )
     data = {
         "machine": info,
+        "load_average": list(load),
         "maps": names,
         "downsample": args.downsample,
         "azimuths": args.azimuths,
         "rows": rows,
+        "target": summary,
         "lambert_radiance": {"normals": normals.tolist(), "rel_err": diffuse.tolist()},
         "timings": timings,
         "sweep_s": sweep_s,

@@ -428,16 +428,34 @@ class CookTorrance(_HalfVectorLobe):
         return _beckmann_sample_h(n, p["alpha"], u)
 
     def to_sg(self, n, wo, params: Params, lobes: int = 1) -> SGLobes:
-        """Warped NDF lobes × specular·F·G1(ωo)²/(4 n·ωo), all taken at the centre ωi = r
-        (there n·ωi = n·ωo, and the slice's cosine cancels f's 1/(n·ωi))."""
+        """GGX: lobes fitted to the cosine-weighted slice itself (`sg_fit.slice_lobes`), axes in
+        the plane of incidence, × specular (or Schlick's F at each lobe's half vector).
+        Beckmann: warped NDF lobes × specular·F·G1(ωo)²/(4 n·ωo), all taken at the centre
+        ωi = r (there n·ωi = n·ωo, and the slice's cosine cancels f's 1/(n·ωi))."""
         p = self.validate(params)
         a = p["alpha"]
+        if self.ndf in sg_fit.SLICE_NDFS:
+            return self._slice_sg(n, wo, p, lobes)
         n, c_o, xi, lam, mu = self._lobe_sg(n, wo, a, lobes)
         c = c_o.clamp_min(sg_fit.GRAZING_EPS)
         g1 = self._g1(c, (1.0 - c * c).clamp_min(0.0), a)
         scale = _masked(g1 * g1 / (4.0 * c), c_o > 0)[..., None] * mu
         colour = self._fresnel(p["specular"], c)
         return xi, lam, scale[..., None] * colour[..., None, :]
+
+    def _slice_sg(self, n, wo, p: Params, lobes: int) -> SGLobes:
+        n, wo = normalize(n), normalize(wo)
+        c_o = mf.dot(n, wo)
+        s_o = torch.sqrt(mf.sin2(n, wo).clamp_min(torch.finfo(c_o.dtype).tiny))  # no NaN grad at 0
+        alpha, theta_o = torch.broadcast_tensors(p["alpha"], torch.atan2(s_o, c_o))
+        angle, lam, mu = sg_fit.slice_lobes(self.ndf, alpha, theta_o, lobes)
+        # unit tangent towards the mirror direction (zero at normal view, where the angles are 0)
+        t = normalize(c_o[..., None] * n - wo)
+        xi = normalize(torch.cos(angle)[..., None] * n[..., None, :] + torch.sin(angle)[..., None] * t[..., None, :])
+        mu = _masked(mu, (c_o > 0)[..., None])
+        cos_h = mf.dot(xi, mf.half_vector(xi, wo[..., None, :].expand_as(xi)))
+        colour = self._fresnel(p["specular"][..., None, :], cos_h)
+        return xi, lam, mu[..., None] * colour
 
 
 class Sum(BRDF):

@@ -30,7 +30,22 @@ Grazing view (n·ωo → 0): the warped lobe sits on the horizon and half of it 
 isotropic shape misses the true stretch (2 × in the plane of incidence, 2 cos θo across it),
 which is the main error above ~70°. Microfacet amplitudes carry G1(ωo)² and go to 0 at
 grazing; n·ωo is clamped at `GRAZING_EPS` before dividing. A view at or below the horizon gives
-zero-amplitude lobes. See `relight bench brdf` for the measured errors.
+zero-amplitude lobes.
+
+GGX (the default model) does not use the warp: its cosine-weighted slice `f(ωi, ωo)(n·ωi)⁺`
+(Fresnel 1, specular 1) depends on (α, θo) only and is fitted directly in the ωi domain
+(`SLICE_TABLES`): K lobes with free axes in the plane of incidence (an offset from the mirror
+direction, towards n: the off-specular peak), free sharpness and amplitude, fitted offline in
+float64 by L-BFGS on a grid of (log α, θo) and interpolated by Catmull-Rom (C¹, so gradients in
+α are continuous). The loss is what a render measures (`_SliceProblem.loss`): the relative
+error under a point light anywhere above the horizon on a uniform sky of SLICE_SKY of its power
+per steradian (so deep in the tail, where the sky dominates, only the absolute error counts),
+pooled by an 8-norm (near the worst direction), plus the energy error under uniform light
+(counting the leak below the horizon, which the true slice does not have) and the relative L2
+error. What isotropic lobes cannot do, measured by `relight bench brdf`: follow GGX's power-law
+tail (a lamp at 1e-3 of the peak in the tail is off by tens of %), cut off at the horizon (broad
+α, lamps near the horizon), and the stretched, asymmetric lobe at oblique views. Beyond the last
+tabulated view (84°) the amplitudes fade ∝ cos θo to 0 at 90°.
 
 `python -m relight.brdf.sg_fit` refits the tables and rewrites `relight/brdf/_sg_tables.py`.
 """
@@ -38,6 +53,7 @@ zero-amplitude lobes. See `relight bench brdf` for the measured errors.
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +74,12 @@ __all__ = [
     "warp",
     "times_cosine_power",
     "fit_tables",
+    "SLICE_NDFS",
+    "SLICE_ALPHAS",
+    "SLICE_VIEWS",
+    "slice_lobes",
+    "fit_slice_table",
+    "fit_slice_tables",
 ]
 
 MAX_LOBES = 4
@@ -170,28 +192,251 @@ def fit_tables() -> dict[str, dict[int, np.ndarray]]:
     return tables
 
 
-def _write_tables(path: Path) -> None:
-    tables = fit_tables()
+# -- microfacet slices fitted in the ωi domain ------------------------------------------------
+
+# The cosine-weighted slice of an isotropic microfacet BRDF with Fresnel 1 depends on α and the
+# view angle θo only. SLICE_TABLES[ndf][K] holds K lobes per grid point: axes in the plane of
+# incidence at polar angle θo − α·d_k (d_k > 0: towards n), sharpness e^{ℓ_k}/α², amplitude
+# e^{m_k}/α² (these scalings make the entries converge as α → 0).
+SLICE_NDFS = ("ggx",)
+SLICE_ALPHAS = np.geomspace(0.01, 1.0, 11)  # log-uniform; below 0.01 the scaled shape has converged
+SLICE_VIEWS = np.radians(np.arange(0.0, 84.1, 6.0))  # uniform in θo
+# Loss (see `_SliceProblem.loss`): a point light of power P in any direction above the horizon plus a
+# uniform sky of radiance κP, for κ ≥ SLICE_SKY (1/sr); the worst case over κ is κ = SLICE_SKY
+# or κ = ∞ (the relative error is monotone in κ), i.e. a floored pointwise relative error and
+# the energy. The point-light errors are pooled by a SLICE_NORM-norm (close to the maximum).
+SLICE_SKY = 0.1
+SLICE_NORM = 4.0
+SLICE_SMOOTH = 1e-2  # weight of the grid-neighbour differences in the joint refit
+_SLICE_NODES = (64, 16)  # polar × azimuthal (half circle: the slice is symmetric) quadrature nodes
+
+
+def _slice_axes(angle: Tensor) -> Tensor:
+    """Unit vectors in the local plane of incidence (n = +z, mirror direction at +x)."""
+    return torch.stack([torch.sin(angle), torch.zeros_like(angle), torch.cos(angle)], -1)
+
+
+def _slice_nodes(alpha: Tensor, theta_o: Tensor) -> tuple[Tensor, Tensor]:
+    """Quadrature of the whole sphere around the mirror direction, graded towards it:
+    dirs [B, N, 3] (local frame), weights [B, N] (half the azimuths, doubled weights)."""
+    n_t, n_p = _SLICE_NODES
+    x, w = np.polynomial.legendre.leggauss(n_t)
+    s = torch.from_numpy((x + 1.0) / 2.0)
+    ws = torch.from_numpy(w / 2.0)
+    c = 0.3 * alpha[:, None]  # the polar step grows geometrically beyond ~α
+    a = torch.asinh(math.pi / c)
+    t = c * torch.sinh(a * s)  # [B, n_t] polar angle around r, 0..π
+    dt = c * a * torch.cosh(a * s) * ws
+    phi = (torch.arange(n_p, dtype=torch.float64) + 0.5) * (math.pi / n_p)
+    r = _slice_axes(theta_o)[:, None, None, :]
+    e1 = _slice_axes(theta_o + 0.5 * math.pi)[:, None, None, :]
+    e2 = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    st, ct = torch.sin(t)[..., None, None], torch.cos(t)[..., None, None]
+    dirs = ct * r + st * (torch.cos(phi)[:, None] * e1 + torch.sin(phi)[:, None] * e2)
+    weights = (torch.sin(t) * dt)[..., None] * (2.0 * math.pi / n_p) * torch.ones(n_p, dtype=torch.float64)
+    return dirs.reshape(len(alpha), -1, 3), weights.reshape(len(alpha), -1)
+
+
+def _slice_sg(theta: Tensor, alpha: Tensor, theta_o: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Table entries [*B, 3, K] → (polar angles of the axes, λ, μ) [*B, K]."""
+    a = alpha[..., None]
+    return theta_o[..., None] - a * theta[..., 0, :], theta[..., 1, :].exp() / (a * a), theta[..., 2, :].exp() / (a * a)
+
+
+class _SliceProblem:
+    """The exact slices at a batch of (α, θo) on their quadrature nodes, and the fit loss."""
+
+    def __init__(self, ndf: str, alpha: Tensor, theta_o: Tensor):
+        from relight.brdf.models import CookTorrance
+
+        self.alpha, self.theta_o = alpha, theta_o
+        self.dirs, self.w = _slice_nodes(alpha, theta_o)
+        n = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+        wo = _slice_axes(-theta_o)[:, None, :]
+        params = {"specular": torch.ones(len(alpha), 1, 1, dtype=torch.float64), "alpha": alpha[:, None]}
+        self.exact = CookTorrance(ndf).evaluate(n, self.dirs, wo, params)[..., 0] * self.dirs[..., 2].clamp_min(0.0)
+        self.energy = (self.w * self.exact).sum(-1)
+        self.norm2 = (self.w * self.exact.square()).sum(-1)
+        upper = torch.where(self.dirs[..., 2] > 0, self.w, torch.zeros_like(self.w))
+        self.upper = upper / upper.sum(-1, keepdim=True)
+
+    def loss(self, theta: Tensor) -> Tensor:
+        """Per problem [B]: the SLICE_NORM-norm over point-light directions above the horizon
+        of (e(ω) + κE)/(F(ω) + κ∫F), κ = SLICE_SKY, plus (E/∫F)² and the relative L2 error,
+        where e = SG − F and E = ∫e over the whole sphere (the leak below the horizon counts)."""
+        # clamped (the bounds penalty pulls the entries back): an L-BFGS line search may try
+        # entries whose exponentials overflow
+        d, ell, m = theta.unbind(-2)
+        clamped = torch.stack([d.clamp(-20.0, 20.0), ell.clamp(-15.0, 6.0), m.clamp(-30.0, 6.0)], -2)
+        angle, lam, mu = _slice_sg(clamped, self.alpha, self.theta_o)
+        xi = _slice_axes(angle)  # [B, K, 3]
+        dist2 = (self.dirs[:, :, None, :] - xi[:, None, :, :]).square().sum(-1)
+        approx = (mu[:, None, :] * torch.exp(-0.5 * lam[:, None, :] * dist2)).sum(-1)
+        e = approx - self.exact
+        energy_err = (self.w * e).sum(-1)
+        rel = (e + SLICE_SKY * energy_err[:, None]) / (self.exact + SLICE_SKY * self.energy[:, None])
+        point = (self.upper * rel.square().pow(0.5 * SLICE_NORM)).sum(-1).pow(2.0 / SLICE_NORM)
+        l2 = (self.w * e.square()).sum(-1) / self.norm2
+        return point + (energy_err / self.energy).square() + l2 + _bounds_penalty(theta, self.alpha)
+
+
+def _bounds_penalty(theta: Tensor, alpha: Tensor) -> Tensor:
+    """Keeps entries in a sane box (a lobe that dies has no gradient and would drift, which
+    ruins the interpolation): |offset| ≤ min(8, (π/2)/α), log λα² ∈ [−9, 3], log μα² ≥ −14."""
+    d, lam, mu = theta[:, 0], theta[:, 1], theta[:, 2]
+    limit = (0.5 * math.pi / alpha).clamp_max(8.0)[:, None]
+    excess = [d.abs() - limit, lam - 3.0, -9.0 - lam, -14.0 - mu]
+    return sum(torch.relu(x).square().sum(-1) for x in excess)
+
+
+def _fit_slices(problem: _SliceProblem, init: Tensor, pinned: bool) -> tuple[Tensor, Tensor]:
+    """L-BFGS on the summed losses of a batch (independent problems); `pinned` keeps the axis
+    offsets at 0 (normal view: a symmetric slice). Returns (entries [B, 3, K], losses [B])."""
+    mask = torch.ones_like(init)
+    if pinned:
+        mask[:, 0] = 0.0
+    theta = (init * mask).clone().requires_grad_(True)
+    opt = torch.optim.LBFGS([theta], lr=1.0, max_iter=300, tolerance_grad=1e-10,
+                            tolerance_change=1e-13, history_size=50, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        value = problem.loss(theta * mask).sum()
+        value.backward()
+        return value
+
+    opt.step(closure)
+    theta = (theta * mask).detach()
+    with torch.no_grad():
+        loss, start = problem.loss(theta), problem.loss(init * mask)
+        bad = ~torch.isfinite(loss) | (loss > start)
+        return torch.where(bad[:, None, None], init * mask, theta), torch.where(bad, start, loss)
+
+
+def _initial_slices(count: int, lobes: int, spread: float) -> Tensor:
+    """Co-axial lobes at normal view: λ ladder λα² = ½·spread^{−k}, amplitudes falling by e²."""
+    k = torch.arange(lobes, dtype=torch.float64)
+    row = torch.stack([torch.zeros(lobes, dtype=torch.float64), math.log(0.5) - k * math.log(spread),
+                       math.log(0.08) - 2.0 * k])
+    return row.expand(count, 3, lobes).clone()
+
+
+def fit_slice_table(ndf: str, lobes: int, verbose: bool = False) -> np.ndarray:
+    """The [A, V, 3, K] table of K fitted slice lobes over SLICE_ALPHAS × SLICE_VIEWS (float64).
+
+    1. View by view, all α at once (independent problems, one batched L-BFGS), each problem
+       warm-started from its own lobes at the previous view (so lobes keep their identity along
+       θo); the normal view takes the best of several initial λ ladders.
+    2. All grid points jointly, with SLICE_SMOOTH × the squared differences between grid
+       neighbours added: the per-point optimum is not unique (lobes die, merge or swap), and
+       the interpolation needs neighbouring entries that describe the same lobes.
+    Lobes are sorted by decreasing sharpness at the normal view."""
+    alpha = torch.tensor(SLICE_ALPHAS, dtype=torch.float64)
+    ladders = [_initial_slices(len(alpha), lobes, s) for s in (3.0, 6.0, 12.0)]
+    problems, columns, prev = [], [], None
+    for j, view in enumerate(SLICE_VIEWS):
+        problem = _SliceProblem(ndf, alpha, torch.full_like(alpha, float(view)))
+        problems.append(problem)
+        best, best_loss = None, None
+        for init in ladders if prev is None else [prev]:
+            theta, loss = _fit_slices(problem, init, pinned=j == 0)
+            if best is None:
+                best, best_loss = theta, loss
+            else:
+                better = loss < best_loss
+                best = torch.where(better[:, None, None], theta, best)
+                best_loss = torch.minimum(loss, best_loss)
+        if prev is None:
+            order = torch.argsort(best[:, 1], dim=-1, descending=True)
+            best = torch.gather(best, 2, order[:, None, :].expand_as(best))
+        prev = best
+        columns.append(best)
+        if verbose:
+            print(f"{ndf} K={lobes} view {math.degrees(view):.0f}°: loss median {float(best_loss.median()):.3g}"
+                  f" max {float(best_loss.max()):.3g}", file=sys.stderr, flush=True)
+    start = torch.stack(columns, 1)
+    table = start.clone().requires_grad_(True)  # [A, V, 3, K]
+    pin = torch.ones_like(table)
+    pin[:, 0, 0] = 0.0
+    opt = torch.optim.LBFGS([table], lr=1.0, max_iter=300, tolerance_grad=1e-10,
+                            tolerance_change=1e-13, history_size=50, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        t = table * pin
+        value = sum(p.loss(t[:, j]).sum() for j, p in enumerate(problems))
+        value = value + SLICE_SMOOTH * (t.diff(dim=0).square().sum() + t.diff(dim=1).square().sum())
+        value.backward()
+        return value
+
+    opt.step(closure)
+    table = (table * pin).detach()
+    with torch.no_grad():
+        losses = torch.stack([p.loss(table[:, j]) for j, p in enumerate(problems)], 1)
+    if not bool(torch.isfinite(losses).all()):
+        table = start
+    if verbose:
+        print(f"{ndf} K={lobes} joint: loss median {float(losses.median()):.3g} max {float(losses.max()):.3g}",
+              file=sys.stderr, flush=True)
+    return table.numpy()
+
+
+def _fit_worker(ndf: str, lobes: int, verbose: bool) -> np.ndarray:
+    torch.set_num_threads(1)
+    return fit_slice_table(ndf, lobes, verbose)
+
+
+def fit_slice_tables(ndf: str = "ggx", verbose: bool = False, workers: int = 2) -> dict[int, np.ndarray]:
+    """K -> fitted slice table for K = 1..MAX_LOBES, one process per K (`workers` at a time)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    order = list(range(MAX_LOBES, 0, -1))  # the slowest first
+    with ProcessPoolExecutor(workers) as pool:
+        tables = pool.map(_fit_worker, [ndf] * len(order), order, [verbose] * len(order))
+        return dict(sorted(zip(order, tables)))
+
+
+def _table_lines(name: str, tables: dict) -> list[str]:
+    lines = [f"{name} = {{"]
+    for key, per_k in tables.items():
+        lines.append(f"    {key!r}: {{")
+        for lobes, table in per_k.items():
+            lines.append(f"        {lobes}: {_nested(np.asarray(table))},")
+        lines.append("    },")
+    lines.append("}")
+    return lines
+
+
+def _nested(array: np.ndarray) -> str:
+    if array.ndim == 1:
+        return "[" + ", ".join(f"{v:.7g}" for v in array) + "]"
+    return "[" + ", ".join(_nested(a) for a in array) + "]"
+
+
+def _write_tables(path: Path, profiles: bool, slices: bool, verbose: bool = False) -> None:
+    """Refit the profile tables and/or the slice tables; keep the other kind as it is."""
+    from relight.brdf import _sg_tables
+
+    tables = fit_tables() if profiles else _sg_tables.TABLES
+    slice_tables = {ndf: fit_slice_tables(ndf, verbose) for ndf in SLICE_NDFS} if slices else _sg_tables.SLICE_TABLES
     lines = [
         '"""Fitted SG lobe tables (generated by `python -m relight.brdf.sg_fit`; do not edit).',
         "",
         "TABLES[profile][K] is a [P, 2, K] nested list over the grid `sg_fit.PROFILES[profile]`:",
         "row 0 log(λ_k/λ_ref), row 1 log(μ_k/μ_ref), lobes by decreasing sharpness.",
+        "SLICE_TABLES[ndf][K] is a [A, V, 3, K] nested list over `sg_fit.SLICE_ALPHAS` ×",
+        "`sg_fit.SLICE_VIEWS`: row 0 the axis offset from the mirror direction towards n in units",
+        "of α, row 1 log(λ_k α²), row 2 log(μ_k α²) (specular = 1, Fresnel = 1).",
         '"""',
         "",
-        "TABLES = {",
+        *_table_lines("TABLES", tables),
+        "",
+        *_table_lines("SLICE_TABLES", slice_tables),
     ]
-    for name, per_k in tables.items():
-        lines.append(f"    {name!r}: {{")
-        for lobes, table in per_k.items():
-            lines.append(f"        {lobes}: [")
-            for row in table:
-                cells = ", ".join("[" + ", ".join(f"{v:.9g}" for v in r) + "]" for r in row)
-                lines.append(f"            [{cells}],")
-            lines.append("        ],")
-        lines.append("    },")
-    lines.append("}")
-    path.write_text("\n".join(lines) + "\n")
+    text = "\n".join(lines) + "\n"
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
 
 
 # -- evaluation -------------------------------------------------------------------------------
@@ -229,6 +474,57 @@ def profile_lobes(
     return entry[..., 0, :].exp() * lam_ref[..., None], entry[..., 1, :].exp() * mu_ref[..., None]
 
 
+def _catmull_rom(u: Tensor, size: int) -> tuple[Tensor, Tensor]:
+    """Taps [*B, 4] (clamped to 0..size−1) and weights [*B, 4] of uniform Catmull-Rom
+    interpolation at grid coordinate u (clamped to [0, size − 1]: constant outside).
+    C¹ in u, so gradients in α and θo are continuous."""
+    u = u.clamp(0.0, size - 1.0)
+    i = u.detach().floor().clamp(0, size - 2)
+    f = u - i
+    f2, f3 = f * f, f * f * f
+    weights = torch.stack([0.5 * (-f3 + 2 * f2 - f), 0.5 * (3 * f3 - 5 * f2 + 2),
+                           0.5 * (-3 * f3 + 4 * f2 + f), 0.5 * (f3 - f2)], -1)
+    taps = (i.long()[..., None] + torch.arange(-1, 3, device=u.device)).clamp(0, size - 1)
+    return taps, weights
+
+
+def _slice_table(ndf: str, lobes: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    key = ("slice", ndf, lobes, dtype, device)
+    if key not in _TORCH_TABLES:
+        from relight.brdf._sg_tables import SLICE_TABLES
+
+        table = torch.tensor(SLICE_TABLES[ndf][lobes], dtype=dtype, device=device)
+        _TORCH_TABLES[key] = table.reshape(len(SLICE_ALPHAS) * len(SLICE_VIEWS), 3 * lobes)
+    return _TORCH_TABLES[key]
+
+
+def slice_lobes(
+    ndf: str, alpha: Float[Tensor, "*B"], theta_o: Float[Tensor, "*B"], lobes: int
+) -> tuple[Float[Tensor, "*B K"], Float[Tensor, "*B K"], Float[Tensor, "*B K"]]:
+    """(polar angles of the axes from n, in the plane of incidence, positive towards the mirror
+    direction; λ_k; μ_k) of the K-lobe fit to the cosine-weighted slice (specular 1, Fresnel 1).
+
+    Catmull-Rom interpolation over (log α, θo) of the fitted entries (differentiable in α and
+    θo); outside the grid the entries are held constant (α < 0.01: the scaled shape has
+    converged), and beyond the last view (84°) the amplitudes fade ∝ cos θo to 0 at 90°."""
+    if not 1 <= lobes <= MAX_LOBES:
+        raise ValueError(f"lobes must be in 1..{MAX_LOBES}, got {lobes}")
+    table = _slice_table(ndf, lobes, alpha.dtype, alpha.device)
+    n_a, n_v = len(SLICE_ALPHAS), len(SLICE_VIEWS)
+    log_a = np.log(SLICE_ALPHAS)
+    ta, wa = _catmull_rom((torch.log(alpha) - log_a[0]) / (log_a[1] - log_a[0]), n_a)
+    tv, wv = _catmull_rom(theta_o / float(SLICE_VIEWS[1]), n_v)
+    entry = 0.0
+    for i in range(4):
+        for j in range(4):
+            weight = (wa[..., i] * wv[..., j])[..., None]
+            entry = entry + weight * table[ta[..., i] * n_v + tv[..., j]]
+    entry = entry.reshape(*alpha.shape, 3, lobes)
+    angle, lam, mu = _slice_sg(entry, alpha, theta_o)
+    fade = (torch.cos(theta_o) / math.cos(SLICE_VIEWS[-1])).clamp(0.0, 1.0)
+    return angle, lam, mu * fade[..., None]
+
+
 def warp(
     n: Float[Tensor, "*B 3"], wo: Float[Tensor, "*B 3"], lam_h: Float[Tensor, "*B K"]
 ) -> tuple[Float[Tensor, "*B 3"], Float[Tensor, "*B"], Float[Tensor, "*B K"]]:
@@ -263,4 +559,11 @@ def times_cosine_power(
 
 
 if __name__ == "__main__":
-    _write_tables(Path(__file__).with_name("_sg_tables.py"))
+    import argparse
+
+    parser = argparse.ArgumentParser(description="refit the SG tables into relight/brdf/_sg_tables.py")
+    parser.add_argument("--only", choices=("profiles", "slices"), help="refit one kind, keep the other")
+    args = parser.parse_args()
+    torch.set_num_threads(min(2, torch.get_num_threads()))
+    _write_tables(Path(__file__).with_name("_sg_tables.py"), args.only != "slices", args.only != "profiles",
+                  verbose=True)

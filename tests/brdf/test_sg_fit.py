@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from relight.brdf import MODELS, sg_fit
-from relight.brdf._sg_tables import TABLES
+from relight.brdf._sg_tables import SLICE_TABLES, TABLES
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "hdri"
 
@@ -55,17 +55,85 @@ def _slice_l2(name, value, view_deg, lobes):
 @pytest.mark.parametrize(
     "name, value, view, bound",
     [
-        ("ggx", 0.1, 0.0, 0.03),
-        ("ggx", 0.4, 0.0, 0.25),
-        ("ggx", 0.1, 45.0, 0.2),
+        ("ggx", 0.1, 0.0, 0.02),  # measured 1.3 % (the warp construction: 2.1 %)
+        ("ggx", 0.4, 0.0, 0.1),  # 7.2 % (warp: 21 %)
+        ("ggx", 0.1, 45.0, 0.15),  # 11.7 % (warp: ~16 %)
+        ("ggx", 0.3, 65.0, 0.16),  # 12.2 %
         ("phong", 100.0, 30.0, 0.02),
         ("phong", 1000.0, 60.0, 0.05),
         ("blinn_phong", 100.0, 0.0, 0.03),
     ],
 )
 def test_slice_l2_error(name, value, view, bound):
-    """Relative L2 error over the sphere of the 3-lobe fit (measured values, as bounds)."""
+    """Relative L2 error over the sphere of the 3-lobe fit (measured values, as bounds), by a
+    product rule unrelated to the fit's quadrature, at points on and off the table grid."""
     assert _slice_l2(name, value, view, 3) < bound
+
+
+@pytest.mark.parametrize("lobes", [1, 2, 3, 4])
+def test_slice_tables_are_finite_and_smooth(lobes):
+    """Neighbouring grid entries describe the same lobes (what the interpolation needs): along
+    both axes, the jumps of log λ and of the offset of lobes that carry energy stay small."""
+    table = np.array(SLICE_TABLES["ggx"][lobes])
+    assert table.shape == (len(sg_fit.SLICE_ALPHAS), len(sg_fit.SLICE_VIEWS), 3, lobes)
+    assert np.isfinite(table).all()
+    assert (table[:, 0, 0] == 0).all()  # normal view: the slice is symmetric about n
+    weight = np.exp(table[:, :, 2] - table[:, :, 2].max(-1, keepdims=True))  # amplitude share
+    for axis in (0, 1):
+        jump = np.abs(np.diff(table[:, :, :2], axis=axis)).max(2)
+        w = np.minimum(np.take(weight, range(1, weight.shape[axis]), axis),
+                       np.take(weight, range(weight.shape[axis] - 1), axis))
+        assert (jump * w).max() < 3.0
+
+
+def test_slice_interpolation_between_grid_points():
+    """Half-way between grid points (in log α and θo) the interpolated lobes are about as
+    accurate as at the grid points around them (L2 by quadrature)."""
+    a0, a1 = sg_fit.SLICE_ALPHAS[6], sg_fit.SLICE_ALPHAS[7]
+    v0, v1 = np.degrees(sg_fit.SLICE_VIEWS[4]), np.degrees(sg_fit.SLICE_VIEWS[5])
+    corners = max(_slice_l2("ggx", a, v, 3) for a in (a0, a1) for v in (v0, v1))
+    middle = _slice_l2("ggx", float(np.sqrt(a0 * a1)), 0.5 * (v0 + v1), 3)
+    assert middle < 1.3 * corners + 0.01, (middle, corners)
+
+
+def test_slice_lobes_stiff_and_differentiable():
+    """α from 1e-4 to 1, views 0..90°, float32: finite lobes, and finite gradients in α and θo
+    (Catmull-Rom is C¹; the grid's ends hold the entries constant)."""
+    alpha = torch.tensor([1e-4, 1e-3, 0.01, 0.1, 0.5, 1.0], dtype=torch.float64)
+    theta = torch.tensor([0.0, 0.3, 1.2, 1.47, 1.5, 0.5 * np.pi], dtype=torch.float64)
+    a, t = torch.meshgrid(alpha, theta, indexing="ij")
+    for dtype in (torch.float32, torch.float64):
+        ag = a.to(dtype).clone().requires_grad_(True)
+        tg = t.to(dtype).clone().requires_grad_(True)
+        angle, lam, mu = sg_fit.slice_lobes("ggx", ag, tg, 3)
+        assert torch.isfinite(angle).all() and torch.isfinite(lam).all() and torch.isfinite(mu).all()
+        assert (lam > 0).all() and (mu >= 0).all()
+        assert (mu[:, -1] <= 1e-12 * mu.amax(-1)[:, :1]).all()  # 90°: the view is on the horizon
+        (angle.sum() + lam.log().sum() + mu.sum()).backward()
+        assert torch.isfinite(ag.grad).all() and torch.isfinite(tg.grad).all()
+    ag = torch.tensor([0.13, 0.3], dtype=torch.float64, requires_grad=True)
+    tg = torch.tensor([0.4, 1.0], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x, y: sg_fit.slice_lobes("ggx", x, y, 2), (ag, tg))
+
+
+def test_ggx_to_sg_fresnel_at_each_lobe():
+    """With Schlick's Fresnel the lobes carry F at their own half vector. At 60° view with
+    F0 = 0.04, F changes by ~2× across the lobe, which a constant per lobe cannot follow:
+    measured 22 % L2 against 12.6 % with Fresnel 1 (a regression guard, not a target)."""
+    n = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    from relight.bench import brdf as bench
+    from relight.brdf import CookTorrance
+    from relight.sphere import quadrature, sg
+
+    wo = bench._view(60.0, 0.0)
+    params = {"specular": torch.tensor([0.04], dtype=torch.float64), "alpha": torch.tensor(0.2, dtype=torch.float64)}
+    model = CookTorrance("ggx", "schlick")
+    xi, lam, mu = model.to_sg(n, wo, params, 3)
+    dirs, w = quadrature.product_rule(200, 200, pole=xi[0], lam=float(lam.min()))
+    exact = model.evaluate(n, dirs, wo, params)[..., 0] * (dirs @ n).clamp_min(0)
+    approx = sg.evaluate(dirs[:, None], xi, lam, mu[..., 0]).sum(-1)
+    err = float(torch.sqrt((w * (approx - exact) ** 2).sum() / (w * exact**2).sum()))
+    assert err < 0.25
 
 
 @pytest.mark.parametrize("name", ["ggx", "beckmann", "ward", "phong", "blinn_phong", "lambert"])
@@ -73,7 +141,7 @@ def test_view_below_horizon_gives_zero_lobes(name):
     from relight.bench import brdf as bench
 
     n = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
-    xi, lam, mu = MODELS[name].to_sg(n, -n, bench._params(name, 10.0 if "phong" in name else 0.3), 2)
+    _, lam, mu = MODELS[name].to_sg(n, -n, bench._params(name, 10.0 if "phong" in name else 0.3), 2)
     if name != "lambert":
         assert (mu == 0).all()
     assert torch.isfinite(lam).all()
@@ -93,9 +161,9 @@ def renderer():
 @pytest.mark.parametrize(
     "name, value, view, bound",
     [
-        ("ggx", 0.1, 0.0, 0.05),  # measured 3.6 % (K = 3); the 3 % target is not met
-        ("ggx", 0.4, 40.0, 0.3),  # measured 22 %
-        ("ggx", 0.2, 70.0, 0.6),  # measured 47 % (noon_grass: sun in the tail, warp isotropic)
+        ("ggx", 0.1, 0.0, 0.02),  # measured 1.0 % (K = 3)
+        ("ggx", 0.4, 40.0, 0.15),  # measured 10.4 %: the 3 % target is not met
+        ("ggx", 0.2, 70.0, 0.5),  # measured 41 % (noon_grass: the sun deep in the tail)
         ("phong", 100.0, 40.0, 0.005),  # measured 0.2 %
     ],
 )
@@ -125,3 +193,11 @@ def test_tables_are_reproducible():
     for name, per_k in tables.items():
         for lobes, table in per_k.items():
             np.testing.assert_allclose(table, np.array(TABLES[name][lobes]), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_slice_tables_are_reproducible():
+    """`python -m relight.brdf.sg_fit --only slices` regenerates the committed GGX slice table
+    (checked for K = 1, the quickest; thread counts may move the last digits of L-BFGS)."""
+    table = sg_fit.fit_slice_table("ggx", 1)
+    np.testing.assert_allclose(table, np.array(SLICE_TABLES["ggx"][1]), atol=1e-3)
