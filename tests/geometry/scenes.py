@@ -1,0 +1,99 @@
+"""Small synthetic scenes for the geometry tests: meshes, cameras looking at them, captures."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from relight.geometry.cameras import Camera
+
+
+def blob_and_ball(subdivisions: int = 3):
+    """A smooth bumpy blob (radius ≈ 0.8) with a small ball in front of it (occlusion and depth
+    discontinuities); returns (trimesh mesh, number of faces of the blob)."""
+    import trimesh
+
+    blob = trimesh.creation.icosphere(subdivisions)
+    v = blob.vertices
+    blob.vertices = v * (0.8 + 0.12 * np.sin(3 * v[:, :1]) * np.cos(2 * v[:, 1:2]))[:, :1]
+    ball = trimesh.creation.icosphere(2, radius=0.25)
+    ball.apply_translation([0.35, 0.2, 0.95])
+    return trimesh.util.concatenate([blob, ball]), len(blob.faces)
+
+
+def brick_and_ball():
+    """A box with a ball resting on it, like DTU's objects on their brick: flat textured faces
+    SIFT matches well across views, and a curved part."""
+    import trimesh
+
+    brick = trimesh.creation.box([1.4, 0.5, 1.0])
+    ball = trimesh.creation.icosphere(3, radius=0.4)
+    ball.apply_translation([0.2, 0.6, 0.0])
+    return trimesh.util.concatenate([brick, ball])
+
+
+def look_at(centre, target=(0.0, 0.0, 0.0), width=96, height=72, focal=110.0, offset=(0.0, 0.0),
+            name="view.png") -> Camera:
+    """An OpenCV camera at `centre` looking at `target` with world +Y up in the image."""
+    centre = np.asarray(centre, np.float64)
+    z = np.asarray(target, np.float64) - centre
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, -1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    K = np.array([[focal, 0, width / 2 + offset[0]], [0, focal, height / 2 + offset[1]], [0, 0, 1]])
+    return Camera(name=name, width=width, height=height, K=K, R=R, t=-R @ centre)
+
+
+def ring(count: int, radius: float = 3.0, elevation: float = 0.25, **kwargs) -> list[Camera]:
+    """`count` cameras on a ring around the origin, alternately a little above and below `elevation`."""
+    cameras = []
+    for i in range(count):
+        a = 2 * np.pi * i / count
+        y = radius * (elevation + (0.1 if i % 2 == 0 else -0.1))
+        centre = [radius * np.sin(a), y, radius * np.cos(a)]
+        cameras.append(look_at(centre, name=f"{i:03d}.png", **kwargs))
+    return cameras
+
+
+def solid_texture(points: np.ndarray, seed: int = 0) -> np.ndarray:
+    """RGB in [0.05, 0.95] from world positions [N, 3]: random grey levels and tints on 3D cells
+    at two scales, so the surface has the corners and blobs SIFT needs, without uv seams."""
+    rng = np.random.default_rng(seed)
+    brightness, tint = rng.uniform(0.0, 1.0, 4096), rng.uniform(0.6, 1.0, (4096, 3))
+    colour = np.zeros((len(points), 3))
+    for frequency, weight in ((5.0, 0.5), (13.0, 0.5)):
+        cell = np.floor(points * frequency + 0.37).astype(np.int64)  # cell walls off the box faces
+        key = ((cell[:, 0] * 73856093) ^ (cell[:, 1] * 19349663) ^ (cell[:, 2] * 83492791)) % 4096
+        colour += weight * brightness[key, None] * tint[key]  # SIFT sees grey levels: vary them
+    return 0.05 + 0.9 * colour
+
+
+def write_capture(folder, mesh, cameras, masks: bool = True, light=(0.3, 0.8, 0.5)) -> None:
+    """A capture folder (DESIGN.md) of `mesh` seen by `cameras`: images/ (PNG, a solid texture
+    under a directional light plus ambient, 2×2 samples per pixel), masks/ when asked."""
+    import cv2
+
+    from relight.geometry.rays import RayCaster
+
+    folder = Path(folder)
+    (folder / "images").mkdir(parents=True)
+    if masks:
+        (folder / "masks").mkdir()
+    caster = RayCaster(mesh.vertices, mesh.faces)
+    light = np.asarray(light) / np.linalg.norm(light)
+    for cam in cameras:
+        fine = cam.scaled(2.0)  # 2×2 samples per pixel: anti-aliased edges, as in a photo
+        origins, directions = fine.pixel_rays()
+        hits = caster.intersect(origins.reshape(-1, 3), directions.reshape(-1, 3))
+        points = origins.reshape(-1, 3) + hits.t[:, None] * directions.reshape(-1, 3)
+        normals = mesh.face_normals[np.where(hits.hit, hits.face, 0)]
+        shade = 0.35 + 0.65 * np.clip(normals @ light, 0, 1)
+        image = np.full((len(points), 3), 0.85)  # flat background: no features there
+        image[hits.hit] = solid_texture(points[hits.hit]) * shade[hits.hit, None]
+        image = image.reshape(cam.height, 2, cam.width, 2, 3).mean((1, 3))
+        cv2.imwrite(str(folder / "images" / cam.name), (255 * image).round().astype(np.uint8))
+        if masks:
+            coverage = hits.hit.reshape(cam.height, 2, cam.width, 2).mean((1, 3))
+            cv2.imwrite(str(folder / "masks" / cam.name), (255 * (coverage >= 0.5)).astype(np.uint8))

@@ -1,0 +1,28 @@
+"""The issue's checks on the whole DTU scan 37 capture (slow: ~10 min on 2 quiet cores; opt in
+with `-m slow`). The same run, with timings, is experiments/reconstruct_dtu.py."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+from relight.cli import main
+
+ROOT = Path(__file__).resolve().parents[2]
+DTU = ROOT / ".." / "shared" / "data" / "capture" / "dtu_scan37"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not DTU.is_dir(), reason="shared DTU capture not present")
+def test_dtu_reconstruction_meets_the_targets(tmp_path):
+    spec = importlib.util.spec_from_file_location("reconstruct_dtu", ROOT / "experiments" / "reconstruct_dtu.py")
+    experiment = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(experiment)
+    assert main(["reconstruct", str(DTU), "--out", str(tmp_path / "scene"), "--gbuffer-scale", "0.25"]) == 0
+    metrics = experiment.evaluate(tmp_path / "scene")
+    assert metrics["registered"] >= 45
+    assert metrics["median_rotation_deg"] <= 1.0
+    assert metrics["median_center_error_radii"] <= 0.01  # the unit-sphere frame: radius 1
+    assert metrics["iou_mean"] >= 0.95
