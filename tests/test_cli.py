@@ -58,7 +58,10 @@ def test_json_flag_prints_exactly_one_object(tmp_path):
 
 
 def test_demo_runs_and_writes_its_results(tmp_path):
-    out = _relight("demo", "--out", str(tmp_path), "--json")
+    out = _relight("demo", "--out", str(tmp_path), "--size", "24", "--ref-spp", "16", "--json")
     assert out.returncode == 0, out.stderr
-    assert json.loads(out.stdout)["batch"] == 200_000
-    assert (tmp_path / "sphere.json").exists()
+    result = json.loads(out.stdout)
+    assert [row["method"] for row in result["rows"]][:3] == ["sg draft", "sg default", "sg high"]
+    assert all(0 < row["rel_rmse"] < 1 for row in result["rows"])
+    for name in ("report.md", "side_by_side.png", "error_vs_time.png"):
+        assert (tmp_path / name).exists()

@@ -1,0 +1,393 @@
+"""Triple-product shading at surface points: lighting × visibility × BRDF as analytic SG sums.
+
+Outgoing radiance at a point (normal n, view ωo) under an SG light `L = Σ_j G(ξ_j, λ_j, μ_j)`:
+
+    L_r = albedo/π · Σ_j V_j ∫ G_j (n·ω)⁺ dω  +  specular · Σ_j V_j Σ_k ∫_{n·ω>0} G_j B_k dω
+
+- Diffuse: Tokuyoshi's clamped-cosine integral per light lobe (`sg.clamped_cosine_integral`,
+  ≤ 0.3 % relative above the horizon) — exact in the cosine, not a cosine lobe fit.
+- Specular: the GGX slice `D·G/(4 n·ωi n·ωo)·(n·ωi)⁺` as K warped SG lobes B_k
+  (`brdf.CookTorrance("ggx").to_sg`); each product `G_j B_k` is an SG (`sg.product`) whose
+  integral is clipped at the horizon (`sg.hemisphere_integral`): the warped lobe of a grazing
+  view leaks half its mass below the horizon, where the ground of an outdoor map is bright.
+- Visibility `V [P, J]` is the visible fraction of light lobe j at each point (from
+  `relight.visibility`), i.e. the triple product in the per-lobe form; None means unoccluded.
+
+Precompute/relight split. Everything except the light amplitudes — BRDF lobes, visibility,
+the per-pair integrals — depends only on the geometry, the view, α and the light's lobe *basis*
+(axes, sharpness). `precompute` evaluates the unit-amplitude responses once (a `Transfer`);
+`relight` then costs one small matrix product per block: `albedo ⊙ (D μ) + specular ⊙ (S μ)`.
+Fitted lights share their HEALPix grid, so many maps relight one precompute (`lobe_union`).
+`shade` is precompute + relight in one call and is differentiable in everything: light axes,
+sharpness and amplitudes, albedo, specular, α and visibility.
+
+Adaptivity (all governed by the tolerances of a `Quality` preset, all reported in
+`Transfer.report`):
+- The diffuse and the specular term are separate lists of blocks: points sorted along a
+  Z-order curve of their normal (diffuse) or of their first BRDF lobe axis (specular), so a
+  block's directions span a narrow cone. Per block, a light lobe is culled from the diffuse
+  term when it lies entirely below the horizon of every normal in the block (beyond the angle
+  where the lobe falls to `cull_tol` of its peak), and, per BRDF lobe k, from the specular
+  term when its product with every lobe k of the block is below `cull_tol` of that product's
+  own peak (a bound on the product's exponent; relative to the pair, not to other lobes, so a
+  faint broad lobe never pushes out a bright sun lobe, whose amplitude is unknown here).
+- Lobes that carry less than `energy_tol` of a light's energy in every light are left out of
+  the basis (`lobe_union`); fitted lights have many exact zeros from the non-negative fit.
+- Lighting levels too fine for the BRDF lobe are not dropped: the fitted levels are
+  non-negative, so dropping one loses its energy, and folding it into a coarser level changes
+  the light at the scale of that level's own lobes. Their pairs far from the BRDF lobe are
+  culled as above, which is where the saving is; near it they are needed.
+- The specular term is skipped where specular = 0; the visibility multiply is skipped in
+  blocks where V ≥ 1 − `visibility_tol`.
+
+Chunking bounds memory: a block holds at most `BLOCK_PAIRS` point × lobe pairs in flight.
+Tensors: float32 or float64 (the sg routines keep the stable forms in both), any device.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import torch
+from jaxtyping import Float, Int
+from torch import Tensor
+
+from relight.brdf import DEFAULT
+from relight.errors import UserError
+from relight.sphere import sg
+from relight.sphere.directions import normalize
+
+__all__ = [
+    "PRESETS",
+    "Quality",
+    "Surface",
+    "Transfer",
+    "lobe_union",
+    "precompute",
+    "relight",
+    "shade",
+]
+
+GGX = DEFAULT.models[1]
+# A block evaluates at most this many point × lobe products at once (per BRDF lobe; float64
+# intermediates inside `sg`: ~100 bytes each), so memory stays bounded for 1M+ points.
+BLOCK_PAIRS = 1 << 21
+BLOCK_POINTS = 128
+# Points are sorted along a Z-order curve over lat-long bins of their normal (diffuse) or of
+# their first BRDF lobe axis (specular), this many rows (a power of 2) and twice as many
+# columns, so that a block's directions span a narrow cone and the culling tests bite.
+SORT_ROWS = 64
+
+
+@dataclass(frozen=True)
+class Quality:
+    """Tolerances of one quality preset (module notes); nothing else differs between them."""
+
+    name: str
+    cull_tol: float  # a lobe is culled where it is below this fraction of its peak
+    energy_tol: float  # lobes below this fraction of the light's energy are left out
+    visibility_tol: float  # V ≥ 1 − tol counts as fully visible
+    brdf_lobes: int  # SG lobes for the specular slice (1..4)
+
+
+PRESETS: dict[str, Quality] = {
+    "draft": Quality("draft", cull_tol=1e-2, energy_tol=1e-4, visibility_tol=1e-2, brdf_lobes=1),
+    "default": Quality("default", cull_tol=1e-3, energy_tol=1e-6, visibility_tol=1e-3, brdf_lobes=3),
+    "high": Quality("high", cull_tol=1e-6, energy_tol=0.0, visibility_tol=0.0, brdf_lobes=4),
+}
+
+
+def _quality(quality: str | Quality) -> Quality:
+    if isinstance(quality, Quality):
+        return quality
+    if quality not in PRESETS:
+        raise UserError(f"quality: expected one of {sorted(PRESETS)}, got {quality!r}")
+    return PRESETS[quality]
+
+
+@dataclass
+class Surface:
+    """Shading points: unit shading `normals [P, 3]`, unit `view` directions ωo `[P, 3]`
+    (towards the viewer), `albedo [P, C]`, `specular [P, C]` (C = 1 or 3), GGX `alpha [P]`."""
+
+    normals: Float[Tensor, "P 3"]
+    view: Float[Tensor, "P 3"]
+    albedo: Float[Tensor, "P C"]
+    specular: Float[Tensor, "P C"]
+    alpha: Float[Tensor, "P"]
+
+    def __len__(self) -> int:
+        return self.normals.shape[0]
+
+
+@dataclass
+class Block:
+    """One block of points with the lobes it kept: unit-amplitude responses `values [p, j]`
+    of the points `points [p]` to the basis lobes `lobes [j]` (visibility folded in)."""
+
+    points: Int[Tensor, "p"]
+    lobes: Int[Tensor, "j"]
+    values: Float[Tensor, "p j"]
+
+
+@dataclass
+class Transfer:
+    """The lighting-independent part of a render (module notes) for a lobe basis of size J:
+    diffuse blocks (points grouped by normal) and specular blocks (grouped by BRDF lobe)."""
+
+    surface: Surface
+    lobes: int
+    diffuse: list[Block]
+    specular: list[Block]
+    report: dict = field(default_factory=dict)
+
+
+def lobe_union(
+    lights: list[tuple[Tensor, Tensor, Tensor]], energy_tol: float = 0.0
+) -> tuple[Float[Tensor, "J 3"], Float[Tensor, "J"], list[Float[Tensor, "J 3"]], dict]:
+    """One lobe basis for several lights `[(axes [K, 3], sharpness [K], amplitudes [K, 3])]`.
+
+    Lobes with equal axis and sharpness (to 1e-9, as fitted lights on the same HEALPix grid
+    have) become one basis lobe; a lobe carrying less than `energy_tol` of its light's energy
+    (luminance of ∫G) is dropped unless another light needs it. Returns the basis axes and
+    sharpness (float64), each light's amplitudes in that basis `[J, 3]`, and a report.
+    """
+    keys: dict[tuple, int] = {}
+    axes, sharpness, rows = [], [], []
+    dropped = dropped_energy = 0.0
+    for xi, lam, mu in lights:
+        xi, lam, mu = normalize(xi.double()), lam.double(), mu.double()
+        lum = sg.integral(lam, mu @ torch.tensor([0.2126, 0.7152, 0.0722], dtype=torch.float64))
+        total = float(lum.sum())
+        keep = lum >= energy_tol * total if total > 0 else torch.ones_like(lum, dtype=torch.bool)
+        dropped += int((~keep).sum())
+        dropped_energy += float(lum[~keep].sum()) / total if total > 0 else 0.0
+        index = []
+        for k in torch.nonzero(keep).flatten().tolist():
+            key = (*[round(float(v), 9) for v in xi[k]], round(math.log(max(float(lam[k]), 1e-300)), 9))
+            if key not in keys:
+                keys[key] = len(axes)
+                axes.append(xi[k])
+                sharpness.append(lam[k])
+            index.append((keys[key], k))
+        rows.append((index, mu))
+    J = len(axes)
+    basis_xi = torch.stack(axes) if J else torch.zeros(0, 3, dtype=torch.float64)
+    basis_lam = torch.stack(sharpness) if J else torch.zeros(0, dtype=torch.float64)
+    amplitudes = []
+    for index, mu in rows:
+        a = torch.zeros(J, mu.shape[-1], dtype=torch.float64)
+        for j, k in index:
+            a[j] += mu[k]
+        amplitudes.append(a)
+    report = {
+        "basis_lobes": J,
+        "lobes_in": sum(len(x[1]) for x in lights),
+        "energy_left_out_lobes": int(dropped),
+        "energy_left_out_fraction_mean": dropped_energy / max(len(lights), 1),
+    }
+    return basis_xi, basis_lam, amplitudes, report
+
+
+def _morton_order(dirs: Tensor) -> Tensor:
+    """Points sorted along a Z-order curve over the lat-long bins of the unit `dirs [P, 3]`:
+    consecutive points have nearby directions, so a block's directions span a narrow cone."""
+    d = dirs.detach().double()
+    rows = ((torch.acos(d[:, 1].clamp(-1, 1)) / math.pi) * SORT_ROWS).long().clamp(0, SORT_ROWS - 1)
+    u = torch.atan2(d[:, 0], -d[:, 2]) / (2 * math.pi) + 0.5
+    cols = (u * 2 * SORT_ROWS).long().clamp(0, 2 * SORT_ROWS - 1)
+    code = torch.zeros_like(rows)
+    for bit in range(SORT_ROWS.bit_length()):
+        code |= ((rows >> bit) & 1) << (2 * bit + 1) | ((cols >> bit) & 1) << (2 * bit)
+    return torch.argsort(code, stable=True)
+
+
+def _cone(dirs: Tensor) -> tuple[Tensor, float]:
+    """A cone (unit axis, half-angle) containing the unit `dirs [N, 3]`."""
+    mean = dirs.sum(0)
+    if float(mean.norm()) < 1e-6 * dirs.shape[0]:
+        return torch.tensor([0.0, 1.0, 0.0], dtype=dirs.dtype, device=dirs.device), math.pi
+    axis = mean / mean.norm()
+    return axis, math.acos(float((dirs @ axis).min().clamp(-1.0, 1.0)))
+
+
+def _reach(lam: Tensor, tol: float) -> Tensor:
+    """Angle beyond which a lobe of sharpness λ is below `tol` of its peak: cos γ = 1 + ln(tol)/λ."""
+    c = 1.0 + math.log(tol) / lam.clamp_min(1e-30)
+    return torch.acos(c.clamp(-1.0, 1.0))
+
+
+def _specular_keep(xi: Tensor, lam: Tensor, k_xi: Tensor, k_lam: Tensor, tol: float) -> Tensor:
+    """Basis lobes (unit `xi [J, 3]`, `lam [J]`, float64) whose product with some BRDF lobe of
+    the block (`k_xi [p, 3]`, `k_lam [p]`) can reach `tol` of that product's own peak value.
+
+    The product of lobes at angle θ has the factor exp(−λjλk‖ξj − ξk‖²/(λ + λj + λk)) ≤
+    exp(−λjλk/(λj + λk)·(1 − cos θ)) (λ ≤ λj + λk); θ is bounded below by the angle to the
+    cone of the block's axes and λk by the block's broadest lobe. Relative to the pair's own
+    peak, so a faint broad lobe never pushes out a bright sharp one (the amplitudes are unknown
+    at precompute)."""
+    axis, spread = _cone(k_xi)
+    lam_k = k_lam.amin()
+    theta = (torch.acos((xi @ axis).clamp(-1, 1)) - spread).clamp_min(0.0)
+    lam_eff = lam * lam_k / (lam + lam_k).clamp_min(1e-30)
+    return torch.nonzero(lam_eff * (1.0 - torch.cos(theta)) <= -math.log(tol)).flatten()
+
+
+def _ggx_lobes(surface: Surface, lobes: int):
+    """Unit-colour GGX slice lobes (xi [P, K, 3], λ [P, K], μ [P, K])."""
+    one = torch.ones_like(surface.alpha)[:, None]
+    xi, lam, mu = GGX.to_sg(surface.normals, surface.view, {"specular": one, "alpha": surface.alpha}, lobes)
+    return xi, lam, mu[..., 0]
+
+
+def _visible(V: Tensor | None, idx: Tensor, tol: float) -> Tensor | None:
+    """The block's rows of the visibility, or None where they are all ≥ 1 − tol (skipped)."""
+    if V is None:
+        return None
+    rows = V[idx]
+    return None if bool((rows.detach() >= 1.0 - tol).all()) else rows
+
+
+def precompute(
+    surface: Surface,
+    xi: Float[Tensor, "J 3"],
+    lam: Float[Tensor, "J"],
+    visibility: Float[Tensor, "P J"] | None = None,
+    quality: str | Quality = "default",
+) -> Transfer:
+    """Unit-amplitude responses of every point to every basis lobe, culled (module notes).
+
+    `surface` fixes dtype and device; `xi`, `lam` (and `visibility`) are converted to them.
+    Differentiable in the surface (normals and view only through the culling-free values),
+    α, the lobe axes and sharpness, and the visibility.
+    """
+    q = _quality(quality)
+    start = time.perf_counter()
+    dtype, device = surface.normals.dtype, surface.normals.device
+    xi = normalize(xi.to(dtype=dtype, device=device))
+    lam = lam.to(dtype=dtype, device=device)
+    P, J = len(surface), xi.shape[0]
+    if visibility is not None and tuple(visibility.shape) != (P, J):
+        raise UserError(f"visibility: expected shape [{P}, {J}], got {list(visibility.shape)}")
+    V = None if visibility is None else visibility.to(dtype=dtype, device=device)
+    specular_on = bool((surface.specular.detach() > 0).any())
+    n = normalize(surface.normals)
+    # one-sided BRDF (as `brdf.models`): nothing is reflected towards a view below the horizon
+    front = ((n * surface.view).sum(-1) > 0).to(dtype)
+    lam_d, xi_d = lam.detach().double(), xi.detach().double()
+    reach_d = _reach(lam_d, q.cull_tol)
+    counts = {"diffuse_pairs": 0, "specular_pairs": 0, "visibility_blocks_skipped": 0, "blocks": 0}
+    one = torch.ones((), dtype=dtype, device=device)
+    step = max(1, min(BLOCK_POINTS, BLOCK_PAIRS // max(J, 1)))
+
+    diffuse = []
+    order = _morton_order(n)
+    for s in range(0, P, step):
+        idx = order[s : s + step]
+        axis, spread = _cone(n[idx].detach().double())
+        # lobe j is below every horizon of the block when its angle to the cone exceeds π/2 + reach
+        angle = torch.acos((xi_d @ axis).clamp(-1, 1))
+        keep = torch.nonzero(angle - spread <= 0.5 * math.pi + reach_d).flatten()
+        D = sg.clamped_cosine_integral(xi[keep][None], lam[keep][None], one, n[idx][:, None]) / math.pi
+        D = D * front[idx, None]
+        rows = _visible(V, idx, q.visibility_tol)
+        if rows is not None:
+            D = D * rows[:, keep]
+        counts["visibility_blocks_skipped"] += V is not None and rows is None
+        counts["blocks"] += 1
+        counts["diffuse_pairs"] += len(idx) * len(keep)
+        diffuse.append(Block(idx, keep, D))
+
+    specular = []
+    if specular_on:
+        bxi, blam, bmu = _ggx_lobes(surface, q.brdf_lobes)
+        # back-facing points reflect nothing; their lobes may be degenerate (λ = ∞, μ = 0)
+        facing = front[:, None] > 0
+        blam = torch.where(facing, blam, torch.ones_like(blam))
+        log_mu = torch.log(torch.where(facing, bmu, torch.ones_like(bmu)).clamp_min(torch.finfo(dtype).tiny))
+        bxi_d, blam_d = normalize(bxi.detach().double()), blam.detach().double()
+        order = _morton_order(bxi_d[:, 0])
+        for s in range(0, P, step):
+            idx = order[s : s + step]
+            # each BRDF lobe k keeps its own lobes; the block's columns are their union
+            keeps = [_specular_keep(xi_d, lam_d, bxi_d[idx, k], blam_d[idx, k], q.cull_tol) for k in range(q.brdf_lobes)]
+            union = torch.unique(torch.cat(keeps))
+            S = torch.zeros(len(idx), len(union), dtype=dtype, device=device)
+            for k, keep in enumerate(keeps):
+                # log_product stays in the input dtype (product() widens to float64, 5× slower
+                # here); the pair's exponent is ≤ 0 and O(100) at most: float32 keeps ~1e-5.
+                p_xi, p_lam, p_log_mu = sg.log_product(
+                    bxi[idx, k][:, None], blam[idx, k][:, None], log_mu[idx, k][:, None],
+                    xi[keep][None], lam[keep][None], torch.zeros((), dtype=dtype, device=device),
+                )
+                pair = sg.hemisphere_integral(p_xi, p_lam, p_log_mu.exp(), n[idx][:, None])
+                S = S.index_add(1, torch.searchsorted(union, keep), pair)
+                counts["specular_pairs"] += len(idx) * len(keep)
+            S = S * front[idx, None]
+            rows = _visible(V, idx, q.visibility_tol)
+            if rows is not None:
+                S = S * rows[:, union]
+            specular.append(Block(idx, union.to(device), S))
+
+    left_out = []
+    if not specular_on:
+        left_out.append("specular term: specular = 0 everywhere")
+    if P * J:
+        saved_d = 1.0 - counts["diffuse_pairs"] / (P * J)
+        left_out.append(f"diffuse: {100 * saved_d:.1f} % of point × lobe pairs below every horizon")
+        if specular_on:
+            saved_s = 1.0 - counts["specular_pairs"] / (P * J * q.brdf_lobes)
+            left_out.append(f"specular: {100 * saved_s:.1f} % of point × lobe × BRDF-lobe pairs outside the BRDF lobes")
+    if V is None:
+        left_out.append("visibility: none given (unoccluded)")
+    elif counts["visibility_blocks_skipped"]:
+        left_out.append(
+            f"visibility ≈ 1 in {counts['visibility_blocks_skipped']} of {counts['blocks']} diffuse blocks: multiply skipped"
+        )
+    report = {
+        "quality": q.name,
+        "points": P,
+        "lobes": J,
+        "brdf_lobes": q.brdf_lobes if specular_on else 0,
+        "pairs": P * J,
+        **counts,
+        "left_out": left_out,
+        "precompute_s": time.perf_counter() - start,
+    }
+    return Transfer(surface, J, diffuse, specular, report)
+
+
+def relight(transfer: Transfer, mu: Float[Tensor, "J C"]) -> Float[Tensor, "P C"]:
+    """Radiance `[P, C]` at the transfer's points under amplitudes `mu` of its lobe basis
+    (C = 3 for RGB; converted to the surface's dtype and device). Differentiable in `mu`,
+    the surface's albedo and specular, and everything the transfer was built from."""
+    surface = transfer.surface
+    if mu.shape[0] != transfer.lobes:
+        raise UserError(f"amplitudes: expected {transfer.lobes} lobes, got {mu.shape[0]}")
+    mu = mu.to(dtype=surface.normals.dtype, device=surface.normals.device)
+
+    def gather(blocks: list[Block]) -> Tensor:
+        out = mu.new_zeros(len(surface), mu.shape[-1])
+        for b in blocks:
+            out = out.index_add(0, b.points, b.values @ mu[b.lobes])
+        return out
+
+    value = surface.albedo * gather(transfer.diffuse)
+    if transfer.specular:
+        value = value + surface.specular * gather(transfer.specular)
+    channels = torch.broadcast_shapes(mu.shape[-1:], surface.albedo.shape[-1:], surface.specular.shape[-1:])
+    return value.expand(-1, *channels)
+
+
+def shade(
+    surface: Surface,
+    xi: Float[Tensor, "J 3"],
+    lam: Float[Tensor, "J"],
+    mu: Float[Tensor, "J C"],
+    visibility: Float[Tensor, "P J"] | None = None,
+    quality: str | Quality = "default",
+) -> Float[Tensor, "P C"]:
+    """Outgoing radiance `[P, C]` under the SG light (xi, lam, mu): precompute + relight."""
+    return relight(precompute(surface, xi, lam, visibility, quality), mu)

@@ -1,0 +1,174 @@
+"""SG shading: against brute-force quadrature, culling tolerances, visibility, gradients."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from relight.brdf import DEFAULT
+from relight.errors import UserError
+from relight.render import shading
+from relight.sphere import quadrature, sg
+from relight.sphere.directions import normalize
+
+F64 = torch.float64
+
+
+def _points(P=6, seed=0, dtype=F64):
+    g = torch.Generator().manual_seed(seed)
+    n = normalize(torch.randn(P, 3, dtype=F64, generator=g))
+    wo = normalize(n + 0.9 * normalize(torch.randn(P, 3, dtype=F64, generator=g)))
+    wo = torch.where(((n * wo).sum(-1) > 0.05)[:, None], wo, n)
+    albedo = 0.5 * torch.rand(P, 3, dtype=F64, generator=g)
+    specular = torch.rand(P, 3, dtype=F64, generator=g)
+    alpha = torch.linspace(0.05, 0.8, P, dtype=F64)
+    return shading.Surface(*(t.to(dtype) for t in (n, wo, albedo, specular, alpha)))
+
+
+def _light(J=5, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    xi = normalize(torch.randn(J, 3, dtype=F64, generator=g))
+    lam = torch.logspace(0, 3.5, J, dtype=F64)
+    mu = torch.rand(J, 3, dtype=F64, generator=g) + 0.1
+    return xi, lam, mu
+
+
+def _quadrature_sg_model(surface, xi, lam, mu, lobes):
+    """The same SG model integrated by quadrature: the light lobes times (albedo/π + the
+    to_sg GGX lobes) times the clamped cosine for the diffuse part, over the hemisphere."""
+    out = []
+    for p in range(len(surface)):
+        n = surface.normals[p]
+        dirs, w = quadrature.product_rule(160, 320, pole=n, hemisphere=True)
+        L = sum(sg.evaluate(dirs, xi[j], lam[j], mu[j]) for j in range(len(lam)))
+        cos = (dirs @ n).clamp_min(0)[:, None]
+        one = torch.ones(1, 1, dtype=F64)
+        bx, bl, bm = shading.GGX.to_sg(n[None], surface.view[p][None], {"specular": one, "alpha": surface.alpha[p][None]}, lobes)
+        B = sum(sg.evaluate(dirs, bx[0, k], bl[0, k], bm[0, k, 0]) for k in range(lobes))
+        value = L * (surface.albedo[p] / math.pi * cos + surface.specular[p] * B[:, None])
+        out.append((value * w[:, None]).sum(0))
+    return torch.stack(out)
+
+
+@pytest.mark.parametrize("preset", ["draft", "high"])
+def test_shade_matches_quadrature_of_the_same_sg_model(preset):
+    surface, (xi, lam, mu) = _points(), _light()
+    q = shading.PRESETS[preset]
+    out = shading.shade(surface, xi, lam, mu, quality=preset)
+    ref = _quadrature_sg_model(surface, xi, lam, mu, q.brdf_lobes)
+    # what remains is the clamped-cosine (≤ 0.3 %) and hemisphere (≤ 0.5 % of a lobe) closed forms
+    # and, for draft, the culling at 1 % of a lobe's peak
+    tol = 0.02 if preset == "draft" else 0.01
+    torch.testing.assert_close(out, ref, rtol=tol, atol=tol * float(ref.abs().max()))
+
+
+def test_diffuse_matches_exact_brdf_quadrature():
+    surface, (xi, lam, mu) = _points(8), _light(7)
+    surface.specular = torch.zeros_like(surface.specular)
+    out = shading.shade(surface, xi, lam, mu)
+    ref = []
+    for p in range(len(surface)):
+        n, wo = surface.normals[p], surface.view[p]
+        dirs, w = quadrature.product_rule(160, 320, pole=n, hemisphere=True)
+        L = sum(sg.evaluate(dirs, xi[j], lam[j], mu[j]) for j in range(len(lam)))
+        params = {"albedo": surface.albedo[p].expand(len(dirs), 3), "specular": torch.zeros(len(dirs), 3, dtype=F64),
+                  "alpha": surface.alpha[p].expand(len(dirs))}
+        f = DEFAULT.evaluate(n.expand_as(dirs), dirs, wo.expand_as(dirs), params)
+        ref.append((L * f * (dirs @ n).clamp_min(0)[:, None] * w[:, None]).sum(0))
+    torch.testing.assert_close(out, torch.stack(ref), rtol=5e-3, atol=0.0)
+
+
+def test_back_facing_view_reflects_nothing():
+    surface, (xi, lam, mu) = _points(4), _light()
+    surface.view = -surface.view
+    assert (shading.shade(surface, xi, lam, mu) == 0).all()
+
+
+def test_precompute_relight_equals_shade_and_lobe_union_shares_the_grid():
+    surface, (xi, lam, mu) = _points(), _light()
+    mu2 = mu.flip(0)
+    bxi, blam, amps, report = shading.lobe_union([(xi, lam, mu), (xi.clone(), lam.clone(), mu2)])
+    assert report["basis_lobes"] == len(lam)
+    transfer = shading.precompute(surface, bxi, blam)
+    torch.testing.assert_close(shading.relight(transfer, amps[1]), shading.shade(surface, xi, lam, mu2))
+
+
+def test_culling_reports_savings_and_stays_within_tolerance():
+    # many points with coherent normals around +Y, lobes all over the sphere
+    g = torch.Generator().manual_seed(3)
+    P = 1024
+    n = normalize(torch.tensor([0.0, 1.0, 0.0], dtype=F64) + 0.1 * torch.randn(P, 3, dtype=F64, generator=g))
+    wo = normalize(n + 0.1 * torch.randn(P, 3, dtype=F64, generator=g))
+    wo = torch.where(((n * wo).sum(-1) > 0.1)[:, None], wo, n)
+    surface = shading.Surface(n, wo, torch.full((P, 3), 0.5, dtype=F64), torch.full((P, 1), 0.5, dtype=F64),
+                              torch.full((P,), 0.1, dtype=F64))
+    from relight.lighting import fit
+
+    # three fitted levels plus a sun: sharp, 1e5 × brighter, 30° off the reflection cone's axis
+    sun = normalize(torch.tensor([[0.5, 0.8, 0.0]], dtype=F64))
+    xi = torch.cat([fit.level_lobes(level)[0] for level in range(3)] + [sun])
+    lam = torch.cat([fit.level_lobes(level)[1] for level in range(3)] + [torch.tensor([1e4], dtype=F64)])
+    mu = torch.rand(len(lam), 3, dtype=F64, generator=g)
+    mu[-1] = 1e5
+    exact = shading.precompute(surface, xi, lam, quality=shading.Quality("none", 1e-300, 0, 0, 3))
+    culled = shading.precompute(surface, xi, lam, quality=shading.Quality("cull", 1e-3, 0, 0, 3))
+    assert culled.report["diffuse_pairs"] < 0.85 * exact.report["diffuse_pairs"]
+    assert culled.report["specular_pairs"] < 0.75 * exact.report["specular_pairs"]
+    a, b = shading.relight(exact, mu), shading.relight(culled, mu)
+    assert float((a - b).norm() / a.norm()) < 2e-3
+
+
+def test_visibility_scales_each_lobe():
+    surface, (xi, lam, mu) = _points(), _light()
+    V = torch.ones(len(surface), len(lam), dtype=F64)
+    V[:, 1] = 0.0
+    V[:, 3] = 0.25
+    keep = torch.tensor([0, 2, 4])
+    expected = shading.shade(surface, xi[keep], lam[keep], mu[keep]) + 0.25 * shading.shade(
+        surface, xi[3:4], lam[3:4], mu[3:4]
+    )
+    torch.testing.assert_close(shading.shade(surface, xi, lam, mu, visibility=V), expected)
+    with pytest.raises(UserError, match="visibility"):
+        shading.shade(surface, xi, lam, mu, visibility=V[:, :2])
+
+
+def test_float32_matches_float64_on_stiff_lobes():
+    surface = _points(16)
+    xi, _, mu = _light(6)
+    lam = torch.tensor([1e-6, 1.0, 1e2, 1e4, 1e6, 1e7], dtype=F64)
+    mu = mu * torch.tensor([1.0, 1.0, 1.0, 1e4, 1e6, 1e7], dtype=F64)[:, None]  # peaks: HDR energies
+    ref = shading.shade(surface, xi, lam, mu, quality="high")
+    s32 = shading.Surface(*(getattr(surface, f).float() for f in ("normals", "view", "albedo", "specular", "alpha")))
+    out = shading.shade(s32, xi, lam, mu, quality="high")
+    assert torch.isfinite(out).all()
+    torch.testing.assert_close(out.double(), ref, rtol=2e-3, atol=1e-5 * float(ref.abs().max()))
+
+
+def test_gradients_match_finite_differences_float64():
+    surface, (xi, lam, mu) = _points(3), _light(3)
+    surface.alpha = surface.alpha.clone().requires_grad_(True)
+    surface.albedo = surface.albedo.clone().requires_grad_(True)
+    surface.specular = surface.specular.clone().requires_grad_(True)
+    xi = xi.clone().requires_grad_(True)
+    lam = lam.clone().requires_grad_(True)
+    mu = mu.clone().requires_grad_(True)
+    V = torch.full((3, 3), 0.7, dtype=F64, requires_grad=True)
+    q = shading.Quality("exact", 1e-300, 0.0, 0.0, 2)
+
+    def f(xi, lam, mu, albedo, specular, alpha, V):
+        s = shading.Surface(surface.normals, surface.view, albedo, specular, alpha)
+        return shading.shade(s, xi, lam, mu, visibility=V, quality=q)
+
+    inputs = (xi, lam, mu, surface.albedo, surface.specular, surface.alpha, V)
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
+    out = f(*inputs).sum()
+    out.backward()
+    assert all(torch.isfinite(t.grad).all() for t in inputs)
+
+
+def test_bad_quality_is_a_user_error():
+    surface, (xi, lam, mu) = _points(), _light()
+    with pytest.raises(UserError, match="quality"):
+        shading.shade(surface, xi, lam, mu, quality="ultra")
