@@ -10,7 +10,7 @@ margin: 2
 # Height pyramid levels (level 0 = working resolution, each next one half the size).
 levels: 4
 # L-BFGS iterations per coarse-to-fine stage (stage 0: light alone; stage s: + s coarsest levels).
-iterations: 25
+iterations: 50
 # L-BFGS history size.
 history: 20
 # Cauchy scale of neighbour log-reflectance differences (reflectance smoothness prior).
@@ -27,8 +27,9 @@ typical_reflectance: 0.5
 curvature_sigma: 0.01
 # Image values are floored at this fraction of the object's brightest gray value before logs.
 image_floor: 1.0e-4
-# Initial height: this times the balloon inflated from the mask (0: a flat start).
-balloon: 1.0
+# Initial height: this times the balloon inflated from the mask (0: a flat start; 1: a sphere's
+# height over a disc; the MIT objects are flatter).
+balloon: 0.25
 # Hand the image's colourless fine detail from reflectance to shading (Retinex-style split
 # of the residual against the rendered shading); false: the rendered shading alone.
 refine: true
@@ -50,8 +51,9 @@ weights:
   parsimony: 1.0
   # Log-reflectance near typical_reflectance, and not above 1.
   absolute: 0.05
-  # Smoothness of mean curvature.
-  curvature: 1.0
+  # Smoothness of mean curvature (weak: true MIT shapes are more curved than the balloon,
+  # relight/intrinsic/optimise.py notes).
+  curvature: 0.1
   # Fronto-parallel surfaces are likelier (−log n_z).
   flatness: 0.05
   # Normals perpendicular to the view, pointing out, on the occluding contour.

@@ -17,12 +17,16 @@ energy on stderr. Deterministic: fixed initialisation (a balloon inflated from t
 `_balloon`, times `balloon`; the prior's mean light scaled to the image) and a seeded choice
 of parsimony samples.
 
-Measured (experiments/results/intrinsic.md): the rendered shading alone is far from the
-ground truth on the MIT objects (mean LMSE 0.053 on mit-Laboratory, worse than Retinex's
-0.026): from the balloon and the prior's near-ambient light the optimiser settles where the
-light is nearly ambient and the shape barely moves (the reflectance priors at the ground
-truth are much lower than at our optimum, so the priors are not what fails). The refinement
-below is what brings the score to Retinex's level.
+Measured (experiments/results/intrinsic.md): the rendered shading alone is still far from
+the ground truth (mean LMSE 0.044 on mit-Laboratory against Retinex's 0.026). Diagnosis
+on mit-Laboratory: a shape and light fitted to the ground-truth shading have lower
+reflectance priors than our optimum but a higher curvature prior (box 1.63 vs 0.82, frog1
+3.35 vs 1.34 at the former weight 1), so the energy preferred the balloon; with the
+curvature weight at 0.1, a quarter-height balloon (objects are flatter than spheres) and 50
+iterations per stage the model alone went from 0.053 to 0.044 (mit-Natural 0.023 → 0.018).
+A non-negative least-squares light initialisation (tried, not kept) did not move it. The
+refinement below, on this better model, brings the score below Retinex's (0.0238 vs 0.0255;
+mit-Natural 0.0110 vs 0.0111).
 
 Outputs at the input size: the working-resolution normals are upsampled (mask-normalised
 bilinear) and shaded at every input pixel. That rendered shading is smooth at the working
@@ -62,7 +66,7 @@ class Weights:
     reflectance_smoothness: float = 1.0
     parsimony: float = 1.0
     absolute: float = 0.05
-    curvature: float = 1.0
+    curvature: float = 0.1
     flatness: float = 0.05
     contour: float = 1.0
     light: float = 0.1
@@ -75,7 +79,7 @@ class IntrinsicConfig:
     max_size: int = 64
     margin: int = 2
     levels: int = 4
-    iterations: int = 25
+    iterations: int = 50
     history: int = 20
     smoothness_sigma: float = 0.1
     chroma_weight: float = 4.0
@@ -84,7 +88,7 @@ class IntrinsicConfig:
     typical_reflectance: float = 0.5
     curvature_sigma: float = 0.01
     image_floor: float = 1e-4
-    balloon: float = 1.0
+    balloon: float = 0.25
     refine: bool = True
     refine_gray: float = 1e9
     refine_color: float = 0.02
