@@ -110,7 +110,8 @@ class ShadingTable:
     def __call__(self, n: Float[Tensor, "*P 3"]) -> Float[Tensor, "*P K"]:
         c = (n @ self.axes.T).clamp(-1.0, 1.0)
         x = (c + 1.0) * (0.5 * (self.nodes - 1))
-        i = x.detach().floor().clamp(max=self.nodes - 2).long()
+        # NaN normals (a line search may probe them) must not become invalid indices.
+        i = x.detach().nan_to_num(0.0).floor().clamp(0, self.nodes - 2).long()
         t = x - i.to(x.dtype)
         # One flat gather per end point (index_select is the fast gather on CPU).
         j = (i + self.nodes * torch.arange(self.values.shape[0], device=n.device)).reshape(-1)

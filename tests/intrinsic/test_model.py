@@ -79,6 +79,9 @@ def test_shading_table_matches_direct_form():
     assert float(((table(n) - direct).abs() / direct.abs().max()).max()) < 1e-6
     table32 = model.ShadingTable(axes, lam).to(torch.zeros((), dtype=torch.float32))
     assert float(((table32(n.float()).double() - direct).abs() / direct.abs().max()).max()) < 1e-5
+    # a NaN normal (a line search can probe one) gives NaN shading, not an indexing error
+    probe = table(torch.tensor([[float("nan"), 0.0, 1.0], [0.0, 0.0, 1.0]], dtype=F64))
+    assert torch.isnan(probe[0]).all() and torch.isfinite(probe[1]).all()
 
 
 def test_gradients_finite_for_stiff_heights():
