@@ -28,7 +28,7 @@ Fit (Michiels' multi-scale residual transform on a fixed grid):
    non-negative fit of details finer than the lobes (lamps too large or too dim to be peaks)
    overshoots their energy — +5.5 % on dancing_hall, +2.6 % on studio_small_05 — and the
    excess is nearly all of the irradiance error. Over the 20 maps (levels 0–3, peaks auto)
-   the scale took the mean irradiance error from 1.14 % to 0.60 % and the worst map from
+   the scale took the mean irradiance error from 1.14 % to 0.60 % (at blur 0.5) and the worst map from
    4.9 % to 1.7 % (GGX α = 0.3 better on 15 maps; it costs up to 0.3 points on the sun maps
    noon_grass and modern_buildings, where the unscaled grid was 1–2 % above the residual's
    energy and yet closer in irradiance — not yet explained).
@@ -36,7 +36,8 @@ Fit (Michiels' multi-scale residual transform on a fixed grid):
 The objective is not the plain L2 of the map but `‖K ⊛ (light − map)‖²`, K a unit-mass SG
 blur of sharpness `FIT_BLUR · λ_finest`: a plain L2 fit of a detail narrower than the lobes
 with non-negative lobes overshoots its energy (up to 2× for one lobe on a point), and that
-bias goes straight into irradiance (3.6 % → 0.34 % on brown_photostudio_01). Convolving SGs
+bias goes straight into irradiance (3.6 % → 0.34 % on brown_photostudio_01 at blur 0.5; the
+default 0.25 is measured at `FIT_BLUR`). Convolving SGs
 uses `1/λ' = 1/λ + 1/λ_K` with the integral kept, so the Gram is still analytic and the
 right-hand side is the map against the twice-blurred lobes. Because the residual's right-hand
 side is `b − A_{ℓ,<ℓ} μ_{<ℓ}`, the map is read once, not once per level.
@@ -101,7 +102,7 @@ __all__ = [
 # λ_ℓ = SHARPNESS_C / spacing_ℓ²: each lobe's 1/e half-width is sqrt(2/c) = 0.5 spacings.
 # Measured on brown_photostudio_01 (levels 0–3, mean irradiance error): plain L2 with
 # c = 1, 2, 4: 4.6 %, 3.6 %, 2.9 %; blur 1 with c = 2, 4, 8: 0.78 %, 0.59 %, 0.52 %;
-# c = 8 with blur 0.5: 0.34 % (and 0.31 % on noon_grass), the defaults.
+# c = 8 with blur 0.5: 0.34 % (and 0.31 % on noon_grass); c = 8 is the default (blur: FIT_BLUR).
 SHARPNESS_C = 8.0
 LUMINANCE = (0.2126, 0.7152, 0.0722)  # Rec. 709 / sRGB primaries, as the maps
 PEAK_MEDIAN_FACTOR = 1000.0
@@ -110,8 +111,11 @@ PEAK_MIN_ENERGY = 0.01
 MAX_PEAKS = 8
 NNLS_ITERATIONS = 300
 # The fit minimises ‖K ⊛ (light − map)‖ with K an SG kernel of sharpness FIT_BLUR × the finest
-# level's λ (None: plain L2); see the module notes.
-FIT_BLUR = 0.5
+# level's λ (None: plain L2); see the module notes. Over the 20 maps (levels 0–3, peaks auto),
+# 0.5 → 0.25 took the mean irradiance error 0.60 % → 0.28 % (worst map 1.7 % → 1.1 %) and GGX
+# α = 0.3 0.71 % → 0.37 % (worst 2.0 % → 1.3 %); α = 0.1 improved on 13 maps, mean 1.15 % →
+# 0.83 %. A stronger blur (0.1) helps irradiance further but loses α = 0.1 detail (2–6×).
+FIT_BLUR = 0.25
 
 
 @dataclass
