@@ -168,7 +168,7 @@ def save(config, path: str | Path) -> None:
     """Write the resolved config as YAML, atomically."""
     import yaml
 
-    from relight.bench.report import atomic_write_text
+    from relight.files import atomic_write_text
 
     atomic_write_text(path, yaml.safe_dump(to_dict(config), sort_keys=False))
 

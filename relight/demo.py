@@ -31,7 +31,8 @@ def run(args: argparse.Namespace) -> dict:
     import numpy as np
     import torch
 
-    from relight.bench.report import atomic_write_text, machine, plot_panels
+    from relight.bench.report import machine, plot_panels
+    from relight.files import atomic_write_text
     from relight.errors import UserError
     from relight.lighting import envmap, fit
     from relight.render import reference, shading

@@ -7,8 +7,9 @@ import json
 import math
 import os
 import platform
-import tempfile
 from pathlib import Path
+
+from relight.files import atomic_write_text
 
 
 def machine() -> dict:
@@ -34,20 +35,6 @@ def machine() -> dict:
         "torch": torch.__version__,
         "platform": platform.platform(),
     }
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write `text` to `path` through a temporary file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
 
 
 def write_results(out_dir: str | os.PathLike, name: str, data: dict, markdown: str) -> list[str]:

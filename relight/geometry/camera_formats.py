@@ -74,7 +74,7 @@ def write_idr(cameras: list[Camera], path: str | Path,
               scale_mat: Float[np.ndarray, "4 4"] | None = None) -> None:
     """Write `cameras_sphere.npz`; `cameras` are in the unit-sphere frame that `scale_mat`
     (default identity) maps onto the capture's world, as `read_idr` returns them."""
-    from relight.geometry.files import atomic_savez
+    from relight.files import atomic_savez
 
     S = np.eye(4) if scale_mat is None else np.asarray(scale_mat, np.float64)
     arrays = {}
@@ -145,7 +145,7 @@ def read_nerf(path: str | Path) -> list[Camera]:
 
 
 def write_nerf(cameras: list[Camera], path: str | Path) -> None:
-    from relight.bench.report import atomic_write_text
+    from relight.files import atomic_write_text
 
     atomic_write_text(path, json.dumps(to_nerf(cameras), indent=2) + "\n")
 

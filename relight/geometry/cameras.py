@@ -115,7 +115,7 @@ def write_colmap(cameras: list[Camera], sparse_dir: str | Path, points=None, col
     as a COLMAP text model (`cameras.txt`, `images.txt`, `points3D.txt`) in `sparse_dir`.
 
     Each file is written to a temporary name and renamed, so a reader never sees half a model."""
-    from relight.bench.report import atomic_write_text
+    from relight.files import atomic_write_text
 
     sparse_dir = Path(sparse_dir)
     sparse_dir.mkdir(parents=True, exist_ok=True)

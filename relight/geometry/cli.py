@@ -156,7 +156,7 @@ def _register_mesh(mesh, points: np.ndarray, stages: _Stages):
 
 
 def run(args: argparse.Namespace) -> dict:
-    from relight.bench.report import atomic_write_text
+    from relight.files import atomic_write_text
     from relight.errors import UserError
     from relight.geometry import capture as capture_mod
 

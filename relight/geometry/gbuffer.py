@@ -99,7 +99,7 @@ def _camera_arrays(camera: Camera) -> dict:
 
 def save(gbuffer: GBuffer, path: str | Path) -> None:
     """Write the primary data of one G-buffer to `path` (.npz, atomically)."""
-    from relight.geometry.files import atomic_savez
+    from relight.files import atomic_savez
 
     hit = gbuffer.hit
     atomic_savez(

@@ -27,7 +27,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -175,10 +174,13 @@ def read(path: str | os.PathLike, nonfinite: str = "error") -> Float[np.ndarray,
 
 
 def write(path: str | os.PathLike, image: np.ndarray | Tensor) -> None:
-    """Write `[H, W, 3]` linear RGB to .exr (float32), .hdr or .png/.jpg (sRGB, 16/8 bit).
+    """Write `[H, W, 3]` linear RGB to .exr (float32), .hdr or .png/.jpg (sRGB, 16/8 bit);
+    .exr also takes `[H, W, 4]` linear RGBA (alpha: coverage).
 
     The file appears atomically (written under a temporary name, then renamed).
     """
+    from relight.files import atomic_output
+
     path = Path(path)
     if isinstance(image, Tensor):
         image = image.detach().cpu().numpy()
@@ -186,16 +188,16 @@ def write(path: str | os.PathLike, image: np.ndarray | Tensor) -> None:
     suffix = path.suffix.lower()
     if suffix not in HDR_SUFFIXES + LDR_SUFFIXES:
         raise UserError(f"{path}: unsupported image type {suffix!r} (use .exr, .hdr, .png, .jpg)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=suffix)
-    os.close(fd)
-    try:
+    channels = "RGBA" if suffix == ".exr" else "RGB"
+    if image.ndim != 3 or image.shape[-1] not in (3, len(channels)):
+        raise ValueError(f"{path}: expected [H, W, 3] (or [H, W, 4] for .exr), got {image.shape}")
+    with atomic_output(path) as tmp:
         if suffix == ".exr":
             import OpenEXR
 
             header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-            channels = {c: image[..., k].copy() for k, c in enumerate("RGB")}
-            OpenEXR.File(header, channels).write(tmp)
+            planes = {c: image[..., k].copy() for k, c in enumerate(channels[: image.shape[-1]])}
+            OpenEXR.File(header, planes).write(tmp)
         else:
             import cv2
 
@@ -207,11 +209,6 @@ def write(path: str | os.PathLike, image: np.ndarray | Tensor) -> None:
                 data = image
             if not cv2.imwrite(tmp, np.ascontiguousarray(data[..., ::-1])):
                 raise UserError(f"{path}: could not write image")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 # --- mapping --------------------------------------------------------------------------------

@@ -548,7 +548,7 @@ def to_dict(light: Light) -> dict:
 
 def save(path: str | os.PathLike, light: Light) -> None:
     """Write light.json (`to_dict`), atomically."""
-    from relight.bench.report import atomic_write_text
+    from relight.files import atomic_write_text
 
     atomic_write_text(path, json.dumps(to_dict(light), allow_nan=False) + "\n")
 

@@ -140,7 +140,7 @@ def fit_sequence(
     if done and any(done[0]["meta"].get(k) != v for k, v in options.items()):
         held = {k: done[0]["meta"].get(k) for k in options}
         raise UserError(f"{out}: its frames were fitted with {held}, not {options}; remove it or match them")
-    from relight.bench.report import atomic_write_text
+    from relight.files import atomic_write_text
 
     # Rewrite the kept lines (dropping a cut-short one) before appending to them.
     atomic_write_text(partial, "".join(json.dumps(line, allow_nan=False) + "\n" for line in done))

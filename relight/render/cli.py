@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -133,31 +131,12 @@ def lobe_visibility(mesh, points: np.ndarray, surface, xi, lam, method: str):
     return torch.as_tensor(v, dtype=surface.normals.dtype, device=surface.normals.device)
 
 
-def write_exr_rgba(path: Path, rgb: np.ndarray, alpha: np.ndarray) -> None:
-    """A linear RGBA float32 EXR, written atomically."""
-    import OpenEXR
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".exr")
-    os.close(fd)
-    try:
-        channels = {c: np.ascontiguousarray(rgb[..., k], dtype=np.float32) for k, c in enumerate("RGB")}
-        channels["A"] = np.ascontiguousarray(alpha, dtype=np.float32)
-        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-        OpenEXR.File(header, channels).write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def run(args: argparse.Namespace) -> dict:
     import torch
 
     from relight.geometry.cameras import read_colmap
     from relight.geometry.mesh import load_mesh
-    from relight.lighting import fit
+    from relight.lighting import envmap, fit
     from relight.render import reference, shading
     from relight.render.scene import Material, Scene, surface
 
@@ -224,7 +203,8 @@ def run(args: argparse.Namespace) -> dict:
             rgb[g.hit] = radiance
             name = Path(camera.name).with_suffix(".exr")
             path = out / name if len(lights) == 1 else out / stems[k] / name
-            write_exr_rgba(path, rgb.reshape(camera.height, camera.width, 3), alpha)
+            rgba = np.concatenate([rgb.reshape(camera.height, camera.width, 3), alpha[..., None]], -1)
+            envmap.write(path, rgba)  # linear RGBA EXR, atomically
             images.append(str(path))
     return {
         "images": images,
