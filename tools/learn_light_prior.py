@@ -35,7 +35,7 @@ def _turn(azimuth: float) -> torch.Tensor:
 
 def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(ROOT))
-    from relight.bench.report import atomic_write_text
+    from relight.files import atomic_write_text
     from relight.lighting import envmap, fit
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
