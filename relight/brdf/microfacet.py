@@ -33,6 +33,7 @@ __all__ = [
     "ggx_g1",
     "beckmann_g1",
     "fresnel_schlick",
+    "ggx_cosine_slice",
     "sample_ggx_visible",
     "sample_around",
 ]
@@ -106,6 +107,29 @@ def beckmann_g1(c: Float[Tensor, "*B"], s2: Float[Tensor, "*B"], alpha: Float[Te
     lam = 0.5 * (torch.exp(-a * a) / (a * math.sqrt(math.pi)) - torch.erfc(a))
     value = torch.where(pole, torch.ones_like(a), 1.0 / (1.0 + lam.clamp_min(0.0)))
     return torch.where(up, value, torch.zeros_like(c))
+
+
+def ggx_cosine_slice(
+    wi: tuple[Tensor, Tensor, Tensor], wo: tuple[Tensor, Tensor, Tensor], alpha: Tensor
+) -> Tensor:
+    """The cosine-weighted GGX slice `D·G1(ωi)G1(ωo)/(4 n·ωo)` = f·(n·ωi)⁺ (Fresnel 1) from
+    the components (x, y, z) of unit ωi and ωo in a frame whose z axis is n; all broadcast.
+
+    For many (point, direction) pairs at once (the renderer's exact route): the components
+    come from matrix products, and every sine is formed from the tangential components, so
+    nothing cancels near the pole (as `sin2`). Zero where either direction is below the
+    horizon or Smith's side condition fails (here ωi·h = ωo·h ∝ 1 + ωi·ωo).
+    """
+    (x, y, z), (xo, yo, zo) = wi, wo
+    sx, sy, sz = x + xo, y + yo, z + zo  # ωi + ωo = |ωi + ωo|·h
+    t2 = sx * sx + sy * sy
+    a2 = alpha * alpha
+    valid = (z > 0) & (zo > 0) & (sz > 0) & (1.0 + x * xo + y * yo + z * zo > 0)
+    m2 = torch.where(valid, t2 + sz * sz, torch.ones_like(t2))
+    denom = torch.where(valid, a2 * sz * sz + t2, torch.ones_like(t2))
+    d = a2 * m2 * m2 / (math.pi * denom * denom)
+    g1 = ggx_g1(z, x * x + y * y, alpha) * ggx_g1(zo, xo * xo + yo * yo, alpha)
+    return torch.where(valid, d * g1 / (4.0 * torch.where(valid, zo, torch.ones_like(zo))), torch.zeros_like(d))
 
 
 def fresnel_schlick(

@@ -10,6 +10,16 @@ Outgoing radiance at a point (normal n, view ωo) under an SG light `L = Σ_j G(
   (`brdf.CookTorrance("ggx").to_sg`); each product `G_j B_k` is an SG (`sg.product`) whose
   integral is clipped at the horizon (`sg.hemisphere_integral`): the warped lobe of a grazing
   view leaks half its mass below the horizon, where the ground of an outdoor map is bright.
+- Exact route where SG products fail: GGX's power-law tail and its core are what 2–4
+  Gaussians miss most (`relight.brdf` bench), and a bright compact light — the sun, a lamp —
+  shows exactly that error as a highlight. A (point, light lobe) pair whose light lobe is much
+  sharper than the slice is there takes the *exact* GGX slice, integrated over the light lobe
+  by a 4-node ring rule (`EXACT_RADIAL`, `EXACT_AZIMUTHS`). "Much sharper": λ_j ≥
+  `exact_ratio` × the slice's local sharpness at the lobe (1/α² at the mirror direction,
+  falling as 4/θ² into the tail, `_exact_pairs`) and λ_j ≥ `EXACT_MIN_SHARPNESS`; exact pairs
+  are culled by the power-law tail, not the Gaussian one. On the demo pebble (48², MC 1024
+  spp) this took GGX α 0.1 from 11.3 % to 1.0 % and α 0.3 from 5.7 % to 0.9 %, the level of
+  the light fit and the reference's noise; the SG lobes still carry the broad light lobes.
 - Visibility `V [P, J]` is the visible fraction of light lobe j at each point (from
   `relight.visibility`), i.e. the triple product in the per-lobe form; None means unoccluded.
 
@@ -50,14 +60,16 @@ import math
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 from jaxtyping import Float, Int
 from torch import Tensor
 
 from relight.brdf import DEFAULT
+from relight.brdf import microfacet as mf
 from relight.errors import UserError
 from relight.sphere import sg
-from relight.sphere.directions import normalize
+from relight.sphere.directions import frame, normalize
 
 __all__ = [
     "PRESETS",
@@ -90,13 +102,23 @@ class Quality:
     energy_tol: float  # lobes below this fraction of the light's energy are left out
     visibility_tol: float  # V ≥ 1 − tol counts as fully visible
     brdf_lobes: int  # SG lobes for the specular slice (1..4)
+    # pairs whose light lobe is this many times sharper than the BRDF slice at the lobe take
+    # the exact BRDF (module notes); inf: SG products only
+    exact_ratio: float = math.inf
 
 
 PRESETS: dict[str, Quality] = {
-    "draft": Quality("draft", cull_tol=1e-2, energy_tol=1e-4, visibility_tol=1e-2, brdf_lobes=1),
-    "default": Quality("default", cull_tol=1e-3, energy_tol=1e-6, visibility_tol=1e-3, brdf_lobes=3),
-    "high": Quality("high", cull_tol=1e-6, energy_tol=0.0, visibility_tol=0.0, brdf_lobes=4),
+    "draft": Quality("draft", cull_tol=1e-2, energy_tol=1e-4, visibility_tol=1e-2, brdf_lobes=1, exact_ratio=16.0),
+    "default": Quality("default", cull_tol=1e-3, energy_tol=1e-6, visibility_tol=1e-3, brdf_lobes=3, exact_ratio=4.0),
+    "high": Quality("high", cull_tol=1e-6, energy_tol=0.0, visibility_tol=0.0, brdf_lobes=4, exact_ratio=2.0),
 }
+# Gauss–Laguerre nodes in u = λ(1 − cos θ) (weight e^{−u}) × uniform azimuths: the quadrature of
+# a sharp light lobe against the exact BRDF. One ring at u = 1 is exact to second order in the
+# tangent plane; on the demo 2 × 4 and 4 × 8 nodes gave the same errors at 2–6 × the time.
+EXACT_RADIAL, EXACT_AZIMUTHS = 1, 4
+# broader light lobes stay SG products: 8 nodes do not resolve the horizon across a wide lobe,
+# which `sg.hemisphere_integral` does (HEALPix level 2, λ = 122, is the broadest fitted level above)
+EXACT_MIN_SHARPNESS = 100.0
 
 
 def _quality(quality: str | Quality) -> Quality:
@@ -242,6 +264,48 @@ def _ggx_lobes(surface: Surface, lobes: int):
     return xi, lam, mu[..., 0]
 
 
+def _exact_specular(
+    n: Float[Tensor, "p 3"], wo: Float[Tensor, "p 3"], alpha: Float[Tensor, "p"],
+    xi: Float[Tensor, "j 3"], lam: Float[Tensor, "j"],
+) -> Float[Tensor, "p j"]:
+    """∫ G_j(ω) f(ω, ωo)(n·ω)⁺ dω for unit-amplitude light lobes (ξ_j, λ_j) and the exact GGX
+    slice (specular 1) at each point, by the lobe's own quadrature (`EXACT_RADIAL` ×
+    `EXACT_AZIMUTHS` nodes; the lobe's mass beyond u = 2λ, below e^{−2λ}, is not counted)."""
+    u, w = (torch.as_tensor(a, dtype=lam.dtype, device=lam.device) for a in np.polynomial.laguerre.laggauss(EXACT_RADIAL))
+    phi = (torch.arange(EXACT_AZIMUTHS, dtype=lam.dtype, device=lam.device) + 0.5) * (2 * math.pi / EXACT_AZIMUTHS)
+    cos = (1.0 - u / lam[:, None]).clamp(-1.0, 1.0)  # [j, r]
+    sin = (1.0 - cos * cos).clamp_min(0.0).sqrt()
+    basis = frame(xi)  # [j, 3, 3]: tangent, bitangent, axis
+    ring = torch.stack([torch.cos(phi), torch.sin(phi)], -1) @ basis[:, :, :2].transpose(-1, -2)  # [j, a, 3]
+    nodes = (cos[:, :, None, None] * xi[:, None, None] + sin[:, :, None, None] * ring[:, None]).reshape(-1, 3)
+    # components in each point's frame (z = n): three [p, q] matrix products
+    local = frame(n).transpose(-1, -2)  # [p, 3 (t, b, n), 3]
+    p = n.shape[0]
+    x, y, z = (local.reshape(3 * p, 3) @ nodes.T).reshape(p, 3, -1).unbind(1)
+    o = (local @ wo[:, :, None])[..., 0]  # [p, 3]
+    f = mf.ggx_cosine_slice((x, y, z), tuple(o[:, k, None] for k in range(3)), alpha[:, None])
+    weights = (2 * math.pi / lam)[:, None] * (w / EXACT_AZIMUTHS)[None]  # [j, r]
+    return (f.reshape(p, len(lam), EXACT_RADIAL, EXACT_AZIMUTHS).sum(-1) * weights).sum(-1)
+
+
+def _exact_pairs(xi: Tensor, lam: Tensor, mirror: Tensor, alpha: Tensor, q: Quality) -> Tensor:
+    """Mask `[p, J]` of the (point, light lobe) pairs shaded with the exact BRDF (float64 in:
+    light lobes `xi [J, 3]`, `lam [J]`; the points' mirror directions `[p, 3]` and GGX `alpha [p]`).
+
+    Around the mirror direction the GGX slice falls like (1 + θ²/(4α²))⁻² (D's Cauchy-squared
+    in θ ≈ 2θ_h), whose log-curvature — the slice's local sharpness — is λ_B / (1 + λ_B θ²/4)
+    with λ_B = 1/α²: λ_B at the core, 4/θ² in the power-law tail. A pair goes exact where the
+    light lobe is `exact_ratio` × sharper than that, at least `EXACT_MIN_SHARPNESS` (the nodes
+    do not resolve the horizon for broad lobes), and where the tail at the lobe's near edge is
+    still above `cull_tol` of the core."""
+    core = 1.0 / alpha.square()[:, None]  # [p, 1]
+    theta = torch.acos((mirror @ xi.T).clamp(-1.0, 1.0))  # [p, J]
+    spread = 1.0 + core * theta.square() / 4.0
+    near = 1.0 + core * (theta - _reach(lam, q.cull_tol)[None]).clamp_min(0.0).square() / 4.0
+    sharp = (lam >= EXACT_MIN_SHARPNESS)[None]
+    return sharp & (lam[None] * spread >= q.exact_ratio * core) & (near.square() * q.cull_tol <= 1.0)
+
+
 def _visible(V: Tensor | None, idx: Tensor, tol: float) -> Tensor | None:
     """The block's rows of the visibility, or None where they are all ≥ 1 − tol (skipped)."""
     if V is None:
@@ -278,7 +342,7 @@ def precompute(
     front = ((n * surface.view).sum(-1) > 0).to(dtype)
     lam_d, xi_d = lam.detach().double(), xi.detach().double()
     reach_d = _reach(lam_d, q.cull_tol)
-    counts = {"diffuse_pairs": 0, "specular_pairs": 0, "visibility_blocks_skipped": 0, "blocks": 0}
+    counts = {"diffuse_pairs": 0, "specular_pairs": 0, "exact_pairs": 0, "visibility_blocks_skipped": 0, "blocks": 0}
     one = torch.ones((), dtype=dtype, device=device)
     step = max(1, min(BLOCK_POINTS, BLOCK_PAIRS // max(J, 1)))
 
@@ -308,12 +372,22 @@ def precompute(
         blam = torch.where(facing, blam, torch.ones_like(blam))
         log_mu = torch.log(torch.where(facing, bmu, torch.ones_like(bmu)).clamp_min(torch.finfo(dtype).tiny))
         bxi_d, blam_d = normalize(bxi.detach().double()), blam.detach().double()
+        mirror = mf.reflect(surface.view.detach().double(), n.detach().double())
         order = _morton_order(bxi_d[:, 0])
         for s in range(0, P, step):
             idx = order[s : s + step]
+            # exact BRDF for the pairs where the slice is smooth across the light lobe (module
+            # notes): the lobe is `exact_ratio` × sharper than the slice's local sharpness there
+            use = _exact_pairs(xi_d, lam_d, mirror[idx], surface.alpha[idx].detach().double(), q)  # [p, J]
+            axis, spread = _cone(n[idx].detach().double())
+            above = torch.acos((xi_d @ axis).clamp(-1, 1)) - spread <= 0.5 * math.pi + reach_d
+            use &= above[None]
+            exact = torch.nonzero(use.any(0)).flatten()
+            only_exact = use.all(0)
             # each BRDF lobe k keeps its own lobes; the block's columns are their union
             keeps = [_specular_keep(xi_d, lam_d, bxi_d[idx, k], blam_d[idx, k], q.cull_tol) for k in range(q.brdf_lobes)]
-            union = torch.unique(torch.cat(keeps))
+            keeps = [keep[~only_exact[keep]] for keep in keeps]
+            union = torch.unique(torch.cat([*keeps, exact]))
             S = torch.zeros(len(idx), len(union), dtype=dtype, device=device)
             for k, keep in enumerate(keeps):
                 # log_product stays in the input dtype (product() widens to float64, 5× slower
@@ -325,6 +399,11 @@ def precompute(
                 pair = sg.hemisphere_integral(p_xi, p_lam, p_log_mu.exp(), n[idx][:, None])
                 S = S.index_add(1, torch.searchsorted(union, keep), pair)
                 counts["specular_pairs"] += len(idx) * len(keep)
+            if len(exact):
+                E = _exact_specular(n[idx], surface.view[idx], surface.alpha[idx], xi[exact], lam[exact])
+                at = torch.searchsorted(union, exact)
+                S = S.index_copy(1, at, torch.where(use[:, exact].to(device), E, S[:, at]))
+                counts["exact_pairs"] += int(use.sum())
             S = S * front[idx, None]
             rows = _visible(V, idx, q.visibility_tol)
             if rows is not None:
@@ -339,7 +418,9 @@ def precompute(
         left_out.append(f"diffuse: {100 * saved_d:.1f} % of point × lobe pairs below every horizon")
         if specular_on:
             saved_s = 1.0 - counts["specular_pairs"] / (P * J * q.brdf_lobes)
-            left_out.append(f"specular: {100 * saved_s:.1f} % of point × lobe × BRDF-lobe pairs outside the BRDF lobes")
+            left_out.append(f"specular: {100 * saved_s:.1f} % of point × lobe × BRDF-lobe SG products culled or"
+                            f" replaced by the exact BRDF on {100 * counts['exact_pairs'] / (P * J):.1f} % of point × lobe"
+                            f" pairs (light lobes ≥ {q.exact_ratio:g} × sharper than the slice there)")
     if V is None:
         left_out.append("visibility: none given (unoccluded)")
     elif counts["visibility_blocks_skipped"]:

@@ -307,3 +307,29 @@ def test_lambert_radiance_is_clamped_cosine_integral():
         lobe = sg.evaluate(dirs, xi[k], lam[k], mu[k]) * (dirs @ n).clamp_min(0)[:, None]
         exact = exact + (w[:, None] * lobe).sum(0) * albedo / math.pi
     torch.testing.assert_close(got, exact, rtol=7e-3, atol=0.0)
+
+
+@pytest.mark.parametrize("alpha", [1e-3, 0.1, 0.8])
+def test_ggx_cosine_slice_matches_evaluate(alpha):
+    """The renderer's batched slice from frame components equals f·(n·ωi)⁺ of the model,
+    float64 near the mirror direction (tiny α), at grazing angles and below the horizon."""
+    from relight.brdf import microfacet as mf
+
+    g = torch.Generator().manual_seed(5)
+    N = 4000
+    n = normalize(torch.randn(N, 3, dtype=torch.float64, generator=g))
+    wo = normalize(torch.randn(N, 3, dtype=torch.float64, generator=g))
+    wi = normalize(torch.randn(N, 3, dtype=torch.float64, generator=g))
+    # a quarter near the mirror direction, a quarter grazing
+    near = normalize(mf.reflect(wo, n) + alpha * torch.randn(N, 3, dtype=torch.float64, generator=g))
+    wi[: N // 4] = near[: N // 4]
+    wi[N // 4 : N // 2] = normalize(wi[N // 4 : N // 2] - (wi[N // 4 : N // 2] * n[N // 4 : N // 2]).sum(-1, keepdim=True) * n[N // 4 : N // 2] * 0.999)
+    ggx = CookTorrance("ggx")
+    a = torch.full((N,), alpha, dtype=torch.float64)
+    expected = ggx.evaluate(n, wi, wo, {"specular": torch.ones(N, 1, dtype=torch.float64), "alpha": a})[:, 0]
+    expected = expected * (n * wi).sum(-1).clamp_min(0)
+    F = frame(n).transpose(-1, -2)
+    li, lo = (F @ wi[:, :, None])[..., 0], (F @ wo[:, :, None])[..., 0]
+    got = mf.ggx_cosine_slice(li.unbind(-1), lo.unbind(-1), a)
+    assert (expected > 0).sum() > N // 4 and (expected == 0).sum() > N // 8
+    torch.testing.assert_close(got, expected, rtol=1e-9, atol=0.0)

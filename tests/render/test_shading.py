@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -55,8 +56,8 @@ def _quadrature_sg_model(surface, xi, lam, mu, lobes):
 @pytest.mark.parametrize("preset", ["draft", "high"])
 def test_shade_matches_quadrature_of_the_same_sg_model(preset):
     surface, (xi, lam, mu) = _points(), _light()
-    q = shading.PRESETS[preset]
-    out = shading.shade(surface, xi, lam, mu, quality=preset)
+    q = dataclasses.replace(shading.PRESETS[preset], exact_ratio=math.inf)  # SG products only
+    out = shading.shade(surface, xi, lam, mu, quality=q)
     ref = _quadrature_sg_model(surface, xi, lam, mu, q.brdf_lobes)
     # what remains is the clamped-cosine (≤ 0.3 %) and hemisphere (≤ 0.5 % of a lobe) closed forms
     # and, for draft, the culling at 1 % of a lobe's peak
@@ -78,6 +79,42 @@ def test_diffuse_matches_exact_brdf_quadrature():
         f = DEFAULT.evaluate(n.expand_as(dirs), dirs, wo.expand_as(dirs), params)
         ref.append((L * f * (dirs @ n).clamp_min(0)[:, None] * w[:, None]).sum(0))
     torch.testing.assert_close(out, torch.stack(ref), rtol=5e-3, atol=0.0)
+
+
+def _exact_brdf_quadrature(surface, xi, lam, mu, rows=400):
+    out = []
+    for p in range(len(surface)):
+        n, wo = surface.normals[p], surface.view[p]
+        dirs, w = quadrature.product_rule(rows, 2 * rows, pole=n, hemisphere=True)
+        L = sum(sg.evaluate(dirs, xi[j], lam[j], mu[j]) for j in range(len(lam)))
+        params = {"albedo": surface.albedo[p].expand(len(dirs), 3), "specular": surface.specular[p].expand(len(dirs), 3),
+                  "alpha": surface.alpha[p].expand(len(dirs))}
+        f = DEFAULT.evaluate(n.expand_as(dirs), dirs, wo.expand_as(dirs), params)
+        out.append((L * f * (dirs @ n).clamp_min(0)[:, None] * w[:, None]).sum(0))
+    return torch.stack(out)
+
+
+def test_sharp_light_lobes_take_the_exact_brdf():
+    """A sun (λ 1e4) and a lamp (λ 300) beside glossy lobes: with the exact route the shading
+    matches brute-force quadrature of the exact BRDF; SG products alone miss the GGX tail."""
+    surface = _points(8)
+    surface.alpha = torch.linspace(0.1, 0.5, 8, dtype=F64)
+    surface.albedo = torch.zeros_like(surface.albedo)
+    from relight.brdf import microfacet as mf
+
+    mirror = normalize(mf.reflect(surface.view, surface.normals))
+    # the sun near the first point's highlight, the lamp 40° from its mirror direction (the tail)
+    g = torch.Generator().manual_seed(9)
+    xi = normalize(torch.stack([mirror[0] + 0.05 * torch.randn(3, dtype=F64, generator=g),
+                                normalize(mirror[1] + 0.8 * surface.normals[1])]))
+    lam = torch.tensor([1e4, 300.0], dtype=F64)
+    mu = torch.tensor([[1e4] * 3, [50.0] * 3], dtype=F64)
+    ref = _exact_brdf_quadrature(surface, xi, lam, mu, rows=400)
+    hybrid = shading.shade(surface, xi, lam, mu, quality="default")
+    sg_only = shading.shade(surface, xi, lam, mu, quality=dataclasses.replace(shading.PRESETS["default"], exact_ratio=math.inf))
+    err = lambda v: float(((v - ref).norm(dim=-1) / ref.norm(dim=-1).clamp_min(1e-12)).max())  # noqa: E731
+    assert err(hybrid) < 0.01
+    assert err(sg_only) > 5 * err(hybrid)
 
 
 def test_back_facing_view_reflects_nothing():
@@ -146,7 +183,8 @@ def test_float32_matches_float64_on_stiff_lobes():
     torch.testing.assert_close(out.double(), ref, rtol=2e-3, atol=1e-5 * float(ref.abs().max()))
 
 
-def test_gradients_match_finite_differences_float64():
+@pytest.mark.parametrize("exact_ratio", [math.inf, 1e-3])
+def test_gradients_match_finite_differences_float64(exact_ratio):
     surface, (xi, lam, mu) = _points(3), _light(3)
     surface.alpha = surface.alpha.clone().requires_grad_(True)
     surface.albedo = surface.albedo.clone().requires_grad_(True)
@@ -155,7 +193,7 @@ def test_gradients_match_finite_differences_float64():
     lam = lam.clone().requires_grad_(True)
     mu = mu.clone().requires_grad_(True)
     V = torch.full((3, 3), 0.7, dtype=F64, requires_grad=True)
-    q = shading.Quality("exact", 1e-300, 0.0, 0.0, 2)
+    q = shading.Quality("exact", 1e-300, 0.0, 0.0, 2, exact_ratio)  # inf: SG products; 1e-3: exact BRDF
 
     def f(xi, lam, mu, albedo, specular, alpha, V):
         s = shading.Surface(surface.normals, surface.view, albedo, specular, alpha)
