@@ -37,6 +37,9 @@ MATERIALS = {
 }
 
 
+MITSUBA_MAP_WIDTH = 4096  # the map is repeated to at least this width for Mitsuba (`mitsuba_render`)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--size", type=int, default=256, help="view size in pixels (default: %(default)s)")
     parser.add_argument("--ref-spp", type=int, default=256, help="MC reference spp (default: %(default)s)")
@@ -57,7 +60,14 @@ def mitsuba_render(scene, camera, image: np.ndarray, spp: int, seed: int = 0) ->
     `envmap` from the same map, DESIGN.md's BRDF as `blendbsdf(weight ½)` of `diffuse(2·albedo)`
     and `roughconductor(material='none', ggx, 2·specular)` — blendbsdf interpolates
     (1−w)·f₁ + w·f₂, so the factors 2 make it the sum (reflectances above 1 are divided by a
-    common factor and the emitter multiplied by it). Same vertices and vertex normals."""
+    common factor and the emitter multiplied by it). Same vertices and vertex normals.
+
+    The map goes to Mitsuba repeated k × in both axes (nearest), k = ⌈`MITSUBA_MAP_WIDTH`/W⌉:
+    Mitsuba reconstructs an envmap bilinearly with its H rows at v = i/(H − 1)
+    (`lighting.envmap` notes), ours is piecewise constant over the pixel cells. For a sun of a few pixels near the
+    zenith that alone made Mitsuba 5 % darker (noon_grass: pebble and Suzanne alike); with the
+    repeated map its reconstruction converges to the cells as 1/k (k = 1, 2, 4, 8: MC/Mitsuba
+    1.050, 1.024, 1.011, 1.004 on the pebble, 512 × 256)."""
     import mitsuba as mi
 
     mi.set_variant("scalar_rgb")
@@ -103,11 +113,13 @@ def mitsuba_render(scene, camera, image: np.ndarray, spp: int, seed: int = 0) ->
                  "rfilter": {"type": "box"}, "pixel_format": "rgb"},
         "sampler": {"type": "independent", "sample_count": spp, "seed": seed},
     }
+    repeat = max(1, -(-MITSUBA_MAP_WIDTH // image.shape[1]))
     scene_mi = mi.load_dict({
         "type": "scene",
         "integrator": {"type": "path", "max_depth": 2, "hide_emitters": True},
         "sensor": sensor,
-        "emitter": {"type": "envmap", "bitmap": mi.Bitmap(np.ascontiguousarray(boost * image, np.float32))},
+        "emitter": {"type": "envmap", "bitmap": mi.Bitmap(np.ascontiguousarray(
+            boost * np.repeat(np.repeat(image, repeat, 0), repeat, 1), np.float32))},
         "shape": shape,
     })
     return np.array(mi.render(scene_mi, spp=spp), dtype=np.float32)[..., :3]

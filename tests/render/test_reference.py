@@ -135,3 +135,19 @@ def test_reference_agrees_with_mitsuba():
     ratio = ours[inside].mean(0) / theirs[inside].mean(0)
     np.testing.assert_allclose(ratio, 1.0, atol=0.015)
     assert ((theirs.sum(-1) > 0) == (cover > 0)).mean() > 0.97  # same camera, same silhouette
+
+
+def test_reference_agrees_with_mitsuba_under_a_tiny_sun_near_the_zenith():
+    """A sun of a few pixels 8° from the zenith (as in noon_grass): Mitsuba's bilinear
+    reconstruction with rows at v = i/(H − 1) gave it 5 % less energy than our pixel cells
+    before `mitsuba_render` repeated the map; now the two agree within 1.5 %."""
+    pytest.importorskip("mitsuba")
+    from relight.bench.render import mitsuba_render
+
+    scene = sc.Scene(sc.demo_mesh(3), sc.Material((0.5, 0.5, 0.5), 0.0, 0.3))
+    camera = sc.demo_cameras(1, 24)[0]
+    sky = sc.demo_sky(64, sun_elevation_deg=82.0, sun_radiance=2.0e4, sun_radius_deg=2.0)
+    theirs = mitsuba_render(scene, camera, sky, 256)
+    ours, cover = reference.render(scene, camera, sky, 256, jitter=True)
+    inside = cover == 1
+    np.testing.assert_allclose(ours[inside].mean(0) / theirs[inside].mean(0), 1.0, atol=0.015)
