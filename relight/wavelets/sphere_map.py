@@ -28,7 +28,7 @@ from relight.lighting.envmap import directions, lookup
 from relight.sphere.directions import normalize
 from relight.wavelets.bases import forward, inverse, levels
 
-__all__ = ["square_to_direction", "direction_to_square", "project", "unproject"]
+__all__ = ["square_to_direction", "direction_to_square", "pixel_directions", "to_square", "project", "unproject"]
 
 
 def square_to_direction(st: Float[Tensor, "*B 2"]) -> Float[Tensor, "*B 3"]:
@@ -62,19 +62,27 @@ def direction_to_square(d: Float[Tensor, "*B 3"]) -> Float[Tensor, "*B 2"]:
     return torch.stack([(u + 1) / 2, (v + 1) / 2], dim=-1)
 
 
+def pixel_directions(res: int) -> Float[Tensor, "res res 3"]:
+    """World directions of the pixel centres of an `res × res` square (rows along t), float64."""
+    c = (torch.arange(res, dtype=torch.float64) + 0.5) / res
+    t, s = torch.meshgrid(c, c, indexing="ij")
+    return square_to_direction(torch.stack([s, t], dim=-1))
+
+
+def to_square(envmap: Float[Tensor, "H W C"], res: int, samples: int = 4) -> Float[Tensor, "res res C"]:
+    """Pixel averages of a lat-long map on the `res × res` square (module notes), float64."""
+    if samples < 1:
+        raise ValueError(f"samples must be ≥ 1, got {samples}")
+    values = lookup(envmap.to(torch.float64), pixel_directions(res * samples))
+    return values.reshape(res, samples, res, samples, -1).mean(dim=(1, 3))
+
+
 def project(
     envmap: Float[Tensor, "H W C"], name: str, res: int, samples: int = 4
 ) -> Float[Tensor, "N C"]:
     """Wavelet coefficients (family `name`, `res × res` square) of a lat-long map, float64."""
     levels(res)
-    if samples < 1:
-        raise ValueError(f"samples must be ≥ 1, got {samples}")
-    n = res * samples
-    c = (torch.arange(n, dtype=torch.float64) + 0.5) / n
-    t, s = torch.meshgrid(c, c, indexing="ij")
-    values = lookup(envmap.to(torch.float64), square_to_direction(torch.stack([s, t], dim=-1)))
-    square = values.reshape(res, samples, res, samples, -1).mean(dim=(1, 3))
-    return forward(square.permute(2, 0, 1), name).T
+    return forward(to_square(envmap, res, samples).permute(2, 0, 1), name).T
 
 
 def unproject(coeffs: Float[Tensor, "N C"], name: str, height: int) -> Float[Tensor, "H 2H C"]:
