@@ -118,18 +118,19 @@ def ggx_cosine_slice(
     For many (point, direction) pairs at once (the renderer's exact route): the components
     come from matrix products, and every sine is formed from the tangential components, so
     nothing cancels near the pole (as `sin2`). Zero where either direction is below the
-    horizon or Smith's side condition fails (here ωi·h = ωo·h ∝ 1 + ωi·ωo).
+    horizon (then Smith's side condition (v·h)(n·v) > 0 holds for both).
     """
     (x, y, z), (xo, yo, zo) = wi, wo
     sx, sy, sz = x + xo, y + yo, z + zo  # ωi + ωo = |ωi + ωo|·h
     t2 = sx * sx + sy * sy
     a2 = alpha * alpha
-    valid = (z > 0) & (zo > 0) & (sz > 0) & (1.0 + x * xo + y * yo + z * zo > 0)
-    m2 = torch.where(valid, t2 + sz * sz, torch.ones_like(t2))
-    denom = torch.where(valid, a2 * sz * sz + t2, torch.ones_like(t2))
-    d = a2 * m2 * m2 / (math.pi * denom * denom)
+    # with both above the horizon, n·h > 0 and ωi·h > 0 hold; the floor only keeps the masked
+    # (ωi = −ωo) entries finite
+    ratio = (t2 + sz * sz) / (a2 * sz * sz + t2).clamp_min(1e-18)  # |ωi + ωo|² / (…), D's denominator
+    d = a2 * ratio * ratio / math.pi
     g1 = ggx_g1(z, x * x + y * y, alpha) * ggx_g1(zo, xo * xo + yo * yo, alpha)
-    return torch.where(valid, d * g1 / (4.0 * torch.where(valid, zo, torch.ones_like(zo))), torch.zeros_like(d))
+    value = d * g1 / (4.0 * zo.clamp_min(torch.finfo(zo.dtype).tiny))
+    return torch.where((z > 0) & (zo > 0), value, torch.zeros_like(value))
 
 
 def fresnel_schlick(
