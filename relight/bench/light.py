@@ -7,8 +7,17 @@ projected by pixel quadrature. Errors are those of `relight.lighting.fit.errors`
 box-filtered to 512 × 256: (a) relative L2, (b) irradiance, (c) GGX-prefiltered α = 0.1, 0.3,
 over 256 Fibonacci directions, each the mean over directions of the per-direction relative
 error. Fit times are wall-clock seconds per map with the grid caches warm (Gram matrices and
-design matrices are built once per process; that setup time is reported separately). "Sun
-maps" are the maps where `peaks=auto` finds a peak at L = 4.
+design matrices are built once per process; that setup time is reported separately).
+
+"Sun maps" are the maps where one compact peak (found with `peaks=on` at L = 4) carries at
+least `SUN_ENERGY_FRACTION` = 5 % of the map's energy: a source that bright and that small is
+what the peak lobes are for. On the 20 maps the largest compact peak holds ≤ 0.8 % of the
+energy on 14 maps (drachenfels_cellar's lamp 0.76 %, dancing_hall's 0.42 %) and ≥ 8 % on the
+other 6 (blocky_photo_studio 8.1 %, st_peters_square_night 16 %, hilly_terrain_01 25 %,
+modern_buildings_2 51 %, noon_grass 54 %, narrow_moonlit_road 65 %), so any threshold in
+(0.8 %, 8 %) gives the same split; below ~1 % a peak cannot move irradiance or a glossy
+reflection by more than about its own share, so "peaks on beats off by 2×" has no room to
+hold. Maps where `peaks=auto` finds a peak but none is that bright are listed as such.
 
 Video coherence: a static sequence made of the first sun map (the first map if none) with 2 %
 per-pixel multiplicative noise, `VIDEO_FRAMES` frames, fitted warm-started
@@ -35,6 +44,7 @@ SH_BANDS = {1: 3, 2: 8, 3: 16, 4: 32, 5: 64, 6: 128}
 DIRECTIONS = 256
 VIDEO_FRAMES = 8
 VIDEO_NOISE = 0.02
+SUN_ENERGY_FRACTION = 0.05
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -122,6 +132,7 @@ def run(args: argparse.Namespace) -> dict:
         image = torch.from_numpy(envmap.read(path))
         reference = fit.metric_grid(image)
         mh, mw = reference.shape[:2]
+        total = float((reference.sum(-1) * envmap.solid_angles(mh, mw)).sum())
         configs = [(levels, peaks) for levels in levels_list for peaks in ("on", "off")]
         configs.append((main_levels, "auto"))
         for levels, peaks in configs:
@@ -130,6 +141,7 @@ def run(args: argparse.Namespace) -> dict:
             rows.append({
                 "map": path.stem, "method": f"srbf peaks={peaks}", "levels": levels,
                 "coefficients": len(light), "peaks": len(light.meta["peaks"]),
+                "peak_fraction": max((sum(p["energy"]) / total for p in light.meta["peaks"]), default=0.0),
                 "time_s": light.meta["time_s"], **errs,
             })
         if not args.no_sh:
@@ -147,11 +159,12 @@ def run(args: argparse.Namespace) -> dict:
         return next(r for r in rows if r["map"] == name and r["method"] == method and r["levels"] == levels)
 
     names = [p.stem for p in files]
-    sun = [n for n in names if pick(n, "srbf peaks=auto")["peaks"] > 0]
+    sun = [n for n in names if pick(n, "srbf peaks=on")["peak_fraction"] >= SUN_ENERGY_FRACTION]
+    dim_peaks = [n for n in names if n not in sun and pick(n, "srbf peaks=auto")["peaks"] > 0]
     lines = [
-        "| map | peaks (auto) | fit s | irr. err (auto) | GGX 0.1 | GGX 0.3 | GGX 0.3 off |"
+        "| map | peaks (auto) | top peak energy | fit s | irr. err (auto) | GGX 0.1 | GGX 0.3 | GGX 0.3 off |"
         " GGX 0.1 off | SH32 GGX 0.3 | SH32 GGX 0.1 |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for n in names:
         a, off = pick(n, "srbf peaks=auto"), pick(n, "srbf peaks=off")
@@ -161,7 +174,8 @@ def run(args: argparse.Namespace) -> dict:
             if sh_row else "– | –"
         )
         lines.append(
-            f"| {n} | {a['peaks']} | {a['time_s']:.2f} | {100 * a['irradiance_rel_err']:.2f} % |"
+            f"| {n}{' (sun)' if n in sun else ''} | {a['peaks']} | {100 * pick(n, 'srbf peaks=on')['peak_fraction']:.2f} % |"
+            f" {a['time_s']:.2f} | {100 * a['irradiance_rel_err']:.2f} % |"
             f" {100 * a['glossy_rel_err_0.1']:.2f} % | {100 * a['glossy_rel_err_0.3']:.2f} % |"
             f" {100 * off['glossy_rel_err_0.3']:.2f} % | {100 * off['glossy_rel_err_0.1']:.2f} % | {sh_cells} |"
         )
@@ -184,17 +198,24 @@ def run(args: argparse.Namespace) -> dict:
     sweep_table = "\n".join(sweep)
 
     auto = [pick(n, "srbf peaks=auto") for n in names]
+
+    def ratio(n):  # peaks off / on, the worse of GGX α = 0.1 and 0.3
+        return min(
+            pick(n, "srbf peaks=off")[f"glossy_rel_err_{a}"] / max(pick(n, "srbf peaks=on")[f"glossy_rel_err_{a}"], 1e-12)
+            for a in ("0.1", "0.3")
+        )
+
     targets = {
         "max_fit_s_L4": max(r["time_s"] for r in auto),
         "mean_irradiance_err_L4": float(np.mean([r["irradiance_rel_err"] for r in auto])),
         "worst_map_irradiance_err_L4": max(r["irradiance_rel_err"] for r in auto),
         "sun_maps": sun,
+        "maps_with_dim_peaks_only": dim_peaks,
         "worst_sun_ggx03_err_L4": max((pick(n, "srbf peaks=auto")["glossy_rel_err_0.3"] for n in sun), default=None),
         "peaks_on_beats_off_irradiance": all(
             pick(n, "srbf peaks=on")["irradiance_rel_err"] < pick(n, "srbf peaks=off")["irradiance_rel_err"] for n in sun),
-        "min_on_off_ratio_ggx": min(
-            (min(pick(n, "srbf peaks=off")[f"glossy_rel_err_{a}"] / max(pick(n, "srbf peaks=on")[f"glossy_rel_err_{a}"], 1e-12)
-                 for a in ("0.1", "0.3")) for n in sun), default=None),
+        "min_on_off_ratio_ggx": min((ratio(n) for n in sun), default=None),
+        "on_off_ratio_ggx_dim_peaks": {n: ratio(n) for n in dim_peaks},
     }
     if not args.no_sh:
         targets["beats_sh_ggx03_every_map_L4"] = all(

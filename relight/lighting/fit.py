@@ -43,12 +43,37 @@ right-hand side is the map against the twice-blurred lobes. Because the residual
 side is `b − A_{ℓ,<ℓ} μ_{<ℓ}`, the map is read once, not once per level.
 
 NNLS is accelerated projected gradient (FISTA with adaptive restart) with a Jacobi scaling:
-`D = diag(A·1)` majorises the entrywise positive Gram, so each lobe steps by the inverse of
-its own row sum. With one global step (set by the broad level-0 lobes) 300 iterations left
+`D = diag(|A|·1)` majorises any symmetric A (Gershgorin; for the entrywise positive Gram it
+is the row sum), so each lobe steps by the inverse of its own absolute row sum. With one global step (set by the broad level-0 lobes) 300 iterations left
 the fine levels under-converged; scaled, 100 reach the exact optimum (checked against
 `scipy.optimize.nnls`), and a warm start (video) lands where a cold fit does. The Gram and
 right-hand sides are float32 (relative precision is what the fit needs); lights are float64. Large sharpness is safe throughout: exponents are formed
 as `λ(ω·ξ − 1) ≤ 0`.
+
+Spectral term (on by default, `spectral_weight`). The blurred objective alone left the
+low-order content of the light 0.3–1 % off on studio maps, and spherical harmonics with 1024
+coefficients beat it on GGX α = 0.3 on 15 of the 20 maps (christmas_photo_studio_07: 0.65 %
+against 0.07 %). Diagnosis (that map, levels 0–3): the NNLS had converged (1000 iterations
+changed the third digit), a finer fit grid and the energy scale were not the cause (without
+the scale 0.69 %); projecting the error on SH showed degrees l = 1–4 carrying most of it
+(their coefficients 0.9 % off the map's DC): a non-negative sum of lobes attenuates degree l by
+about `1 − l(l+1)/2λ` and cannot undo it where the map is black, and the blur makes those
+degrees cheap to get wrong. So the objective adds
+`β Σ_{l<B} w_l Σ_m ((S μ)_lm − L_lm)²`, the lobes' SH coefficients `S_k,lm = 4π e^{−λ_k}
+i_l(λ_k) Y_lm(ξ_k)` (Funk–Hecke, `_sg_legendre`) against the map's by pixel quadrature
+(`_map_spectrum`), with `w_l` the mean of the squared Legendre spectra of the kernels that
+shade with the light — clamped cosine and GGX α = 0.1, 0.3 (`_band_weights`) — so that the
+term is the L2 error of the prefiltered maps those kernels see, B = SPECTRAL_BANDS. It is
+quadratic, so the normal equations keep an analytic matrix `A + β Sᵀ diag(w) S` (entries of
+both signs now, hence the |A| scaling of the NNLS). Measured on christmas_photo_studio_07
+(β = 0, 1, 10, 100): GGX α = 0.3 0.65, 0.49, 0.24, 0.15 %; irradiance 0.59, 0.46, 0.21,
+0.11 %. It saturates there: at the exact optimum (scipy NNLS) β = 1000 gives 0.147 % and
+β = 1e6 with B = 8 (degrees < 8 then matched to 4e-6) 0.114 %. What is left comes from two
+limits of non-negative lobes on a fixed grid: degrees ≳ 12 cannot be matched at all (a pure
+NNLS on the SH coefficients alone reaches zero residual for B ≤ 12 but 1.1 % for B = 16 at
+c = 8), and the grid's ripple (a sum of c = 8 lobes ripples at its spacing, l ≈ 25–40: the
+light's content there was 3× the map's) reaches the GGX kernel through its horizon clip,
+whose spectrum decays only like ~7e-4 at odd l ≈ 30.
 
 Errors (`errors`), all by quadrature over the pixels of a metric grid (the map box-filtered to
 at most 512 × 256; the light is rendered there as pixel averages — lobes sharper than a pixel
@@ -116,6 +141,12 @@ NNLS_ITERATIONS = 300
 # α = 0.3 0.71 % → 0.37 % (worst 2.0 % → 1.3 %); α = 0.1 improved on 13 maps, mean 1.15 % →
 # 0.83 %. A stronger blur (0.1) helps irradiance further but loses α = 0.1 detail (2–6×).
 FIT_BLUR = 0.25
+# The spectral term (module notes): degrees l < SPECTRAL_BANDS of the light match those of the
+# map, weighted by SPECTRAL_WEIGHT × the squared Legendre spectra of the shading kernels.
+SPECTRAL_BANDS = 32
+SPECTRAL_WEIGHT = 100.0
+SPECTRAL_ALPHAS = (0.1, 0.3)
+SPECTRAL_GRID_ROWS = 128
 
 
 @dataclass
@@ -304,7 +335,7 @@ def nnls(
     Runs in A's dtype; returns b's dtype.
     """
     tiny = torch.finfo(A.dtype).tiny
-    scale = A.sum(1).clamp_min(tiny).rsqrt()
+    scale = A.abs().sum(1).clamp_min(tiny).rsqrt()
     A = scale[:, None] * A * scale[None, :]
     out = []
     for j in range(b.shape[1]):
@@ -334,19 +365,107 @@ def _blurred(lam: Tensor, blur: float) -> tuple[Tensor, Tensor]:
     return lam_b, sg.one_minus_exp_neg_over_x(2 * lam) / sg.one_minus_exp_neg_over_x(2 * lam_b)
 
 
-@functools.lru_cache(maxsize=4)
-def _grid_lobes(levels: int, c: float, blur: float) -> tuple[Tensor, Tensor, Tensor, list[int]]:
-    """Axes, sharpness, float32 Gram matrix of levels 0..levels−1, and the level sizes.
+def _ggx_distribution(cos: Tensor, alpha: float) -> Tensor:
+    """GGX `D(h)` at `(n·h)² = (1 + ω·r)/2`, h the half vector of ω and r (0 below r's horizon)."""
+    nh2 = (0.5 * (1.0 + cos)).clamp_min(0.0)
+    a2 = alpha * alpha
+    d = a2 / (math.pi * (nh2 * (a2 - 1.0) + 1.0) ** 2)
+    return torch.where(cos > 0.0, d, torch.zeros_like(d))
 
-    The Gram is that of the blurred lobes K ⊛ G_k (`_blurred`), the analytic
-    `sg.inner_product`. Cached: the grid is fixed, so a video or a benchmark builds it once.
+
+def _legendre_spectrum(profile, bands: int, nodes: int = 256) -> Tensor:
+    """Funk–Hecke coefficients `g_l = 2π ∫ f(t) P_l(t) dt / ∫ f` (l < bands) of a zonal f(t).
+
+    Convolving a map with the unit-mass kernel f multiplies its degree-l SH coefficients by
+    g_l. Gauss–Legendre with `nodes` nodes on each of t ∈ [−1, 0] and [0, 1], so the horizon
+    (a kink of the clamped cosine, a jump of the clipped GGX lobe) is a node boundary; float64.
+    """
+    x, weights = (torch.from_numpy(a) for a in np.polynomial.legendre.leggauss(nodes))
+    t = torch.cat([(x - 1.0) / 2.0, (x + 1.0) / 2.0])
+    f = profile(t) * torch.cat([weights, weights]) / 2.0
+    p_prev, p = torch.zeros_like(t), torch.ones_like(t)
+    out = []
+    for l in range(bands):
+        out.append(float((f * p).sum()))
+        p, p_prev = ((2 * l + 1) * t * p - l * p_prev) / (l + 1), p
+    return torch.tensor(out, dtype=torch.float64) / out[0]
+
+
+@functools.lru_cache(maxsize=4)
+def _band_weights(bands: int, alphas: tuple[float, ...]) -> Tensor:
+    """`[bands]` mean squared spectrum of the clamped cosine and the GGX kernels of `alphas`."""
+    profiles = [lambda t: t.clamp_min(0.0)] + [functools.partial(_ggx_distribution, alpha=a) for a in alphas]
+    return torch.stack([_legendre_spectrum(f, bands) ** 2 for f in profiles]).mean(0)
+
+
+def _sg_legendre(lam: Float[Tensor, "K"], bands: int) -> Float[Tensor, "K L"]:
+    """Funk–Hecke coefficients `4π e^{−λ} i_l(λ)` of `exp(λ(t − 1))`, l < bands, float64.
+
+    `i_l` is the modified spherical Bessel function, `e^{−λ} i_l(λ) = √(π/2λ) ive(l + ½, λ)`
+    with scipy's exponentially scaled `ive`, so no overflow for any λ > 0. l = 0 is the SG's
+    integral `2π(1 − e^{−2λ})/λ`.
+    """
+    from scipy.special import ive
+
+    x = lam.double().numpy()[:, None]
+    order = np.arange(bands)[None, :] + 0.5
+    return torch.from_numpy(4.0 * math.pi * np.sqrt(math.pi / (2.0 * x)) * ive(order, x))
+
+
+def _spectral_rows(axes: Tensor, lam: Tensor, bands: int) -> Float[Tensor, "K N"]:
+    """`[K, bands²]` SH coefficients of the unit-amplitude lobes: `4π e^{−λ} i_l(λ) Y_lm(ξ)`."""
+    from relight.sphere import sh
+
+    degree = torch.arange(bands).repeat_interleave(torch.arange(1, 2 * bands, 2))
+    return _sg_legendre(lam, bands)[:, degree] * sh.evaluate(axes, bands)
+
+
+@functools.lru_cache(maxsize=8)
+def _grid_lobes(
+    levels: int, c: float, blur: float, spectral_weight: float = 0.0, bands: int = SPECTRAL_BANDS
+) -> tuple[Tensor, Tensor, Tensor, Tensor | None, list[int]]:
+    """Axes, sharpness, float32 normal matrix of levels 0..levels−1, the spectral projector
+    `[K, bands²]` (None without the term) and the level sizes.
+
+    The normal matrix is the Gram of the blurred lobes K ⊛ G_k (`_blurred`, the analytic
+    `sg.inner_product`) plus the spectral term's `β Sᵀ diag(w) S` (S the lobes' SH
+    coefficients, `_spectral_rows`); the projector is `β Sᵀ diag(w)`, which maps the map's
+    SH coefficients to the term's right-hand side. Cached: the grid is fixed, so a video or a
+    benchmark builds it once (8 entries hold L = 1..5 at once: at L = 5 the spectral product
+    alone is 17 GFLOP, and evicting it made a sweep over L rebuild it for every map).
     """
     parts = [level_lobes(level, c) for level in range(levels)]
     axes = torch.cat([a for a, _ in parts]) if parts else torch.zeros(0, 3, dtype=torch.float64)
     lam = torch.cat([s for _, s in parts]) if parts else torch.zeros(0, dtype=torch.float64)
     lam_b, mu_b = _blurred(lam, blur)
     gram = sg.inner_product(axes[:, None], lam_b[:, None], mu_b[:, None], axes[None], lam_b[None], mu_b[None])
-    return axes, lam, gram.to(torch.float32), [a.shape[0] for a, _ in parts]
+    projector = None
+    if spectral_weight > 0.0:
+        degree = torch.arange(bands).repeat_interleave(torch.arange(1, 2 * bands, 2))
+        rows = _spectral_rows(axes, lam, bands)
+        projector = spectral_weight * rows * _band_weights(bands, SPECTRAL_ALPHAS)[degree]
+        gram = gram + projector @ rows.T
+        projector = projector.to(torch.float32)
+    return axes, lam, gram.to(torch.float32), projector, [a.shape[0] for a, _ in parts]
+
+
+@functools.lru_cache(maxsize=4)
+def _sh_basis(h: int, w: int, bands: int) -> Float[Tensor, "P N"]:
+    """`[h·w, bands²]` float32 real SH at the pixel centres of an h × w grid (cached)."""
+    from relight.sphere import sh
+
+    return sh.evaluate(envmap.directions(h, w).reshape(-1, 3), bands).to(torch.float32)
+
+
+def _map_spectrum(grid: Float[Tensor, "H W 3"], bands: int) -> Float[Tensor, "N 3"]:
+    """SH coefficients `[bands², 3]` of a map by pixel quadrature, on ≤ SPECTRAL_GRID_ROWS rows."""
+    factor = 1
+    while grid.shape[0] // factor > SPECTRAL_GRID_ROWS and grid.shape[0] % (2 * factor) == 0:
+        factor *= 2
+    small = envmap.downsample(grid, factor)
+    h, w = small.shape[:2]
+    weighted = (small.reshape(-1, 3) * envmap.solid_angles(h, w).reshape(-1, 1)).to(torch.float32)
+    return _columns(_sh_basis(h, w, bands).T, weighted)
 
 
 def _design_rows(level: int, c: float, blur: float, h: int, w: int, rows: slice) -> Tensor:
@@ -407,11 +526,14 @@ def fit(
     warm_start: Light | None = None,
     iterations: int = NNLS_ITERATIONS,
     conserve_energy: bool = True,
+    spectral_weight: float = SPECTRAL_WEIGHT,
+    spectral_bands: int = SPECTRAL_BANDS,
 ) -> Light:
     """Fit an SRBF light to a lat-long map (module notes). `levels=4` gives levels 0–3.
 
     `c` sets the grid sharpness `λ_ℓ = c / spacing_ℓ²`, `blur` the fit's blur relative to the
-    finest level's λ (None: plain L2), `iterations` the NNLS iterations per solve.
+    finest level's λ (None: plain L2), `iterations` the NNLS iterations per solve,
+    `spectral_weight` (β, 0: off) and `spectral_bands` the spectral term (module notes).
 
     `image` is `[H, W, 3]` linear radiance (any float dtype, CPU); the light is float64.
     `warm_start` (a light fitted with the same `levels`, `c`, e.g. the previous video frame)
@@ -433,10 +555,12 @@ def fit(
     target = target.to(torch.float32)
     finest = c / healpix.angular_spacing(2 ** (levels - 1)) ** 2
     lam_blur = math.inf if blur is None else blur * finest
-    axes, lam, gram, sizes = _grid_lobes(levels, c, lam_blur)
+    axes, lam, gram, projector, sizes = _grid_lobes(levels, c, lam_blur, spectral_weight, spectral_bands)
     # b_k = ∫ (K⊛G_k)(K⊛L); the residual of the coarser levels enters through the Gram
     # (b − A_{ℓ,<ℓ} μ_{<ℓ} is the right-hand side of the residual), so the map is read once.
     rhs = torch.cat([_rhs(ℓ, c, lam_blur, gh, gw, target) for ℓ in range(levels)])
+    if projector is not None:
+        rhs = rhs + _columns(projector, _map_spectrum(grid, spectral_bands))
     warm = warm_start is not None and warm_start.meta.get("grid_lobes") == len(axes)
     if warm:
         amplitudes = warm_start.amplitudes[: len(axes)].to(torch.float32)
@@ -469,6 +593,8 @@ def fit(
         "levels": levels,
         "sharpness_c": c,
         "fit_blur": blur,
+        "spectral_weight": spectral_weight,
+        "spectral_bands": spectral_bands,
         "grid_lobes": grid_lobes,
         "refine": refine,
         "warm_start": warm,
@@ -584,11 +710,7 @@ def load(path: str | os.PathLike) -> Light:
 
 def _ggx_kernel(directions: Tensor, dirs: Tensor, weights: Tensor, alpha: float) -> Tensor:
     """Rows `p(ω_p | r) ΔΩ_p` of `ggx_prefilter`, normalised to sum to 1."""
-    cos = directions @ dirs.T
-    nh2 = (0.5 * (1.0 + cos)).clamp_min(0.0)  # (n·h)² with h = (ω + r)/‖ω + r‖
-    a2 = alpha * alpha
-    d = a2 / (math.pi * (nh2 * (a2 - 1.0) + 1.0) ** 2)
-    kernel = torch.where(cos > 0.0, d, torch.zeros_like(d)) * weights
+    kernel = _ggx_distribution(directions @ dirs.T, alpha) * weights
     return kernel / kernel.sum(1, keepdim=True)
 
 

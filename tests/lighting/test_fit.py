@@ -11,6 +11,7 @@ import torch
 from relight.errors import UserError
 from relight.lighting import envmap, fit
 from relight.sphere import healpix, sg
+from relight.sphere.directions import normalize
 
 F64 = torch.float64
 
@@ -164,6 +165,7 @@ def test_stiff_maps_give_finite_lights_and_errors(case):
         light = fit.fit(image.float(), levels=3, peaks=peaks)
         for t in (light.axes, light.sharpness, light.amplitudes):
             assert torch.isfinite(t).all(), (case, peaks)
+        assert (light.amplitudes >= 0).all(), (case, peaks)
         approx = fit.render(light, h, w)
         assert torch.isfinite(approx).all()
         err = fit.errors(image, approx, n_directions=64, alphas=(0.3,))
@@ -226,3 +228,101 @@ def test_warm_start_reproduces_the_cold_fit():
     # NNLS); detail finer than the blur lies in nearly flat directions and may differ more.
     err = fit.errors(ref, fit.render(warm, 64, 128), n_directions=256, alphas=(0.3,))
     assert err["irradiance_rel_err"] < 1e-3 and err["glossy_rel_err_0.3"] < 1e-3
+
+
+# --- spectral term ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("lam", [0.01, 1.0, 7.6, 489.0, 1e5])
+def test_sg_legendre_matches_mpmath(lam):
+    mp = pytest.importorskip("mpmath")
+    degrees = [0, 1, 2, 5, 17, 31]
+    got = fit._sg_legendre(torch.tensor([lam], dtype=F64), 32)[0]
+    for l in degrees:
+        f = lambda t, l=l: mp.exp(lam * (t - 1)) * mp.legendre(l, t)
+        with mp.workdps(60):  # P_l against a nearly flat lobe cancels to ~λ^l/(2l+1)!!
+            ref = 2 * mp.pi * mp.quad(f, [-1, max(-1, 1 - 50 / lam), max(-1, 1 - 5 / lam), 1])
+        assert float(got[l]) == pytest.approx(float(ref), rel=1e-9, abs=1e-14 * float(got[0])), (lam, l)
+    # l = 0 is the SG's integral.
+    assert float(got[0]) == pytest.approx(float(sg.integral(torch.tensor(lam, dtype=F64), torch.tensor(1.0, dtype=F64))), rel=1e-12)
+
+
+def test_legendre_spectrum_of_the_clamped_cosine():
+    # Ramamoorthi & Hanrahan 2001: A_l / π = 1, 2/3, 1/4, 0, −1/24, 0, 1/64.
+    g = fit._legendre_spectrum(lambda t: t.clamp_min(0.0), 7)
+    torch.testing.assert_close(g, torch.tensor([1, 2 / 3, 1 / 4, 0, -1 / 24, 0, 1 / 64], dtype=F64), atol=1e-12, rtol=0)
+    # A GGX lobe: unit mass, and its spectrum falls with the degree (narrower lobe: slower).
+    sharp = fit._legendre_spectrum(lambda t: fit._ggx_distribution(t, 0.1), 16)
+    broad = fit._legendre_spectrum(lambda t: fit._ggx_distribution(t, 0.3), 16)
+    assert float(sharp[0]) == float(broad[0]) == 1.0
+    assert bool((sharp[1:12] > broad[1:12]).all()) and bool((broad[1:12].diff() < 0).all())
+
+
+def test_spectral_rows_are_the_sh_coefficients_of_the_lobes():
+    from relight.sphere import quadrature, sh
+
+    torch.manual_seed(3)
+    axes = normalize(torch.randn(4, 3, dtype=F64))
+    lam = torch.tensor([0.5, 3.0, 40.0, 300.0], dtype=F64)
+    rows = fit._spectral_rows(axes, lam, 12)
+    dirs, weights = quadrature.product_rule(400, 800)
+    values = torch.exp(lam * (dirs @ axes.T - 1.0))
+    torch.testing.assert_close(rows, sh.project_samples(dirs, weights, values, 12).T, atol=1e-9, rtol=0)
+
+
+def test_map_spectrum_matches_sh_projection():
+    from relight.sphere import sh
+
+    torch.manual_seed(4)
+    image = torch.rand(64, 128, 3, dtype=F64)
+    ref = sh.project_samples(
+        envmap.directions(64, 128).reshape(-1, 3), envmap.solid_angles(64, 128).reshape(-1), image.reshape(-1, 3), 16
+    )
+    torch.testing.assert_close(fit._map_spectrum(image, 16).double(), ref, atol=1e-5 * float(ref.abs().max()), rtol=0)
+
+
+def _band_limited_map(h, w):
+    """A positive map with SH content up to degree 4 only: 1 + 0.6 (ω·a) + 0.5 (ω·b)⁴."""
+    dirs = envmap.directions(h, w)
+    a = normalize(torch.tensor([0.3, 0.9, -0.2], dtype=F64))
+    b = normalize(torch.tensor([-0.7, 0.1, 0.6], dtype=F64))
+    scalar = 1.0 + 0.6 * (dirs @ a) + 0.5 * (dirs @ b) ** 4
+    return scalar[..., None] * torch.tensor([1.0, 0.8, 0.5], dtype=F64)
+
+
+def test_spectral_term_reproduces_the_low_order_sh_of_a_band_limited_map():
+    from relight.sphere import sh
+
+    h, w = 64, 128
+    image = _band_limited_map(h, w)
+    bands = 6
+    truth = sh.project_samples(
+        envmap.directions(h, w).reshape(-1, 3), envmap.solid_angles(h, w).reshape(-1), image.reshape(-1, 3), bands
+    )
+
+    def low_band_error(light):
+        got = fit._spectral_rows(light.axes, light.sharpness, bands).T @ light.amplitudes
+        return float((got - truth).norm() / truth[0].norm())
+
+    with_term = fit.fit(image, levels=3, peaks="off")
+    without = fit.fit(image, levels=3, peaks="off", spectral_weight=0.0)
+    assert (with_term.amplitudes >= 0).all() and (without.amplitudes >= 0).all()
+    assert low_band_error(with_term) < 2e-3
+    assert low_band_error(with_term) * 3 < low_band_error(without)
+    err = fit.errors(image, fit.render(with_term, h, w), n_directions=256, alphas=(0.3,))
+    assert err["irradiance_rel_err"] < 1e-3 and err["glossy_rel_err_0.3"] < 2e-3
+
+
+def test_nnls_with_a_mixed_sign_gram_matches_scipy():
+    so = pytest.importorskip("scipy.optimize")
+    rng = np.random.default_rng(5)
+    B = rng.normal(size=(40, 60))
+    A = torch.from_numpy(B @ B.T)  # PSD with entries of both signs, as Gram + spectral term
+    assert bool((A < 0).any())
+    b = torch.from_numpy(rng.normal(size=(40, 1)))
+    x = fit.nnls(A, b, iterations=20000)
+    # ½xᵀAx − bᵀx = ½‖Bᵀx − y‖² + const with B y = b, y = Bᵀ A⁻¹ b.
+    ref, _ = so.nnls(B.T, B.T @ np.linalg.solve(A.numpy(), b[:, 0].numpy()))
+    objective = lambda v: 0.5 * v @ A.numpy() @ v - b[:, 0].numpy() @ v
+    assert (x >= 0).all()
+    assert objective(x[:, 0].numpy()) - objective(ref) < 1e-6 * abs(objective(ref))
