@@ -210,3 +210,27 @@ def test_bad_quality_is_a_user_error():
     surface, (xi, lam, mu) = _points(), _light()
     with pytest.raises(UserError, match="quality"):
         shading.shade(surface, xi, lam, mu, quality="ultra")
+
+
+def test_a_sun_deep_in_the_glossy_tail_is_not_culled():
+    """A sun 10⁴ × brighter than a broad sky, 60° from a glossy point's mirror direction: the
+    tail there is ~10⁻⁴ of the slice's peak, yet it carries as much as the sky (on the demo
+    sky a 10⁻³ tail cull lost half of such a point's radiance)."""
+    from relight.brdf import microfacet as mf
+    from relight.lighting import fit
+
+    n = torch.tensor([[0.0, 1.0, 0.0]], dtype=F64)
+    wo = normalize(torch.tensor([[0.6428, 0.7660, 0.0]], dtype=F64))  # 40° from n
+    surface = shading.Surface(n, wo, torch.zeros(1, 1, dtype=F64), torch.ones(1, 1, dtype=F64), torch.tensor([0.1], dtype=F64))
+    mirror = mf.reflect(wo, n)[0]
+    sky_xi, sky_lam = fit.level_lobes(0)
+    tilt = torch.tensor([0.0, 0.0, 1.0], dtype=F64)
+    sun = normalize(0.5 * mirror + 0.866 * normalize(tilt - (tilt @ mirror) * mirror))  # 60° from the mirror
+    xi = torch.cat([sky_xi, sun[None]])
+    lam = torch.cat([sky_lam, torch.tensor([4000.0], dtype=F64)])
+    mu = torch.cat([torch.ones(len(sky_lam), 3, dtype=F64), torch.full((1, 3), 1e4, dtype=F64)])
+    ref = _exact_brdf_quadrature(surface, xi, lam, mu, rows=600)
+    out = shading.shade(surface, xi, lam, mu)
+    sg_only = shading.shade(surface, xi, lam, mu, quality=dataclasses.replace(shading.PRESETS["default"], exact_ratio=math.inf))
+    assert float((out - ref).abs().max() / ref.abs().max()) < 0.02
+    assert float((sg_only - ref).abs().max() / ref.abs().max()) > 0.05  # measured 10 %
