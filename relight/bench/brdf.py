@@ -213,6 +213,68 @@ def slice_errors(
     return out
 
 
+def renderer_route(maps: torch.Tensor, alphas, views, azimuths: int, lobes) -> dict:
+    """What the renderer does with the GGX slice (`relight.render.shading`: SG products for
+    broad light lobes, the exact slice for light lobes much sharper than it), measured per map
+    on the map's fitted SRBF light (levels 0–3 + peaks, `lighting.fit.fit`). The reference is
+    the exact slice integrated against that same light, rendered as pixel averages on the
+    map's grid (`fit.render`), so the light fit's own error is not counted: what is left is
+    the renderer's BRDF approximation. Returns {"error": [K, A, V, M] (worst over azimuths
+    and RGB), "fit_s", "shade_s"}."""
+    from relight.lighting import fit
+    from relight.render import shading
+
+    h, w, m, _ = maps.shape
+    n = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    configs = [(a, v, 360.0 * j / azimuths) for a in alphas for v in views for j in range(azimuths)]
+    wo = torch.stack([_view(v, phi) for _, v, phi in configs])
+    alpha = torch.tensor([a for a, _, _ in configs], dtype=torch.float64)
+    P = len(configs)
+    surface = shading.Surface(n.expand(P, 3), wo, torch.zeros(P, 1, dtype=torch.float64),
+                              torch.ones(P, 1, dtype=torch.float64), alpha)
+    lights, fitted, fit_s = [], [], 0.0
+    for i in range(m):
+        t0 = time.perf_counter()
+        light = fit.fit(maps[:, :, i].float(), levels=4)
+        fit_s += time.perf_counter() - t0
+        lights.append(light)
+        fitted.append(fit.render(light, h, w).double())
+    renderer = Renderer(torch.stack(fitted, 2))
+    # the slice's core has λ ≈ 1/α²; oblique views stretch it, hence 4/α²
+    exact, _ = renderer.integrate(_ggx_slices(n, wo, alpha), renderer.supersampling(4.0 / float(alpha.min()) ** 2))
+    exact = exact.clamp_min(1e-300)
+    errors, shade_s = [], 0.0
+    for k in lobes:
+        q = shading.Quality(f"route K={k}", cull_tol=1e-3, energy_tol=0.0, visibility_tol=0.0, brdf_lobes=k,
+                            exact_ratio=shading.PRESETS["default"].exact_ratio)
+        per_map = []
+        for i, light in enumerate(lights):
+            t0 = time.perf_counter()
+            got = shading.shade(surface, light.axes, light.sharpness, light.amplitudes, quality=q)
+            shade_s += time.perf_counter() - t0
+            per_map.append(((got - exact[:, i]).abs() / exact[:, i]).amax(-1))  # [P]
+        err = torch.stack(per_map, -1).reshape(len(alphas), len(views), azimuths, m).amax(2)
+        errors.append(err)
+    return {"error": torch.stack(errors), "fit_s": fit_s, "shade_s": shade_s}
+
+
+def _ggx_slices(n: torch.Tensor, wo: torch.Tensor, alpha: torch.Tensor):
+    """dirs [N, 3] -> the exact GGX cosine-weighted slices f·(n·ω)⁺ [N, P] for P views `wo` and α."""
+    from relight.brdf import MODELS
+
+    ggx = MODELS["ggx"]
+    P = wo.shape[0]
+
+    def fn(dirs):
+        out = []
+        for p in range(P):
+            f = ggx.evaluate(n, dirs, wo[p], {"specular": torch.ones(1, dtype=torch.float64), "alpha": alpha[p]})
+            out.append(f[..., 0] * (dirs @ n).clamp_min(0.0))
+        return torch.stack(out, -1)
+
+    return fn
+
+
 def _timings(model: str, lobes: list[int], value, size: int = 1_000_000) -> dict:
     from relight.brdf import MODELS
 
@@ -366,6 +428,7 @@ def run(args: argparse.Namespace) -> dict:
     sweep_s = time.perf_counter() - t0
     timings = {m: _timings(m, lobes, values[m][len(values[m]) // 2]) for m in models}
     summary = target_summary(rows)
+    route = renderer_route(maps, alphas, views, args.azimuths, lobes) if "ggx" in models else None
     load = os.getloadavg()
 
     ks = " / ".join(str(k) for k in lobes)
@@ -400,6 +463,28 @@ def run(args: argparse.Namespace) -> dict:
         medians = " / ".join(f"{100 * entry[key]['median_of_medians']:.2f}%"
                              for key in ("rendered", "peaks_exact", "horizon_clipped"))
         target_lines.append(f"| {entry['lobes']} | {' | '.join(cells)} | {medians} |")
+    route_lines, route_data = [], None
+    if route is not None:
+        err = route["error"]  # [K, A, V, M]
+        in_target = [i for i, v in enumerate(views) if v <= 70]
+        route_lines = [
+            "Renderer route (`relight.render.shading`, default preset's exact ratio: SG lobes for broad light "
+            "lobes, the exact slice for sharp ones) on each map's fitted SRBF light, against the exact slice "
+            f"under the same light (fits {route['fit_s']:.1f} s, shading {route['shade_s']:.1f} s); worst map "
+            "over views ≤ 70° and azimuths:", "",
+            f"| α | K = {ks}: worst map (view°, map) | median map |", "|---|---|---|",
+        ]
+        for a_i, a in enumerate(alphas):
+            cells, medians = [], []
+            for k_i in range(len(lobes)):
+                block = err[k_i, a_i][in_target] if in_target else err[k_i, a_i]  # [V, M]
+                worst = int(block.argmax())
+                v_i, m_i = divmod(worst, block.shape[1])
+                cells.append(f"{100 * float(block.max()):.2f}% ({views[in_target[v_i] if in_target else v_i]:g}, {names[m_i]})")
+                medians.append(f"{100 * float(block.amax(0).median()):.2f}%")
+            route_lines.append(f"| {a:g} | {' / '.join(cells)} | {' / '.join(medians)} |")
+        route_data = {"alphas": alphas, "views": views, "lobes": lobes, "error": err.tolist(),
+                      "fit_s": route["fit_s"], "shade_s": route["shade_s"]}
     time_lines = [
         f"| model | exact evaluate s/1M points | to_sg s/1M points, K = {ks} | to_sg s/1M lobes |",
         "|---|---|---|---|",
@@ -411,6 +496,8 @@ def run(args: argparse.Namespace) -> dict:
     table = "\n".join(lines) + "\n\n" + "\n".join(time_lines)
     if summary:
         table = "Target grid (GGX, α ≥ 0.1, view ≤ 70°, every map ≤ 3 %):\n\n" + "\n".join(target_lines) + "\n\n" + table
+    if route_lines:
+        table = "\n".join(route_lines) + "\n\n" + table
     info = machine()
     markdown = (
         "# BRDF slices as spherical Gaussians\n\n"
@@ -431,6 +518,7 @@ def run(args: argparse.Namespace) -> dict:
         "lambert_radiance": {"normals": normals.tolist(), "rel_err": diffuse.tolist()},
         "timings": timings,
         "sweep_s": sweep_s,
+        "renderer_route": route_data,
     }
     paths = write_results(args.out, "brdf", data, markdown)
     png = Path(args.out) / "brdf.png"

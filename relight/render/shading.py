@@ -16,12 +16,12 @@ Outgoing radiance at a point (normal n, view ωo) under an SG light `L = Σ_j G(
   sharper than the slice is there takes the *exact* GGX slice, integrated over the light lobe
   by a 4-node ring rule (`EXACT_RADIAL`, `EXACT_AZIMUTHS`). "Much sharper": λ_j ≥
   `exact_ratio` × the slice's local sharpness at the lobe (1/α² at the mirror direction,
-  falling as 4/θ² into the tail, `_exact_pairs`) and λ_j ≥ `EXACT_MIN_SHARPNESS`. Exact pairs
-  are culled only below the horizon, not by the tail: a sun deep in it still counts. On the
-  demo pebble (48², MC 1024 spp) this took GGX α 0.1 from 11.3 % to 0.9 % and α 0.3 from
-  5.7 % to 0.9 %, the level of the light fit and the reference's noise; one glossy point
-  (n = +Y, view 40°, α 0.1) under the demo sky is within 0.7 % of brute-force quadrature,
-  where SG products alone give half its radiance. The SG lobes still carry the broad lobes.
+  falling as 4/θ² into the tail, `_exact_pairs`). Exact pairs are culled only below the
+  horizon, not by the tail: a sun deep in it still counts. On the demo pebble (48², MC
+  1024 spp) this took GGX α 0.1 from 11.3 % to 0.9 % and α 0.3 from 5.7 % to 0.9 %, the
+  level of the light fit and the reference's noise; one glossy point (n = +Y, view 40°,
+  α 0.1) under the demo sky is within 0.7 % of brute-force quadrature, where SG products
+  alone give half its radiance. The SG lobes still carry the pairs near the slice's core.
 - Visibility `V [P, J]` is the visible fraction of light lobe j at each point (from
   `relight.visibility`), i.e. the triple product in the per-lobe form; None means unoccluded.
 
@@ -118,9 +118,6 @@ PRESETS: dict[str, Quality] = {
 # a sharp light lobe against the exact BRDF. One ring at u = 1 is exact to second order in the
 # tangent plane; on the demo 2 × 4 and 4 × 8 nodes gave the same errors at 2–6 × the time.
 EXACT_RADIAL, EXACT_AZIMUTHS = 1, 4
-# broader light lobes stay SG products: 8 nodes do not resolve the horizon across a wide lobe,
-# which `sg.hemisphere_integral` does (HEALPix level 2, λ = 122, is the broadest fitted level above)
-EXACT_MIN_SHARPNESS = 100.0
 
 
 def _quality(quality: str | Quality) -> Quality:
@@ -297,15 +294,15 @@ def _exact_pairs(xi: Tensor, lam: Tensor, mirror: Tensor, alpha: Tensor, q: Qual
     Around the mirror direction the GGX slice falls like (1 + θ²/(4α²))⁻² (D's Cauchy-squared
     in θ ≈ 2θ_h), whose log-curvature — the slice's local sharpness — is λ_B / (1 + λ_B θ²/4)
     with λ_B = 1/α²: λ_B at the core, 4/θ² in the power-law tail. A pair goes exact where the
-    light lobe is `exact_ratio` × sharper than that and at least `EXACT_MIN_SHARPNESS` (the
-    nodes do not resolve the horizon for broad lobes). The tail is not culled: a sun 10⁴ × the
+    light lobe is `exact_ratio` × sharper than that; a broad lobe qualifies only far into the
+    tail, where even 4 nodes beat the SG lobes' missing tail (a pure sky, α 0.1, view 70°:
+    15.7 % → 4.9 % against the exact slice). The tail is not culled: a sun 10⁴ × the
     sky at 10⁻⁴ of the slice's peak still counts (the amplitudes are unknown here), and on the
     demo sky a 10⁻³ tail cull lost half of a glossy point's radiance."""
     core = 1.0 / alpha.square()[:, None]  # [p, 1]
     theta = torch.acos((mirror @ xi.T).clamp(-1.0, 1.0))  # [p, J]
     spread = 1.0 + core * theta.square() / 4.0
-    sharp = (lam >= EXACT_MIN_SHARPNESS)[None]
-    return sharp & (lam[None] * spread >= q.exact_ratio * core)
+    return lam[None] * spread >= q.exact_ratio * core
 
 
 def _visible(V: Tensor | None, idx: Tensor, tol: float) -> Tensor | None:

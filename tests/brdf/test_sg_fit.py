@@ -201,3 +201,16 @@ def test_slice_tables_are_reproducible():
     (checked for K = 1, the quickest; thread counts may move the last digits of L-BFGS)."""
     table = sg_fit.fit_slice_table("ggx", 1)
     np.testing.assert_allclose(table, np.array(SLICE_TABLES["ggx"][1]), atol=1e-3)
+
+
+def test_renderer_route_on_a_fitted_sky():
+    """The renderer's GGX route (SG lobes + the exact slice for sharp light lobes) against the
+    exact slice under the same fitted light: the procedural sky with its sun. Bound: measured
+    with margin (a regression guard; the per-map figures are in `relight bench brdf`)."""
+    from relight.bench import brdf as bench
+    from relight.render import scene as sc
+
+    sky = torch.from_numpy(sc.demo_sky(128)).double()[:, :, None]
+    route = bench.renderer_route(sky, [0.1, 0.4], [0.0, 40.0, 70.0], 2, [1, 3])["error"]
+    assert route.shape == (2, 2, 3, 1) and torch.isfinite(route).all()
+    assert route.max() < 0.05, route
