@@ -218,8 +218,9 @@ def renderer_route(maps: torch.Tensor, alphas, views, azimuths: int, lobes) -> d
     broad light lobes, the exact slice for light lobes much sharper than it), measured per map
     on the map's fitted SRBF light (levels 0–3 + peaks, `lighting.fit.fit`). The reference is
     the exact slice integrated against that same light, rendered as pixel averages on the
-    map's grid (`fit.render`), so the light fit's own error is not counted: what is left is
-    the renderer's BRDF approximation. Returns {"error": [K, A, V, M] (worst over azimuths
+    map's grid (`fit.render`; lobes sharper than a pixel on their own 8 × 16-node quadrature),
+    so the light fit's own error is not counted: what is left is the renderer's BRDF
+    approximation. Returns {"error": [K, A, V, M] (worst over azimuths
     and RGB), "fit_s", "shade_s"}."""
     from relight.lighting import fit
     from relight.render import shading
@@ -232,17 +233,28 @@ def renderer_route(maps: torch.Tensor, alphas, views, azimuths: int, lobes) -> d
     P = len(configs)
     surface = shading.Surface(n.expand(P, 3), wo, torch.zeros(P, 1, dtype=torch.float64),
                               torch.ones(P, 1, dtype=torch.float64), alpha)
-    lights, fitted, fit_s = [], [], 0.0
+    slices = _ggx_slices(n, wo, alpha)
+    lights, fitted, peaks, fit_s = [], [], [], 0.0
     for i in range(m):
         t0 = time.perf_counter()
         light = fit.fit(maps[:, :, i].float(), levels=4)
         fit_s += time.perf_counter() - t0
         lights.append(light)
-        fitted.append(fit.render(light, h, w).double())
+        # lobes sharper than the map's pixels (peaks: suns, lamps) would be smeared over a
+        # pixel, whose position error alone is tens of % on a glossy highlight: each is
+        # integrated on its own fine quadrature instead
+        sharp = light.sharpness > 4.0 / (math.pi / h) ** 2
+        broad = fit.Light(light.axes[~sharp], light.sharpness[~sharp], light.amplitudes[~sharp])
+        fitted.append(fit.render(broad, h, w).double())
+        peak = torch.zeros(P, 3, dtype=torch.float64)
+        for k in torch.nonzero(sharp).flatten().tolist():
+            nodes, weights = _lobe_quadrature(light.axes[k].double(), float(light.sharpness[k]))
+            peak += (slices(nodes) * weights[:, None]).sum(0)[:, None] * light.amplitudes[k].double()
+        peaks.append(peak)
     renderer = Renderer(torch.stack(fitted, 2))
-    # the slice's core has λ ≈ 1/α²; oblique views stretch it, hence 4/α²
-    exact, _ = renderer.integrate(_ggx_slices(n, wo, alpha), renderer.supersampling(4.0 / float(alpha.min()) ** 2))
-    exact = exact.clamp_min(1e-300)
+    # 4 × 4 samples per cell: oblique views squeeze the slice to a few pixels across
+    exact, _ = renderer.integrate(slices, 4)
+    exact = (exact + torch.stack(peaks, 1)).clamp_min(1e-300)
     errors, shade_s = [], 0.0
     for k in lobes:
         q = shading.Quality(f"route K={k}", cull_tol=1e-3, energy_tol=0.0, visibility_tol=0.0, brdf_lobes=k,
@@ -256,6 +268,22 @@ def renderer_route(maps: torch.Tensor, alphas, views, azimuths: int, lobes) -> d
         err = torch.stack(per_map, -1).reshape(len(alphas), len(views), azimuths, m).amax(2)
         errors.append(err)
     return {"error": torch.stack(errors), "fit_s": fit_s, "shade_s": shade_s}
+
+
+def _lobe_quadrature(axis: torch.Tensor, lam: float, radial: int = 8, azimuths: int = 16):
+    """Nodes [Q, 3] and weights [Q] integrating a unit-amplitude SG (axis, λ) times a smooth
+    function: Gauss–Laguerre in u = λ(1 − cos θ) × uniform azimuths."""
+    from relight.sphere.directions import frame
+
+    u, w = (torch.as_tensor(a, dtype=torch.float64) for a in np.polynomial.laguerre.laggauss(radial))
+    cos = (1.0 - u / lam).clamp(-1.0, 1.0)
+    sin = (1.0 - cos * cos).clamp_min(0.0).sqrt()
+    phi = (torch.arange(azimuths, dtype=torch.float64) + 0.5) * (2 * math.pi / azimuths)
+    basis = frame(axis)
+    ring = torch.cos(phi)[:, None] * basis[:, 0] + torch.sin(phi)[:, None] * basis[:, 1]  # [a, 3]
+    nodes = cos[:, None, None] * axis + sin[:, None, None] * ring[None]  # [r, a, 3]
+    weights = (2 * math.pi / lam) * w[:, None].expand(radial, azimuths) / azimuths
+    return nodes.reshape(-1, 3), weights.reshape(-1)
 
 
 def _ggx_slices(n: torch.Tensor, wo: torch.Tensor, alpha: torch.Tensor):
