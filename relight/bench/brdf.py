@@ -218,12 +218,14 @@ def renderer_route(maps: torch.Tensor, alphas, views, azimuths: int, lobes) -> d
     broad light lobes, the exact slice for light lobes much sharper than it), measured per map
     on the map's fitted SRBF light (levels 0–3 + peaks, `lighting.fit.fit`). The reference is
     the exact slice integrated against that same light, rendered as pixel averages on the
-    map's grid (`fit.render`; lobes sharper than a pixel on their own 8 × 16-node quadrature),
+    map's grid (`fit.render`; lobes sharper than a pixel on their own lobe-following 8 × 16 product rule,
+    `sphere.quadrature.product_rule`),
     so the light fit's own error is not counted: what is left is the renderer's BRDF
     approximation. Returns {"error": [K, A, V, M] (worst over azimuths
     and RGB), "fit_s", "shade_s"}."""
     from relight.lighting import fit
     from relight.render import shading
+    from relight.sphere import quadrature
 
     h, w, m, _ = maps.shape
     n = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
@@ -248,7 +250,9 @@ def renderer_route(maps: torch.Tensor, alphas, views, azimuths: int, lobes) -> d
         fitted.append(fit.render(broad, h, w).double())
         peak = torch.zeros(P, 3, dtype=torch.float64)
         for k in torch.nonzero(sharp).flatten().tolist():
-            nodes, weights = _lobe_quadrature(light.axes[k].double(), float(light.sharpness[k]))
+            xi, lam = light.axes[k].double(), float(light.sharpness[k])
+            nodes, weights = quadrature.product_rule(8, 16, pole=xi, lam=lam)  # nodes follow the lobe
+            weights = weights * torch.exp(lam * (nodes @ xi - 1.0))
             peak += (slices(nodes) * weights[:, None]).sum(0)[:, None] * light.amplitudes[k].double()
         peaks.append(peak)
     renderer = Renderer(torch.stack(fitted, 2))
@@ -268,22 +272,6 @@ def renderer_route(maps: torch.Tensor, alphas, views, azimuths: int, lobes) -> d
         err = torch.stack(per_map, -1).reshape(len(alphas), len(views), azimuths, m).amax(2)
         errors.append(err)
     return {"error": torch.stack(errors), "fit_s": fit_s, "shade_s": shade_s}
-
-
-def _lobe_quadrature(axis: torch.Tensor, lam: float, radial: int = 8, azimuths: int = 16):
-    """Nodes [Q, 3] and weights [Q] integrating a unit-amplitude SG (axis, λ) times a smooth
-    function: Gauss–Laguerre in u = λ(1 − cos θ) × uniform azimuths."""
-    from relight.sphere.directions import frame
-
-    u, w = (torch.as_tensor(a, dtype=torch.float64) for a in np.polynomial.laguerre.laggauss(radial))
-    cos = (1.0 - u / lam).clamp(-1.0, 1.0)
-    sin = (1.0 - cos * cos).clamp_min(0.0).sqrt()
-    phi = (torch.arange(azimuths, dtype=torch.float64) + 0.5) * (2 * math.pi / azimuths)
-    basis = frame(axis)
-    ring = torch.cos(phi)[:, None] * basis[:, 0] + torch.sin(phi)[:, None] * basis[:, 1]  # [a, 3]
-    nodes = cos[:, None, None] * axis + sin[:, None, None] * ring[None]  # [r, a, 3]
-    weights = (2 * math.pi / lam) * w[:, None].expand(radial, azimuths) / azimuths
-    return nodes.reshape(-1, 3), weights.reshape(-1)
 
 
 def _ggx_slices(n: torch.Tensor, wo: torch.Tensor, alpha: torch.Tensor):

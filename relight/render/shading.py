@@ -234,6 +234,14 @@ def _cone(dirs: Tensor) -> tuple[Tensor, float]:
     return axis, math.acos(float((dirs @ axis).min().clamp(-1.0, 1.0)))
 
 
+def _above_some_horizon(xi: Tensor, reach: Tensor, normals: Tensor) -> Tensor:
+    """Mask [J] of the lobes (unit `xi [J, 3]`, float64, `reach [J]` from `_reach`) not below
+    every horizon of `normals [p, 3]`: a lobe is, when its angle to the normals' cone exceeds
+    π/2 + reach."""
+    axis, spread = _cone(normals.detach().double())
+    return torch.acos((xi @ axis).clamp(-1, 1)) - spread <= 0.5 * math.pi + reach
+
+
 def _reach(lam: Tensor, tol: float) -> Tensor:
     """Angle beyond which a lobe of sharpness λ is below `tol` of its peak: cos γ = 1 + ln(tol)/λ."""
     c = 1.0 + math.log(tol) / lam.clamp_min(1e-30)
@@ -349,10 +357,7 @@ def precompute(
     order = _morton_order(n)
     for s in range(0, P, step):
         idx = order[s : s + step]
-        axis, spread = _cone(n[idx].detach().double())
-        # lobe j is below every horizon of the block when its angle to the cone exceeds π/2 + reach
-        angle = torch.acos((xi_d @ axis).clamp(-1, 1))
-        keep = torch.nonzero(angle - spread <= 0.5 * math.pi + reach_d).flatten()
+        keep = torch.nonzero(_above_some_horizon(xi_d, reach_d, n[idx])).flatten()
         D = sg.clamped_cosine_integral(xi[keep][None], lam[keep][None], one, n[idx][:, None]) / math.pi
         D = D * front[idx, None]
         rows = _visible(V, idx, q.visibility_tol)
@@ -378,9 +383,7 @@ def precompute(
             # exact BRDF for the pairs where the slice is smooth across the light lobe (module
             # notes): the lobe is `exact_ratio` × sharper than the slice's local sharpness there
             use = _exact_pairs(xi_d, lam_d, mirror[idx], surface.alpha[idx].detach().double(), q)  # [p, J]
-            axis, spread = _cone(n[idx].detach().double())
-            above = torch.acos((xi_d @ axis).clamp(-1, 1)) - spread <= 0.5 * math.pi + reach_d
-            use &= above[None]
+            use &= _above_some_horizon(xi_d, reach_d, n[idx])[None]
             exact = torch.nonzero(use.any(0)).flatten()
             only_exact = use.all(0)
             # each BRDF lobe k keeps its own lobes; the block's columns are their union
