@@ -1,8 +1,10 @@
-"""Atomic file outputs: a reader never sees half a file under its final name (DESIGN.md)."""
+"""Atomic file outputs — a reader never sees half a file under its final name (DESIGN.md) —
+and the checked JSON read shared by the inputs."""
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import tempfile
 from collections.abc import Iterator
@@ -39,3 +41,15 @@ def atomic_savez(path: str | os.PathLike, compressed: bool = False, **arrays: np
     """`np.savez[_compressed]` of `arrays` to `path` (`.npz`), atomically."""
     with atomic_output(path) as tmp, open(tmp, "wb") as f:
         (np.savez_compressed if compressed else np.savez)(f, **arrays)
+
+
+def read_json(path: str | os.PathLike, what: str = "") -> object:
+    """The JSON document in `path`; a missing, unreadable or malformed file is a `UserError`
+    naming it (`what`: what the file should be, for the message)."""
+    from relight.errors import UserError
+
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise UserError(f"{path}: cannot read{' ' + what if what else ''} ({error})") from None

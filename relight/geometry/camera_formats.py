@@ -17,6 +17,7 @@ import numpy as np
 from jaxtyping import Float
 
 from relight.errors import UserError
+from relight.files import read_json
 from relight.geometry.cameras import Camera
 
 # OpenCV camera axes -> OpenGL camera axes (and back): flip y and z.
@@ -136,12 +137,7 @@ def from_nerf(data: dict, where: str = "transforms.json") -> list[Camera]:
 
 
 def read_nerf(path: str | Path) -> list[Camera]:
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError) as error:
-        raise UserError(f"{path}: cannot read ({error})") from None
-    return from_nerf(data, str(path))
+    return from_nerf(read_json(path), str(path))
 
 
 def write_nerf(cameras: list[Camera], path: str | Path) -> None:

@@ -11,13 +11,13 @@ the one a file was cast for, else ray cast now (novel views).
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from relight.errors import UserError
+from relight.files import read_json
 from relight.geometry import gbuffer
 from relight.geometry.atlas import AtlasMesh
 from relight.geometry.cameras import Camera, read_colmap
@@ -35,10 +35,7 @@ class Scene:
         from relight.geometry.mesh import load_mesh
 
         root = Path(root)
-        try:
-            info = json.loads((root / "scene.json").read_text())
-        except (OSError, ValueError) as error:
-            raise UserError(f"{root / 'scene.json'}: cannot read ({error}); not a scene folder?") from None
+        info = read_json(root / "scene.json", "(not a scene folder?)")
         mesh = load_mesh(root / "mesh.ply")
         if getattr(mesh.visual, "uv", None) is None:
             raise UserError(f"{root / 'mesh.ply'}: the scene mesh has no UV atlas")

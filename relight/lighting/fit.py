@@ -92,7 +92,6 @@ import math
 import os
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -100,6 +99,7 @@ from jaxtyping import Float
 from torch import Tensor
 
 from relight.errors import UserError
+from relight.files import read_json
 from relight.lighting import envmap
 from relight.sphere import healpix, quadrature, sg
 from relight.sphere.directions import normalize
@@ -697,12 +697,7 @@ def from_dict(data: dict, name: str = "light") -> Light:
 
 def load(path: str | os.PathLike) -> Light:
     """Read light.json (see `save`)."""
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError) as error:
-        raise UserError(f"{path}: unreadable light.json ({error})") from None
-    return from_dict(data, str(path))
+    return from_dict(read_json(path, "light.json"), str(path))
 
 
 # --- errors -----------------------------------------------------------------------------------
