@@ -1,6 +1,7 @@
 """SRBF light fitting over a folder of HDR maps: error against fit time, peaks, SH baseline.
 
-For every map: levels 0..L−1 for L = 1..`--max-levels` (12, 60, 252, 1020, 4092 grid lobes),
+For every map: levels 0..L−1 for L = 1..`--max-levels` (12, 60, 252, 1020 grid lobes; L = 5,
+4092 lobes, takes ~25–50 s per fit and is left to `--max-levels 5`),
 with peaks `on` and `off` (and `auto` at L = 4, the default), and real spherical harmonics with
 about the same number of coefficients per channel (bands 3, 8, 16, 32, 64 → 9 … 4096),
 projected by pixel quadrature. Errors are those of `relight.lighting.fit.errors` on the map
@@ -51,25 +52,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--maps", default="../shared/data/hdri", help="folder of .hdr/.exr maps (%(default)s)"
     )
-    parser.add_argument("--max-levels", type=int, default=5, help="largest L (levels 0..L−1)")
+    parser.add_argument("--max-levels", type=int, default=4, help="largest L (levels 0..L−1)")
     parser.add_argument("--limit", type=int, default=0, help="only the first N maps (0: all)")
     parser.add_argument("--no-sh", action="store_true", help="skip the SH baseline")
 
 
 def _sh_light_map(image: torch.Tensor, bands: int, h: int, w: int) -> tuple[torch.Tensor, float]:
-    """Project onto SH on a grid with ≥ 2·bands rows, reconstruct on h × w; returns (map, s)."""
+    """Project onto SH on a grid with ≥ max(8·bands, 256) rows, reconstruct on h × w; returns
+    (map, s). A coarser projection grid costs the baseline accuracy it should have: SH32
+    projected on 64 rows had GGX α = 0.1 errors 2.5× those on 256 rows (christmas_photo_
+    studio_07: 0.33 % against 0.13 %; 512 rows: 0.14 %). The time is that of this direct sum
+    over pixels; a fast transform (FFT in φ, Legendre in θ) would be far quicker."""
     from relight.lighting import envmap
     from relight.sphere import sh
 
     start = time.perf_counter()
     factor = 1
-    while image.shape[0] // (2 * factor) >= max(2 * bands, 64) and image.shape[0] % (2 * factor) == 0:
+    while image.shape[0] // (2 * factor) >= max(8 * bands, 256) and image.shape[0] % (2 * factor) == 0:
         factor *= 2
     grid = envmap.downsample(image.to(torch.float64), factor)
     gh, gw = grid.shape[:2]
-    coeffs = sh.project_samples(
-        envmap.directions(gh, gw).reshape(-1, 3), envmap.solid_angles(gh, gw).reshape(-1),
-        grid.reshape(-1, 3), bands,
+    # in chunks of directions: the whole basis at 256 × 512 and 32 bands is 1 GB
+    dirs, omega = envmap.directions(gh, gw).reshape(-1, 3), envmap.solid_angles(gh, gw).reshape(-1)
+    coeffs = sum(
+        sh.project_samples(d, o, v, bands)
+        for d, o, v in zip(dirs.split(8192), omega.split(8192), grid.reshape(-1, 3).split(8192))
     )
     seconds = time.perf_counter() - start
     dirs = envmap.directions(h, w).reshape(-1, 3)

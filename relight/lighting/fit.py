@@ -42,11 +42,17 @@ uses `1/λ' = 1/λ + 1/λ_K` with the integral kept, so the Gram is still analyt
 right-hand side is the map against the twice-blurred lobes. Because the residual's right-hand
 side is `b − A_{ℓ,<ℓ} μ_{<ℓ}`, the map is read once, not once per level.
 
-NNLS is accelerated projected gradient (FISTA with adaptive restart) with a Jacobi scaling:
-`D = diag(|A|·1)` majorises any symmetric A (Gershgorin; for the entrywise positive Gram it
-is the row sum), so each lobe steps by the inverse of its own absolute row sum. With one global step (set by the broad level-0 lobes) 300 iterations left
-the fine levels under-converged; scaled, 100 reach the exact optimum (checked against
-`scipy.optimize.nnls`), and a warm start (video) lands where a cold fit does. The Gram and
+NNLS is accelerated projected gradient (FISTA with adaptive restart) with a Jacobi scaling
+`D = diag(A)` and the step `1/λ_max(D^-½ A D^-½)` (power iteration). With one unscaled step
+(set by the broad level-0 lobes) the fine levels under-converged. The spectral term below
+makes the normal matrix worse conditioned (the multi-scale dictionary is nearly redundant, and
+the term weights some of its directions heavily): on studio_small_05 (levels 0–3) the joint
+solve needed ~1000 iterations where 300 had sufficed without it, and 300 left GGX α = 0.1 at
+5.3 % instead of the converged 2.4 % (irradiance 1.4 % instead of 0.58 %). The scaling by
+absolute row sums used before converged in ~1500; this one in ~900, so the joint refinement
+runs `NNLS_ITERATIONS` = 1000 (2000 and 4000 changed nothing on that map) and the
+coarse-to-fine pass before it a tenth of that (it is only the start: 50, 100 or 300 gave the
+same light). A warm start (video) lands where a cold fit does. The Gram and
 right-hand sides are float32 (relative precision is what the fit needs); lights are float64. Large sharpness is safe throughout: exponents are formed
 as `λ(ω·ξ − 1) ≤ 0`.
 
@@ -134,7 +140,7 @@ PEAK_MEDIAN_FACTOR = 1000.0
 PEAK_MAX_FRACTION = 0.01
 PEAK_MIN_ENERGY = 0.01
 MAX_PEAKS = 8
-NNLS_ITERATIONS = 300
+NNLS_ITERATIONS = 1000
 # The fit minimises ‖K ⊛ (light − map)‖ with K an SG kernel of sharpness FIT_BLUR × the finest
 # level's λ (None: plain L2); see the module notes. Over the 20 maps (levels 0–3, peaks auto),
 # 0.5 → 0.25 took the mean irradiance error 0.60 % → 0.28 % (worst map 1.7 % → 1.1 %) and GGX
@@ -328,18 +334,19 @@ def nnls(
 ) -> Float[Tensor, "K C"]:
     """argmin_{x ≥ 0} ½ xᵀAx − bᵀx for each column of b, by Jacobi-scaled FISTA with restart.
 
-    `A` must be symmetric positive semi-definite with non-negative entries (a Gram matrix of
-    non-negative functions). Then `D = diag(A·1)` majorises A (D − A is diagonally dominant),
-    so FISTA runs on `z = D^½ x` — the same orthant — with unit step: every lobe gets the step
-    of its own row (one step `1/max row sum` is set by the broadest lobes; module notes).
-    Runs in A's dtype; returns b's dtype.
+    `A` must be symmetric positive semi-definite. FISTA runs on `z = D^½ x` (the same
+    orthant), `D = diag(A)`, with the step `1/λ_max(D^-½ A D^-½)` from power iteration: every
+    lobe steps by its own curvature (one step for all is set by the broadest lobes; module
+    notes). Runs in A's dtype; returns b's dtype.
     """
     tiny = torch.finfo(A.dtype).tiny
-    scale = A.abs().sum(1).clamp_min(tiny).rsqrt()
+    scale = A.diagonal().clamp_min(tiny).rsqrt()
     A = scale[:, None] * A * scale[None, :]
+    step = 1.0 / _largest_eigenvalue(A)
+    A = A * step
     out = []
     for j in range(b.shape[1]):
-        bj = b[:, j].to(A.dtype) * scale
+        bj = b[:, j].to(A.dtype) * (scale * step)
         x = torch.zeros_like(bj) if x0 is None else x0[:, j].to(A.dtype).clamp_min(0.0) / scale
         y, t = x, 1.0
         for _ in range(iterations):
@@ -354,6 +361,16 @@ def nnls(
             x, t = x_new, t_new
         out.append(x * scale)
     return torch.stack(out, dim=1).to(b.dtype)
+
+
+def _largest_eigenvalue(A: Float[Tensor, "K K"], iterations: int = 30) -> float:
+    """λ_max of a symmetric PSD matrix by power iteration, padded by 2 % (a step of 1/λ must
+    not exceed the true 1/λ_max, and 30 iterations from the all-ones start under-estimate)."""
+    v = torch.ones(A.shape[0], dtype=A.dtype)
+    for _ in range(iterations):
+        v = A @ v
+        v = v / torch.linalg.vector_norm(v).clamp_min(torch.finfo(A.dtype).tiny)
+    return 1.02 * float(torch.dot(v, A @ v)) + torch.finfo(A.dtype).tiny
 
 
 def _blurred(lam: Tensor, blur: float) -> tuple[Tensor, Tensor]:
@@ -566,10 +583,12 @@ def fit(
         amplitudes = warm_start.amplitudes[: len(axes)].to(torch.float32)
     else:
         amplitudes, offset = torch.zeros_like(rhs), 0
+        # With the joint refinement after it, the coarse-to-fine pass is only its start.
+        level_iterations = max(iterations // 10, 1) if refine and levels > 1 else iterations
         for size in sizes:
             level = slice(offset, offset + size)
             b = rhs[level] - _columns(gram[level, :offset], amplitudes[:offset])
-            amplitudes[level] = nnls(gram[level, level], b, iterations=iterations)
+            amplitudes[level] = nnls(gram[level, level], b, iterations=level_iterations)
             offset += size
     if refine and (levels > 1 or warm):
         amplitudes = nnls(gram, rhs, amplitudes, iterations)

@@ -112,9 +112,12 @@ def test_single_pixel_sun_and_seam():
     assert float((residual * omega).sum() + found[0].energy.sum()) == pytest.approx(total, rel=1e-12)
 
 
-def test_nnls_reaches_the_optimum_on_the_multilevel_gram():
+@pytest.mark.parametrize("spectral_weight", [0.0, fit.SPECTRAL_WEIGHT])
+def test_nnls_reaches_the_optimum_on_the_multilevel_gram(spectral_weight):
+    """Default iterations reach scipy's optimum, also with the spectral term, whose normal
+    matrix (entries of both signs, nearly redundant directions) converges slowest."""
     so = pytest.importorskip("scipy.optimize")
-    gram = fit._grid_lobes(3, fit.SHARPNESS_C, 100.0)[2]
+    gram = fit._grid_lobes(3, fit.SHARPNESS_C, 100.0, spectral_weight)[2]
     A = gram.double()
     rng = np.random.default_rng(1)
     b = A @ torch.from_numpy(rng.exponential(size=(len(A), 1))) * torch.from_numpy(
@@ -124,7 +127,7 @@ def test_nnls_reaches_the_optimum_on_the_multilevel_gram():
     L = np.linalg.cholesky(A.numpy() + 1e-12 * np.eye(len(A)))
     ref, _ = so.nnls(L.T, np.linalg.solve(L, b[:, 0].numpy()), maxiter=50 * len(A))
     objective = lambda v: 0.5 * v @ A.numpy() @ v - b[:, 0].numpy() @ v
-    assert objective(x[:, 0].numpy()) - objective(ref) < 1e-4 * abs(objective(ref))
+    assert objective(x[:, 0].numpy()) - objective(ref) < 1e-8 * abs(objective(ref))  # 100 iterations: 3e-6
 
 
 def test_fit_conserves_energy():
