@@ -128,7 +128,10 @@ def ggx_cosine_slice(
     # (ωi = −ωo) entries finite
     ratio = (t2 + sz * sz) / (a2 * sz * sz + t2).clamp_min(1e-18)  # |ωi + ωo|² / (…), D's denominator
     d = a2 * ratio * ratio / math.pi
-    g1 = ggx_g1(z, x * x + y * y, alpha) * ggx_g1(zo, xo * xo + yo * yo, alpha)
+    # Smith G1 of ωi without `ggx_g1`'s branches (the result is masked below the horizon
+    # anyway; the floor keeps the masked entries and their gradients finite)
+    zi = z.clamp_min(torch.finfo(z.dtype).tiny)
+    g1 = 2.0 * zi / (zi + torch.sqrt(zi * zi + a2 * (x * x + y * y))) * ggx_g1(zo, xo * xo + yo * yo, alpha)
     value = d * g1 / (4.0 * zo.clamp_min(torch.finfo(zo.dtype).tiny))
     return torch.where((z > 0) & (zo > 0), value, torch.zeros_like(value))
 

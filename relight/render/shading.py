@@ -14,9 +14,10 @@ Outgoing radiance at a point (normal n, view ωo) under an SG light `L = Σ_j G(
   Gaussians miss most (`relight.brdf` bench), and a bright compact light — the sun, a lamp —
   shows exactly that error as a highlight. A (point, light lobe) pair whose light lobe is much
   sharper than the slice is there takes the *exact* GGX slice, integrated over the light lobe
-  by a 4-node ring rule (`EXACT_RADIAL`, `EXACT_AZIMUTHS`). "Much sharper": λ_j ≥
+  by a ring rule on the light lobe: 4 nodes, or 3 × 8 where the lobe is less than
+  `EXACT_FINE_RATIO` × sharper than the slice (`_sharpness_ratio`). "Much sharper": λ_j ≥
   `exact_ratio` × the slice's local sharpness at the lobe (1/α² at the mirror direction,
-  falling as 4/θ² into the tail, `_exact_pairs`). Exact pairs are culled only below the
+  falling as 4/θ² into the tail). Exact pairs are culled only below the
   horizon, not by the tail: a sun deep in it still counts. On the demo pebble (48², MC
   1024 spp) this took GGX α 0.1 from 11.3 % to 0.9 % and α 0.3 from 5.7 % to 0.9 %, the
   level of the light fit and the reference's noise; one glossy point (n = +Y, view 40°,
@@ -117,7 +118,10 @@ PRESETS: dict[str, Quality] = {
 # Gauss–Laguerre nodes in u = λ(1 − cos θ) (weight e^{−u}) × uniform azimuths: the quadrature of
 # a sharp light lobe against the exact BRDF. One ring at u = 1 is exact to second order in the
 # tangent plane; on the demo 2 × 4 and 4 × 8 nodes gave the same errors at 2–6 × the time.
-EXACT_RADIAL, EXACT_AZIMUTHS = 1, 4
+# Ring rules (Gauss–Laguerre radial nodes × azimuths) of the exact route: the coarse one where
+# the light lobe is ≥ EXACT_FINE_RATIO × sharper than the slice there, the fine one below.
+EXACT_COARSE, EXACT_FINE = (1, 4), (3, 8)
+EXACT_FINE_RATIO = 16.0
 
 
 def _quality(quality: str | Quality) -> Quality:
@@ -271,46 +275,78 @@ def _ggx_lobes(surface: Surface, lobes: int):
     return xi, lam, mu[..., 0]
 
 
-def _exact_specular(
-    n: Float[Tensor, "p 3"], wo: Float[Tensor, "p 3"], alpha: Float[Tensor, "p"],
-    xi: Float[Tensor, "j 3"], lam: Float[Tensor, "j"],
-) -> Float[Tensor, "p j"]:
-    """∫ G_j(ω) f(ω, ωo)(n·ω)⁺ dω for unit-amplitude light lobes (ξ_j, λ_j) and the exact GGX
-    slice (specular 1) at each point, by the lobe's own quadrature (`EXACT_RADIAL` ×
-    `EXACT_AZIMUTHS` nodes; the lobe's mass beyond u = 2λ, below e^{−2λ}, is not counted)."""
-    u, w = (torch.as_tensor(a, dtype=lam.dtype, device=lam.device) for a in np.polynomial.laguerre.laggauss(EXACT_RADIAL))
-    phi = (torch.arange(EXACT_AZIMUTHS, dtype=lam.dtype, device=lam.device) + 0.5) * (2 * math.pi / EXACT_AZIMUTHS)
+def _ring_nodes(
+    xi: Float[Tensor, "j 3"], lam: Float[Tensor, "j"], rule: tuple[int, int]
+) -> tuple[Float[Tensor, "j q 3"], Float[Tensor, "j q"]]:
+    """Nodes and weights of a ring rule on unit-amplitude SG lobes: `rule` = (Gauss–Laguerre
+    nodes in u = λ(1 − ω·ξ), azimuths), so Σ_q w_q f(ω_q) ≈ ∫ G_j f (the lobe's mass beyond
+    u = 2λ, below e^{−2λ}, is not counted)."""
+    radial, azimuths = rule
+    u, w = (torch.as_tensor(a, dtype=lam.dtype, device=lam.device) for a in np.polynomial.laguerre.laggauss(radial))
+    phi = (torch.arange(azimuths, dtype=lam.dtype, device=lam.device) + 0.5) * (2 * math.pi / azimuths)
     cos = (1.0 - u / lam[:, None]).clamp(-1.0, 1.0)  # [j, r]
     sin = (1.0 - cos * cos).clamp_min(0.0).sqrt()
     basis = frame(xi)  # [j, 3, 3]: tangent, bitangent, axis
     ring = torch.stack([torch.cos(phi), torch.sin(phi)], -1) @ basis[:, :, :2].transpose(-1, -2)  # [j, a, 3]
-    nodes = (cos[:, :, None, None] * xi[:, None, None] + sin[:, :, None, None] * ring[:, None]).reshape(-1, 3)
-    # components in each point's frame (z = n): three [p, q] matrix products
+    nodes = cos[:, :, None, None] * xi[:, None, None] + sin[:, :, None, None] * ring[:, None]  # [j, r, a, 3]
+    weights = ((2 * math.pi / lam)[:, None] * (w / azimuths)[None])[:, :, None].expand(-1, -1, azimuths)
+    return nodes.reshape(len(lam), -1, 3), weights.reshape(len(lam), -1)
+
+
+def _exact_specular(
+    n: Float[Tensor, "p 3"], wo: Float[Tensor, "p 3"], alpha: Float[Tensor, "p"],
+    xi: Float[Tensor, "j 3"], lam: Float[Tensor, "j"], rule: tuple[int, int] = EXACT_COARSE,
+) -> Float[Tensor, "p j"]:
+    """∫ G_j(ω) f(ω, ωo)(n·ω)⁺ dω for unit-amplitude light lobes (ξ_j, λ_j) and the exact GGX
+    slice (specular 1) at every point, by the lobes' ring rule (`_ring_nodes`)."""
+    nodes, weights = _ring_nodes(xi, lam, rule)
+    # components in each point's frame (z = n): three [p, j·q] matrix products
     local = frame(n).transpose(-1, -2)  # [p, 3 (t, b, n), 3]
     p = n.shape[0]
-    x, y, z = (local.reshape(3 * p, 3) @ nodes.T).reshape(p, 3, -1).unbind(1)
+    x, y, z = (local.reshape(3 * p, 3) @ nodes.reshape(-1, 3).T).reshape(p, 3, -1).unbind(1)
     o = (local @ wo[:, :, None])[..., 0]  # [p, 3]
     f = mf.ggx_cosine_slice((x, y, z), tuple(o[:, k, None] for k in range(3)), alpha[:, None])
-    weights = (2 * math.pi / lam)[:, None] * (w / EXACT_AZIMUTHS)[None]  # [j, r]
-    return (f.reshape(p, len(lam), EXACT_RADIAL, EXACT_AZIMUTHS).sum(-1) * weights).sum(-1)
+    return (f.reshape(p, *weights.shape) * weights).sum(-1)
 
 
-def _exact_pairs(xi: Tensor, lam: Tensor, mirror: Tensor, alpha: Tensor, q: Quality) -> Tensor:
-    """Mask `[p, J]` of the (point, light lobe) pairs shaded with the exact BRDF (float64 in:
-    light lobes `xi [J, 3]`, `lam [J]`; the points' mirror directions `[p, 3]` and GGX `alpha [p]`).
+def _exact_specular_paired(
+    n: Float[Tensor, "m 3"], wo: Float[Tensor, "m 3"], alpha: Float[Tensor, "m"],
+    nodes: Float[Tensor, "m q 3"], weights: Float[Tensor, "m q"],
+) -> Float[Tensor, "m"]:
+    """`_exact_specular` for m (point, lobe) pairs, row by row: point i with the ring rule
+    (`_ring_nodes`) of its own lobe."""
+    local = frame(n).transpose(-1, -2)  # [m, 3, 3]
+    # multiply-adds of the node components: 2.6× faster here than a sum over the last axis
+    # of size 3, and faster than batched [q, 3] @ [3, 3] products
+    nx, ny, nz = nodes.unbind(-1)
+    x, y, z = (nx * local[:, k, 0, None] + ny * local[:, k, 1, None] + nz * local[:, k, 2, None] for k in range(3))
+    o = (local @ wo[:, :, None])[..., 0]
+    f = mf.ggx_cosine_slice((x, y, z), tuple(o[:, k, None] for k in range(3)), alpha[:, None])
+    return (f * weights).sum(-1)
+
+
+def _sharpness_ratio(xi: Tensor, lam: Tensor, mirror: Tensor, alpha: Tensor) -> Tensor:
+    """`[p, J]` how many times sharper light lobe j (`xi [J, 3]`, `lam [J]`) is than the GGX
+    slice of each point (its mirror direction `[p, 3]`, `alpha [p]`) at the lobe, float64.
 
     Around the mirror direction the GGX slice falls like (1 + θ²/(4α²))⁻² (D's Cauchy-squared
     in θ ≈ 2θ_h), whose log-curvature — the slice's local sharpness — is λ_B / (1 + λ_B θ²/4)
     with λ_B = 1/α²: λ_B at the core, 4/θ² in the power-law tail. A pair goes exact where the
-    light lobe is `exact_ratio` × sharper than that; a broad lobe qualifies only far into the
-    tail, where even 4 nodes beat the SG lobes' missing tail (a pure sky, α 0.1, view 70°:
-    15.7 % → 4.9 % against the exact slice). The tail is not culled: a sun 10⁴ × the
-    sky at 10⁻⁴ of the slice's peak still counts (the amplitudes are unknown here), and on the
-    demo sky a 10⁻³ tail cull lost half of a glossy point's radiance."""
+    ratio is ≥ `exact_ratio`; a broad lobe qualifies only far into the tail (a pure sky, α 0.1,
+    view 70°: 15.7 % → 4.9 % against the exact slice with 4 nodes). The tail is not culled: a
+    sun 10⁴ × the sky at 10⁻⁴ of the slice's peak still counts (the amplitudes are unknown
+    here), and on the demo sky a 10⁻³ tail cull lost half of a glossy point's radiance.
+
+    The ratio also picks the ring rule: the slice varies across a lobe only ~4× sharper than
+    it, where 4 nodes miss by several % (bench brdf, worst map, α 0.1 at view 70°: 14.7 % with
+    4 nodes, 1.7–1.9 % with 3 × 12 or 3 × 8 nodes below a ratio of 16, no better below 64 or
+    256; two radial nodes left 1.4–1.6 % on level-3 lobes where three leave 0.4 %), so pairs
+    below `EXACT_FINE_RATIO` take `EXACT_FINE`, pair by pair (per block column, the rule
+    would cover 4× more pairs than need it)."""
     core = 1.0 / alpha.square()[:, None]  # [p, 1]
     theta = torch.acos((mirror @ xi.T).clamp(-1.0, 1.0))  # [p, J]
     spread = 1.0 + core * theta.square() / 4.0
-    return lam[None] * spread >= q.exact_ratio * core
+    return lam[None] * spread / core
 
 
 def _visible(V: Tensor | None, idx: Tensor, tol: float) -> Tensor | None:
@@ -349,7 +385,7 @@ def precompute(
     front = ((n * surface.view).sum(-1) > 0).to(dtype)
     lam_d, xi_d = lam.detach().double(), xi.detach().double()
     reach_d = _reach(lam_d, q.cull_tol)
-    counts = {"diffuse_pairs": 0, "specular_pairs": 0, "exact_pairs": 0, "visibility_blocks_skipped": 0, "blocks": 0}
+    counts = {"diffuse_pairs": 0, "specular_pairs": 0, "exact_pairs": 0, "exact_fine_pairs": 0, "visibility_blocks_skipped": 0, "blocks": 0}
     one = torch.ones((), dtype=dtype, device=device)
     step = max(1, min(BLOCK_POINTS, BLOCK_PAIRS // max(J, 1)))
 
@@ -382,8 +418,8 @@ def precompute(
             idx = order[s : s + step]
             # exact BRDF for the pairs where the slice is smooth across the light lobe (module
             # notes): the lobe is `exact_ratio` × sharper than the slice's local sharpness there
-            use = _exact_pairs(xi_d, lam_d, mirror[idx], surface.alpha[idx].detach().double(), q)  # [p, J]
-            use &= _above_some_horizon(xi_d, reach_d, n[idx])[None]
+            ratio = _sharpness_ratio(xi_d, lam_d, mirror[idx], surface.alpha[idx].detach().double())  # [p, J]
+            use = (ratio >= q.exact_ratio) & _above_some_horizon(xi_d, reach_d, n[idx])[None]
             exact = torch.nonzero(use.any(0)).flatten()
             only_exact = use.all(0)
             # each BRDF lobe k keeps its own lobes; the block's columns are their union
@@ -403,9 +439,17 @@ def precompute(
                 counts["specular_pairs"] += len(idx) * len(keep)
             if len(exact):
                 E = _exact_specular(n[idx], surface.view[idx], surface.alpha[idx], xi[exact], lam[exact])
+                # the pairs whose lobe is only a few times sharper than the slice: fine rule
+                fine = torch.nonzero(use[:, exact] & (ratio[:, exact] < EXACT_FINE_RATIO))
+                if len(fine):
+                    i, j = idx[fine[:, 0]], fine[:, 1]
+                    nodes, weights = _ring_nodes(xi[exact], lam[exact], EXACT_FINE)
+                    E = E.index_put((fine[:, 0], j), _exact_specular_paired(
+                        n[i], surface.view[i], surface.alpha[i], nodes[j], weights[j]))
                 at = torch.searchsorted(union, exact)
                 S = S.index_copy(1, at, torch.where(use[:, exact].to(device), E, S[:, at]))
                 counts["exact_pairs"] += int(use.sum())
+                counts["exact_fine_pairs"] += int((use & (ratio < EXACT_FINE_RATIO)).sum())
             S = S * front[idx, None]
             rows = _visible(V, idx, q.visibility_tol)
             if rows is not None:
@@ -422,7 +466,8 @@ def precompute(
             saved_s = 1.0 - counts["specular_pairs"] / (P * J * q.brdf_lobes)
             left_out.append(f"specular: {100 * saved_s:.1f} % of point × lobe × BRDF-lobe SG products culled or"
                             f" replaced by the exact BRDF on {100 * counts['exact_pairs'] / (P * J):.1f} % of point × lobe"
-                            f" pairs (light lobes ≥ {q.exact_ratio:g} × sharper than the slice there)")
+                            f" pairs (light lobes ≥ {q.exact_ratio:g} × sharper than the slice there;"
+                            f" {100 * counts['exact_fine_pairs'] / (P * J):.1f} % on the fine rule)")
     if V is None:
         left_out.append("visibility: none given (unoccluded)")
     elif counts["visibility_blocks_skipped"]:

@@ -234,3 +234,28 @@ def test_a_sun_deep_in_the_glossy_tail_is_not_culled():
     sg_only = shading.shade(surface, xi, lam, mu, quality=dataclasses.replace(shading.PRESETS["default"], exact_ratio=math.inf))
     assert float((out - ref).abs().max() / ref.abs().max()) < 0.02
     assert float((sg_only - ref).abs().max() / ref.abs().max()) > 0.05  # measured 10 %
+
+
+def test_grid_lobes_near_the_core_take_the_fine_ring_rule(monkeypatch):
+    """Glossy points at a 70° view lit by level-3 grid lobes (λ 490) within 60° of the mirror
+    direction: all are ≥ `exact_ratio` × sharper than the α 0.1 slice, but those near its core
+    only a few times, where the slice varies across the lobe: the fine 3 × 12 rule matches
+    brute-force quadrature, the 4-node rule misses by several %."""
+    from relight.brdf import microfacet as mf
+    from relight.lighting import fit
+
+    g = torch.Generator().manual_seed(4)
+    n = torch.tensor([[0.0, 1.0, 0.0]] * 2, dtype=F64)
+    wo = normalize(torch.tensor([[0.9397, 0.3420, 0.0], [0.0, 0.3420, 0.9397]], dtype=F64))  # 70° views
+    surface = shading.Surface(n, wo, torch.zeros(2, 1, dtype=F64), torch.ones(2, 1, dtype=F64), torch.tensor([0.1, 0.1], dtype=F64))
+    xi, lam = fit.level_lobes(3)
+    near = ((xi @ mf.reflect(wo, n).T) > 0.5).any(1)
+    xi, lam = xi[near], lam[near]
+    mu = torch.rand(len(lam), 1, dtype=F64, generator=g).expand(-1, 3)
+    ref = _exact_brdf_quadrature(surface, xi, lam, mu, rows=200)
+    err = lambda v: float(((v - ref).norm(dim=-1) / ref.norm(dim=-1)).max())  # noqa: E731
+    fine = shading.shade(surface, xi, lam, mu, quality="default")
+    monkeypatch.setattr(shading, "EXACT_FINE_RATIO", 0.0)
+    coarse = shading.shade(surface, xi, lam, mu, quality="default")
+    assert err(fine) < 0.01
+    assert err(coarse) > 3 * err(fine)
