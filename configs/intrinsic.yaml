@@ -1,10 +1,11 @@
 # relight intrinsic: single-image decomposition (relight/intrinsic/optimise.py, IntrinsicConfig).
 # Use: relight intrinsic IMAGE --mask MASK --out DIR --config configs/intrinsic.yaml [--set key=value ...]
-# Values below are the defaults (tuned on mit-Laboratory, see experiments/results/intrinsic.md).
+# Values below are the defaults (tuned on both training sets, see experiments/results/intrinsic.md).
 
 # Working resolution: the mask's bounding box is downscaled so its longer side is at most this
-# many pixels (never upscaled); outputs are always at the input size.
-max_size: 64
+# many pixels (never upscaled); outputs are always at the input size. 96 scored best on both
+# training sets (64 and 128 worse, relight/intrinsic/optimise.py notes), at about twice 64's time.
+max_size: 96
 # Working pixels of margin kept around the mask's bounding box (room for the contour).
 margin: 2
 # Height pyramid levels (level 0 = working resolution, each next one half the size).
