@@ -295,11 +295,10 @@ def _ring_nodes(
 
 def _exact_specular(
     n: Float[Tensor, "p 3"], wo: Float[Tensor, "p 3"], alpha: Float[Tensor, "p"],
-    xi: Float[Tensor, "j 3"], lam: Float[Tensor, "j"], rule: tuple[int, int] = EXACT_COARSE,
+    nodes: Float[Tensor, "j q 3"], weights: Float[Tensor, "j q"],
 ) -> Float[Tensor, "p j"]:
-    """∫ G_j(ω) f(ω, ωo)(n·ω)⁺ dω for unit-amplitude light lobes (ξ_j, λ_j) and the exact GGX
-    slice (specular 1) at every point, by the lobes' ring rule (`_ring_nodes`)."""
-    nodes, weights = _ring_nodes(xi, lam, rule)
+    """∫ G_j(ω) f(ω, ωo)(n·ω)⁺ dω for unit-amplitude light lobes and the exact GGX slice
+    (specular 1) at every point, by the lobes' ring rule (`_ring_nodes`)."""
     # components in each point's frame (z = n): three [p, j·q] matrix products
     local = frame(n).transpose(-1, -2)  # [p, 3 (t, b, n), 3]
     p = n.shape[0]
@@ -414,6 +413,9 @@ def precompute(
         bxi_d, blam_d = normalize(bxi.detach().double()), blam.detach().double()
         mirror = mf.reflect(surface.view.detach().double(), n.detach().double())
         order = _morton_order(bxi_d[:, 0])
+        # the exact route's ring rules on every lobe, once (they do not depend on the point)
+        coarse = _ring_nodes(xi, lam, EXACT_COARSE)
+        fine_nodes, fine_weights = _ring_nodes(xi, lam, EXACT_FINE)
         for s in range(0, P, step):
             idx = order[s : s + step]
             # exact BRDF for the pairs where the slice is smooth across the light lobe (module
@@ -438,14 +440,13 @@ def precompute(
                 S = S.index_add(1, torch.searchsorted(union, keep), pair)
                 counts["specular_pairs"] += len(idx) * len(keep)
             if len(exact):
-                E = _exact_specular(n[idx], surface.view[idx], surface.alpha[idx], xi[exact], lam[exact])
+                E = _exact_specular(n[idx], surface.view[idx], surface.alpha[idx], *(r[exact] for r in coarse))
                 # the pairs whose lobe is only a few times sharper than the slice: fine rule
                 fine = torch.nonzero(use[:, exact] & (ratio[:, exact] < EXACT_FINE_RATIO))
                 if len(fine):
-                    i, j = idx[fine[:, 0]], fine[:, 1]
-                    nodes, weights = _ring_nodes(xi[exact], lam[exact], EXACT_FINE)
-                    E = E.index_put((fine[:, 0], j), _exact_specular_paired(
-                        n[i], surface.view[i], surface.alpha[i], nodes[j], weights[j]))
+                    i, j = idx[fine[:, 0]], exact[fine[:, 1]]
+                    E = E.index_put((fine[:, 0], fine[:, 1]), _exact_specular_paired(
+                        n[i], surface.view[i], surface.alpha[i], fine_nodes[j], fine_weights[j]))
                 at = torch.searchsorted(union, exact)
                 S = S.index_copy(1, at, torch.where(use[:, exact].to(device), E, S[:, at]))
                 counts["exact_pairs"] += int(use.sum())
