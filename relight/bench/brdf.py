@@ -28,6 +28,7 @@ the map is one SG light (λ matched to the cell size, μ = L·ΔΩ/∫G), so the
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import sys
@@ -43,6 +44,8 @@ ALPHAS = [0.02, 0.05, 0.1, 0.2, 0.4, 0.8]
 EXPONENTS = [1.0, 10.0, 100.0, 1000.0]
 VIEWS = [0, 10, 20, 30, 40, 50, 60, 70, 75, 80, 85]
 LOBES = [1, 2, 3, 4]
+# the renderer's route is measured with these presets' exact-route settings (shading.PRESETS)
+ROUTE_PRESETS = ("default", "high")
 # model name -> (scalar parameter or None, values)
 SWEEP = {
     "lambert": (None, [None]),
@@ -213,9 +216,10 @@ def slice_errors(
     return out
 
 
-def renderer_route(maps: torch.Tensor, alphas, views, azimuths: int, lobes) -> dict:
+def renderer_route(maps: torch.Tensor, alphas, views, azimuths: int, lobes, preset: str = "default") -> dict:
     """What the renderer does with the GGX slice (`relight.render.shading`: SG products for
-    broad light lobes, the exact slice for light lobes much sharper than it), measured per map
+    broad light lobes, the exact slice for light lobes much sharper than it; `preset`'s exact
+    ratio and oblique-view setting, with K lobes and no culling beyond 1e-3), measured per map
     on the map's fitted SRBF light (levels 0–3 + peaks, `lighting.fit.fit`). The reference is
     the exact slice integrated against that same light, rendered as pixel averages on the
     map's grid (`fit.render`; lobes sharper than a pixel on their own lobe-following 8 × 16 product rule,
@@ -261,8 +265,8 @@ def renderer_route(maps: torch.Tensor, alphas, views, azimuths: int, lobes) -> d
     exact = (exact + torch.stack(peaks, 1)).clamp_min(1e-300)
     errors, shade_s = [], 0.0
     for k in lobes:
-        q = shading.Quality(f"route K={k}", cull_tol=1e-3, energy_tol=0.0, visibility_tol=0.0, brdf_lobes=k,
-                            exact_ratio=shading.PRESETS["default"].exact_ratio)
+        q = dataclasses.replace(shading.PRESETS[preset], name=f"route {preset} K={k}", cull_tol=1e-3,
+                                energy_tol=0.0, visibility_tol=0.0, brdf_lobes=k)
         per_map = []
         for i, light in enumerate(lights):
             t0 = time.perf_counter()
@@ -444,7 +448,7 @@ def run(args: argparse.Namespace) -> dict:
     sweep_s = time.perf_counter() - t0
     timings = {m: _timings(m, lobes, values[m][len(values[m]) // 2]) for m in models}
     summary = target_summary(rows)
-    route = renderer_route(maps, alphas, views, args.azimuths, lobes) if "ggx" in models else None
+    routes = {p: renderer_route(maps, alphas, views, args.azimuths, lobes, p) for p in ROUTE_PRESETS} if "ggx" in models else {}
     load = os.getloadavg()
 
     ks = " / ".join(str(k) for k in lobes)
@@ -479,15 +483,15 @@ def run(args: argparse.Namespace) -> dict:
         medians = " / ".join(f"{100 * entry[key]['median_of_medians']:.2f}%"
                              for key in ("rendered", "peaks_exact", "horizon_clipped"))
         target_lines.append(f"| {entry['lobes']} | {' | '.join(cells)} | {medians} |")
-    route_lines, route_data = [], None
-    if route is not None:
+    route_lines, route_data = [], {}
+    for preset, route in routes.items():
         err = route["error"]  # [K, A, V, M]
         in_target = [i for i, v in enumerate(views) if v <= 70]
-        route_lines = [
-            "Renderer route (`relight.render.shading`, default preset's exact ratio: SG lobes for broad light "
-            "lobes, the exact slice for sharp ones) on each map's fitted SRBF light, against the exact slice "
-            f"under the same light (fits {route['fit_s']:.1f} s, shading {route['shade_s']:.1f} s); worst map "
-            "over views ≤ 70° and azimuths:", "",
+        route_lines += [
+            f"Renderer route, `{preset}` preset (`relight.render.shading`: SG lobes for broad light lobes, the"
+            " exact slice for sharp ones, and with `oblique_cos` slice-following nodes at oblique views) on each"
+            " map's fitted SRBF light, against the exact slice under the same light (fits"
+            f" {route['fit_s']:.1f} s, shading {route['shade_s']:.1f} s); worst map over views ≤ 70° and azimuths:", "",
             f"| α | K = {ks}: worst map (view°, map) | median map |", "|---|---|---|",
         ]
         for a_i, a in enumerate(alphas):
@@ -499,8 +503,9 @@ def run(args: argparse.Namespace) -> dict:
                 cells.append(f"{100 * float(block.max()):.2f}% ({views[in_target[v_i] if in_target else v_i]:g}, {names[m_i]})")
                 medians.append(f"{100 * float(block.amax(0).median()):.2f}%")
             route_lines.append(f"| {a:g} | {' / '.join(cells)} | {' / '.join(medians)} |")
-        route_data = {"alphas": alphas, "views": views, "lobes": lobes, "error": err.tolist(),
-                      "fit_s": route["fit_s"], "shade_s": route["shade_s"]}
+        route_lines.append("")
+        route_data[preset] = {"alphas": alphas, "views": views, "lobes": lobes, "error": err.tolist(),
+                              "fit_s": route["fit_s"], "shade_s": route["shade_s"]}
     time_lines = [
         f"| model | exact evaluate s/1M points | to_sg s/1M points, K = {ks} | to_sg s/1M lobes |",
         "|---|---|---|---|",
@@ -534,7 +539,7 @@ def run(args: argparse.Namespace) -> dict:
         "lambert_radiance": {"normals": normals.tolist(), "rel_err": diffuse.tolist()},
         "timings": timings,
         "sweep_s": sweep_s,
-        "renderer_route": route_data,
+        "renderer_route": route_data,  # by preset
     }
     paths = write_results(args.out, "brdf", data, markdown)
     png = Path(args.out) / "brdf.png"

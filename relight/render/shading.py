@@ -23,6 +23,15 @@ Outgoing radiance at a point (normal n, view ωo) under an SG light `L = Σ_j G(
   level of the light fit and the reference's noise; one glossy point (n = +Y, view 40°,
   α 0.1) under the demo sky is within 0.7 % of brute-force quadrature, where SG products
   alone give half its radiance. The SG lobes still carry the pairs near the slice's core.
+- Oblique views (`Quality.oblique_cos`, on in `high`): beyond it the isotropic SG lobes miss
+  the slice, squeezed by cos θo across the plane of incidence and clipped at the horizon. The
+  pairs left to them (light lobes broader than `exact_ratio` × the slice) are integrated on
+  nodes that follow the slice instead (`_slice_specular`: 8 × 8 stratified visible-normal
+  samples per point, where the slice over the density is Smith's G1), and the fine-rule ratio
+  of the exact pairs counts the squeeze (× cos²θo). On bench brdf's worst maps (K = 3, views
+  ≤ 70°, 8 azimuths; aristea_wreck_puresky, drachenfels_cellar, brown_photostudio_07): α 0.1
+  8.6 % → 3.8 %, α 0.2 7.1 % → 2.2 %, α 0.4 3.0 % → 2.5 %, at +50–70 % precompute, hence
+  not in `default`.
 - Visibility `V [P, J]` is the visible fraction of light lobe j at each point (from
   `relight.visibility`), i.e. the triple product in the per-lobe form; None means unoccluded.
 
@@ -108,20 +117,26 @@ class Quality:
     # pairs whose light lobe is this many times sharper than the BRDF slice at the lobe take
     # the exact BRDF (module notes); inf: SG products only
     exact_ratio: float = math.inf
+    # points viewed beyond this n·ωo (None: off) replace SG products by the exact slice on
+    # slice-following nodes, and their exact pairs count the slice as squeezed (module notes)
+    oblique_cos: float | None = None
 
 
 PRESETS: dict[str, Quality] = {
     "draft": Quality("draft", cull_tol=1e-2, energy_tol=1e-4, visibility_tol=1e-2, brdf_lobes=1, exact_ratio=16.0),
     "default": Quality("default", cull_tol=1e-3, energy_tol=1e-6, visibility_tol=1e-3, brdf_lobes=3, exact_ratio=4.0),
-    "high": Quality("high", cull_tol=1e-6, energy_tol=0.0, visibility_tol=0.0, brdf_lobes=4, exact_ratio=2.0),
+    "high": Quality("high", cull_tol=1e-6, energy_tol=0.0, visibility_tol=0.0, brdf_lobes=4, exact_ratio=4.0,
+                    oblique_cos=0.9),
 }
-# Gauss–Laguerre nodes in u = λ(1 − cos θ) (weight e^{−u}) × uniform azimuths: the quadrature of
-# a sharp light lobe against the exact BRDF. One ring at u = 1 is exact to second order in the
-# tangent plane; on the demo 2 × 4 and 4 × 8 nodes gave the same errors at 2–6 × the time.
-# Ring rules (Gauss–Laguerre radial nodes × azimuths) of the exact route: the coarse one where
-# the light lobe is ≥ EXACT_FINE_RATIO × sharper than the slice there, the fine one below.
+# Ring rules of the exact route: Gauss–Laguerre nodes in u = λ(1 − cos θ) (weight e^{−u}) ×
+# uniform azimuths on the light lobe. One ring at u = 1 is exact to second order in the tangent
+# plane and serves lobes ≥ EXACT_FINE_RATIO × sharper than the slice there; the fine rule the
+# others (`_sharpness_ratio`).
 EXACT_COARSE, EXACT_FINE = (1, 4), (3, 8)
 EXACT_FINE_RATIO = 16.0
+# Slice-following nodes per point (SLICE_SIDE² stratified visible-normal samples) for the broad
+# light lobes at oblique views (`Quality.oblique_cos`, `_slice_specular`).
+SLICE_SIDE = 8
 
 
 def _quality(quality: str | Quality) -> Quality:
@@ -324,6 +339,27 @@ def _exact_specular_paired(
     return (f * weights).sum(-1)
 
 
+def _slice_specular(
+    n: Float[Tensor, "p 3"], wo: Float[Tensor, "p 3"], alpha: Float[Tensor, "p"],
+    xi: Float[Tensor, "j 3"], lam: Float[Tensor, "j"], side: int,
+) -> Float[Tensor, "p j"]:
+    """`_exact_specular` on nodes that follow the *slice*: side² stratified samples of the
+    visible-normal distribution (`microfacet.sample_ggx_visible`), where the cosine-weighted
+    slice over the density is Smith's G1(ωi) (Fresnel 1), and the unit-amplitude lobes are
+    evaluated there. For light lobes broader than the slice."""
+    u = (torch.arange(side, dtype=n.dtype, device=n.device) + 0.5) / side
+    u = torch.stack(torch.meshgrid(u, u, indexing="ij"), -1).reshape(-1, 2)  # [q, 2]
+    q = u.shape[0]
+    p = n.shape[0]
+    h = mf.sample_ggx_visible(n[:, None].expand(p, q, 3), wo[:, None].expand(p, q, 3),
+                              alpha[:, None].expand(p, q), u[None].expand(p, q, 2))
+    wi = 2.0 * (wo[:, None] * h).sum(-1, keepdim=True) * h - wo[:, None]  # [p, q, 3]
+    c = (wi * n[:, None]).sum(-1)
+    g1 = mf.ggx_g1(c, (1.0 - c * c).clamp_min(0.0), alpha[:, None])  # 0 below the horizon
+    values = torch.exp(lam * ((wi @ xi.T).clamp(max=1.0) - 1.0))  # [p, q, j]
+    return (g1[..., None] * values).sum(1) / q
+
+
 def _sharpness_ratio(xi: Tensor, lam: Tensor, mirror: Tensor, alpha: Tensor) -> Tensor:
     """`[p, J]` how many times sharper light lobe j (`xi [J, 3]`, `lam [J]`) is than the GGX
     slice of each point (its mirror direction `[p, 3]`, `alpha [p]`) at the lobe, float64.
@@ -413,6 +449,10 @@ def precompute(
         bxi_d, blam_d = normalize(bxi.detach().double()), blam.detach().double()
         mirror = mf.reflect(surface.view.detach().double(), n.detach().double())
         order = _morton_order(bxi_d[:, 0])
+        # at oblique views the slice is squeezed across the plane of incidence by cos θo, its
+        # sharpness there ∝ 1/cos²θo: the fine rule's ratio counts it (Quality.oblique_cos)
+        cos_view = (surface.view.detach() * n.detach()).sum(-1).double().clamp(0.0, 1.0)
+        squeeze = cos_view.square() if q.oblique_cos is not None else torch.ones_like(cos_view)
         # the exact route's ring rules on every lobe, once (they do not depend on the point)
         coarse = _ring_nodes(xi, lam, EXACT_COARSE)
         fine_nodes, fine_weights = _ring_nodes(xi, lam, EXACT_FINE)
@@ -439,10 +479,17 @@ def precompute(
                 pair = sg.hemisphere_integral(p_xi, p_lam, p_log_mu.exp(), n[idx][:, None])
                 S = S.index_add(1, torch.searchsorted(union, keep), pair)
                 counts["specular_pairs"] += len(idx) * len(keep)
+            if q.oblique_cos is not None:
+                # at oblique views the isotropic SG lobes miss the squeezed, horizon-clipped
+                # slice: the pairs left to them take the slice-following nodes instead
+                oblique = torch.nonzero(cos_view[idx] < q.oblique_cos).flatten()
+                if len(oblique) and len(union):  # (the exact pairs among them are overwritten below)
+                    S = S.index_copy(0, oblique, _slice_specular(
+                        n[idx[oblique]], surface.view[idx[oblique]], surface.alpha[idx[oblique]], xi[union], lam[union], SLICE_SIDE))
             if len(exact):
                 E = _exact_specular(n[idx], surface.view[idx], surface.alpha[idx], *(r[exact] for r in coarse))
                 # the pairs whose lobe is only a few times sharper than the slice: fine rule
-                fine = torch.nonzero(use[:, exact] & (ratio[:, exact] < EXACT_FINE_RATIO))
+                fine = torch.nonzero(use[:, exact] & ((ratio * squeeze[idx, None])[:, exact] < EXACT_FINE_RATIO))
                 if len(fine):
                     i, j = idx[fine[:, 0]], exact[fine[:, 1]]
                     E = E.index_put((fine[:, 0], fine[:, 1]), _exact_specular_paired(
@@ -450,7 +497,7 @@ def precompute(
                 at = torch.searchsorted(union, exact)
                 S = S.index_copy(1, at, torch.where(use[:, exact].to(device), E, S[:, at]))
                 counts["exact_pairs"] += int(use.sum())
-                counts["exact_fine_pairs"] += int((use & (ratio < EXACT_FINE_RATIO)).sum())
+                counts["exact_fine_pairs"] += len(fine)
             S = S * front[idx, None]
             rows = _visible(V, idx, q.visibility_tol)
             if rows is not None:

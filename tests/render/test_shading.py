@@ -56,7 +56,7 @@ def _quadrature_sg_model(surface, xi, lam, mu, lobes):
 @pytest.mark.parametrize("preset", ["draft", "high"])
 def test_shade_matches_quadrature_of_the_same_sg_model(preset):
     surface, (xi, lam, mu) = _points(), _light()
-    q = dataclasses.replace(shading.PRESETS[preset], exact_ratio=math.inf)  # SG products only
+    q = dataclasses.replace(shading.PRESETS[preset], exact_ratio=math.inf, oblique_cos=None)  # SG products only
     out = shading.shade(surface, xi, lam, mu, quality=q)
     ref = _quadrature_sg_model(surface, xi, lam, mu, q.brdf_lobes)
     # what remains is the clamped-cosine (≤ 0.3 %) and hemisphere (≤ 0.5 % of a lobe) closed forms
@@ -183,8 +183,8 @@ def test_float32_matches_float64_on_stiff_lobes():
     torch.testing.assert_close(out.double(), ref, rtol=2e-3, atol=1e-5 * float(ref.abs().max()))
 
 
-@pytest.mark.parametrize("exact_ratio", [math.inf, 1e-3])
-def test_gradients_match_finite_differences_float64(exact_ratio):
+@pytest.mark.parametrize("exact_ratio, oblique_cos", [(math.inf, None), (1e-3, None), (4.0, 1.0)])
+def test_gradients_match_finite_differences_float64(exact_ratio, oblique_cos):
     surface, (xi, lam, mu) = _points(3), _light(3)
     surface.alpha = surface.alpha.clone().requires_grad_(True)
     surface.albedo = surface.albedo.clone().requires_grad_(True)
@@ -193,7 +193,8 @@ def test_gradients_match_finite_differences_float64(exact_ratio):
     lam = lam.clone().requires_grad_(True)
     mu = mu.clone().requires_grad_(True)
     V = torch.full((3, 3), 0.7, dtype=F64, requires_grad=True)
-    q = shading.Quality("exact", 1e-300, 0.0, 0.0, 2, exact_ratio)  # inf: SG products; 1e-3: exact BRDF
+    # inf: SG products; 1e-3: exact BRDF; oblique 1: slice-following nodes at every view
+    q = shading.Quality("exact", 1e-300, 0.0, 0.0, 2, exact_ratio, oblique_cos)
 
     def f(xi, lam, mu, albedo, specular, alpha, V):
         s = shading.Surface(surface.normals, surface.view, albedo, specular, alpha)
@@ -259,3 +260,24 @@ def test_grid_lobes_near_the_core_take_the_fine_ring_rule(monkeypatch):
     coarse = shading.shade(surface, xi, lam, mu, quality="default")
     assert err(fine) < 0.01
     assert err(coarse) > 3 * err(fine)
+
+
+def test_broad_lobes_at_oblique_views_take_slice_following_nodes():
+    """70° views at α 0.1 under a sky of level-0–2 grid lobes (all broader than, or about as
+    sharp as, the slice): the isotropic SG lobes miss the squeezed, horizon-clipped slice; the
+    `oblique_cos` route (slice-following nodes, `high` preset) matches brute-force quadrature."""
+    from relight.lighting import fit
+
+    g = torch.Generator().manual_seed(6)
+    n = torch.tensor([[0.0, 1.0, 0.0]] * 2, dtype=F64)
+    wo = normalize(torch.tensor([[0.9397, 0.3420, 0.0], [0.0, 0.3420, 0.9397]], dtype=F64))  # 70° views
+    surface = shading.Surface(n, wo, torch.zeros(2, 1, dtype=F64), torch.ones(2, 1, dtype=F64), torch.tensor([0.1, 0.2], dtype=F64))
+    parts = [fit.level_lobes(level) for level in range(3)]
+    xi, lam = torch.cat([a for a, _ in parts]), torch.cat([s for _, s in parts])
+    mu = torch.rand(len(lam), 1, dtype=F64, generator=g).expand(-1, 3)
+    ref = _exact_brdf_quadrature(surface, xi, lam, mu, rows=200)
+    err = lambda v: float(((v - ref).norm(dim=-1) / ref.norm(dim=-1)).max())  # noqa: E731
+    oblique = shading.shade(surface, xi, lam, mu, quality=dataclasses.replace(shading.PRESETS["default"], oblique_cos=0.9))
+    plain = shading.shade(surface, xi, lam, mu, quality="default")
+    assert err(oblique) < 0.01
+    assert err(plain) > 3 * err(oblique)
