@@ -30,8 +30,9 @@ Outgoing radiance at a point (normal n, view ωo) under an SG light `L = Σ_j G(
   samples per point, where the slice over the density is Smith's G1), and the fine-rule ratio
   of the exact pairs counts the squeeze (× cos²θo). On bench brdf's worst maps (K = 3, views
   ≤ 70°, 8 azimuths; aristea_wreck_puresky, drachenfels_cellar, brown_photostudio_07): α 0.1
-  8.6 % → 3.8 %, α 0.2 7.1 % → 2.2 %, α 0.4 3.0 % → 2.5 %, at +50–70 % precompute, hence
-  not in `default`.
+  8.6 % → 3.8 %, α 0.2 7.1 % → 2.2 %, α 0.4 3.0 % → 2.5 %. It costs +50–70 % precompute at
+  `default`'s tolerances, and 4.5× in `high` (whose 1e-6 cull keeps ~1000 lobes per point:
+  the demo's 256² view went from 13 s to 58 s), hence not in `default`.
 - Visibility `V [P, J]` is the visible fraction of light lobe j at each point (from
   `relight.visibility`), i.e. the triple product in the per-lobe form; None means unoccluded.
 
