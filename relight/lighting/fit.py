@@ -71,7 +71,7 @@ i_l(λ_k) Y_lm(ξ_k)` (Funk–Hecke, `_sg_legendre`) against the map's by pixel 
 shade with the light — clamped cosine and GGX α = 0.1, 0.3 (`_band_weights`) — so that the
 term is the L2 error of the prefiltered maps those kernels see, B = SPECTRAL_BANDS. It is
 quadratic, so the normal equations keep an analytic matrix `A + β Sᵀ diag(w) S` (entries of
-both signs now, hence the |A| scaling of the NNLS). Measured on christmas_photo_studio_07
+both signs now, which the NNLS's scaling by diag(A) and a power-iteration step allows). Measured on christmas_photo_studio_07
 (β = 0, 1, 10, 100): GGX α = 0.3 0.65, 0.49, 0.24, 0.15 %; irradiance 0.59, 0.46, 0.21,
 0.11 %. It saturates there: at the exact optimum (scipy NNLS) β = 1000 gives 0.147 % and
 β = 1e6 with B = 8 (degrees < 8 then matched to 4e-6) 0.114 %. What is left comes from two
@@ -384,9 +384,10 @@ def _blurred(lam: Tensor, blur: float) -> tuple[Tensor, Tensor]:
 
 def _ggx_distribution(cos: Tensor, alpha: float) -> Tensor:
     """GGX `D(h)` at `(n·h)² = (1 + ω·r)/2`, h the half vector of ω and r (0 below r's horizon)."""
+    from relight.brdf import microfacet
+
     nh2 = (0.5 * (1.0 + cos)).clamp_min(0.0)
-    a2 = alpha * alpha
-    d = a2 / (math.pi * (nh2 * (a2 - 1.0) + 1.0) ** 2)
+    d = microfacet.ggx_d(nh2.sqrt(), 1.0 - nh2, torch.full_like(cos, alpha))
     return torch.where(cos > 0.0, d, torch.zeros_like(d))
 
 
@@ -429,12 +430,16 @@ def _sg_legendre(lam: Float[Tensor, "K"], bands: int) -> Float[Tensor, "K L"]:
     return torch.from_numpy(4.0 * math.pi * np.sqrt(math.pi / (2.0 * x)) * ive(order, x))
 
 
+def _degrees(bands: int) -> Tensor:
+    """`[bands²]` the degree l of each SH coefficient (index l(l+1) + m, `sphere.sh`)."""
+    return torch.arange(bands).repeat_interleave(torch.arange(1, 2 * bands, 2))
+
+
 def _spectral_rows(axes: Tensor, lam: Tensor, bands: int) -> Float[Tensor, "K N"]:
     """`[K, bands²]` SH coefficients of the unit-amplitude lobes: `4π e^{−λ} i_l(λ) Y_lm(ξ)`."""
     from relight.sphere import sh
 
-    degree = torch.arange(bands).repeat_interleave(torch.arange(1, 2 * bands, 2))
-    return _sg_legendre(lam, bands)[:, degree] * sh.evaluate(axes, bands)
+    return _sg_legendre(lam, bands)[:, _degrees(bands)] * sh.evaluate(axes, bands)
 
 
 @functools.lru_cache(maxsize=8)
@@ -458,9 +463,8 @@ def _grid_lobes(
     gram = sg.inner_product(axes[:, None], lam_b[:, None], mu_b[:, None], axes[None], lam_b[None], mu_b[None])
     projector = None
     if spectral_weight > 0.0:
-        degree = torch.arange(bands).repeat_interleave(torch.arange(1, 2 * bands, 2))
         rows = _spectral_rows(axes, lam, bands)
-        projector = spectral_weight * rows * _band_weights(bands, SPECTRAL_ALPHAS)[degree]
+        projector = spectral_weight * rows * _band_weights(bands, SPECTRAL_ALPHAS)[_degrees(bands)]
         gram = gram + projector @ rows.T
         projector = projector.to(torch.float32)
     return axes, lam, gram.to(torch.float32), projector, [a.shape[0] for a, _ in parts]
