@@ -469,24 +469,28 @@ def precompute(
             keeps = [_specular_keep(xi_d, lam_d, bxi_d[idx, k], blam_d[idx, k], q.cull_tol) for k in range(q.brdf_lobes)]
             keeps = [keep[~only_exact[keep]] for keep in keeps]
             union = torch.unique(torch.cat([*keeps, exact]))
-            S = torch.zeros(len(idx), len(union), dtype=dtype, device=device)
+            # at oblique views (Quality.oblique_cos) the isotropic SG lobes miss the squeezed,
+            # horizon-clipped slice: those points take slice-following nodes instead, and only
+            # the others get SG products
+            slanted = (cos_view[idx] < q.oblique_cos) if q.oblique_cos is not None else torch.zeros_like(idx, dtype=torch.bool)
+            lobed = torch.nonzero(~slanted).flatten()
+            points = idx[lobed]
+            S = torch.zeros(len(lobed), len(union), dtype=dtype, device=device)
             for k, keep in enumerate(keeps):
                 # log_product stays in the input dtype (product() widens to float64, 5× slower
                 # here); the pair's exponent is ≤ 0 and O(100) at most: float32 keeps ~1e-5.
                 p_xi, p_lam, p_log_mu = sg.log_product(
-                    bxi[idx, k][:, None], blam[idx, k][:, None], log_mu[idx, k][:, None],
+                    bxi[points, k][:, None], blam[points, k][:, None], log_mu[points, k][:, None],
                     xi[keep][None], lam[keep][None], torch.zeros((), dtype=dtype, device=device),
                 )
-                pair = sg.hemisphere_integral(p_xi, p_lam, p_log_mu.exp(), n[idx][:, None])
+                pair = sg.hemisphere_integral(p_xi, p_lam, p_log_mu.exp(), n[points][:, None])
                 S = S.index_add(1, torch.searchsorted(union, keep), pair)
-                counts["specular_pairs"] += len(idx) * len(keep)
-            if q.oblique_cos is not None:
-                # at oblique views the isotropic SG lobes miss the squeezed, horizon-clipped
-                # slice: the pairs left to them take the slice-following nodes instead
-                oblique = torch.nonzero(cos_view[idx] < q.oblique_cos).flatten()
-                if len(oblique) and len(union):  # (the exact pairs among them are overwritten below)
-                    S = S.index_copy(0, oblique, _slice_specular(
-                        n[idx[oblique]], surface.view[idx[oblique]], surface.alpha[idx[oblique]], xi[union], lam[union], SLICE_SIDE))
+                counts["specular_pairs"] += len(points) * len(keep)
+            if len(lobed) < len(idx):  # (the exact pairs among the oblique points are overwritten below)
+                oblique = torch.nonzero(slanted).flatten()
+                points = idx[oblique]
+                S = torch.zeros(len(idx), len(union), dtype=dtype, device=device).index_copy(0, lobed, S).index_copy(
+                    0, oblique, _slice_specular(n[points], surface.view[points], surface.alpha[points], xi[union], lam[union], SLICE_SIDE))
             if len(exact):
                 E = _exact_specular(n[idx], surface.view[idx], surface.alpha[idx], *(r[exact] for r in coarse))
                 # the pairs whose lobe is only a few times sharper than the slice: fine rule
