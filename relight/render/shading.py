@@ -133,7 +133,7 @@ PRESETS: dict[str, Quality] = {
 # uniform azimuths on the light lobe. One ring at u = 1 is exact to second order in the tangent
 # plane and serves lobes ≥ EXACT_FINE_RATIO × sharper than the slice there; the fine rule the
 # others (`_sharpness_ratio`).
-EXACT_COARSE, EXACT_FINE = (1, 4), (3, 8)
+EXACT_COARSE, EXACT_FINE = (1, 4), (4, 8)
 EXACT_FINE_RATIO = 16.0
 # Slice-following nodes per point (SLICE_SIDE² stratified visible-normal samples) for the broad
 # light lobes at oblique views (`Quality.oblique_cos`, `_slice_specular`).
@@ -348,8 +348,12 @@ def _slice_specular(
     visible-normal distribution (`microfacet.sample_ggx_visible`), where the cosine-weighted
     slice over the density is Smith's G1(ωi) (Fresnel 1), and the unit-amplitude lobes are
     evaluated there. For light lobes broader than the slice."""
-    u = (torch.arange(side, dtype=n.dtype, device=n.device) + 0.5) / side
-    u = torch.stack(torch.meshgrid(u, u, indexing="ij"), -1).reshape(-1, 2)  # [q, 2]
+    t = (torch.arange(side, dtype=n.dtype, device=n.device) + 0.5) / side
+    # midpoints in s = √(1 − u₁), the height of the stretched hemisphere's disk sample, with
+    # weights du₁ = 2s ds: uniform in u₁ they never reach the tail near its horizon (u₁ > 0.99
+    # at α 0.1), where ωi dips below the surface, and overcount the albedo by 1–2 %
+    u = torch.stack(torch.meshgrid(1.0 - t * t, t, indexing="ij"), -1).reshape(-1, 2)  # [q, 2]
+    w = (2.0 * t / side**2)[:, None].expand(side, side).reshape(-1)  # [q]
     q = u.shape[0]
     p = n.shape[0]
     h = mf.sample_ggx_visible(n[:, None].expand(p, q, 3), wo[:, None].expand(p, q, 3),
@@ -357,8 +361,9 @@ def _slice_specular(
     wi = 2.0 * (wo[:, None] * h).sum(-1, keepdim=True) * h - wo[:, None]  # [p, q, 3]
     c = (wi * n[:, None]).sum(-1)
     g1 = mf.ggx_g1(c, (1.0 - c * c).clamp_min(0.0), alpha[:, None])  # 0 below the horizon
-    values = torch.exp(lam * ((wi @ xi.T).clamp(max=1.0) - 1.0))  # [p, q, j]
-    return (g1[..., None] * values).sum(1) / q
+    # exponents clamped at −80 (e⁻⁸⁰ ≈ 2e-35 is 0 here): exp's underflow path is 15× slower
+    values = torch.exp((lam * ((wi @ xi.T).clamp(max=1.0) - 1.0)).clamp_min(-80.0))  # [p, q, j]
+    return ((g1 * w)[..., None] * values).sum(1)
 
 
 def _sharpness_ratio(xi: Tensor, lam: Tensor, mirror: Tensor, alpha: Tensor) -> Tensor:
@@ -486,11 +491,15 @@ def precompute(
                 pair = sg.hemisphere_integral(p_xi, p_lam, p_log_mu.exp(), n[points][:, None])
                 S = S.index_add(1, torch.searchsorted(union, keep), pair)
                 counts["specular_pairs"] += len(points) * len(keep)
-            if len(lobed) < len(idx):  # (the exact pairs among the oblique points are overwritten below)
+            if len(lobed) < len(idx):
                 oblique = torch.nonzero(slanted).flatten()
                 points = idx[oblique]
-                S = torch.zeros(len(idx), len(union), dtype=dtype, device=device).index_copy(0, lobed, S).index_copy(
-                    0, oblique, _slice_specular(n[points], surface.view[points], surface.alpha[points], xi[union], lam[union], SLICE_SIDE))
+                # only the columns that some oblique point does not take exactly (most of the
+                # union is sharp lobes far out in the tail, exact for every point)
+                cols = torch.nonzero(~use[oblique][:, union].all(0)).flatten()
+                T = torch.zeros(len(oblique), len(union), dtype=dtype, device=device).index_copy(1, cols, _slice_specular(
+                    n[points], surface.view[points], surface.alpha[points], xi[union[cols]], lam[union[cols]], SLICE_SIDE))
+                S = torch.zeros(len(idx), len(union), dtype=dtype, device=device).index_copy(0, lobed, S).index_copy(0, oblique, T)
             if len(exact):
                 E = _exact_specular(n[idx], surface.view[idx], surface.alpha[idx], *(r[exact] for r in coarse))
                 # the pairs whose lobe is only a few times sharper than the slice: fine rule

@@ -240,8 +240,8 @@ def test_a_sun_deep_in_the_glossy_tail_is_not_culled():
 def test_grid_lobes_near_the_core_take_the_fine_ring_rule(monkeypatch):
     """Glossy points at a 70° view lit by level-3 grid lobes (λ 490) within 60° of the mirror
     direction: all are ≥ `exact_ratio` × sharper than the α 0.1 slice, but those near its core
-    only a few times, where the slice varies across the lobe: the fine 3 × 12 rule matches
-    brute-force quadrature, the 4-node rule misses by several %."""
+    only a few times, where the slice varies across the lobe: the fine rule (`EXACT_FINE`)
+    matches brute-force quadrature, the 4-node rule misses by several %."""
     from relight.brdf import microfacet as mf
     from relight.lighting import fit
 
@@ -260,6 +260,26 @@ def test_grid_lobes_near_the_core_take_the_fine_ring_rule(monkeypatch):
     coarse = shading.shade(surface, xi, lam, mu, quality="default")
     assert err(fine) < 0.01
     assert err(coarse) > 3 * err(fine)
+
+
+def test_slice_following_nodes_reach_the_tail():
+    """Under a uniform light the slice-following nodes give the directional albedo, which
+    brute-force quadrature of the exact BRDF fixes: at views 30–80° within 0.5 % at α 0.1 and
+    1.2 % at α 0.4–0.8 with the renderer's 8 × 8 nodes, 0.05 % with 64 × 64. Midpoints uniform
+    in u₁ stop short of the GGX tail near the stretched horizon, where ωi dips below the
+    surface, and overcount the albedo by 1.2–1.8 % at α 0.1."""
+    views = torch.tensor([30.0, 60.0, 80.0], dtype=F64).deg2rad()
+    alphas = torch.tensor([0.1, 0.4, 0.8], dtype=F64)
+    v, a = (t.flatten() for t in torch.meshgrid(views, alphas, indexing="ij"))
+    n = torch.tensor([0.0, 1.0, 0.0], dtype=F64).expand(len(v), 3)
+    wo = torch.stack([v.sin(), v.cos(), torch.zeros_like(v)], -1)
+    surface = shading.Surface(n, wo, torch.zeros(len(v), 1, dtype=F64), torch.ones(len(v), 1, dtype=F64), a)
+    xi, lam = torch.tensor([[0.0, 1.0, 0.0]], dtype=F64), torch.tensor([1e-9], dtype=F64)
+    ref = _exact_brdf_quadrature(surface, xi, lam, torch.ones(1, 3, dtype=F64), rows=400)[:, 0]
+    err = lambda side: ((shading._slice_specular(n, wo, a, xi, lam, side)[:, 0] - ref).abs() / ref)  # noqa: E731
+    assert float(err(shading.SLICE_SIDE)[a == 0.1].max()) < 5e-3
+    assert float(err(shading.SLICE_SIDE).max()) < 1.2e-2
+    assert float(err(64).max()) < 5e-4
 
 
 def test_broad_lobes_at_oblique_views_take_slice_following_nodes():
