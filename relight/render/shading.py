@@ -14,7 +14,7 @@ Outgoing radiance at a point (normal n, view ωo) under an SG light `L = Σ_j G(
   Gaussians miss most (`relight.brdf` bench), and a bright compact light — the sun, a lamp —
   shows exactly that error as a highlight. A (point, light lobe) pair whose light lobe is much
   sharper than the slice is there takes the *exact* GGX slice, integrated over the light lobe
-  by a ring rule on the light lobe: 4 nodes, or 3 × 8 where the lobe is less than
+  by a ring rule on the light lobe: 4 nodes, or 4 × 8 where the lobe is less than
   `EXACT_FINE_RATIO` × sharper than the slice (`_sharpness_ratio`). "Much sharper": λ_j ≥
   `exact_ratio` × the slice's local sharpness at the lobe (1/α² at the mirror direction,
   falling as 4/θ² into the tail). Exact pairs are culled only below the
@@ -83,6 +83,7 @@ from relight.brdf import microfacet as mf
 from relight.errors import UserError
 from relight.sphere import sg
 from relight.sphere.directions import frame, normalize
+from relight.sphere.numerics import exp_neg
 
 __all__ = [
     "PRESETS",
@@ -321,7 +322,8 @@ def _exact_specular(
     x, y, z = (local.reshape(3 * p, 3) @ nodes.reshape(-1, 3).T).reshape(p, 3, -1).unbind(1)
     o = (local @ wo[:, :, None])[..., 0]  # [p, 3]
     f = mf.ggx_cosine_slice((x, y, z), tuple(o[:, k, None] for k in range(3)), alpha[:, None])
-    return (f.reshape(p, *weights.shape) * weights).sum(-1)
+    # the sum over a rule's few nodes as a matrix-vector product: 3× faster than sum(-1)
+    return (f.reshape(p, *weights.shape) * weights) @ torch.ones(weights.shape[1], dtype=f.dtype, device=f.device)
 
 
 def _exact_specular_paired(
@@ -361,8 +363,7 @@ def _slice_specular(
     wi = 2.0 * (wo[:, None] * h).sum(-1, keepdim=True) * h - wo[:, None]  # [p, q, 3]
     c = (wi * n[:, None]).sum(-1)
     g1 = mf.ggx_g1(c, (1.0 - c * c).clamp_min(0.0), alpha[:, None])  # 0 below the horizon
-    # exponents clamped at −80 (e⁻⁸⁰ ≈ 2e-35 is 0 here): exp's underflow path is 15× slower
-    values = torch.exp((lam * ((wi @ xi.T).clamp(max=1.0) - 1.0)).clamp_min(-80.0))  # [p, q, j]
+    values = exp_neg(lam * (1.0 - (wi @ xi.T).clamp(max=1.0)))  # [p, q, j]
     return ((g1 * w)[..., None] * values).sum(1)
 
 
@@ -381,9 +382,10 @@ def _sharpness_ratio(xi: Tensor, lam: Tensor, mirror: Tensor, alpha: Tensor) -> 
     The ratio also picks the ring rule: the slice varies across a lobe only ~4× sharper than
     it, where 4 nodes miss by several % (bench brdf, worst map, α 0.1 at view 70°: 14.7 % with
     4 nodes, 1.7–1.9 % with 3 × 12 or 3 × 8 nodes below a ratio of 16, no better below 64 or
-    256; two radial nodes left 1.4–1.6 % on level-3 lobes where three leave 0.4 %), so pairs
-    below `EXACT_FINE_RATIO` take `EXACT_FINE`, pair by pair (per block column, the rule
-    would cover 4× more pairs than need it)."""
+    256; two radial nodes left 1.4–1.6 % on level-3 lobes where three leave 0.4 %; at oblique
+    views three left brown_photostudio_01 at 60° at 3.6–4.0 % where four leave 0.5 %), so
+    pairs below `EXACT_FINE_RATIO` take `EXACT_FINE`, pair by pair (per block column, the
+    rule would cover 4× more pairs than need it)."""
     core = 1.0 / alpha.square()[:, None]  # [p, 1]
     theta = torch.acos((mirror @ xi.T).clamp(-1.0, 1.0))  # [p, J]
     spread = 1.0 + core * theta.square() / 4.0

@@ -1,5 +1,6 @@
 """Numerical building blocks shared by the spherical bases (`sg`, `srbf`, `sh`).
 
+- `exp_neg`: e^{−x} without exp's slow underflow path.
 - `series_or_direct`: a Taylor series near 0 and a direct form elsewhere, with both branches
   fed safe arguments so `torch.where` leaks no NaN into gradients; export-safe (no `expm1`).
 - `working_dtype` / `as_dtype`: the dtype policy — float16/bfloat16 are computed in float32.
@@ -14,6 +15,17 @@ import math
 
 import torch
 from torch import Tensor
+
+# e^{−x} is taken as e^{−EXP_NEG_MAX} ≈ 1.8e-35 beyond x = EXP_NEG_MAX: exp's underflow path
+# (results below float32's normal range, or 0) runs 10–25× slower than the normal one on CPU.
+EXP_NEG_MAX = 80.0
+
+
+def exp_neg(x: Tensor) -> Tensor:
+    """e^{−x} for x ≥ 0, floored at e^{−80} ≈ 1.8e-35 (`EXP_NEG_MAX`): for terms that are
+    added to, or multiply, quantities of order ≤ 1e30, where the floor is 0 in effect."""
+    return torch.exp(-x.clamp_max(EXP_NEG_MAX))
+
 
 def series_or_direct(x: Tensor, coeffs: list[float], direct, threshold: float) -> Tensor:
     """Σ coeffs[k]·x^k below `threshold`, `direct(x)` above; both branches get safe inputs.
@@ -38,7 +50,7 @@ SERIES_MAX_X = 0.1
 
 def one_minus_exp_neg_over_x(x: Tensor) -> Tensor:
     """(1 − e^{−x})/x for x ≥ 0, 1 at x = 0. Export-safe: no `expm1` (see module notes)."""
-    return series_or_direct(x, _PHI1, lambda x: (1.0 - torch.exp(-x)) / x, SERIES_MAX_X)
+    return series_or_direct(x, _PHI1, lambda x: (1.0 - exp_neg(x)) / x, SERIES_MAX_X)
 
 
 def working_dtype(*values) -> torch.dtype:

@@ -36,6 +36,7 @@ from torch import Tensor
 from relight.sphere.directions import normalize
 from relight.sphere.numerics import (
     as_dtype,
+    exp_neg,
     inv_norm,
     log_summed,
     normalized_dist2,
@@ -81,7 +82,7 @@ def _exp_neg_minus_one_plus_x_over_x2(x: Tensor) -> Tensor:
 def _one_minus_one_plus_x_exp_neg_over_x2(x: Tensor) -> Tensor:
     """(1 − (1 + x)e^{−x})/x² for x ≥ 0 (½ at 0)."""
     return series_or_direct(
-        x, _PSI2, lambda x: (one_minus_exp_neg_over_x(x) - torch.exp(-x)) / x, SERIES_MAX_X
+        x, _PSI2, lambda x: (one_minus_exp_neg_over_x(x) - exp_neg(x)) / x, SERIES_MAX_X
     )
 
 
@@ -312,7 +313,7 @@ def _gaussian_tail(y: Tensor) -> Tensor:
     for c in (-10395.0, 945.0, -105.0, 15.0, -3.0, 1.0):  # Σ (−1)^{k+1} (2k−1)!! w^k
         q_asym = (q_asym + c) * w
     q_asym = _INV_SQRT_PI * q_asym
-    return torch.exp(-y * y) * torch.where(large, q_asym, q_direct)
+    return exp_neg(y * y) * torch.where(large, q_asym, q_direct)
 
 
 def _rational_sqrt(lam: Tensor, num: list[float], den: list[float], scale: float) -> Tensor:
@@ -364,7 +365,7 @@ def hemisphere_integral(
     s_safe = torch.where(tiny, torch.ones_like(s), s)
     f = torch.where(tiny, c, torch.erf(s_safe * c) / torch.erf(s_safe))
     f = (0.5 + 0.5 * f).clamp(0.0, 1.0)
-    e = torch.exp(-lam)
+    e = exp_neg(lam)
     factor = 4.0 * math.pi * one_minus_exp_neg_over_x(2.0 * lam) * (e + f * (1.0 - e)) / (1.0 + e)
     return scaled(None, factor, [(xi, lam, mu)], dtype)
 
@@ -413,7 +414,7 @@ def clamped_cosine_integral(
     direct = (_gaussian_tail(tl * a) - _gaussian_tail(tl)) / (2.0 * tl)
     f = (c.clamp_min(0.0) + torch.where(small, series, direct)).clamp(0.0, 1.0)
     upper = _exp_neg_minus_one_plus_x_over_x2(lam)
-    lower = torch.exp(-lam) * _one_minus_one_plus_x_exp_neg_over_x2(lam)
+    lower = exp_neg(lam) * _one_minus_one_plus_x_exp_neg_over_x2(lam)
     factor = 2.0 * math.pi * (lower + f * (upper - lower))
     return scaled(None, factor, [(xi, lam, mu)], dtype)
 
