@@ -26,13 +26,16 @@ Outgoing radiance at a point (normal n, view ωo) under an SG light `L = Σ_j G(
 - Oblique views (`Quality.oblique_cos`, on in `high`): beyond it the isotropic SG lobes miss
   the slice, squeezed by cos θo across the plane of incidence and clipped at the horizon. The
   pairs left to them (light lobes broader than `exact_ratio` × the slice) are integrated on
-  nodes that follow the slice instead (`_slice_specular`: 8 × 8 stratified visible-normal
-  samples per point, where the slice over the density is Smith's G1), and the fine-rule ratio
-  of the exact pairs counts the squeeze (× cos²θo). On bench brdf's worst maps (K = 3, views
-  ≤ 70°, 8 azimuths; aristea_wreck_puresky, drachenfels_cellar, brown_photostudio_07): α 0.1
-  8.6 % → 3.8 %, α 0.2 7.1 % → 2.2 %, α 0.4 3.0 % → 2.5 %. It costs +50–70 % precompute at
-  `default`'s tolerances, and 4.5× in `high` (whose 1e-6 cull keeps ~1000 lobes per point:
-  the demo's 256² view went from 13 s to 58 s), hence not in `default`.
+  nodes that follow the slice instead (`_slice_specular`: 8 × 8 visible-normal samples per
+  point, where the slice over the density is Smith's G1, at midpoints in √(1 − u₁) so that
+  they reach the tail), and the fine-rule ratio of the exact pairs counts the squeeze
+  (× cos²θo). bench brdf (20 maps, K = 3, views ≤ 70°, 8 azimuths, worst map): `high` α 0.1
+  1.9 %, 0.2 2.3 %, 0.4 2.6 %, 0.8 2.0 %; `default`, without the route, 8.5 / 7.1 / 3.0 /
+  2.0 % (aristea_wreck_puresky, a pure sky, and drachenfels_cellar at 70°). On those worst
+  maps the route in `default` gives ≤ 2.3 % at α 0.1–0.4, but costs 1.8× its precompute
+  (the demo's 256² view: 9.6 → 17–18 s, against a 10 s target), hence only in `high`
+  (58 → 22 s there with the cheaper route): its cost is the oblique points × lobes × 64
+  nodes plus the squeezed pairs' fine rule (14–18 % of pairs instead of 3–5 %).
 - Visibility `V [P, J]` is the visible fraction of light lobe j at each point (from
   `relight.visibility`), i.e. the triple product in the per-lobe form; None means unoccluded.
 
