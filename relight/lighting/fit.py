@@ -134,6 +134,10 @@ __all__ = [
 # Measured on brown_photostudio_01 (levels 0–3, mean irradiance error): plain L2 with
 # c = 1, 2, 4: 4.6 %, 3.6 %, 2.9 %; blur 1 with c = 2, 4, 8: 0.78 %, 0.59 %, 0.52 %;
 # c = 8 with blur 0.5: 0.34 % (and 0.31 % on noon_grass); c = 8 is the default (blur: FIT_BLUR).
+# With the spectral term, c = 16 (bench light, 20 maps, L = 4): mean GGX α 0.1 0.61 → 0.46 %,
+# irradiance 0.10 → 0.09 % (worst map 0.58 → 0.47 %), GGX α 0.3 the same (0.17 %), but the
+# map's relative L2 0.52 → 0.63; SH32 still wins the same smooth maps. Not adopted: it meets
+# no target c = 8 misses, and c is shared by the intrinsic light prior and visibility's culling.
 SHARPNESS_C = 8.0
 LUMINANCE = (0.2126, 0.7152, 0.0722)  # Rec. 709 / sRGB primaries, as the maps
 PEAK_MEDIAN_FACTOR = 1000.0
