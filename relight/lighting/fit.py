@@ -109,6 +109,7 @@ from relight.files import read_json
 from relight.lighting import envmap
 from relight.sphere import healpix, quadrature, sg
 from relight.sphere.directions import normalize
+from relight.sphere.numerics import exp_neg
 
 __all__ = [
     "SHARPNESS_C",
@@ -504,7 +505,8 @@ def _design_rows(level: int, c: float, blur: float, h: int, w: int, rows: slice)
     lam_b, mu_b = _blurred(lam, blur / 2)
     dirs = envmap.directions(h, w).reshape(-1, 3).to(torch.float32)
     cosine = torch.stack([dirs @ axes[k].to(torch.float32) for k in range(axes.shape[0])])
-    return mu_b.to(torch.float32)[:, None] * torch.exp(lam_b.to(torch.float32)[:, None] * (cosine - 1.0))
+    # exp_neg: most pixels are far out in a fine lobe's tail, where exp's underflow path is slow
+    return mu_b.to(torch.float32)[:, None] * exp_neg(lam_b.to(torch.float32)[:, None] * (1.0 - cosine))
 
 
 @functools.lru_cache(maxsize=16)
