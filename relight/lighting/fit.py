@@ -141,6 +141,11 @@ __all__ = [
 # no target c = 8 misses, and c is shared by the intrinsic light prior and visibility's culling.
 SHARPNESS_C = 8.0
 LUMINANCE = (0.2126, 0.7152, 0.0722)  # Rec. 709 / sRGB primaries, as the maps
+# Peak threshold max(PEAK_MEDIAN_FACTOR · median, PEAK_MAX_FRACTION · max). On
+# blocky_photo_studio (peaks on vs off, GGX α 0.1): 1000 / 0.01 take 17 px, 1.71×; 100 / 0.001
+# take the halo too (38 px), 1.82×; 300 / 0.003 also split off two rim components, 1.07×;
+# 3000 / 0.03 take 7 px, 1.41×. Kept: no setting reaches 2×, the rest of the map's grid error
+# is what is left there.
 PEAK_MEDIAN_FACTOR = 1000.0
 PEAK_MAX_FRACTION = 0.01
 PEAK_MIN_ENERGY = 0.01
