@@ -1,7 +1,8 @@
 """SRBF light fitting over a folder of HDR maps: error against fit time, peaks, SH baseline.
 
 For every map: levels 0..L−1 for L = 1..`--max-levels` (12, 60, 252, 1020 grid lobes; L = 5,
-4092 lobes, takes ~25–50 s per fit and is left to `--max-levels 5`),
+4092 lobes, takes tens of seconds per fit, 21 s on studio_small_05, and is left to
+`--max-levels 5`),
 with peaks `on` and `off` (and `auto` at L = 4, the default), and real spherical harmonics with
 about the same number of coefficients per channel (bands 3, 8, 16, 32, 64 → 9 … 4096),
 projected by pixel quadrature. Errors are those of `relight.lighting.fit.errors` on the map

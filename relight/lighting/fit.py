@@ -137,8 +137,9 @@ __all__ = [
 # c = 8 with blur 0.5: 0.34 % (and 0.31 % on noon_grass); c = 8 is the default (blur: FIT_BLUR).
 # With the spectral term, c = 16 (bench light, 20 maps, L = 4): mean GGX α 0.1 0.61 → 0.46 %,
 # irradiance 0.10 → 0.09 % (worst map 0.58 → 0.47 %), GGX α 0.3 the same (0.17 %), but the
-# map's relative L2 0.52 → 0.63; SH32 still wins the same smooth maps. Not adopted: it meets
-# no target c = 8 misses, and c is shared by the intrinsic light prior and visibility's culling.
+# map's relative L2 0.52 → 0.63; SH32 still wins 11 of the 13 smooth maps at α 0.1 and all 13
+# at α 0.3. Not adopted: it meets no target c = 8 misses, and c is shared by the intrinsic
+# light prior and visibility's culling.
 SHARPNESS_C = 8.0
 LUMINANCE = (0.2126, 0.7152, 0.0722)  # Rec. 709 / sRGB primaries, as the maps
 # Peak threshold max(PEAK_MEDIAN_FACTOR · median, PEAK_MAX_FRACTION · max). On

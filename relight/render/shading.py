@@ -363,7 +363,7 @@ def _slice_specular(
     p = n.shape[0]
     h = mf.sample_ggx_visible(n[:, None].expand(p, q, 3), wo[:, None].expand(p, q, 3),
                               alpha[:, None].expand(p, q), u[None].expand(p, q, 2))
-    wi = 2.0 * (wo[:, None] * h).sum(-1, keepdim=True) * h - wo[:, None]  # [p, q, 3]
+    wi = mf.reflect(wo[:, None], h)  # [p, q, 3]
     c = (wi * n[:, None]).sum(-1)
     g1 = mf.ggx_g1(c, (1.0 - c * c).clamp_min(0.0), alpha[:, None])  # 0 below the horizon
     values = exp_neg(lam * (1.0 - (wi @ xi.T).clamp(max=1.0)))  # [p, q, j]
@@ -508,7 +508,7 @@ def precompute(
             if len(exact):
                 E = _exact_specular(n[idx], surface.view[idx], surface.alpha[idx], *(r[exact] for r in coarse))
                 # the pairs whose lobe is only a few times sharper than the slice: fine rule
-                fine = torch.nonzero(use[:, exact] & ((ratio * squeeze[idx, None])[:, exact] < EXACT_FINE_RATIO))
+                fine = torch.nonzero(use[:, exact] & (ratio[:, exact] * squeeze[idx, None] < EXACT_FINE_RATIO))
                 if len(fine):
                     i, j = idx[fine[:, 0]], exact[fine[:, 1]]
                     E = E.index_put((fine[:, 0], fine[:, 1]), _exact_specular_paired(
