@@ -58,6 +58,69 @@ class AtlasMesh:
         return image.astype(bool)
 
 
+@dataclass
+class TexelSamples:
+    """The surface under each texel centre of an atlas: `texel [N]` ids (row·R + col), world
+    `position [N, 3]`, unit shading `normal [N, 3]`, `face [N]` (float64 / int64 numpy).
+
+    Texels whose centre lies inside a UV triangle sample it there; texels that a triangle only
+    touches (under an edge: `AtlasMesh.texel_coverage`) take the nearest point of that
+    triangle to their centre in UV, so every texel a lookup can land on has a sample."""
+
+    texel: Int[np.ndarray, "N"]
+    position: Float[np.ndarray, "N 3"]
+    normal: Float[np.ndarray, "N 3"]
+    face: Int[np.ndarray, "N"]
+
+
+def texel_samples(mesh: AtlasMesh) -> TexelSamples:
+    """Surface points of every covered texel (see `TexelSamples`)."""
+    r = mesh.resolution
+    tri = mesh.uv[mesh.faces] * r  # [F, 3, 2] in texel units
+    lo = np.floor(tri.min(1) - 0.5).astype(np.int64).clip(0, r - 1)
+    hi = np.ceil(tri.max(1) - 0.5).astype(np.int64).clip(0, r - 1)
+    nx, ny = hi[:, 0] - lo[:, 0] + 1, hi[:, 1] - lo[:, 1] + 1
+    counts = nx * ny
+    face = np.repeat(np.arange(len(tri)), counts)
+    local = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    col = lo[face, 0] + local % nx[face]
+    row = lo[face, 1] + local // nx[face]
+    centre = np.stack([col + 0.5, row + 0.5], -1)
+    # barycentrics of the centre; clamped onto the triangle (nearest point in barycentric space
+    # is enough for edge texels, whose centre lies within a texel of the triangle)
+    a, b, c = tri[face, 0], tri[face, 1], tri[face, 2]
+    v0, v1, v2 = b - a, c - a, centre - a
+    d00, d01, d11 = (v0 * v0).sum(-1), (v0 * v1).sum(-1), (v1 * v1).sum(-1)
+    d20, d21 = (v2 * v0).sum(-1), (v2 * v1).sum(-1)
+    den = d00 * d11 - d01 * d01
+    ok = np.abs(den) > 1e-18
+    den = np.where(ok, den, 1.0)
+    u = (d11 * d20 - d01 * d21) / den
+    v = (d00 * d21 - d01 * d20) / den
+    inside = ok & (u >= 0) & (v >= 0) & (u + v <= 1)
+    # distance of the centre outside the triangle, in barycentric units (0 inside)
+    outside = np.maximum(-u, 0) + np.maximum(-v, 0) + np.maximum(u + v - 1, 0)
+    u, v = np.clip(u, 0, 1), np.clip(v, 0, 1)
+    s = np.maximum(u + v, 1.0)
+    u, v = u / s, v / s
+    texel = row * r + col
+    covered = mesh.texel_coverage().reshape(-1)
+    keep = ok & covered[texel] & (inside | (outside < 1.0))
+    # one sample per texel: inside hits first, then the least-outside candidate
+    rank = np.where(inside, 0.0, 1.0 + outside)[keep]
+    texel, face, u, v = texel[keep], face[keep], u[keep], v[keep]
+    order = np.lexsort((rank, texel))
+    first = np.ones(len(order), bool)
+    first[1:] = texel[order][1:] != texel[order][:-1]
+    pick = order[first]
+    texel, face, u, v = texel[pick], face[pick], u[pick, None], v[pick, None]
+    corners = mesh.faces[face]
+    position = (1 - u - v) * mesh.vertices[corners[:, 0]] + u * mesh.vertices[corners[:, 1]] + v * mesh.vertices[corners[:, 2]]
+    normal = (1 - u - v) * mesh.normals[corners[:, 0]] + u * mesh.normals[corners[:, 1]] + v * mesh.normals[corners[:, 2]]
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+    return TexelSamples(texel.astype(np.int64), position, normal, face.astype(np.int64))
+
+
 def parametrize(mesh, resolution: int = 1024, padding: int = 2) -> tuple[AtlasMesh, dict]:
     """xatlas charts packed into a `resolution`² texture (`padding` texels between charts).
 
