@@ -93,6 +93,7 @@ __all__ = [
     "Quality",
     "Surface",
     "Transfer",
+    "dense",
     "lobe_union",
     "precompute",
     "relight",
@@ -552,6 +553,20 @@ def precompute(
         "precompute_s": time.perf_counter() - start,
     }
     return Transfer(surface, J, diffuse, specular, report)
+
+
+def dense(transfer: Transfer) -> tuple[Float[Tensor, "P J"], Float[Tensor, "P J"] | None]:
+    """The transfer as dense matrices: diffuse `D [P, J]` and specular `S [P, J]` (None when
+    the specular term was left out), so that `relight` = albedo ⊙ (D μ) + specular ⊙ (S μ)."""
+
+    def scatter(blocks: list[Block]) -> Tensor:
+        surface = transfer.surface
+        out = surface.normals.new_zeros(len(surface), transfer.lobes)
+        for b in blocks:
+            out[b.points[:, None], b.lobes[None, :]] += b.values
+        return out
+
+    return scatter(transfer.diffuse), (scatter(transfer.specular) if transfer.specular else None)
 
 
 def relight(transfer: Transfer, mu: Float[Tensor, "J C"]) -> Float[Tensor, "P C"]:
