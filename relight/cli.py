@@ -28,6 +28,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "reconstruct": ("relight.geometry.cli", "capture folder -> scene: COLMAP cameras, mesh, UV atlas, G-buffers"),
     "render": ("relight.render.cli", "render a mesh under HDR lights for COLMAP cameras (SG or Monte Carlo)"),
     "intrinsic": ("relight.intrinsic.cli", "decompose one image into shape, reflectance and SRBF light"),
+    "train": ("relight.inverse.cli", "recover SRBF light and per-texel materials from a capture (run directory)"),
+    "relight": ("relight.inverse.relight_cli", "render a trained run under new HDR lights for COLMAP cameras"),
 }
 
 

@@ -9,6 +9,7 @@ across seams.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -64,8 +65,9 @@ class TexelSamples:
     `position [N, 3]`, unit shading `normal [N, 3]`, `face [N]` (float64 / int64 numpy).
 
     Texels whose centre lies inside a UV triangle sample it there; texels that a triangle only
-    touches (under an edge: `AtlasMesh.texel_coverage`) take the nearest point of that
-    triangle to their centre in UV, so every texel a lookup can land on has a sample."""
+    touches take the point of that triangle nearest to their centre in UV, so every texel a
+    nearest-texel lookup can land on has a sample (a few texels next to a triangle, within
+    √2/2 texel of it, get one too)."""
 
     texel: Int[np.ndarray, "N"]
     position: Float[np.ndarray, "N 3"]
@@ -86,28 +88,38 @@ def texel_samples(mesh: AtlasMesh) -> TexelSamples:
     col = lo[face, 0] + local % nx[face]
     row = lo[face, 1] + local // nx[face]
     centre = np.stack([col + 0.5, row + 0.5], -1)
-    # barycentrics of the centre; clamped onto the triangle (nearest point in barycentric space
-    # is enough for edge texels, whose centre lies within a texel of the triangle)
+    # the point of the triangle nearest to the centre (itself when inside), in texel units:
+    # a texel whose square meets the triangle has its centre within √2/2 of it
     a, b, c = tri[face, 0], tri[face, 1], tri[face, 2]
-    v0, v1, v2 = b - a, c - a, centre - a
-    d00, d01, d11 = (v0 * v0).sum(-1), (v0 * v1).sum(-1), (v1 * v1).sum(-1)
-    d20, d21 = (v2 * v0).sum(-1), (v2 * v1).sum(-1)
-    den = d00 * d11 - d01 * d01
-    ok = np.abs(den) > 1e-18
-    den = np.where(ok, den, 1.0)
-    u = (d11 * d20 - d01 * d21) / den
-    v = (d00 * d21 - d01 * d20) / den
+    best = np.full(len(face), np.inf)
+    nearest = np.zeros_like(centre)
+    for p, q in ((a, b), (b, c), (c, a)):
+        e = q - p
+        t = np.clip(((centre - p) * e).sum(-1) / np.maximum((e * e).sum(-1), 1e-30), 0.0, 1.0)
+        point = p + t[:, None] * e
+        dist = np.linalg.norm(centre - point, axis=1)
+        closer = dist < best
+        best, nearest = np.where(closer, dist, best), np.where(closer[:, None], point, nearest)
+    v0, v1 = b - a, c - a
+    cross = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
+    ok = np.abs(cross) > 1e-18
+    cross = np.where(ok, cross, 1.0)
+
+    def bary(x):
+        w = x - a
+        return ((w[:, 0] * v1[:, 1] - w[:, 1] * v1[:, 0]) / cross, (v0[:, 0] * w[:, 1] - v0[:, 1] * w[:, 0]) / cross)
+
+    u, v = bary(centre)
     inside = ok & (u >= 0) & (v >= 0) & (u + v <= 1)
-    # distance of the centre outside the triangle, in barycentric units (0 inside)
-    outside = np.maximum(-u, 0) + np.maximum(-v, 0) + np.maximum(u + v - 1, 0)
-    u, v = np.clip(u, 0, 1), np.clip(v, 0, 1)
-    s = np.maximum(u + v, 1.0)
-    u, v = u / s, v / s
+    outside = np.where(inside, 0.0, best)
+    nu, nv = bary(nearest)
+    u, v = np.where(inside, u, nu).clip(0, 1), np.where(inside, v, nv).clip(0, 1)
+    total = np.maximum(u + v, 1.0)
+    u, v = u / total, v / total
     texel = row * r + col
-    covered = mesh.texel_coverage().reshape(-1)
-    keep = ok & covered[texel] & (inside | (outside < 1.0))
-    # one sample per texel: inside hits first, then the least-outside candidate
-    rank = np.where(inside, 0.0, 1.0 + outside)[keep]
+    keep = ok & (outside <= 0.5 * math.sqrt(2.0) + 1e-9)
+    # one sample per texel: inside hits first, then the nearest triangle
+    rank = outside[keep]
     texel, face, u, v = texel[keep], face[keep], u[keep], v[keep]
     order = np.lexsort((rank, texel))
     first = np.ones(len(order), bool)

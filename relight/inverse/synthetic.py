@@ -54,3 +54,62 @@ def procedural_materials(
     observed[s.texel] = True
     weights = quantize_alpha(alpha_map.reshape(r, r), specular.reshape(r, r), np.asarray(alphas))
     return Materials(albedo.reshape(r, r, 3), weights, np.asarray(alphas, np.float32), observed.reshape(r, r))
+
+
+def render_views(mesh: AtlasMesh, materials: Materials, light, cameras, quality: str = "high",
+                 visibility=None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Images of the object under an SG `light` (`relight.lighting.fit.Light`) by the SG
+    renderer (`transfer.pack`, per-texel materials at the nearest texel): per camera a linear
+    `[H, W, 3]` float32 image (black background) and its coverage mask `[H, W]`.
+
+    visibility: None, or a callable (points [P, 3], normals [P, 3]) → V [P, J] for the light's lobes."""
+    import torch
+
+    from relight.geometry import gbuffer
+    from relight.inverse.transfer import pack
+    from relight.render.shading import Surface
+
+    albedo, weights = (torch.from_numpy(a) for a in materials.flat())
+    xi, lam, mu = light.axes.float(), light.sharpness.float(), light.amplitudes.float()
+    out = []
+    for camera in cameras:
+        g = gbuffer.cast(mesh, [camera])[0]
+        hit = g.hit.reshape(-1)
+        position = g.position.reshape(-1, 3)[hit].astype(np.float64)
+        direction = camera.center[None] - position
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        n = torch.from_numpy(g.normal.reshape(-1, 3)[hit]).float()
+        d = torch.from_numpy(direction).float()
+        texel = torch.from_numpy(g.texel.reshape(-1)[hit]).long()
+        vis = None if visibility is None else visibility(position, g.normal.reshape(-1, 3)[hit])
+        surface = Surface(n, d, torch.ones_like(n), torch.ones_like(n[:, :1]), torch.ones_like(n[:, 0]))
+        t = pack([surface], xi, lam, [float(a) for a in materials.alphas], [vis], quality)
+        with torch.no_grad():
+            rgb = t.radiance(mu, albedo[texel], weights[texel]).numpy()
+        image = np.zeros((camera.height * camera.width, 3), np.float32)
+        image[hit] = rgb
+        out.append((image.reshape(camera.height, camera.width, 3), g.hit.copy()))
+    return out
+
+
+def write_capture(folder, mesh: AtlasMesh, cameras, views: list[tuple[np.ndarray, np.ndarray]]) -> None:
+    """A capture folder (DESIGN.md): images/NAME.exr, masks/NAME.png, sparse/, mesh.ply (the
+    atlas mesh, UVs in the atlas convention)."""
+    from pathlib import Path
+
+    import cv2
+
+    from relight.files import atomic_output
+    from relight.geometry.cameras import write_colmap
+    from relight.lighting import envmap
+
+    folder = Path(folder)
+    for camera, (image, mask) in zip(cameras, views, strict=True):
+        stem = Path(camera.name).stem
+        envmap.write(folder / "images" / f"{stem}.exr", image)
+        (folder / "masks").mkdir(parents=True, exist_ok=True)
+        with atomic_output(folder / "masks" / f"{stem}.png") as tmp:
+            cv2.imwrite(tmp, mask.astype(np.uint8) * 255)
+    write_colmap(cameras, folder / "sparse")
+    with atomic_output(folder / "mesh.ply") as tmp:
+        mesh.to_trimesh().export(tmp)

@@ -158,19 +158,33 @@ def validate(image: np.ndarray, name: str, nonfinite: str = "error") -> np.ndarr
     return image
 
 
-def read(path: str | os.PathLike, nonfinite: str = "error") -> Float[np.ndarray, "H W 3"]:
-    """Read an environment map as float32 `[H, W, 3]` linear RGB (see the module notes)."""
-    path = Path(path)
+def _read_any(path: Path) -> np.ndarray:
     if not path.is_file():
         raise UserError(f"{path}: no such file")
     suffix = path.suffix.lower()
     if suffix == ".exr":
-        image = _read_exr(path)
-    elif suffix == ".hdr" or suffix in LDR_SUFFIXES:
-        image = _read_cv2(path)
-    else:
-        raise UserError(f"{path}: unsupported image type {suffix!r} (use .exr, .hdr, .png, .jpg)")
-    return validate(image, str(path), nonfinite)
+        return _read_exr(path)
+    if suffix == ".hdr" or suffix in LDR_SUFFIXES:
+        return _read_cv2(path)
+    raise UserError(f"{path}: unsupported image type {suffix!r} (use .exr, .hdr, .png, .jpg)")
+
+
+def read(path: str | os.PathLike, nonfinite: str = "error") -> Float[np.ndarray, "H W 3"]:
+    """Read an environment map as float32 `[H, W, 3]` linear RGB (see the module notes)."""
+    path = Path(path)
+    return validate(_read_any(path), str(path), nonfinite)
+
+
+def read_image(path: str | os.PathLike) -> Float[np.ndarray, "H W 3"]:
+    """Read any image (a photo, a render) as float32 `[H, W, 3]` linear RGB: EXR/HDR as
+    stored, PNG/JPEG sRGB-decoded. NaN/Inf are a `UserError`, negative values are clamped."""
+    path = Path(path)
+    image = _read_any(path)
+    if image.ndim != 3 or image.shape[2] != 3 or min(image.shape[:2]) < 1:
+        raise UserError(f"{path}: expected an RGB image, got shape {tuple(image.shape)}")
+    if not np.isfinite(image).all():
+        raise UserError(f"{path}: {int((~np.isfinite(image)).sum())} NaN/Inf values")
+    return np.maximum(np.asarray(image, np.float32), 0.0)
 
 
 def write(path: str | os.PathLike, image: np.ndarray | Tensor) -> None:

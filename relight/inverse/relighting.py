@@ -1,0 +1,96 @@
+"""Render a run directory's object (its mesh, per-texel materials) under any SG lights for any
+cameras: the library behind `relight relight`, the benchmark and the demo.
+
+Per camera: the G-buffer of the run's mesh (`relight.geometry.gbuffer.cast`), the packed
+transfer of the covered pixels for the union of the lights' lobes (`transfer.pack`, one
+precompute per camera — the plan — then one product per light), the materials at each pixel's
+texel. Visibility follows the run: when training needed it (`run.json` "visibility"), the new
+lobes' visibility is computed per texel the same way and cached in the run's `cache/`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+AOVS = ("albedo", "specular", "alpha", "normal")
+
+
+@dataclass
+class Rendered:
+    """One camera: `images` per light `[H, W, 3]` linear, `alpha [H, W]` coverage, `aovs`
+    {name: [H, W, 3]}, and the plan / per-light times (s)."""
+
+    images: list[np.ndarray]
+    alpha: np.ndarray
+    aovs: dict
+    plan_s: float
+    relight_s: list[float]
+
+
+def render_run(run, cameras, lights, aovs=(), quality: str = "default", progress=None) -> list[Rendered]:
+    """`run`: `rundir.Run`; `lights`: `relight.lighting.fit.Light` list; returns one `Rendered`
+    per camera (module notes)."""
+    from relight.geometry import atlas, gbuffer
+    from relight.inverse.train import texel_visibility
+    from relight.inverse.transfer import pack
+    from relight.render.shading import PRESETS, Surface, lobe_union
+
+    mesh = run.scene.mesh
+    xi, lam, amplitudes, _ = lobe_union([(lt.axes, lt.sharpness, lt.amplitudes) for lt in lights],
+                                        PRESETS[quality].energy_tol)
+    V = None
+    texel_row = None
+    if run.info.get("visibility", "off") != "off":
+        samples = atlas.texel_samples(mesh)
+        V, _ = texel_visibility(mesh, samples, xi, lam, run.info["visibility"], run.root / "cache" / "relight_visibility.safetensors")
+        texel_row = np.full(mesh.resolution ** 2, -1, np.int64)
+        texel_row[samples.texel] = np.arange(len(samples.texel))
+    albedo, weights = (torch.from_numpy(a) for a in run.materials.flat())
+    alphas = [float(a) for a in run.materials.alphas]
+    out = []
+    for c, camera in enumerate(cameras):
+        t0 = time.perf_counter()
+        g = gbuffer.cast(mesh, [camera])[0]
+        hit = g.hit.reshape(-1)
+        position = g.position.reshape(-1, 3)[hit].astype(np.float64)
+        direction = camera.center[None] - position
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        n = torch.from_numpy(g.normal.reshape(-1, 3)[hit]).float()
+        d = torch.from_numpy(direction).float()
+        texel = torch.from_numpy(g.texel.reshape(-1)[hit]).long()
+        vis = None
+        if V is not None:
+            rows = torch.from_numpy(texel_row[texel.numpy()])
+            vis = torch.where((rows >= 0)[:, None], V[rows.clamp_min(0)], torch.ones(1, V.shape[1]))
+        surface = Surface(n, d, torch.ones_like(n), torch.ones_like(n[:, :1]), torch.ones_like(n[:, 0]))
+        transfer = pack([surface], xi.float(), lam.float(), alphas, [vis], quality)
+        plan_s = time.perf_counter() - t0
+        a, w = albedo[texel], weights[texel]
+        images, times = [], []
+        for mu in amplitudes:
+            t1 = time.perf_counter()
+            with torch.no_grad():
+                rgb = transfer.radiance(mu.float(), a, w).numpy()
+            times.append(time.perf_counter() - t1)
+            image = np.zeros((camera.height * camera.width, 3), np.float32)
+            image[hit] = rgb
+            images.append(image.reshape(camera.height, camera.width, 3))
+        maps = {}
+        for name in aovs:
+            values = {
+                "albedo": a.numpy(),
+                "specular": np.repeat(w.sum(-1, keepdim=True).numpy(), 3, -1),
+                "alpha": np.repeat(run.materials.alpha.reshape(-1)[texel.numpy()][:, None], 3, -1),
+                "normal": n.numpy(),
+            }[name]
+            image = np.zeros((camera.height * camera.width, 3), np.float32)
+            image[hit] = values
+            maps[name] = image.reshape(camera.height, camera.width, 3)
+        out.append(Rendered(images, g.hit.astype(np.float32), maps, plan_s, times))
+        if progress is not None:
+            progress(c)
+    return out

@@ -1,0 +1,329 @@
+"""The inverse problem's solvers: the thesis's alternation of linear solves, and the joint
+first-order refinement through the same (differentiable) model.
+
+Model (per training pixel p, texel t(p)): `I_p ≈ a_t ⊙ (D μ)_p + Σ_m w_{t,m} (S_m μ)_p`, with the
+packed transfer (`transfer.PackedTransfer`), lobe amplitudes μ [J, 3] ≥ 0, per-texel albedo
+a [T, 3] ∈ [0, albedo_max] and basis-lobe weights w [T, M] ∈ [0, weight_max].
+
+Objective (what both solvers minimise):
+
+    E = Σ_p ω_p ‖r_p‖² / P                                         data (ω: `pixel_weights`)
+      + ρ_a Σ_(t,u) ‖a_t − a_u‖² / E_n + ρ_w Σ_(t,u) ‖w_t − w_u‖² / E_n   smoothness over the
+                                                                  3-D texel graph (`texel_graph`)
+      + ρ_L · d̄ ‖μ − μ₀‖² / J                                      light ridge towards μ₀
+
+`ω_p = 1/(lum(I_p) + ε)²`, normalised so that Σ ω‖I‖²/P = 1: the residual is measured
+relative to the pixel's brightness (close to a log-space loss, but quadratic), so a sun's
+highlight does not outweigh the rest of the object. The texel graph links texels whose
+surface points are within ~1.5 texel spacings in 3-D, so atlas seams do not matter. With
+E_n edges and T texels, ρ = 0.1 weighs the prior at about 20 % of a texel's data. d̄ is the mean
+diagonal of the light step's data Gram, so ρ_L is relative to the data whatever the units.
+
+Gauge. Albedo × light is ambiguous up to a scale (and weakly, up to a colour the white
+specular pins down). The ridge towards μ₀ — the initial light, whose level is set from the
+images' brightness at albedo 0.5 — fixes the scale, and the upper bound `albedo_max` keeps it
+from drifting where the light would otherwise shrink. Scores are scale-aligned anyway.
+
+Alternation (`light_step`, `material_step`): the light given the materials is a non-negative
+least-squares problem in J × 3 unknowns (normal equations from a random subsample of pixels,
+`relight.lighting.fit.nnls`); the materials given the light are T independent box-constrained
+problems in 3 + M unknowns, coupled only by the smoothness prior, solved by Jacobi sweeps
+(neighbours fixed at the previous sweep) of batched Jacobi-scaled FISTA.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from jaxtyping import Float, Int
+from torch import Tensor
+
+from relight.inverse.transfer import PackedTransfer
+
+LUMA = (0.2126, 0.7152, 0.0722)
+
+
+def pixel_weights(rgb: Float[Tensor, "P 3"], eps_fraction: float = 0.05) -> Float[Tensor, "P"]:
+    """ω_p = 1/(lum_p + ε)², ε = `eps_fraction` × the mean luminance, normalised so that
+    Σ ω ‖I‖² / P = 1 (module notes)."""
+    lum = rgb @ torch.tensor(LUMA, dtype=rgb.dtype)
+    eps = eps_fraction * float(lum.mean().clamp_min(1e-12))
+    w = 1.0 / (lum.clamp_min(0.0) + eps) ** 2
+    norm = float((w * rgb.square().sum(-1)).mean())
+    return w / max(norm, 1e-30)
+
+
+# --- the light given the materials ---------------------------------------------------------------
+
+
+def light_step(
+    transfer: PackedTransfer,
+    rgb: Float[Tensor, "P 3"],
+    weight: Float[Tensor, "P"],
+    texel: Int[Tensor, "P"],
+    albedo: Float[Tensor, "T 3"],
+    weights: Float[Tensor, "T M"],
+    mu0: Float[Tensor, "J 3"],
+    ridge: float,
+    chroma: float,
+    rows: int,
+    generator: torch.Generator,
+    mu_start: Float[Tensor, "J 3"] | None = None,
+    iterations: int = 300,
+    active: Tensor | None = None,
+) -> tuple[Float[Tensor, "J 3"], float]:
+    """argmin_{μ ≥ 0} of the data term on `rows` random pixels + the ridge towards μ₀ + the
+    chroma prior ρ_c d̄ Σ_j ‖μ_j − mean_c μ_j‖² (module notes), all three channels in one
+    NNLS (the chroma prior couples them). `active [J]` bool: lobes allowed to be non-zero
+    (coarse to fine); the others stay 0. Returns μ and d̄ (the data Gram's mean diagonal)."""
+    from relight.lighting.fit import nnls
+
+    P = transfer.points
+    J = transfer.lobes
+    cols = torch.arange(J) if active is None else torch.nonzero(active).flatten()
+    n = len(cols)
+    index = torch.randperm(P, generator=generator)[: min(rows, P)].sort().values
+    d = transfer.diffuse.rows(index)[:, cols]  # [N, n]
+    spec = [m.rows(index)[:, cols] for m in transfer.specular]
+    t = texel[index]
+    root = weight[index].sqrt()[:, None]
+    grams, rhss = [], []
+    for c in range(3):
+        A = albedo[t, c : c + 1] * d
+        for m, s in enumerate(spec):
+            A = A + weights[t, m : m + 1] * s
+        A = A * root
+        grams.append((A.T @ A).double() / len(index))
+        rhss.append((A.T @ (rgb[index, c] * root[:, 0])).double() / len(index))
+    level = float(sum(g.diagonal().mean() for g in grams) / 3)
+    level = max(level, 1e-30)
+    r, q = ridge * level, chroma * level
+    eye = torch.eye(n, dtype=torch.float64)
+    gram = torch.zeros(3 * n, 3 * n, dtype=torch.float64)
+    rhs = torch.zeros(3 * n, dtype=torch.float64)
+    for c in range(3):
+        for e in range(3):
+            block = (grams[c] + (r + q * 2.0 / 3.0) * eye) if c == e else (-q / 3.0) * eye
+            gram[c * n : (c + 1) * n, e * n : (e + 1) * n] = block
+        rhs[c * n : (c + 1) * n] = rhss[c] + r * mu0[cols, c].double()
+    start = None if mu_start is None else mu_start[cols].T.reshape(-1, 1)
+    x = nnls(gram, rhs[:, None], start, iterations)[:, 0].reshape(3, n).T
+    mu = torch.zeros(J, 3)
+    mu[cols] = x.float()
+    return mu, level
+
+
+# --- the materials given the light ---------------------------------------------------------------
+
+
+def texel_normal_equations(
+    d: Float[Tensor, "P 3"],
+    s: Float[Tensor, "M P 3"],
+    rgb: Float[Tensor, "P 3"],
+    weight: Float[Tensor, "P"],
+    texel: Int[Tensor, "P"],
+    texels: int,
+) -> tuple[Float[Tensor, "T K K"], Float[Tensor, "T K"]]:
+    """Per-texel Gram G_t and right-hand side b_t of the data term in x = [a (3), w (M)],
+    divided by P. The albedo block is diagonal (channels are independent)."""
+    P = d.shape[0]
+    M = s.shape[0]
+    K = 3 + M
+    # per pixel the design rows for the three channels: [P, 3 (channel), K]
+    rows = torch.zeros(P, 3, K, dtype=d.dtype)
+    rows[:, [0, 1, 2], [0, 1, 2]] = d
+    if M:
+        rows[:, :, 3:] = s.permute(1, 2, 0)
+    w = (weight / P)[:, None, None]
+    gram = torch.zeros(texels, K, K, dtype=d.dtype)
+    gram.index_add_(0, texel, (rows.transpose(1, 2) @ rows) * w)
+    rhs = torch.zeros(texels, K, dtype=d.dtype)
+    rhs.index_add_(0, texel, (rows.transpose(1, 2) @ rgb[:, :, None])[..., 0] * w[..., 0])
+    return gram, rhs
+
+
+def spd_solve(A: Float[Tensor, "T K K"], b: Float[Tensor, "T K"]) -> Float[Tensor, "T K"]:
+    """Solve symmetric positive-definite systems by Cholesky written as vector operations over
+    the batch (LAPACK's per-matrix call costs ~35 µs for a 5 × 5 system; this, K³ operations on
+    [T]-vectors). Non-finite where A is not positive definite."""
+    T, K = b.shape
+    L = [[None] * K for _ in range(K)]
+    for j in range(K):
+        d = A[:, j, j] - sum((L[j][k] * L[j][k] for k in range(j)), torch.zeros_like(b[:, 0]))
+        L[j][j] = d.clamp_min(0.0).sqrt()
+        for i in range(j + 1, K):
+            off = A[:, i, j] - sum((L[i][k] * L[j][k] for k in range(j)), torch.zeros_like(b[:, 0]))
+            L[i][j] = off / L[j][j]
+    y = [None] * K
+    for i in range(K):
+        y[i] = (b[:, i] - sum((L[i][k] * y[k] for k in range(i)), torch.zeros_like(b[:, 0]))) / L[i][i]
+    x = [None] * K
+    for i in reversed(range(K)):
+        x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, K)), torch.zeros_like(b[:, 0]))) / L[i][i]
+    return torch.stack(x, -1)
+
+
+def box_qp(
+    gram: Float[Tensor, "T K K"], rhs: Float[Tensor, "T K"], upper: Float[Tensor, "K"], x0: Float[Tensor, "T K"] | None = None,
+) -> Float[Tensor, "T K"]:
+    """argmin_{x ≥ 0} ½ xᵀGx − bᵀx for each texel exactly (G positive definite), then clipped
+    to `upper`: every one of the 2^K free sets is solved in one batched solve and the KKT point
+    kept (x_F ≥ 0, gradient ≥ 0 on the fixed variables), K ≤ 8. float64 inside. `x0` is
+    accepted for interface symmetry and not needed."""
+    T, K = rhs.shape
+    if K > 8:
+        raise ValueError(f"box_qp enumerates free sets: K ≤ 8, got {K}")
+    G, b = gram.double(), rhs.double()
+    subsets = torch.tensor([[(s >> k) & 1 for k in range(K)] for s in range(1, 1 << K)], dtype=torch.bool)  # [S, K]
+    eye = torch.eye(K, dtype=torch.float64)
+    best = torch.zeros(T, K, dtype=torch.float64)
+    best_value = torch.zeros(T, dtype=torch.float64)  # x = 0 is feasible with value 0
+    found = torch.zeros(T, dtype=torch.bool)
+    tol = 1e-9 * G.diagonal(dim1=1, dim2=2).abs().amax(-1).clamp_min(1e-300)
+    for free in subsets:
+        f = free.double()
+        # rows/columns of the fixed variables replaced by the identity, their rhs by 0
+        A = G * (f[:, None] * f[None, :]) + eye * (1 - f)
+        x = spd_solve(A, b * f)
+        x = torch.nan_to_num(x, nan=-1.0, posinf=-1.0, neginf=-1.0)
+        grad = (G @ x[..., None])[..., 0] - b
+        feasible = (x >= -1e-12).all(-1) & ((grad >= -tol[:, None] * 1e3) | free).all(-1)
+        value = 0.5 * (x * (G @ x[..., None])[..., 0]).sum(-1) - (b * x).sum(-1)
+        better = feasible & (value < best_value)
+        best = torch.where(better[:, None], x.clamp_min(0.0), best)
+        best_value = torch.where(better, value, best_value)
+        found |= feasible
+    return best.clamp(max=upper.double()).to(rhs.dtype)
+
+
+def texel_groups(position: Float[np.ndarray, "T 3"], spacing: float, levels: int) -> list[Int[Tensor, "T"]]:
+    """Group ids of the texel samples on `levels` nested 3-D voxel grids, coarse to fine: cell
+    size `spacing` × 2^(levels − ℓ) for ℓ = 0 .. levels−1 (the finest cells hold ~2 × 2 texels).
+    Groups follow the surface in 3-D, so atlas seams and chart borders do not matter."""
+    out = []
+    lo = position.min(0)
+    for level in range(levels):
+        size = spacing * 2.0 ** (levels - level)
+        cell = np.floor((position - lo) / size).astype(np.int64)
+        _, ids = np.unique(cell, axis=0, return_inverse=True)
+        out.append(torch.from_numpy(ids.reshape(-1)).long())
+    return out
+
+
+def data_scale(gram: Float[Tensor, "T K K"]) -> Float[Tensor, "K"]:
+    """ḡ: the median diagonal of the texels' data Grams over the texels that have data (the
+    median: a specular lobe's response is orders of magnitude larger at the few texels in a
+    highlight than at a typical texel, and the mean would be theirs)."""
+    diag = gram.diagonal(dim1=1, dim2=2)
+    seen = diag.sum(-1) > 0
+    return diag[seen].median(0).values.clamp_min(1e-30) if bool(seen.any()) else torch.ones(diag.shape[1], dtype=diag.dtype)
+
+
+def group_means(x: Float[Tensor, "T K"], groups: Int[Tensor, "T"]) -> Float[Tensor, "T K"]:
+    """Each texel's group mean of x."""
+    n = int(groups.max()) + 1 if len(groups) else 0
+    total = torch.zeros(n, x.shape[1], dtype=x.dtype).index_add(0, groups, x)
+    count = torch.zeros(n, dtype=x.dtype).index_add(0, groups, torch.ones_like(x[:, 0]))
+    return (total / count.clamp_min(1)[:, None])[groups]
+
+
+def material_step(
+    transfer: PackedTransfer,
+    mu: Float[Tensor, "J 3"],
+    rgb: Float[Tensor, "P 3"],
+    weight: Float[Tensor, "P"],
+    texel: Int[Tensor, "P"],
+    texels: int,
+    groups: list[Int[Tensor, "T"]],
+    rho: Float[Tensor, "K"],
+    upper: Float[Tensor, "K"],
+) -> tuple[Float[Tensor, "T K"], Float[Tensor, "K"]]:
+    """The materials x = [albedo (3), weights (M)] per texel given the light (module notes).
+
+    1. Specular weights coarse to fine: on each level of `groups` (the whole object first) one
+       weight vector per group, from the group's summed normal equations with each texel's
+       albedo profiled out (the Schur complement of its diagonal albedo block: texels of
+       different colours share a group without biasing its weights), plus a ridge
+       ρ_w ḡ_w n_g towards the parent group's weights.
+    2. Per texel, albedo and weights jointly (`box_qp`), with ridges ρ_w ḡ_w towards the finest
+       group's weights and ρ_a ḡ_a towards the finest group's mean albedo (from step 1's
+       weights). Texels without data take their group's values.
+    Returns x [T, K] and ḡ [K] (`data_scale`)."""
+    with torch.no_grad():
+        d, s = transfer.responses(mu)
+    gram, rhs = texel_normal_equations(d, s, rgb, weight, texel, texels)
+    gram, rhs = gram.double(), rhs.double()
+    gbar = data_scale(gram)
+    ridge = rho.double() * gbar
+    K = rhs.shape[1]
+    M = K - 3
+    tiny = 1e-9 * gbar
+    # the albedo block is diagonal: profile it out of each texel's system
+    g_aa = gram[:, [0, 1, 2], [0, 1, 2]]  # [T, 3]
+    inv = torch.where(g_aa > tiny[None, :3], 1.0 / g_aa.clamp_min(1e-300), torch.zeros_like(g_aa))
+    g_aw, g_ww = gram[:, :3, 3:], gram[:, 3:, 3:]
+    reduced = g_ww - g_aw.transpose(1, 2) @ (inv[:, :, None] * g_aw)
+    reduced_b = rhs[:, 3:] - (g_aw.transpose(1, 2) @ (inv * rhs[:, :3])[..., None])[..., 0]
+    parent = torch.zeros(texels, M, dtype=torch.float64)
+    ones = torch.ones(texels, dtype=torch.float64)
+    for level, ids in enumerate([torch.zeros(texels, dtype=torch.long), *groups]):
+        if M == 0:
+            break
+        n = int(ids.max()) + 1
+        G = torch.zeros(n, M, M, dtype=torch.float64).index_add(0, ids, reduced)
+        b = torch.zeros(n, M, dtype=torch.float64).index_add(0, ids, reduced_b)
+        count = torch.zeros(n, dtype=torch.float64).index_add(0, ids, ones)
+        target = torch.zeros(n, M, dtype=torch.float64).index_add(0, ids, parent) / count[:, None]
+        r = (ridge[None, 3:] if level else tiny[None, 3:]) * count[:, None] + tiny[None, 3:]
+        w = box_qp(G + torch.diag_embed(r), b + r * target, upper[3:].double())
+        parent = w[ids]
+    # the finest group's mean albedo given those weights (texels with data only)
+    albedo = (inv * (rhs[:, :3] - (g_aw @ parent[..., None])[..., 0])).clamp(0.0, float(upper[0]))
+    seen = (g_aa > tiny[None, :3]).all(-1).double()
+    fine = groups[-1] if groups else torch.zeros(texels, dtype=torch.long)
+    n = int(fine.max()) + 1
+    total = torch.zeros(n, 3, dtype=torch.float64).index_add(0, fine, albedo * seen[:, None])
+    count = torch.zeros(n, dtype=torch.float64).index_add(0, fine, seen)
+    albedo_target = torch.where(count[:, None] > 0, total / count.clamp_min(1)[:, None],
+                                torch.full_like(total, 0.5))[fine]
+    target = torch.cat([albedo_target, parent], 1)
+    r = ridge[None].expand(texels, K) + tiny[None]
+    x = box_qp(gram + torch.diag_embed(r), rhs + r * target, upper.double())
+    return x.float(), gbar.float()
+
+
+# --- the objective, for logging and for the joint refinement --------------------------------------
+
+
+def objective(
+    transfer: PackedTransfer,
+    mu: Tensor,
+    albedo: Tensor,
+    weights: Tensor,
+    rgb: Tensor,
+    weight: Tensor,
+    texel: Tensor,
+    groups: Tensor,
+    rho_gbar: Tensor,
+    mu0: Tensor,
+    ridge: float,
+    chroma: float,
+    ridge_level: float,
+) -> dict[str, Tensor]:
+    """Each term of E (module notes) and their sum `loss`; differentiable in μ, albedo, w.
+    The material prior is Σ_t Σ_k ρ_k ḡ_k (x_tk − mean of x_k over t's finest group)²."""
+    pred = transfer.radiance(mu, albedo[texel], weights[texel])
+    data = (weight * (pred - rgb).square().sum(-1)).mean()
+    x = torch.cat([albedo, weights], 1)
+    spread = (x - group_means(x, groups)).square()
+    terms = {
+        "data": data,
+        "prior_albedo": (spread[:, :3] * rho_gbar[:3]).sum(),
+        "prior_weights": (spread[:, 3:] * rho_gbar[3:]).sum(),
+        "light_ridge": ridge * ridge_level * (mu - mu0).square().sum(),
+        "light_chroma": chroma * ridge_level * (mu - mu.mean(-1, keepdim=True)).square().sum(),
+    }
+    terms["loss"] = sum(terms.values())
+    return terms

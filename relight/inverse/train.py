@@ -1,0 +1,792 @@
+"""`relight train`'s pipeline: a capture (and its scene) → a run directory with the recovered
+SRBF light and per-texel materials (`rundir`).
+
+Stages, each reported on stderr and in `report.md`:
+1. Scene: a `relight reconstruct` scene folder (`--scene`), or the capture's own `mesh.ply`
+   (UVs in the atlas convention, as the scene folder keeps them) / `mesh.obj` (OBJ's v-up UVs,
+   flipped; a mesh without UVs gets an xatlas atlas) with its `sparse/` model, or else the
+   reconstruction run into `RUN/scene`.
+2. Observations: every training pixel that the mesh covers, the (eroded) mask keeps and is not
+   saturated (LDR: any channel ≥ `SATURATED` of full scale; counted and left out), with its
+   texel, shading normal and view direction (`relight.geometry.gbuffer`).
+3. Visibility per texel × lobe (`relight.visibility`), once, looked up by every pixel; left
+   out when the mesh cannot occlude itself (`Occluder.is_unoccluded`, said in the report).
+4. Packed transfer (`transfer.pack`): the diffuse and one specular matrix per basis α, cached
+   in `RUN/cache/` so a resumed run does not recompute it.
+5. Alternation (`solve.light_step` / `solve.material_step`), then the joint refinement (Adam on
+   μ in log space, projected Adam on the materials) of the same objective (`solve.objective`).
+6. Outputs: unobserved texels filled from the nearest observed one in 3-D, `rundir.write_run`,
+   `metrics.jsonl`, `report.md` with plots.
+
+Checkpoints (`checkpoints/step_XXXXXX.safetensors`, atomic, the newest two kept) hold the
+state after a step; `--resume` restarts from the newest, truncates `metrics.jsonl` to it and
+continues with the same numbers an uninterrupted run would compute (deterministic for a fixed
+seed on one thread).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from relight.errors import UserError
+from relight.files import atomic_output, atomic_write_text
+from relight.inverse import solve
+from relight.inverse.rundir import Materials, write_run
+from relight.inverse.transfer import PackedTransfer, SparseMatrix, pack
+
+log = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = (".exr", ".hdr", ".png", ".jpg", ".jpeg")
+SATURATED = 0.99
+
+
+# --- config ---------------------------------------------------------------------------------------
+
+
+@dataclass
+class DataConfig:
+    image_scale: float = 1.0  # images (and cameras) resized by this factor before training
+    texture_resolution: int = 256  # atlas for meshes that have none (a given atlas keeps its own)
+    erode: int = 1  # mask erosion in pixels (silhouette pixels mix object and background)
+    max_views: int = 0  # 0: all views
+
+
+@dataclass
+class LightConfig:
+    levels: int = 4  # HEALPix levels 0..levels-1 of the SRBF basis (4: 1020 lobes)
+    init: Literal["prior", "constant"] = "prior"  # level 0 from the intrinsic light prior's mean, or constant
+    ridge: float = 1e-2  # ρ_L towards the initial light, relative to the data (solve module notes)
+    chroma: float = 1e-1  # ρ_c: lobes' colours towards grey (white-balance prior)
+    coarse_to_fine: bool = True  # alternation round i recovers levels 0..i only
+    rows: int = 65536  # pixels subsampled for each light step's normal equations
+    nnls_iterations: int = 300
+    fixed: str | None = None  # a light.json or HDR map to keep fixed (known light; the oracle)
+    peaks: int = 1  # compact sources to look for (sharp lobes added where the light concentrates)
+
+
+@dataclass
+class MaterialConfig:
+    alphas: tuple[float, ...] = (0.08, 0.2, 0.5)  # GGX α of the basis specular lobes
+    albedo_max: float = 1.0
+    weight_max: float = 4.0
+    prior_albedo: float = 0.01  # ρ_a: pull towards the coarser group (solve module notes)
+    prior_weights: float = 0.01  # ρ_w
+    levels: int = 4  # coarse-to-fine groups: 3-D cells of 2^4 … 2^1 texel spacings
+
+
+@dataclass
+class RefineConfig:
+    steps: int = 100  # joint Adam steps after the alternation (0: off)
+    lr: float = 0.01  # for albedo and weights (absolute) and log μ (relative)
+
+
+@dataclass
+class TrainConfig:
+    data: DataConfig = field(default_factory=DataConfig)
+    light: LightConfig = field(default_factory=LightConfig)
+    material: MaterialConfig = field(default_factory=MaterialConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    iterations: int = 6  # alternation rounds (light step + material step)
+    visibility: Literal["auto", "off", "rays", "cones", "shared"] = "auto"
+    quality: Literal["draft", "default", "high"] = "default"
+    checkpoint_every: int = 25
+    seed: int = 0
+    threads: int = 1
+
+    def check(self) -> None:
+        def need(ok: bool, key: str, what: str):
+            if not ok:
+                raise UserError(f"{key}: {what}")
+
+        need(0.05 <= self.data.image_scale <= 4, "data.image_scale", "must lie in [0.05, 4]")
+        need(8 <= self.data.texture_resolution <= 8192, "data.texture_resolution", "must lie in [8, 8192]")
+        need(self.data.erode >= 0 and self.data.max_views >= 0, "data.erode/max_views", "must be ≥ 0")
+        need(1 <= self.light.levels <= 6, "light.levels", "must lie in 1..6")
+        for key in ("ridge", "chroma"):
+            value = getattr(self.light, key)
+            need(0 <= value < math.inf, f"light.{key}", "must be finite and ≥ 0")
+        need(self.light.rows >= 16 and self.light.nnls_iterations >= 1, "light.rows/nnls_iterations", "too small")
+        need(len(self.material.alphas) >= 1 and all(1e-3 <= a <= 1 for a in self.material.alphas),
+             "material.alphas", "needs ≥ 1 value in [1e-3, 1]")
+        for key in ("albedo_max", "weight_max"):
+            value = getattr(self.material, key)
+            need(0 < value < math.inf, f"material.{key}", "must be positive and finite")
+        for key in ("prior_albedo", "prior_weights"):
+            value = getattr(self.material, key)
+            need(0 <= value < math.inf, f"material.{key}", "must be finite and ≥ 0")
+        need(1 <= self.material.levels <= 10, "material.levels", "must lie in 1..10")
+        need(len(self.material.alphas) <= 5, "material.alphas", "at most 5 basis lobes")
+        need(self.refine.steps >= 0, "refine.steps", "must be ≥ 0")
+        need(0 < self.refine.lr <= 100 and math.isfinite(self.refine.lr), "refine.lr", "must lie in (0, 100]")
+        need(self.iterations >= 1 and self.checkpoint_every >= 1 and self.threads >= 1,
+             "iterations/checkpoint_every/threads", "must be ≥ 1")
+
+
+# --- capture and scene ----------------------------------------------------------------------------
+
+
+@dataclass
+class View:
+    camera: object  # relight.geometry.cameras.Camera at the training resolution
+    image: np.ndarray  # [H, W, 3] linear float32
+    mask: np.ndarray  # [H, W] bool (object, eroded)
+    saturated: np.ndarray  # [H, W] bool
+
+
+def _read_image(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Linear RGB [H, W, 3] and the saturated-pixel mask (LDR only)."""
+    import cv2
+
+    from relight.lighting import envmap
+
+    image = envmap.read_image(path)
+    saturated = np.zeros(image.shape[:2], bool)
+    if path.suffix.lower() in (".png", ".jpg", ".jpeg"):
+        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        full = 65535 if raw.dtype == np.uint16 else 255
+        saturated = (raw.reshape(*raw.shape[:2], -1)[..., :3].max(-1) >= SATURATED * full)
+    return image, saturated
+
+
+def _read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    import cv2
+
+    data = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if data is None:
+        raise UserError(f"{path}: cannot read mask image")
+    data = data.reshape(*data.shape[:2], -1).max(-1)
+    if data.shape != shape:
+        raise UserError(f"{path}: mask is {data.shape[1]}×{data.shape[0]}, its image {shape[1]}×{shape[0]}")
+    return data > 0
+
+
+def load_views(capture: Path, cameras: list, config: DataConfig) -> list[View]:
+    """The capture's images (and masks) for `cameras`, resized by `image_scale`."""
+    import cv2
+
+    folder = capture / "images"
+    if not folder.is_dir():
+        raise UserError(f"{capture}: no images/ folder")
+    files = {p.stem: p for p in sorted(folder.iterdir()) if p.suffix.lower() in IMAGE_SUFFIXES}
+    views = []
+    for camera in cameras[: config.max_views or None]:
+        stem = Path(camera.name).stem
+        if stem not in files:
+            raise UserError(f"{folder}: no image for camera {camera.name!r}")
+        image, saturated = _read_image(files[stem])
+        h, w = image.shape[:2]
+        if (w, h) != (camera.width, camera.height):
+            raise UserError(f"{files[stem]}: image is {w}×{h}, its camera {camera.width}×{camera.height}")
+        mask_path = capture / "masks" / f"{stem}.png"
+        mask = _read_mask(mask_path, (h, w)) if mask_path.is_file() else np.ones((h, w), bool)
+        cam = camera
+        if config.image_scale != 1.0:
+            cam = camera.scaled(config.image_scale)
+            size = (cam.width, cam.height)
+            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+            saturated = cv2.resize(saturated.astype(np.float32), size, interpolation=cv2.INTER_AREA) > 0
+            mask = cv2.resize(mask.astype(np.float32), size, interpolation=cv2.INTER_AREA) > 0.999
+        if config.erode:
+            k = 2 * config.erode + 1
+            mask = cv2.erode(mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+        views.append(View(cam, image.astype(np.float32), mask, saturated))
+    if not views:
+        raise UserError(f"{capture}: no training views")
+    return views
+
+
+def load_scene(capture: Path, scene_dir: Path | None, run: Path, config: DataConfig):
+    """(AtlasMesh, cameras, how): the geometry `train` works on (module notes, stage 1)."""
+    from relight.geometry import atlas
+    from relight.geometry.cameras import read_colmap
+    from relight.geometry.mesh import load_mesh
+    from relight.geometry.scene import Scene
+
+    if scene_dir is not None:
+        scene = Scene.load(scene_dir)
+        return scene.mesh, scene.cameras, f"scene folder {scene_dir}"
+    meshes = [capture / n for n in ("mesh.ply", "mesh.obj") if (capture / n).is_file()]
+    if meshes and (capture / "sparse").is_dir():
+        mesh = load_mesh(meshes[0])
+        cameras = read_colmap(capture / "sparse")
+        uv = getattr(mesh.visual, "uv", None)
+        if uv is not None and len(uv) == len(mesh.vertices):
+            uv = np.asarray(uv, np.float64)
+            if meshes[0].suffix == ".obj":
+                uv = np.stack([uv[:, 0], 1.0 - uv[:, 1]], 1)  # OBJ's v points up
+            resolution = config.texture_resolution
+            am = atlas.AtlasMesh(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64),
+                                 np.asarray(mesh.vertex_normals, np.float64), uv, resolution,
+                                 np.arange(len(mesh.vertices)))
+            return am, cameras, f"{meshes[0].name} with its UVs and sparse/"
+        am, _ = atlas.parametrize(mesh, config.texture_resolution)
+        return am, cameras, f"{meshes[0].name} (xatlas atlas made here) and sparse/"
+    # the reconstruction stages, through the reconstruct command's own parser and pipeline
+    from relight.cli import parse_entry
+
+    out = run / "scene"
+    if not (out / "scene.json").is_file():
+        log.info("train: no mesh + sparse/ in the capture: running relight reconstruct into %s", out)
+        module, args = parse_entry({"reconstruct": ("relight.geometry.cli", "")}, "reconstruct", "relight",
+                                   [str(capture), "--out", str(out), "--force",
+                                    "--texture", str(config.texture_resolution), "--gbuffer-scale", "0"])
+        module.run(args)
+    scene = Scene.load(out)
+    return scene.mesh, scene.cameras, "relight reconstruct (run by train)"
+
+
+# --- observations ---------------------------------------------------------------------------------
+
+
+@dataclass
+class Observations:
+    """The training pixels, all views stacked: `rgb [P, 3]`, `texel [P]` (index into the
+    texel samples), `view [P]`, `pixel [P]` (row-major index in its view), shading `normal`
+    and `direction` to the eye `[P, 3]`; per view the pixel count `counts` and `saturated`."""
+
+    rgb: Tensor
+    texel: Tensor
+    view: Tensor
+    pixel: Tensor
+    normal: Tensor
+    direction: Tensor
+    counts: list[int]
+    saturated: list[int]
+
+
+def observe(mesh, views: list[View], texel_index: np.ndarray) -> Observations:
+    from relight.geometry import gbuffer
+    from relight.geometry.rays import RayCaster
+
+    caster = RayCaster(mesh.vertices, mesh.faces)
+    parts = {k: [] for k in ("rgb", "texel", "view", "pixel", "normal", "direction")}
+    counts, saturated = [], []
+    for v, view in enumerate(views):
+        g = gbuffer.cast(mesh, [view.camera], caster)[0]
+        keep = g.hit & view.mask & np.isfinite(view.image).all(-1)
+        saturated.append(int((keep & view.saturated).sum()))
+        keep &= ~view.saturated
+        tex = np.where(keep, texel_index[np.clip(g.texel, 0, None)], -1)
+        keep &= tex >= 0
+        flat = np.flatnonzero(keep.reshape(-1))
+        position = g.position.reshape(-1, 3)[flat].astype(np.float64)
+        direction = view.camera.center[None] - position
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        parts["rgb"].append(view.image.reshape(-1, 3)[flat])
+        parts["texel"].append(tex.reshape(-1)[flat])
+        parts["view"].append(np.full(len(flat), v))
+        parts["pixel"].append(flat)
+        parts["normal"].append(g.normal.reshape(-1, 3)[flat])
+        parts["direction"].append(direction)
+        counts.append(len(flat))
+    cat = {k: np.concatenate(p) for k, p in parts.items()}
+    if not len(cat["rgb"]):
+        raise UserError("no training pixel: the mesh covers no masked, unsaturated pixel of any view")
+    return Observations(
+        rgb=torch.from_numpy(cat["rgb"].astype(np.float32)), texel=torch.from_numpy(cat["texel"]).long(),
+        view=torch.from_numpy(cat["view"]).long(), pixel=torch.from_numpy(cat["pixel"]).long(),
+        normal=torch.from_numpy(cat["normal"].astype(np.float32)),
+        direction=torch.from_numpy(cat["direction"].astype(np.float32)), counts=counts, saturated=saturated)
+
+
+# --- lighting basis and initial light -------------------------------------------------------------
+
+
+def light_basis(levels: int) -> tuple[Tensor, Tensor]:
+    from relight.lighting import fit
+
+    parts = [fit.level_lobes(level) for level in range(levels)]
+    return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+
+
+PEAK_LEVEL = 5  # candidates for compact sources: HEALPix level-5 centres (1.8° apart)
+PEAK_ROUND = 2  # the round after which they are looked for (levels 0–1 solved)
+
+
+def peak_candidates(xi: Tensor, lam: Tensor, mu: Tensor, count: int) -> tuple[Tensor, Tensor]:
+    """Sharp lobes where the light concentrates: for each of the `count` lobes carrying the
+    most energy (luminance of ∫G μ), the level-`PEAK_LEVEL` grid lobes within one spacing of
+    its 1/e half-width; their sharpness is that level's (`fit.level_lobes`)."""
+    from relight.lighting import fit
+    from relight.sphere import sg
+
+    energy = sg.integral(lam.double()[:, None], mu.double()) @ torch.tensor(solve.LUMA, dtype=torch.float64)
+    axes, sharp = fit.level_lobes(PEAK_LEVEL)
+    picked = torch.zeros(len(axes), dtype=torch.bool)
+    for j in torch.argsort(energy, descending=True)[:count].tolist():
+        if float(energy[j]) <= 0:
+            break
+        width = math.sqrt(2.0 / float(lam[j]))  # 1/e half-width of the lobe (radians)
+        picked |= (axes @ xi[j].double()) >= math.cos(width)
+    return axes[picked], sharp[picked]
+
+
+def initial_light(xi: Tensor, lam: Tensor, levels: int, init: str, brightness: float) -> Tensor:
+    """μ₀ [J, 3]: level 0 only, shaped by the intrinsic light prior's mean (or constant), at
+    the level that gives the mean image brightness on an albedo of 0.5 (E = π L̄ for a constant
+    radiance L̄, so the image is ≈ 0.5 L̄)."""
+    from relight.sphere import sg
+
+    mu = torch.zeros(len(lam), 3, dtype=torch.float64)
+    shape = torch.ones(12, 3, dtype=torch.float64)
+    if init == "prior":
+        from relight.intrinsic.priors import LIGHT_PRIOR
+
+        prior = json.loads(LIGHT_PRIOR.read_text())
+        shape = torch.tensor(prior["mean"], dtype=torch.float64).reshape(12, 3).exp()
+    # mean radiance of the 12 lobes over the sphere = Σ ∫G_k μ_k / 4π
+    mean = float((sg.integral(lam[:12, None], shape)).sum()) / (3 * 4 * math.pi)
+    mu[:12] = shape * (2.0 * brightness / max(mean, 1e-30))
+    return mu.float()
+
+
+# --- visibility -----------------------------------------------------------------------------------
+
+
+def texel_visibility(mesh, samples, xi: Tensor, lam: Tensor, mode: str, cache: Path) -> tuple[Tensor | None, str]:
+    """V [T, J] at the texel samples (None: unoccluded) and what was done, for the report."""
+    from relight import visibility
+
+    if mode == "off":
+        return None, "visibility: off (config)"
+    occluder = visibility.Occluder.from_mesh(mesh.to_trimesh())
+    if mode == "auto":
+        test = occluder.is_unoccluded(torch.from_numpy(samples.position).float(), torch.from_numpy(samples.normal).float())
+        if test:
+            return None, f"visibility: left out — {test.message}"
+    method = "shared" if mode == "auto" else mode
+    if hasattr(visibility, "texel_visibility"):
+        ids, V = visibility.texel_visibility(mesh, xi, lam, method=method, cache=cache)
+        lookup = {int(t): i for i, t in enumerate(ids.tolist())}
+        order = torch.tensor([lookup[int(t)] for t in samples.texel])
+        return V[order], f"visibility: {method} per texel ({len(samples.texel)} texels × {len(lam)} lobes)"
+    method = "rays" if method == "shared" else method
+    V = visibility.lobe_visibility(occluder, torch.from_numpy(samples.position).float(),
+                                   torch.from_numpy(samples.normal).float(), xi, lam, method=method, rays=16)
+    return V, f"visibility: {method} per texel ({len(samples.texel)} texels × {len(lam)} lobes)"
+
+
+# --- checkpoints and caches -----------------------------------------------------------------------
+
+
+def _save_tensors(path: Path, tensors: dict[str, Tensor], meta: dict) -> None:
+    from safetensors.torch import save_file
+
+    with atomic_output(path) as tmp:
+        save_file({k: v.contiguous() for k, v in tensors.items()}, tmp, metadata={"meta": json.dumps(meta)})
+
+
+def _load_tensors(path: Path) -> tuple[dict[str, Tensor], dict]:
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = json.loads(f.metadata()["meta"])
+            return {k: f.get_tensor(k) for k in f.keys()}, meta
+    except Exception as error:  # a truncated or foreign file: say which
+        raise UserError(f"{path}: cannot read checkpoint ({type(error).__name__}: {error})") from None
+
+
+def _save_transfer(path: Path, transfer: PackedTransfer, key: str) -> None:
+    tensors = {}
+    for name, m in [("diffuse", transfer.diffuse)] + [(f"specular{k}", s) for k, s in enumerate(transfer.specular)]:
+        for part, csr in (("m", m.matrix), ("t", m.transpose)):
+            tensors[f"{name}.{part}.crow"] = csr.crow_indices()
+            tensors[f"{name}.{part}.col"] = csr.col_indices()
+            tensors[f"{name}.{part}.val"] = csr.values()
+    _save_tensors(path, tensors, {"key": key, "specular": len(transfer.specular), "report": transfer.report,
+                                  "shape": list(transfer.diffuse.shape)})
+
+
+def _load_transfer(path: Path, key: str) -> PackedTransfer | None:
+    import warnings
+
+    if not path.is_file():
+        return None
+    try:
+        tensors, meta = _load_tensors(path)
+    except UserError:
+        return None
+    if meta.get("key") != key:
+        return None
+    P, J = meta["shape"]
+
+    def matrix(name):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            m = torch.sparse_csr_tensor(tensors[f"{name}.m.crow"], tensors[f"{name}.m.col"], tensors[f"{name}.m.val"], (P, J))
+            t = torch.sparse_csr_tensor(tensors[f"{name}.t.crow"], tensors[f"{name}.t.col"], tensors[f"{name}.t.val"], (J, P))
+        return SparseMatrix(m, t)
+
+    return PackedTransfer(matrix("diffuse"), [matrix(f"specular{k}") for k in range(meta["specular"])], meta["report"])
+
+
+def _checkpoints(run: Path) -> list[Path]:
+    return sorted((run / "checkpoints").glob("step_*.safetensors"))
+
+
+# --- the training loop ----------------------------------------------------------------------------
+
+
+@dataclass
+class State:
+    step: int
+    mu: Tensor  # [J, 3]
+    albedo: Tensor  # [T, 3]
+    weights: Tensor  # [T, M]
+    gbar: Tensor | None = None  # [K] the data scale of the material prior (solve.data_scale)
+    peaks: tuple[Tensor, Tensor] | None = None  # peak lobes added to the basis (axes, sharpness)
+    adam: dict[str, Tensor] = field(default_factory=dict)
+    elapsed: float = 0.0
+
+
+def _psnr(pred: Tensor, rgb: Tensor) -> float:
+    """Training-view PSNR: sRGB of both scaled by the targets' 99th-percentile luminance and
+    clipped to [0, 1], over the training pixels."""
+    from relight.lighting.envmap import linear_to_srgb
+
+    white = float(torch.quantile((rgb @ torch.tensor(solve.LUMA))[:: max(1, len(rgb) // 100000)], 0.99).clamp_min(1e-12))
+    a = linear_to_srgb(np.clip(pred.detach().numpy() / white, 0, 1))
+    b = linear_to_srgb(np.clip(rgb.numpy() / white, 0, 1))
+    mse = float(np.mean((a - b) ** 2))
+    return 10 * math.log10(1.0 / max(mse, 1e-20))
+
+
+class Trainer:
+    """Holds the prepared problem (observations, transfer, graph) and runs the solvers."""
+
+    def __init__(self, config: TrainConfig, run: Path, obs: Observations, transfer: PackedTransfer,
+                 groups: list[Tensor], mu0: Tensor, texels: int, xi: Tensor, lam: Tensor, columns):
+        self.config, self.run, self.obs, self.transfer = config, run, obs, transfer
+        self.groups, self.mu0, self.texels = groups, mu0, texels
+        self.xi, self.lam, self.columns = xi, lam, columns
+        m = config.material
+        self.rho = torch.tensor([m.prior_albedo] * 3 + [m.prior_weights] * len(m.alphas))
+        self.upper = torch.tensor([m.albedo_max] * 3 + [m.weight_max] * len(m.alphas))
+        self.weight = solve.pixel_weights(obs.rgb)
+        self.ridge_level = 1.0
+        self.metrics_path = run / "metrics.jsonl"
+        self.light_fixed = bool(config.light.fixed)
+
+    def terms(self, s: State) -> dict[str, float]:
+        c = self.config
+        with torch.no_grad():
+            t = solve.objective(self.transfer, s.mu, s.albedo, s.weights, self.obs.rgb, self.weight, self.obs.texel,
+                                self.groups[-1], self.rho * s.gbar, self.mu0, c.light.ridge, c.light.chroma, self.ridge_level)
+            pred = self.transfer.radiance(s.mu, s.albedo[self.obs.texel], s.weights[self.obs.texel])
+        out = {k: float(v) for k, v in t.items()}
+        out["train_psnr"] = _psnr(pred, self.obs.rgb)
+        return out
+
+    def log(self, s: State, stage: str, start: float) -> dict:
+        record = {"step": s.step, "time_s": round(s.elapsed + time.perf_counter() - start, 4), "stage": stage,
+                  **self.terms(s)}
+        with open(self.metrics_path, "a") as f:
+            f.write(json.dumps(record, allow_nan=False) + "\n")
+        return record
+
+    def checkpoint(self, s: State, stage: str, start: float) -> None:
+        folder = self.run / "checkpoints"
+        elapsed = s.elapsed + time.perf_counter() - start
+        tensors = {"mu": s.mu, "albedo": s.albedo, "weights": s.weights, "gbar": s.gbar,
+                   **{f"adam.{k}": v for k, v in s.adam.items()}}
+        if s.peaks is not None:
+            tensors["peaks.xi"], tensors["peaks.lam"] = s.peaks
+        _save_tensors(folder / f"step_{s.step:06d}.safetensors", tensors,
+                      {"step": s.step, "stage": stage, "elapsed": elapsed})
+        for old in _checkpoints(self.run)[:-2]:
+            old.unlink(missing_ok=True)
+
+    def active(self, it: int) -> Tensor | None:
+        """Lobes the light step may use in round `it`: levels 0..it when coarse to fine (peak
+        lobes, appended after the grid, once they exist)."""
+        if not self.config.light.coarse_to_fine:
+            return None
+        sizes = [12 * 4**level for level in range(self.config.light.levels)]
+        grid = sum(sizes)
+        index = torch.arange(self.transfer.lobes)
+        return (index < sum(sizes[: it + 1])) | (index >= grid)
+
+    def add_peaks(self, s: State) -> None:
+        """Append peak candidate lobes (`peak_candidates`) to the basis and the transfer."""
+        xi_p, lam_p = peak_candidates(self.xi, self.lam, s.mu, self.config.light.peaks)
+        self.extend(xi_p, lam_p)
+        s.mu = torch.cat([s.mu, torch.zeros(len(lam_p), 3)])
+        s.peaks = (xi_p, lam_p)
+
+    def extend(self, xi_p: Tensor, lam_p: Tensor) -> None:
+        if not len(lam_p):
+            return
+        extra = self.columns(xi_p.float(), lam_p.float())
+        self.transfer = self.transfer.append(extra)
+        self.xi, self.lam = torch.cat([self.xi, xi_p.to(self.xi.dtype)]), torch.cat([self.lam, lam_p.to(self.lam.dtype)])
+        self.mu0 = torch.cat([self.mu0, torch.zeros(len(lam_p), 3)])
+
+    def alternate(self, s: State, start: float, progress) -> State:
+        c = self.config
+        for it in range(s.step, c.iterations):
+            if it == PEAK_ROUND and c.light.peaks and not self.light_fixed and s.peaks is None:
+                self.add_peaks(s)
+            generator = torch.Generator().manual_seed(c.seed * 100003 + it)
+            if not self.light_fixed:
+                s.mu, self.ridge_level = solve.light_step(
+                    self.transfer, self.obs.rgb, self.weight, self.obs.texel, s.albedo, s.weights, self.mu0,
+                    c.light.ridge, c.light.chroma, c.light.rows, generator, s.mu, c.light.nnls_iterations,
+                    self.active(it))
+            x, s.gbar = solve.material_step(self.transfer, s.mu, self.obs.rgb, self.weight, self.obs.texel,
+                                            self.texels, self.groups, self.rho, self.upper)
+            s.albedo, s.weights = x[:, :3].contiguous(), x[:, 3:].contiguous()
+            s.step = it + 1
+            record = self.log(s, "alternation", start)
+            progress(s.step, record)
+            if s.step % c.checkpoint_every == 0 or s.step == c.iterations:
+                self.checkpoint(s, "alternation", start)
+        return s
+
+    def refine(self, s: State, start: float, progress) -> State:
+        """Joint Adam on log μ (relative steps) and projected Adam on albedo and weights."""
+        c = self.config
+        total = c.iterations + c.refine.steps
+        scale = float(s.mu.mean().clamp_min(1e-30))
+        floor = 1e-6 * scale
+        params = {"log_mu": (s.mu.clamp_min(floor) / scale).log(), "albedo": s.albedo.clone(), "weights": s.weights.clone()}
+        if "log_mu.m" not in s.adam:
+            for k, v in params.items():
+                s.adam[f"{k}.m"], s.adam[f"{k}.v"] = torch.zeros_like(v), torch.zeros_like(v)
+        b1, b2, eps = 0.9, 0.999, 1e-12
+        upper = {"albedo": c.material.albedo_max, "weights": c.material.weight_max}
+        for step in range(s.step, total):
+            leaves = {k: v.detach().requires_grad_(True) for k, v in params.items()}
+            mu = scale * leaves["log_mu"].exp()
+            terms = solve.objective(self.transfer, mu, leaves["albedo"], leaves["weights"], self.obs.rgb, self.weight,
+                                    self.obs.texel, self.groups[-1], self.rho * s.gbar, self.mu0, c.light.ridge,
+                                    c.light.chroma, self.ridge_level)
+            terms["loss"].backward()
+            n = step - c.iterations + 1
+            for k, leaf in leaves.items():
+                g = torch.nan_to_num(leaf.grad, nan=0.0, posinf=0.0, neginf=0.0)
+                # Adam is invariant to the loss's scale; normalise by the gradient's RMS as well
+                m = s.adam[f"{k}.m"].mul_(b1).add_(g, alpha=1 - b1)
+                v = s.adam[f"{k}.v"].mul_(b2).addcmul_(g, g, value=1 - b2)
+                update = (m / (1 - b1**n)) / ((v / (1 - b2**n)).sqrt() + eps * float(v.sqrt().mean()) + 1e-30)
+                value = leaf.detach() - c.refine.lr * update
+                if k == "log_mu":
+                    value = leaf.detach() if self.light_fixed else value.clamp(math.log(1e-6), math.log(1e6))
+                else:
+                    value = value.clamp(0.0, upper[k])
+                params[k] = value
+            s.mu = (scale * params["log_mu"].exp()).detach()
+            s.mu = torch.where(s.mu <= floor * 1.0001, torch.zeros_like(s.mu), s.mu)
+            s.albedo, s.weights = params["albedo"], params["weights"]
+            s.step = step + 1
+            if s.step % 5 == 0 or s.step == total:
+                record = self.log(s, "refine", start)
+                progress(s.step, record)
+            if s.step % c.checkpoint_every == 0 or s.step == total:
+                self.checkpoint(s, "refine", start)
+        return s
+
+
+def _fill_unobserved(albedo: Tensor, weights: Tensor, observed: np.ndarray, position: np.ndarray) -> tuple[Tensor, Tensor]:
+    from scipy.spatial import cKDTree
+
+    if observed.all() or not observed.any():
+        return albedo, weights
+    tree = cKDTree(position[observed])
+    _, nearest = tree.query(position[~observed])
+    src = torch.from_numpy(np.flatnonzero(observed)[nearest]).long()
+    dst = torch.from_numpy(np.flatnonzero(~observed)).long()
+    albedo, weights = albedo.clone(), weights.clone()
+    albedo[dst], weights[dst] = albedo[src], weights[src]
+    return albedo, weights
+
+
+def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str | Path | None = None,
+          resume: bool = False, force: bool = False) -> dict:
+    """Run the pipeline (module notes); returns the summary that `--json` prints."""
+    from relight import config as cfg
+    from relight.geometry import atlas
+    from relight.lighting import fit
+
+    config.check()
+    torch.set_num_threads(config.threads)
+    capture, run = Path(capture), Path(out)
+    if not capture.is_dir():
+        raise UserError(f"{capture}: no such capture folder")
+    if run.exists() and not run.is_dir():
+        raise UserError(f"{run}: exists and is not a folder")
+    checkpoints = _checkpoints(run) if run.is_dir() else []
+    if run.is_dir() and any(run.iterdir()) and not (resume or force):
+        raise UserError(f"{run}: exists (use --resume to continue it or --force to start again)")
+    if force and not resume:
+        import shutil
+
+        # cache/ stays: its files are keyed by what they were made for
+        for name in ("checkpoints", "metrics.jsonl", "report.md", "run.json"):
+            path = run / name
+            shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
+        checkpoints = []
+    run.mkdir(parents=True, exist_ok=True)
+    if resume and checkpoints:
+        saved = cfg.load(TrainConfig, run / "config.yaml")
+        if cfg.to_dict(saved) != cfg.to_dict(config):
+            log.info("train: --resume uses the run's saved config.yaml")
+        config = saved
+    cfg.save(config, run / "config.yaml")
+    wall = time.perf_counter()
+    stages: dict[str, float] = {}
+    notes: list[str] = []
+
+    def stage(name: str, t0: float) -> None:
+        stages[name] = round(time.perf_counter() - t0, 3)
+        print(f"train: {name} {stages[name]:.1f} s", file=sys.stderr)
+
+    t0 = time.perf_counter()
+    mesh, cameras, how = load_scene(capture, Path(scene) if scene else None, run, config.data)
+    views = load_views(capture, cameras, config.data)
+    samples = atlas.texel_samples(mesh)
+    if not len(samples.texel):
+        raise UserError(f"{capture}: the mesh's atlas covers no texel")
+    r = mesh.resolution
+    texel_index = np.full(r * r, -1, np.int64)
+    texel_index[samples.texel] = np.arange(len(samples.texel))
+    obs = observe(mesh, views, texel_index)
+    notes.append(f"scene: {how}; {len(views)} views, {len(obs.rgb)} training pixels, {len(samples.texel)} texels")
+    if sum(obs.saturated):
+        notes.append(f"saturated: {sum(obs.saturated)} pixels left out of the loss")
+    stage("observations", t0)
+
+    t0 = time.perf_counter()
+    fixed = None
+    if config.light.fixed:
+        from relight.render.cli import load_light
+
+        fixed = load_light(config.light.fixed)[0]
+        xi, lam = fixed.axes, fixed.sharpness
+        notes.append(f"light: fixed to {config.light.fixed} ({len(lam)} lobes), not recovered")
+    else:
+        xi, lam = light_basis(config.light.levels)
+    V, vis_note = texel_visibility(mesh, samples, xi, lam, config.visibility, run / "cache" / "visibility.safetensors")
+    notes.append(vis_note)
+    stage("visibility", t0)
+
+    t0 = time.perf_counter()
+    key = json.dumps({"views": [v.camera.name for v in views], "pixels": len(obs.rgb), "lobes": len(lam),
+                      "alphas": list(config.material.alphas), "quality": config.quality, "visibility": vis_note,
+                      "scale": config.data.image_scale, "erode": config.data.erode})
+    cache = run / "cache" / "transfer.safetensors"
+    transfer = _load_transfer(cache, key)
+    from relight.render.shading import Surface
+
+    surfaces, slices = [], []
+    offsets = np.cumsum([0] + obs.counts)
+    for v in range(len(views)):
+        sl = slice(int(offsets[v]), int(offsets[v + 1]))
+        n, d = obs.normal[sl], obs.direction[sl]
+        surfaces.append(Surface(n, d, torch.ones_like(n), torch.ones_like(n[:, :1]), torch.ones_like(n[:, 0])))
+        slices.append(sl)
+
+    def columns(xi_c: Tensor, lam_c: Tensor, progress=None) -> PackedTransfer:
+        """The packed transfer of every training pixel for the lobes (xi_c, lam_c)."""
+        V_c = V
+        if V is not None and len(lam_c) != V.shape[1]:
+            V_c, _ = texel_visibility(mesh, samples, xi_c, lam_c, config.visibility, run / "cache" / "peaks.safetensors")
+        vis = [None if V_c is None else V_c[obs.texel[sl]] for sl in slices]
+        return pack(surfaces, xi_c.float(), lam_c.float(), list(config.material.alphas), vis, config.quality,
+                    progress=progress)
+
+    if transfer is None:
+        transfer = columns(xi, lam, lambda i: print(f"train: transfer view {i + 1}/{len(views)}", file=sys.stderr))
+        _save_transfer(cache, transfer, key)
+    else:
+        notes.append("transfer: loaded from cache/")
+    stage("transfer", t0)
+
+    texel_size = math.sqrt(float(mesh.to_trimesh().area) / max(len(samples.texel), 1))
+    groups = solve.texel_groups(samples.position, texel_size, config.material.levels)
+    brightness = float(obs.rgb.mean())
+    mu0 = fixed.amplitudes.float() if fixed is not None else initial_light(
+        xi, lam, config.light.levels, config.light.init, brightness)
+    T, M = len(samples.texel), len(config.material.alphas)
+    trainer = Trainer(config, run, obs, transfer, groups, mu0, T, xi, lam, columns)
+    state = State(0, mu0.clone(), torch.full((T, 3), 0.5), torch.full((T, M), 0.05), torch.ones(3 + M))
+    if resume and checkpoints:
+        tensors, meta = _load_tensors(checkpoints[-1])
+        state = State(meta["step"], tensors["mu"], tensors["albedo"], tensors["weights"], tensors["gbar"], None,
+                      {k[5:]: v for k, v in tensors.items() if k.startswith("adam.")}, meta["elapsed"])
+        if "peaks.xi" in tensors:
+            state.peaks = (tensors["peaks.xi"], tensors["peaks.lam"])
+            trainer.extend(*state.peaks)
+        if state.albedo.shape != (T, 3) or state.mu.shape != trainer.mu0.shape:
+            raise UserError(f"{checkpoints[-1]}: checkpoint does not match this capture and config")
+        lines = trainer.metrics_path.read_text().splitlines() if trainer.metrics_path.is_file() else []
+        kept = [ln for ln in lines if ln.strip() and json.loads(ln)["step"] <= state.step]
+        atomic_write_text(trainer.metrics_path, "".join(ln + "\n" for ln in kept))
+        notes.append(f"resumed from step {state.step}")
+        # the ridge level is recomputed by the light step; refinement needs it: recompute once
+        if state.step >= config.iterations and fixed is None:
+            generator = torch.Generator().manual_seed(config.seed * 100003 + config.iterations - 1)
+            _, trainer.ridge_level = solve.light_step(
+                trainer.transfer, obs.rgb, trainer.weight, obs.texel, state.albedo, state.weights, trainer.mu0,
+                config.light.ridge, config.light.chroma, config.light.rows, generator, state.mu, 1)
+    else:
+        trainer.metrics_path.unlink(missing_ok=True)
+    total = config.iterations + config.refine.steps
+    t0 = time.perf_counter()
+
+    def progress(step: int, record: dict) -> None:
+        print(f"train: step {step}/{total} [{record['stage']}] loss {record['loss']:.5g} "
+              f"psnr {record['train_psnr']:.2f} dB  {record['time_s']:.1f} s", file=sys.stderr)
+
+    if state.step < config.iterations:
+        state = trainer.alternate(state, t0, progress)
+    stage("alternation", t0)
+    t0 = time.perf_counter()
+    if config.refine.steps and state.step < total:
+        state = trainer.refine(state, t0, progress)
+    stage("refine", t0)
+
+    observed = np.zeros(T, bool)
+    observed[obs.texel.unique().numpy()] = True
+    albedo, weights = _fill_unobserved(state.albedo, state.weights, observed, samples.position)
+    flat_albedo = np.zeros((r * r, 3), np.float32)
+    flat_weights = np.zeros((r * r, M), np.float32)
+    flat_obs = np.zeros(r * r, bool)
+    flat_albedo[samples.texel] = albedo.numpy()
+    flat_weights[samples.texel] = weights.numpy()
+    flat_obs[samples.texel] = observed
+    materials = Materials(flat_albedo.reshape(r, r, 3), flat_weights.reshape(r, r, M),
+                          np.asarray(config.material.alphas, np.float32), flat_obs.reshape(r, r))
+    mu = state.mu.double()
+    xi, lam, transfer = trainer.xi, trainer.lam, trainer.transfer
+    keep = (mu > 0).any(1)
+    light = fit.Light(xi[keep].double(), lam[keep].double(), mu[keep], {"source": "relight train", "levels": config.light.levels,
+                                                      "basis_lobes": len(lam), "nonzero_lobes": int(keep.sum())})
+    final = trainer.terms(state)
+    summary = {
+        "run": str(run), "steps": state.step, "loss": final["loss"], "train_psnr": final["train_psnr"],
+        "terms": {k: v for k, v in final.items() if k not in ("loss", "train_psnr")},
+        "time_s": round(state.elapsed + sum(v for k, v in stages.items() if k in ("alternation", "refine")), 3),
+        "wall_s": round(time.perf_counter() - wall, 3), "stages_s": stages, "views": len(views),
+        "pixels": len(obs.rgb), "texels": T, "observed_texels": int(observed.sum()), "lobes": len(lam),
+        "light_lobes_nonzero": int(keep.sum()), "transfer": transfer.report, "notes": notes,
+    }
+    write_run(run, mesh, [v.camera for v in views], light, materials, kind="trained",
+              info={**{k: summary[k] for k in ("steps", "loss", "train_psnr", "time_s", "notes")},
+                    "visibility": "off" if V is None else ("shared" if config.visibility == "auto" else config.visibility)})
+    from relight.inverse import report
+
+    report.write(run, summary, views, obs, transfer, state, config)
+    return summary

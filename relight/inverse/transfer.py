@@ -1,0 +1,202 @@
+"""Packed transfer: the renderer's lighting-independent responses of many shading points as
+sparse CSR matrices, so that one batched product relights every point.
+
+For a lobe basis of size J and P points, `PackedTransfer` holds the diffuse matrix `D [P, J]`
+and one specular matrix `S_m [P, J]` per basis α (each the unit-amplitude, unit-albedo
+response of `relight.render.shading.precompute`, culled pairs left out, visibility folded in),
+so that under lobe amplitudes μ [J, 3]
+
+    radiance = albedo ⊙ (D μ) + Σ_m w_m ⊙ (S_m μ).
+
+Each matrix keeps its transpose too (built once), so products with μ are differentiable in μ
+at the cost of a second product (`sparse_mm`): torch's own CSR backward transposes the matrix
+on every call. Indices are int32; float32 values. The same code runs on CPU and CUDA.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+
+import torch
+from jaxtyping import Float
+from torch import Tensor
+
+from relight.render import shading
+
+
+def _csr(rows: Tensor, cols: Tensor, values: Tensor, shape: tuple[int, int]) -> Tensor:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # CSR support is flagged beta on every construction
+        coo = torch.sparse_coo_tensor(torch.stack([rows, cols]), values, shape).coalesce()
+        csr = coo.to_sparse_csr()
+        return torch.sparse_csr_tensor(csr.crow_indices().int(), csr.col_indices().int(), csr.values(), shape)
+
+
+@dataclass
+class SparseMatrix:
+    """A CSR matrix `[P, J]` with its transpose `[J, P]` (both CSR)."""
+
+    matrix: Tensor
+    transpose: Tensor
+
+    @classmethod
+    def from_triplets(cls, rows: Tensor, cols: Tensor, values: Tensor, shape: tuple[int, int]) -> SparseMatrix:
+        values = values.detach().float()
+        return cls(_csr(rows, cols, values, shape), _csr(cols, rows, values, (shape[1], shape[0])))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return tuple(self.matrix.shape)
+
+    @property
+    def nnz(self) -> int:
+        return int(self.matrix.values().numel())
+
+    def rows(self, index: Tensor) -> Float[Tensor, "N J"]:
+        """Dense rows `index [N]` (for the lighting step's subsample)."""
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            crow = self.matrix.crow_indices().long()
+            start, stop = crow[index], crow[index + 1]
+            counts = stop - start
+            flat = torch.repeat_interleave(start, counts) + (
+                torch.arange(int(counts.sum())) - torch.repeat_interleave(torch.cumsum(counts, 0) - counts, counts))
+            out = torch.zeros(len(index), self.shape[1], dtype=self.matrix.values().dtype)
+            out[torch.repeat_interleave(torch.arange(len(index)), counts), self.matrix.col_indices().long()[flat]] = \
+                self.matrix.values()[flat]
+            return out
+
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for m in (self.matrix, self.transpose)
+                   for t in (m.crow_indices(), m.col_indices(), m.values()))
+
+
+class _SparseMM(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, matrix: SparseMatrix, x: Tensor) -> Tensor:
+        ctx.matrix = matrix
+        return matrix.matrix @ x
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        return None, ctx.matrix.transpose @ grad
+
+
+def sparse_mm(matrix: SparseMatrix, x: Float[Tensor, "J C"]) -> Float[Tensor, "P C"]:
+    """`matrix @ x`, differentiable in x (float32)."""
+    return _SparseMM.apply(matrix, x.float())
+
+
+@dataclass
+class PackedTransfer:
+    """`diffuse` D [P, J] and `specular` [S_m [P, J] per basis α] (module notes)."""
+
+    diffuse: SparseMatrix
+    specular: list[SparseMatrix]
+    report: dict = field(default_factory=dict)
+
+    @property
+    def points(self) -> int:
+        return self.diffuse.shape[0]
+
+    @property
+    def lobes(self) -> int:
+        return self.diffuse.shape[1]
+
+    def responses(self, mu: Float[Tensor, "J 3"]) -> tuple[Float[Tensor, "P 3"], Float[Tensor, "M P 3"]]:
+        """D μ and S_m μ: the diffuse irradiance/π and each basis lobe's reflected radiance."""
+        d = sparse_mm(self.diffuse, mu)
+        s = torch.stack([sparse_mm(m, mu) for m in self.specular]) if self.specular else d.new_zeros(0, *d.shape)
+        return d, s
+
+    def radiance(self, mu: Tensor, albedo: Float[Tensor, "P 3"], weights: Float[Tensor, "P M"]) -> Float[Tensor, "P 3"]:
+        d, s = self.responses(mu)
+        out = albedo * d
+        for m in range(len(self.specular)):
+            out = out + weights[:, m : m + 1] * s[m]
+        return out
+
+    def nbytes(self) -> int:
+        return self.diffuse.nbytes() + sum(m.nbytes() for m in self.specular)
+
+    def append(self, other: PackedTransfer) -> PackedTransfer:
+        """The transfer with `other`'s lobes (same points) appended as columns J..J+J'."""
+        if other.points != self.points or len(other.specular) != len(self.specular):
+            raise ValueError("append: transfers of different points or basis α")
+
+        def hstack(a: SparseMatrix, b: SparseMatrix) -> SparseMatrix:
+            rows, cols, vals = [], [], []
+            for m, offset in ((a, 0), (b, a.shape[1])):
+                coo = m.matrix.to_sparse_coo().coalesce()
+                rows.append(coo.indices()[0])
+                cols.append(coo.indices()[1] + offset)
+                vals.append(coo.values())
+            return SparseMatrix.from_triplets(torch.cat(rows), torch.cat(cols), torch.cat(vals),
+                                              (a.shape[0], a.shape[1] + b.shape[1]))
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            out = PackedTransfer(hstack(self.diffuse, other.diffuse),
+                                 [hstack(x, y) for x, y in zip(self.specular, other.specular, strict=True)])
+        out.report = {**self.report, "lobes": out.lobes, "bytes": out.nbytes(), "diffuse_nnz": out.diffuse.nnz,
+                      "specular_nnz": sum(m.nnz for m in out.specular),
+                      "precompute_s": self.report.get("precompute_s", 0) + other.report.get("precompute_s", 0)}
+        return out
+
+
+def _triplets(blocks: list[shading.Block], offset: int) -> tuple[Tensor, Tensor, Tensor]:
+    rows = [b.points.repeat_interleave(len(b.lobes)) + offset for b in blocks]
+    cols = [b.lobes.repeat(len(b.points)) for b in blocks]
+    vals = [b.values.detach().reshape(-1) for b in blocks]
+    if not rows:
+        return torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.long), torch.zeros(0)
+    return torch.cat(rows).cpu(), torch.cat(cols).cpu().long(), torch.cat(vals).cpu()
+
+
+def pack(
+    surfaces: list[shading.Surface],
+    xi: Float[Tensor, "J 3"],
+    lam: Float[Tensor, "J"],
+    alphas: list[float],
+    visibility: list[Tensor | None] | None = None,
+    quality: str = "default",
+    progress=None,
+) -> PackedTransfer:
+    """The packed transfer of the points of several `surfaces` (e.g. one per view) stacked in
+    order, for the lobe basis (xi, lam) and the basis α list: one diffuse precompute and one
+    specular precompute per α per surface (`shading.precompute`, its culling and exact routes).
+
+    visibility: per surface `[P_i, J]` or None (unoccluded). `progress(i)` is called after
+    each surface."""
+    visibility = visibility or [None] * len(surfaces)
+    J = xi.shape[0]
+    diffuse, specular = [], [[] for _ in alphas]
+    offset, seconds, counts = 0, 0.0, {"diffuse_nnz": 0, "specular_nnz": 0}
+    for i, (s, vis) in enumerate(zip(surfaces, visibility, strict=True)):
+        P = len(s)
+        flat = shading.Surface(s.normals, s.view, torch.ones_like(s.normals), torch.zeros_like(s.normals[:, :1]),
+                               torch.ones_like(s.normals[:, 0]))
+        t = shading.precompute(flat, xi, lam, vis, quality)
+        seconds += t.report["precompute_s"]
+        diffuse.append(_triplets(t.diffuse, offset))
+        for m, a in enumerate(alphas):
+            glossy = shading.Surface(s.normals, s.view, torch.zeros_like(s.normals[:, :1]),
+                                     torch.ones_like(s.normals[:, :1]), torch.full_like(s.normals[:, 0], float(a)))
+            t = shading.precompute(glossy, xi, lam, vis, quality)
+            seconds += t.report["precompute_s"]
+            specular[m].append(_triplets(t.specular, offset))
+        offset += P
+        if progress is not None:
+            progress(i)
+
+    def build(parts) -> SparseMatrix:
+        rows, cols, vals = (torch.cat([p[k] for p in parts]) for k in range(3))
+        return SparseMatrix.from_triplets(rows, cols, vals, (offset, J))
+
+    packed = PackedTransfer(build(diffuse), [build(p) for p in specular])
+    counts["diffuse_nnz"] = packed.diffuse.nnz
+    counts["specular_nnz"] = sum(m.nnz for m in packed.specular)
+    packed.report = {"points": offset, "lobes": J, "alphas": [float(a) for a in alphas], "precompute_s": seconds,
+                     "bytes": packed.nbytes(), **counts}
+    return packed
