@@ -1,0 +1,259 @@
+"""`relight export`: a run directory → `relighter.onnx` + `relighter.json` (DESIGN.md's ONNX
+relighter contract). The graph is `relight.export.graph`; what it computes is
+`relight.export.transfer`.
+
+Compression, each measured at export on the probe maps (relative RMSE over the covered
+pixels, all channels, against the uncompressed float64 product T μ):
+- `rank`: per view, the best rank-R approximation of the stacked channels `[3N, J]` of the
+  packed transfer (truncated SVD through the eigenvectors of its J × J Gram, in float64), one
+  right basis V_R `[J, R]` per view shared by the channels: T_c ≈ (T_c V_R) V_Rᵀ, and
+  V_Rᵀ P is folded into one `[R, He·We]` matrix (the PRT compression of Sloan et al. 2003
+  without the clustering). Cost per frame N·R·3 + R·He·We·3 instead of N·J·3 + J·He·We·3.
+- `fp16`: the large weights (transfer or its left factor) stored as float16, cast to
+  float32 in the graph.
+
+Parity: the exported graph is run with onnxruntime (graph optimisations on) and compared with
+the renderer's own relight (`transfer.relight_reference`) of the same run under each probe
+map, rotated by a non-identity rotation too. All of it lands in `relighter.json`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from relight.errors import UserError
+from relight.export import graph, transfer
+
+log = logging.getLogger(__name__)
+
+PROBE_ROTATION_DEG = 37.0
+
+
+def parse_env_size(text: str) -> tuple[int, int]:
+    """"HExWE" (e.g. 64x128, width = 2 × height, height 4..1024)."""
+    try:
+        he, we = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise UserError(f"--env-size: expected HEIGHTxWIDTH such as 64x128, got {text!r}") from None
+    if we != 2 * he or not 4 <= he <= 1024:
+        raise UserError(f"--env-size: a lat-long map is 2:1 with height in 4..1024, got {text!r}")
+    return he, we
+
+
+def rel_rmse(estimate, reference) -> float:
+    """‖estimate − reference‖ / ‖reference‖ (0 when both are 0)."""
+    a, b = np.asarray(estimate, np.float64), np.asarray(reference, np.float64)
+    den = float(np.sqrt((b**2).sum()))
+    num = float(np.sqrt(((a - b) ** 2).sum()))
+    return num / den if den > 0 else num
+
+
+def visibility_mode(mode: str, atlas_mesh) -> tuple[str, str | None]:
+    """(method, note): "auto" is "off" for a closed convex mesh (nothing occludes), else cones.
+    The atlas mesh's seams split vertices; they are merged (positions only) for the test."""
+    import trimesh
+
+    if mode not in ("auto", "off", "rays", "cones"):
+        raise UserError(f"--visibility: expected auto, off, rays or cones, got {mode!r}")
+    if mode == "off":
+        return "off", "visibility: off (--visibility off)"
+    if mode == "auto":
+        mesh = trimesh.Trimesh(atlas_mesh.vertices, atlas_mesh.faces, process=False)
+        mesh.merge_vertices(merge_tex=True, merge_norm=True)
+        if mesh.is_watertight and mesh.is_convex:
+            return "off", "visibility: convex closed mesh, nothing occludes"
+        return "cones", None
+    return mode, None
+
+
+def probe_maps(paths: list[str] | None, he: int, we: int) -> list[tuple[str, np.ndarray]]:
+    """The maps the errors are measured on, at He × We: the given files, else the procedural
+    demo sky (a sun 4e4 × the sky)."""
+    from relight.export import envio
+
+    if paths:
+        return [(Path(p).stem, envio.resize(envio.read(p), he, we)) for p in paths]
+    from relight.render.scene import demo_sky
+
+    return [("demo_sky", envio.resize(demo_sky(4 * he), he, we))]
+
+
+def compress(T: torch.Tensor, rank: int) -> tuple[torch.Tensor, torch.Tensor, dict]:
+    """Left factor `[3, N, R]` and right basis `[J, R]` (float64) of the best rank-R
+    approximation of the stacked `T [3, N, J]`, and the captured energy."""
+    J = T.shape[-1]
+    rank = min(rank, J)
+    T64 = T.double()
+    gram = torch.einsum("cnj,cnk->jk", T64, T64)
+    values, vectors = torch.linalg.eigh(gram)
+    order = torch.argsort(values, descending=True)
+    values, vectors = values[order].clamp_min(0.0), vectors[:, order]
+    basis = vectors[:, :rank]
+    total = float(values.sum())
+    captured = float(values[:rank].sum()) / total if total > 0 else 1.0
+    return T64 @ basis, basis, {"rank": rank, "energy_captured": captured}
+
+
+def export(run_root: str, sparse: str, out: str, env_size: tuple[int, int] = (64, 128), rank: int | None = None,
+           fp16: bool = False, levels: int | None = None, visibility: str = "auto", quality: str = "default",
+           probes: list[str] | None = None, regularization: float = transfer.REGULARIZATION,
+           nnls_check: bool = True) -> dict:
+    """Export the run at `run_root` for the cameras of the COLMAP model `sparse` into `out`
+    (module notes). Returns relighter.json's content."""
+    import onnxruntime as ort
+
+    from relight.files import atomic_write_text
+    from relight.geometry.cameras import read_colmap
+    from relight.inverse.rundir import Run
+
+    start = time.perf_counter()
+    he, we = env_size
+    if rank is not None and rank < 1:
+        raise UserError(f"--rank: must be ≥ 1, got {rank}")
+    run = Run.load(run_root)
+    cameras = read_colmap(sparse)
+    sizes = {(c.width, c.height) for c in cameras}
+    if len(sizes) != 1:
+        raise UserError(f"{sparse}: the exported cameras must share one image size, got {sorted(sizes)}")
+    maps = probe_maps(probes, he, we)
+    width, height = sizes.pop()
+    basis = transfer.lobe_basis(run.light, levels)
+    t = time.perf_counter()
+    P = transfer.projection_operator(basis, he, we, regularization)
+    projection_s = time.perf_counter() - t
+    vis_method, vis_note = visibility_mode(visibility, run.scene.mesh)
+    left_out = [] if vis_note is None else [vis_note]
+    left_out.append("light: the run light's peak lobes (its training map's sun) are not in the map-independent basis")
+    views, t = [], time.perf_counter()
+    for k, (camera, gbuffer) in enumerate(zip(cameras, run.scene.gbuffers(cameras), strict=True)):
+        log.info("view %d/%d: %s (%d pixels covered)", k + 1, len(cameras), camera.name, int(gbuffer.hit.sum()))
+        views.append(transfer.view_transfer(run, camera, gbuffer, basis, vis_method, quality))
+    precompute_s = time.perf_counter() - t
+    if views and views[0].report["left_out"]:
+        left_out += views[0].report["left_out"]
+
+    rotation = transfer.rotation_y(PROBE_ROTATION_DEG) @ np.array(
+        [[1.0, 0.0, 0.0], [0.0, np.cos(0.3), -np.sin(0.3)], [0.0, np.sin(0.3), np.cos(0.3)]])
+    cases = [(name, env, R) for name, env in maps for R in (np.eye(3), rotation)]
+    mus = [P @ transfer.rotate_map(torch.from_numpy(env), torch.from_numpy(R)).reshape(-1, 3) for _, env, R in cases]
+
+    weights, compression = [], {"rank": None, "fp16": fp16, "views": []}
+    packed = [view.packed() for view in views]
+    for view, T in zip(views, packed, strict=True):
+        if rank is None:
+            weights.append(graph.ViewWeights(view.pixels, transfer=T.numpy()))
+            continue
+        left, right, info = compress(T, rank)
+        full = [T.double() @ mu.T[..., None] for mu in mus]
+        approx = [left @ (right.T @ mu).T[..., None] for mu in mus]
+        info["rel_rmse"] = max(rel_rmse(a, f) for a, f in zip(approx, full, strict=True))
+        compression["views"].append(info)
+        weights.append(graph.ViewWeights(view.pixels, left=left.float().numpy(), right=(right.T @ P).float().numpy()))
+    if rank is not None:
+        compression["rank"] = rank
+        compression["rank_rel_rmse_max"] = max(v["rel_rmse"] for v in compression["views"])
+
+    meta = {"relight_version": __import__("relight").__version__, "opset": graph.OPSET}
+    spec = graph.GraphSpec(he, we, height, width, P.float().numpy() if rank is None else None, weights, fp16,
+                           doc="relight relighter: env [He,We,3] linear lat-long, rotation [3,3] -> rgba [V,H,W,4]",
+                           metadata=meta)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    model_path = out / "relighter.onnx"
+    t = time.perf_counter()
+    saved = graph.save(graph.build(spec), model_path)
+    build_s = time.perf_counter() - t
+
+    # parity: onnxruntime against the renderer's own relight of the same run
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    session = ort.InferenceSession(str(model_path), options, providers=["CPUExecutionProvider"])
+    parity, frame_times = [], []
+    for (name, env, R), mu in zip(cases, mus, strict=True):
+        t = time.perf_counter()
+        got = session.run(None, {graph.INPUT_ENV: env.astype(np.float32), graph.INPUT_ROTATION: R.astype(np.float32)})[0]
+        frame_times.append(time.perf_counter() - t)
+        want = transfer.images(views, [transfer.relight_reference(view, mu) for view in views])
+        parity.append({"map": name, "rotation": "identity" if np.allclose(R, np.eye(3)) else f"{PROBE_ROTATION_DEG}° about +Y, 0.3 rad about +X",
+                       "rel_rmse": rel_rmse(got, want), "alpha_exact": bool(np.array_equal(got[..., 3], want[..., 3]))})
+    if fp16 and rank is None:
+        compression["note"] = "fp16: transfer stored as float16, float32 arithmetic"
+    elif fp16:
+        compression["note"] = "fp16: left factors stored as float16, float32 arithmetic"
+
+    projection = projection_errors(P, basis, maps, packed) if nnls_check else None
+    info = {
+        "format": "relight ONNX relighter",
+        "model": model_path.name,
+        "opset": graph.OPSET,
+        "bytes": saved["bytes"],
+        "external_data": saved["external_data"],
+        "inputs": [
+            {"name": graph.INPUT_ENV, "shape": [he, we, 3], "dtype": "float32",
+             "units": "linear radiance (the units of the map), RGB",
+             "mapping": "lat-long (Mitsuba 3 envmap): u = atan2(d.x, -d.z)/2pi mod 1 across the width from the left, "
+                        "v = acos(d.y)/pi down from the top; pixel centres at ((j+0.5)/We, (i+0.5)/He); +Y up"},
+            {"name": graph.INPUT_ROTATION, "shape": [3, 3], "dtype": "float32",
+             "units": "rotation of the lighting: the graph lights with L'(w) = L(R^T w); identity = as given"},
+        ],
+        "outputs": [{"name": graph.OUTPUT, "shape": [len(views), height, width, 4], "dtype": "float32",
+                     "units": "linear radiance RGB in the map's units; alpha = coverage of the pixel centre (0 or 1)",
+                     "order": "cameras in the order below"}],
+        "env_size": [he, we],
+        "cameras": [{"name": c.name, "width": c.width, "height": c.height, "K": c.K.tolist(), "R": c.R.tolist(),
+                     "t": c.t.tolist(), "convention": "COLMAP world-to-camera, OpenCV axes"} for c in cameras],
+        "covered_pixels": [int(len(v.pixels)) for v in views],
+        "basis": basis.to_dict(),
+        "projection": {"method": "regularised least squares on the He x We grid (cell-averaged lobes)",
+                       "regularization": regularization, "time_s": projection_s, **(projection or {})},
+        "materials": {"basis_alphas": [float(a) for a in run.materials.alphas],
+                      "lookup": "texel under the pixel centre (nearest)"},
+        "visibility": vis_method,
+        "quality": quality,
+        "compression": compression,
+        "parity": parity,
+        "parity_rel_rmse_max": max(p["rel_rmse"] for p in parity),
+        "onnxruntime": {"version": ort.__version__, "frame_s_first_calls": frame_times,
+                        "graph_optimization": "ORT_ENABLE_ALL"},
+        "left_out": left_out,
+        "time_s": {"precompute": precompute_s, "build": build_s, "total": time.perf_counter() - start},
+        "run": str(run_root),
+    }
+    atomic_write_text(out / "relighter.json", json.dumps(info, indent=2, allow_nan=False) + "\n")
+    return info
+
+
+def projection_errors(P, basis, maps, packed) -> dict:
+    """The linear projection against `fit-light`'s NNLS fit on the same basis (`fit.fit` with
+    the basis's levels and c, peaks off so the lobes are the same): both lights' errors
+    against the map (`fit.errors`: relative L2, irradiance, GGX-prefiltered), and the relit
+    views' relative RMSE between the two lights."""
+    from relight.lighting import fit
+
+    rows = []
+    for name, env in maps:
+        image = torch.from_numpy(env)
+        mu = P @ image.reshape(-1, 3).double()
+        nnls = fit.fit(image, levels=basis.levels, c=basis.c, peaks="off")
+        projected = fit.Light(basis.axes, basis.sharpness, mu)
+        reference = fit.metric_grid(image)
+        gh, gw = reference.shape[:2]
+        e_proj = fit.errors(reference, fit.render(projected, gh, gw))
+        e_nnls = fit.errors(reference, fit.render(nnls, gh, gw))
+        relit_p = [T.double() @ mu.T[..., None] for T in packed]
+        relit_n = [T.double() @ nnls.amplitudes.T[..., None] for T in packed]
+        rows.append({
+            "map": name,
+            "projection_vs_map": e_proj,
+            "nnls_vs_map": e_nnls,
+            "relit_rel_rmse_projection_vs_nnls": rel_rmse(torch.cat(relit_p, 1), torch.cat(relit_n, 1)),
+            "negative_amplitude_fraction": float((mu < 0).double().mean()),
+        })
+    return {"against_nnls": rows,
+            "relit_rel_rmse_vs_nnls_max": max(r["relit_rel_rmse_projection_vs_nnls"] for r in rows)}
