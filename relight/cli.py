@@ -28,6 +28,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "reconstruct": ("relight.geometry.cli", "capture folder -> scene: COLMAP cameras, mesh, UV atlas, G-buffers"),
     "render": ("relight.render.cli", "render a mesh under HDR lights for COLMAP cameras (SG or Monte Carlo)"),
     "intrinsic": ("relight.intrinsic.cli", "decompose one image into shape, reflectance and SRBF light"),
+    "export": ("relight.export.cli", "export a run as an ONNX relighter (relighter.onnx + relighter.json)"),
+    "play": ("relight.export.play_cli", "play an ONNX relighter with onnxruntime only: HDR map/video -> MP4 or frames"),
 }
 
 

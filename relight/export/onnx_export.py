@@ -100,6 +100,15 @@ def compress(T: torch.Tensor, rank: int) -> tuple[torch.Tensor, torch.Tensor, di
     return T64 @ basis, basis, {"rank": rank, "energy_captured": captured}
 
 
+def build_views(run, cameras, basis, visibility: str = "off", quality: str = "default") -> list:
+    """`transfer.ViewTransfer` of each camera of a loaded run (G-buffers cast now or stored)."""
+    views = []
+    for k, (camera, gbuffer) in enumerate(zip(cameras, run.scene.gbuffers(cameras), strict=True)):
+        log.info("view %d/%d: %s (%d pixels covered)", k + 1, len(cameras), camera.name, int(gbuffer.hit.sum()))
+        views.append(transfer.view_transfer(run, camera, gbuffer, basis, visibility, quality))
+    return views
+
+
 def export(run_root: str, sparse: str, out: str, env_size: tuple[int, int] = (64, 128), rank: int | None = None,
            fp16: bool = False, levels: int | None = None, visibility: str = "auto", quality: str = "default",
            probes: list[str] | None = None, regularization: float = transfer.REGULARIZATION,
@@ -130,10 +139,8 @@ def export(run_root: str, sparse: str, out: str, env_size: tuple[int, int] = (64
     vis_method, vis_note = visibility_mode(visibility, run.scene.mesh)
     left_out = [] if vis_note is None else [vis_note]
     left_out.append("light: the run light's peak lobes (its training map's sun) are not in the map-independent basis")
-    views, t = [], time.perf_counter()
-    for k, (camera, gbuffer) in enumerate(zip(cameras, run.scene.gbuffers(cameras), strict=True)):
-        log.info("view %d/%d: %s (%d pixels covered)", k + 1, len(cameras), camera.name, int(gbuffer.hit.sum()))
-        views.append(transfer.view_transfer(run, camera, gbuffer, basis, vis_method, quality))
+    t = time.perf_counter()
+    views = build_views(run, cameras, basis, vis_method, quality)
     precompute_s = time.perf_counter() - t
     if views and views[0].report["left_out"]:
         left_out += views[0].report["left_out"]

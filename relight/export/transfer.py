@@ -96,18 +96,40 @@ def cell_averages(basis: LobeBasis, he: int, we: int, supersample: int = SUPERSA
 
 
 def projection_operator(
-    basis: LobeBasis, he: int, we: int, regularization: float = REGULARIZATION
+    basis: LobeBasis, he: int, we: int, regularization: float = REGULARIZATION, method: str = "fit"
 ) -> Float[Tensor, "J P"]:
     """The map → amplitude operator `[J, He·We]` (float64) of the module notes: μ = P · map
-    for a map `[He·We, 3]` of linear radiance in row-major pixel order (DESIGN's lat-long)."""
-    from relight.lighting import envmap
+    for a map `[He·We, 3]` of linear radiance in row-major pixel order (DESIGN's lat-long).
 
-    B = cell_averages(basis, he, we)
+    method "ls": plain least squares on the grid, `(BᵀΩB + εI)⁻¹ BᵀΩ`. "fit" (default):
+    `fit.fit`'s objective without its non-negativity and energy scale — the blurred L2
+    (`fit.FIT_BLUR`) plus the spectral term on degrees < `fit.SPECTRAL_BANDS` — whose normal
+    equations are linear in the map, `(A + εI)⁻¹ (K⊛K⊛G)ᵀΩ + (A + εI)⁻¹ β Sᵀ diag(w) Yᵀ Ω`
+    with Y the real SH at the pixel centres. On a smooth map (tests) "ls" left 1.7 %
+    irradiance error where NNLS leaves 0.1 %: it matches the pixels but not the low
+    degrees the shading sees."""
+    from relight.lighting import envmap, fit
+
     omega = envmap.solid_angles(he, we).reshape(-1, 1)
-    BtW = (B * omega).T  # [J, P]
-    A = BtW @ B
-    eps = regularization * float(A.diagonal().mean())
-    return torch.linalg.solve(A + eps * torch.eye(len(basis), dtype=torch.float64), BtW)
+    eye = torch.eye(len(basis), dtype=torch.float64)
+    if method == "ls":
+        B = cell_averages(basis, he, we)
+        BtW = (B * omega).T  # [J, P]
+        A = BtW @ B
+        return torch.linalg.solve(A + regularization * float(A.diagonal().mean()) * eye, BtW)
+    if method != "fit":
+        raise ValueError(f"projection method: expected 'fit' or 'ls', got {method!r}")
+    from relight.sphere import sh
+
+    finest = basis.c / __import__("relight.sphere.healpix", fromlist=["x"]).angular_spacing(2 ** (basis.levels - 1)) ** 2
+    lam_blur = fit.FIT_BLUR * finest
+    _, _, gram, projector, _ = fit._grid_lobes(basis.levels, basis.c, lam_blur, fit.SPECTRAL_WEIGHT, fit.SPECTRAL_BANDS)
+    A = gram.double()
+    design = torch.cat([fit._design(level, basis.c, lam_blur, he, we) for level in range(basis.levels)]).double()
+    rhs = design * omega.T  # [J, P]
+    Y = sh.evaluate(envmap.directions(he, we).reshape(-1, 3), fit.SPECTRAL_BANDS)  # [P, N]
+    rhs = rhs + projector.double() @ (Y * omega).T
+    return torch.linalg.solve(A + regularization * float(A.diagonal().mean()) * eye, rhs)
 
 
 def rotate_map(env: Float[Tensor, "H W 3"], rotation: Float[Tensor, "3 3"]) -> Float[Tensor, "H W 3"]:
