@@ -217,7 +217,7 @@ def export(run_root: str, sparse: str, out: str, env_size: tuple[int, int] = (64
                      "t": c.t.tolist(), "convention": "COLMAP world-to-camera, OpenCV axes"} for c in cameras],
         "covered_pixels": [int(len(v.pixels)) for v in views],
         "basis": basis.to_dict(),
-        "projection": {"method": "regularised least squares on the He x We grid (cell-averaged lobes)",
+        "projection": {"method": "fit-light objective (blurred L2 + spectral term) without non-negativity, as one linear operator",
                        "regularization": regularization, "time_s": projection_s, **(projection or {})},
         "materials": {"basis_alphas": [float(a) for a in run.materials.alphas],
                       "lookup": "texel under the pixel centre (nearest)"},

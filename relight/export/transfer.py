@@ -16,13 +16,12 @@ The basis is the HEALPix grid of the run's light (`fit.level_lobes`, levels 0..L
 light's `sharpness_c`): map-independent, so one transfer serves any map. The run light's
 peak lobes belong to its training map and are not part of it.
 
-The projection (`projection_operator`): the regularised least-squares fit of the lobes to the
-map on its own He × We grid, `μ = (BᵀΩB + εI)⁻¹ BᵀΩ · map`, with B `[He·We, J]` the cell
-averages of the unit lobes (`SUPERSAMPLE`² sub-samples per pixel), Ω the pixel solid angles
-and ε = `regularization` × the mean of diag(BᵀΩB). Linear, so the graph holds it as one
-matrix; unlike `fit.fit` (non-negative, blurred objective, spectral term, energy scale) it
-may give negative amplitudes where the map has detail finer than the finest level. Its error
-against the NNLS fit is measured (`onnx_export.projection_errors`), not assumed.
+The projection (`projection_operator`): by default `fit.fit`'s objective (blurred L2 plus the
+spectral term on low SH degrees) without its non-negativity and energy scale, so that its
+normal equations are one fixed matrix `[J, He·We]` applied to the map; "ls" is the plain
+regularised least squares on the grid with cell-averaged lobes. Linear, so it may give
+negative amplitudes where the map has detail finer than the finest level (a sun). Its error
+against the NNLS fit is measured (`onnx_export.projection_errors`, `bench export`).
 
 Tensors: float64 for operators and the packed transfer's construction; the precompute runs
 in `dtype` (float32 by default, as `relight render`). CPU.
