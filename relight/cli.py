@@ -30,6 +30,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "intrinsic": ("relight.intrinsic.cli", "decompose one image into shape, reflectance and SRBF light"),
     "train": ("relight.inverse.cli", "recover SRBF light and per-texel materials from a capture (run directory)"),
     "relight": ("relight.inverse.relight_cli", "render a trained run under new HDR lights for COLMAP cameras"),
+    "export": ("relight.export.cli", "export a run as an ONNX relighter (relighter.onnx + relighter.json)"),
+    "play": ("relight.export.play_cli", "play an ONNX relighter with onnxruntime only: HDR map/video -> MP4 or frames"),
 }
 
 
