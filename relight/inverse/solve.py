@@ -52,7 +52,9 @@ def pixel_weights(rgb: Float[Tensor, "P 3"], eps_fraction: float = 0.05) -> Floa
     eps = eps_fraction * float(lum.mean().clamp_min(1e-12))
     w = 1.0 / (lum.clamp_min(0.0) + eps) ** 2
     norm = float((w * rgb.square().sum(-1)).mean())
-    return w / max(norm, 1e-30)
+    if not norm > 0:  # black images: nothing to be relative to
+        return torch.ones_like(lum)
+    return w / norm
 
 
 # --- the light given the materials ---------------------------------------------------------------
