@@ -34,8 +34,13 @@ class Hits:
         return self.face >= 0
 
 
-def _rays(origins, directions) -> tuple[np.ndarray, np.ndarray]:
+def _rays(origins, directions, unit: bool = False) -> tuple[np.ndarray, np.ndarray]:
     o = np.ascontiguousarray(np.asarray(origins, dtype=np.float32).reshape(-1, 3))
+    if unit:
+        d = np.ascontiguousarray(np.asarray(directions, dtype=np.float32).reshape(-1, 3))
+        if o.shape != d.shape:
+            raise ValueError(f"origins {o.shape} and directions {d.shape} differ")
+        return o, d
     d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
     if o.shape != d.shape:
         raise ValueError(f"origins {o.shape} and directions {d.shape} differ")
@@ -67,8 +72,8 @@ class RayCaster:
         """From a `trimesh.Trimesh` (or anything with `.vertices` and `.faces`)."""
         return cls(mesh.vertices, mesh.faces)
 
-    def _run(self, origins, directions, t_max, query: str):
-        o, d = _rays(origins, directions)
+    def _run(self, origins, directions, t_max, query: str, unit: bool = False):
+        o, d = _rays(origins, directions, unit)
         n = len(o)
         dists = None
         if t_max is not None:
@@ -97,11 +102,13 @@ class RayCaster:
             bary[start:stop, 1] = np.where(hit, res["v"], 0.0)
         return Hits(t=t, face=face, bary=bary)
 
-    def occluded(self, origins, directions, t_max=None) -> np.ndarray:
-        """bool [N]: whether anything lies on the ray before t_max (default: infinity)."""
+    def occluded(self, origins, directions, t_max=None, unit: bool = False) -> np.ndarray:
+        """bool [N]: whether anything lies on the ray before t_max (default: infinity).
+
+        `unit=True`: the directions are unit already (float32 is best), not normalised again."""
         n = int(np.asarray(origins).size // 3)
         out = np.zeros(n, dtype=bool)
-        for start, stop, res in self._run(origins, directions, t_max, "OCCLUDED"):
+        for start, stop, res in self._run(origins, directions, t_max, "OCCLUDED", unit):
             out[start:stop] = res != -1
         return out
 

@@ -33,7 +33,7 @@ from torch import Tensor
 
 from relight.sphere import sg
 from relight.sphere.directions import normalize
-from relight.visibility import culling, subsample
+from relight.visibility import culling, shared, subsample
 from relight.visibility.cones import lobe_aperture, trace
 from relight.visibility.occluder import Occluder
 from relight.visibility.reference import ray_visibility
@@ -42,7 +42,7 @@ OFFSET_VOXELS = 1.25
 START_VOXELS = 1.0
 HORIZON = 0.3
 MAX_CONES = 1 << 20
-METHODS = ("cones", "rays")
+METHODS = ("cones", "rays", "shared")
 
 
 def _unit_or_zero(v: Tensor) -> Tensor:
@@ -67,16 +67,24 @@ def lobe_visibility(
     rays: int = 64,
     seed: int = 0,
     max_cones: int = MAX_CONES,
+    ray_nside: int = shared.DEFAULT_RAY_NSIDE,
+    sharp_rays: int = shared.DEFAULT_SHARP_RAYS,
 ) -> Float[Tensor, "P K"]:
     """Lobe-weighted visibility in [0, 1], float32 `[P, K]` on `points.device` (module notes).
 
     points, normals: surface points and normals (world, any float dtype; normals need not be
     unit); xi, lam: lighting lobe axes and sharpness (λ > 0). brdf_xi [P, 3] and brdf_lam
     ([P] or a number) optionally give each point's BRDF lobe. Cones run on the points' device
-    (CPU or CUDA); rays run on the CPU (Embree) and the result is moved back.
+    (CPU or CUDA); rays run on the CPU (Embree) and the result is moved back. `rays`: rays per
+    pair ("rays"); `ray_nside`, `sharp_rays`: the shared ray grid and the rays of each lobe
+    sharper than it ("shared", `relight.visibility.shared`).
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if method == "shared" and (not isinstance(ray_nside, int) or ray_nside < 1 or ray_nside & (ray_nside - 1)):
+        raise ValueError(f"ray_nside must be a power of two ≥ 1, got {ray_nside!r}")
+    if method == "rays" and rays < 1 or sharp_rays < 0:
+        raise ValueError(f"rays must be ≥ 1 and sharp_rays ≥ 0, got {rays}, {sharp_rays}")
     device = points.device
     points = points.detach().to(torch.float32).reshape(-1, 3)
     if not bool(torch.isfinite(points).all()):
@@ -91,13 +99,19 @@ def lobe_visibility(
     normals = _unit_or_zero(normals.detach().to(device, torch.float32))
     xi = normalize(xi.detach().to(device, torch.float32))
     lam = lam.detach().to(device, torch.float32)
+    if not bool(torch.isfinite(lam).all() & (lam > 0).all()) or not bool(torch.isfinite(xi).all()):
+        raise ValueError("lobe sharpness must be finite and > 0, axes finite")
     if brdf_xi is not None:
         brdf_xi = normalize(brdf_xi.detach().to(device, torch.float32).reshape(-1, 3))
         brdf_lam = torch.as_tensor(brdf_lam, dtype=torch.float32, device=device).expand(len(points))
+        if brdf_xi.shape != points.shape or not bool(torch.isfinite(brdf_lam).all() & (brdf_lam > 0).all()):
+            raise ValueError("brdf_xi must be [P, 3] and brdf_lam finite and > 0")
     n_points, n_lobes = len(points), len(xi)
     out = torch.ones(n_points, n_lobes, dtype=torch.float32, device=device)
     if n_points == 0 or n_lobes == 0:
         return out
+    if method == "shared":
+        return _shared(occluder, points, normals, xi, lam, brdf_xi, brdf_lam, ray_nside, sharp_rays, seed).to(device)
     # Work per point (cones or rays) if every lobe were traced: bounds the chunk.
     per_point = n_lobes + 12 * nside * nside if method == "cones" else n_lobes * rays
     budget = max_cones if method == "cones" else 1 << 22
@@ -125,6 +139,27 @@ def lobe_visibility(
             ).to(device, torch.float32)
         out[sl][pair_p, pair_k] = v
     return out
+
+
+def _shared(occluder, points, normals, xi, lam, brdf_xi, brdf_lam, ray_nside, sharp_rays, seed) -> Tensor:
+    """method="shared" on the CPU: the culling of the other methods, then `shared.shared_visibility`."""
+    cpu = torch.device("cpu")
+    points, normals, xi, lam = points.to(cpu), normals.to(cpu), xi.to(cpu), lam.to(cpu)
+    if brdf_xi is not None:
+        brdf_xi, brdf_lam = brdf_xi.to(cpu), brdf_lam.to(cpu)
+
+    def keep_fn(sl):
+        n = normals[sl]
+        if brdf_xi is None:
+            return culling.hemisphere_mask(n, xi, lam), xi, lam
+        one = torch.ones(())
+        axes, sharp, mu = sg.product(xi[None], lam[None], one, brdf_xi[sl, None], brdf_lam[sl, None], one)
+        return (mu >= culling.BRDF_CULL) & culling.hemisphere_mask(n, axes, sharp), axes, sharp
+
+    generator = torch.Generator().manual_seed(seed)
+    return shared.shared_visibility(
+        occluder.caster, points, normals, xi, lam, keep_fn, brdf_xi, brdf_lam, ray_nside, sharp_rays, generator
+    )
 
 
 def _cone_pairs(occluder, p, n, pair_p, axes, lam, nside, offset, start, horizon) -> Tensor:

@@ -102,8 +102,8 @@ def test_degenerate_inputs_stay_finite_in_unit_interval(sheet):
                             [0.0, 0.0, 0.0], [float("nan"), 1.0, 0.0], [1e-30, 1e-30, 0.0]])  # fmt: skip
     axes = torch.tensor([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.6, 0.8, 0.0], [0.0, 1.0, 0.0]])
     lams = torch.tensor([1e-6, 5.0, 30.0, 1e7, 300.0])
-    for method in ("cones", "rays"):
-        v = lobe_visibility(occluder, points, normals, axes, lams, method, rays=64)
+    for method in ("cones", "rays", "shared"):
+        v = lobe_visibility(occluder, points, normals, axes, lams, method, rays=64, sharp_rays=16)
         assert v.shape == (7, 5) and v.dtype == torch.float32
         assert torch.all(torch.isfinite(v)) and torch.all((v >= 0) & (v <= 1)), method
         # Under the sheet, looking up: blocked; above it, looking up: free.
