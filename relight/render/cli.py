@@ -48,8 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--quality", choices=("draft", "default", "high"), default="default", help="SG tolerances (default: %(default)s)"
     )
     parser.add_argument(
-        "--visibility", choices=("auto", "cones", "rays", "off"), default="auto",
-        help="SG shadows: auto = none for a convex mesh, else relight.visibility cones (default: %(default)s)",
+        "--visibility", choices=("auto", "shared", "cones", "rays", "off"), default="auto",
+        help="SG shadows: auto = none when nothing occludes, else shared rays (default: %(default)s)",
     )
     parser.add_argument("--spp", type=int, default=64, help="Monte Carlo samples per pixel (default: %(default)s)")
     parser.add_argument("--device", default="auto", help="SG device: auto|cpu|cuda (default: %(default)s)")
@@ -104,30 +104,83 @@ def load_light(path: str):
     return fit.fit(torch.from_numpy(image), levels=FIT_LEVELS), image
 
 
+# Subsampling of a view's surface points for --visibility shared (relight.visibility.adaptive).
+VIEW_STEP = 4
+VIEW_TOLERANCE = 0.2
+_OCCLUDER: dict[int, tuple] = {}
+
+
+def _occluder(mesh):
+    """The mesh's `Occluder`, built once per mesh (every view reuses its Embree scene)."""
+    from relight import visibility
+
+    held = _OCCLUDER.get(id(mesh))
+    if held is None or held[0] is not mesh:
+        _OCCLUDER.clear()
+        held = _OCCLUDER[id(mesh)] = (mesh, visibility.Occluder.from_mesh(mesh))
+    return held[1]
+
+
 def visibility_mode(mode: str, mesh) -> tuple[str, str | None]:
-    """The visibility actually used and, when it is left out, why."""
+    """The visibility actually used and a note saying which and why (None when given explicitly).
+
+    auto: off for a closed convex mesh, or when `Occluder.is_unoccluded` finds (almost) no
+    hemisphere ray from the mesh's vertices blocked; otherwise "shared" (every lobe from one set
+    of Embree rays per point: on this project's CPUs it met the error target at a fraction of
+    the time of per-lobe rays and of cones, see experiments/results/visibility.md). Rays run on
+    the CPU whatever --device says; cones on a GPU were not measured against it.
+    """
     if mode == "off":
         return "off", "visibility: off (--visibility off)"
     if mode == "auto" and mesh.is_watertight and mesh.is_convex:
         return "off", "visibility: convex closed mesh, nothing occludes"
     try:
+        import torch
+
         import relight.visibility  # noqa: F401
     except ImportError:
         if mode == "auto":
             return "off", "visibility: relight.visibility not available, rendered unoccluded"
         raise UserError(f"--visibility {mode}: relight.visibility is not available in this installation") from None
-    return ("cones" if mode == "auto" else mode), None
+    if mode != "auto":
+        return mode, None
+    report = _occluder(mesh).is_unoccluded(
+        torch.as_tensor(np.asarray(mesh.vertices), dtype=torch.float32),
+        torch.as_tensor(np.asarray(mesh.vertex_normals), dtype=torch.float32),
+    )
+    if report:
+        return "off", f"visibility: auto, {report.message}"
+    return "shared", (
+        f"visibility: auto chose shared rays (one ray grid per point for all lobes, subsampled where "
+        f"smooth; the fastest method at the error target on the CPU) because {report.message}"
+    )
 
 
 def lobe_visibility(mesh, points: np.ndarray, surface, xi, lam, method: str):
-    """[P, J] visible fraction of each lobe at the surface points (`relight.visibility`)."""
+    """[P, J] visible fraction of each lobe at the surface points (`relight.visibility`).
+
+    "shared" computes it at a subset of the points and interpolates where neighbours agree
+    (`relight.visibility.adaptive`, VIEW_STEP, VIEW_TOLERANCE); the other methods at every point.
+    """
     import torch
 
     from relight import visibility
+    from relight.visibility import adaptive
 
-    occluder = visibility.Occluder.from_mesh(mesh)
+    occluder = _occluder(mesh)
     points = torch.as_tensor(points, dtype=torch.float32)
-    v = visibility.lobe_visibility(occluder, points, surface.normals.cpu(), xi, lam, method=method)
+    normals = surface.normals.detach().cpu()
+    if method == "shared":
+
+        def compute(index):
+            index = torch.as_tensor(index, dtype=torch.int64)
+            return visibility.lobe_visibility(occluder, points[index], normals[index], xi, lam, method="shared")
+
+        v, stats = adaptive.adaptive_visibility(compute, points, normals, len(xi), VIEW_STEP, VIEW_TOLERANCE)
+        log.info("visibility: shared rays at %d of %d points (%d coarse, %d refined), the rest interpolated",
+                 stats.coarse + stats.refined, stats.samples, stats.coarse, stats.refined)  # fmt: skip
+    else:
+        v = visibility.lobe_visibility(occluder, points, normals, xi, lam, method=method)
     return torch.as_tensor(v, dtype=surface.normals.dtype, device=surface.normals.device)
 
 

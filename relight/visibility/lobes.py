@@ -148,10 +148,12 @@ def _shared(occluder, points, normals, xi, lam, brdf_xi, brdf_lam, ray_nside, sh
     if brdf_xi is not None:
         brdf_xi, brdf_lam = brdf_xi.to(cpu), brdf_lam.to(cpu)
 
+    cull = shared.cull_cosines(lam) if brdf_xi is None else None
+
     def keep_fn(sl):
         n = normals[sl]
         if brdf_xi is None:
-            return culling.hemisphere_mask(n, xi, lam), xi, lam
+            return shared.hemisphere_keep(n, xi, cull), xi, lam
         one = torch.ones(())
         axes, sharp, mu = sg.product(xi[None], lam[None], one, brdf_xi[sl, None], brdf_lam[sl, None], one)
         return (mu >= culling.BRDF_CULL) & culling.hemisphere_mask(n, axes, sharp), axes, sharp

@@ -19,7 +19,7 @@ with c_r the ray-grid centres in pixel s (a quadrature of the lobe's integral ov
 m_k = the largest c_r·ξ_k, so the nearest pixel weighs 1 and no lobe underflows to an empty
 footprint). Weights below `FOOTPRINT_CUT` are dropped; the footprints of a lobe basis are
 built once (`Footprints`, cached per basis) and applied as one sparse product per level for a
-chunk of points. The denominator restricts the lobe to the hemisphere with the same rays as the
+chunk of points (SciPy CSR). The denominator restricts the lobe to the hemisphere with the same rays as the
 numerator (a ratio estimator, as `reference`).
 
 Sharp lobes. A lobe with σ_k < `SHARP_LIMIT` × the ray spacing (the sun, peak lobes, a finest
@@ -37,10 +37,10 @@ horizon hold 1, as in `lobes.lobe_visibility`.
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse
 import torch
 from jaxtyping import Float
 from torch import Tensor
@@ -79,7 +79,7 @@ def is_sharp(lam: Tensor, ray_nside: int) -> Tensor:
 class Level:
     nside: int
     lobes: Tensor  # int64 [K_l]: which lobes of the basis are read at this level
-    weights: Tensor  # float32 [K_l, S_l], sparse CSR or dense
+    weights: "scipy.sparse.csr_matrix"  # float32 [S_l, K_l]
 
 
 @dataclass
@@ -119,10 +119,9 @@ class Footprints:
             w = torch.cat(rows)
             count = int((w > 0).sum())
             nnz += count
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # "sparse CSR support is in beta"
-                weights = w.to_sparse_csr() if count < 0.25 * w.numel() else w
-            levels.append(Level(nside, members, weights))
+            # SciPy's dense @ CSR product: 4× torch's dense and 2.4× its CSR product on the
+            # finest level of a 1020-lobe basis (the footprints are ~2 % full).
+            levels.append(Level(nside, members, scipy.sparse.csr_matrix(w.T.numpy())))
         return cls(ray_nside, levels, nnz)
 
 
@@ -145,11 +144,38 @@ def _tangents(centres: Tensor) -> tuple[Tensor, Tensor]:
     return f[..., 0], f[..., 1]
 
 
-def _apply(weights: Tensor, counts: Tensor) -> Tensor:
-    """weights [K_l, S_l] (sparse or dense) @ counts [S_l, M] → [K_l, M]."""
-    if weights.layout == torch.sparse_csr:
-        return torch.sparse.mm(weights, counts)
-    return weights @ counts
+def cull_cosines(lam: Tensor) -> Tensor:
+    """Per lobe, the smallest n·ξ at which `culling.hemisphere_mask` keeps it (float64 [K]):
+    the kept fraction of the lobe above the horizon grows with n·ξ, so a bisection on it turns
+    the [P, K] mask into one comparison with n @ ξᵀ (−2 when every n·ξ is kept)."""
+    from relight.sphere import sg
+    from relight.visibility.culling import HEMISPHERE_CULL
+
+    lam = lam.detach().cpu().double()
+    one = torch.ones((), dtype=torch.float64)
+    up = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+
+    def fraction(c):
+        normal = torch.stack([torch.sqrt((1 - c * c).clamp_min(0.0)), torch.zeros_like(c), c], -1)
+        return sg.hemisphere_integral(up.expand(len(c), 3), lam, one, normal) / sg.integral(lam, one)
+
+    lo, hi = torch.full_like(lam, -1.0), torch.ones_like(lam)
+    for _ in range(48):
+        mid = 0.5 * (lo + hi)
+        keep = fraction(mid) >= HEMISPHERE_CULL
+        lo, hi = torch.where(keep, lo, mid), torch.where(keep, mid, hi)
+    return torch.where(fraction(lo) >= HEMISPHERE_CULL, -2.0, hi)
+
+
+def hemisphere_keep(normals: Tensor, xi: Tensor, cull: Tensor) -> Tensor:
+    """bool [P, K]: `culling.hemisphere_mask` from the thresholds of `cull_cosines`."""
+    degenerate = (normals * normals).sum(-1) == 0
+    return (normals.double() @ xi.double().T >= cull[None]) | degenerate[:, None]
+
+
+def _apply(weights, counts: Tensor) -> Tensor:
+    """counts [M, S_l] @ a level's weights [S_l, K_l] → [M, K_l]."""
+    return torch.from_numpy(np.ascontiguousarray(counts.numpy() @ weights, dtype=np.float32))
 
 
 JITTER_POOL = 64
@@ -216,9 +242,8 @@ def grid_visibility(
         if group > 1:
             aa = aa.reshape(n_points, -1, group).sum(-1)
             vv = vv.reshape(n_points, -1, group).sum(-1)
-        both = torch.cat([vv, aa]).T.contiguous()  # [S_l, 2P]
-        r = _apply(level.weights, both)  # [K_l, 2P]
-        num, den = r[:, :n_points].T, r[:, n_points:].T
+        r = _apply(level.weights, torch.cat([vv, aa]))  # [2P, K_l]
+        num, den = r[:n_points], r[n_points:]
         has = den > 0
         out[:, level.lobes] = torch.where(has, (num / den.clamp_min(1e-30)).clamp(0.0, 1.0), 1.0)
         ok[:, level.lobes] = has

@@ -100,10 +100,22 @@ def test_footprints_cover_every_lobe():
     seen = torch.cat([level.lobes for level in prints.levels])
     assert sorted(seen.tolist()) == list(range(40))
     for level in prints.levels:
-        w = level.weights.to_dense() if level.weights.layout != torch.strided else level.weights
+        w = torch.from_numpy(level.weights.toarray()).T
         assert level.nside <= 16 and w.shape == (len(level.lobes), 12 * level.nside**2)
         assert torch.all(w.amax(1) == 1.0) and torch.all(torch.isfinite(w))
     assert prints.levels[0].nside == 1  # λ = 1e-6 is read on the 12 base pixels
+
+
+def test_cull_thresholds_match_the_hemisphere_mask():
+    from relight.visibility import culling
+
+    generator = torch.Generator().manual_seed(0)
+    lam = torch.logspace(-6, 7, 200)
+    xi = torch.nn.functional.normalize(torch.randn(200, 3, generator=generator), dim=-1)
+    n = torch.nn.functional.normalize(torch.randn(500, 3, generator=generator), dim=-1)
+    n[0] = 0.0
+    expected = culling.hemisphere_mask(n, xi, lam)
+    assert torch.equal(shared.hemisphere_keep(n, xi, shared.cull_cosines(lam)), expected)
 
 
 def test_bad_arguments_are_value_errors(scene):
