@@ -46,11 +46,14 @@ def write_results(out_dir: str | os.PathLike, name: str, data: dict, markdown: s
     return [str(json_path), str(md_path)]
 
 
-def plot_panels(path: Path, panels: list[tuple[str, str, dict[str, list[tuple[float, float, str]]]]]) -> None:
+def plot_panels(
+    path: Path, panels: list[tuple[str, str, dict[str, list[tuple[float, float, str]]]]], legend: str = "first"
+) -> None:
     """Log-log line plots drawn with OpenCV, two panels per row.
 
     `panels`: (x label, y label, {series name: [(x, y, point label)]}); points with x or y ≤ 0
-    are skipped. matplotlib is not a dependency, hence OpenCV.
+    are skipped. The legend is drawn in the first panel (`legend="first"`) or in each
+    (`"all"`). matplotlib is not a dependency, hence OpenCV.
     """
     import cv2
     import numpy as np
@@ -91,7 +94,7 @@ def plot_panels(path: Path, panels: list[tuple[str, str, dict[str, list[tuple[fl
             for q, label in pixels:
                 cv2.circle(canvas, q, 4, colour, -1)
                 cv2.putText(canvas, label, (q[0] + 5, q[1] - 5), 0, 0.35, colour)
-            if p == 0:  # legend in the lower left, where falling error curves leave room
+            if p == 0 or legend == "all":  # legend in the lower left, where falling error curves leave room
                 legend_y = oy + ph - margin - 12 - 18 * (len(series) - 1 - k)
                 cv2.putText(canvas, name, (ox + margin + 10, legend_y), 0, 0.45, colour, 1)
     cv2.imwrite(str(path), canvas)

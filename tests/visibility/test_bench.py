@@ -19,13 +19,23 @@ def test_bench_visibility_small(tmp_path, capsys):
     scene.export(path)
     out = tmp_path / "results"
     argv = ["bench", "visibility", "--json", "--out", str(out), "--meshes", str(path), "--points", "6",
-            "--levels", "1", "--reference-rays", "256", "--resolutions", "32", "--nsides", "2", "--rays", "4,16"]  # fmt: skip
+            "--levels", "1", "--reference-rays", "256", "--resolutions", "32", "--nsides", "2", "--rays", "4,16",
+            "--shared-nsides", "4,8", "--view-size", "24", "--view-probes", "4", "--texels", "300",
+            "--texel-density", "3000", "--texel-faces", "2000", "--texel-probes", "4", "--steps", "2",
+            "--tolerances", "0.2"]  # fmt: skip
     assert main(argv) == 0
     result = json.loads(capsys.readouterr().out)
     (summary,) = result["meshes"]
     assert summary["lobes"] == 12 and summary["pairs"] == 72
     methods = {(r["method"], r.get("resolution"), r.get("nside"), r.get("rays")) for r in result["rows"]}
     assert ("cones", 128, 8, None) in methods and ("rays", None, None, 16) in methods
+    assert {r["ray_nside"] for r in result["rows"] if r["method"] == "shared"} == {4, 8}
+    (view,) = result["views"]
+    assert view["points"] > 0 and 0 <= view["render_mae"] <= 1 and view["render_s"] > 0
+    (texels,) = result["texels"]
+    assert [(r["step"], r["tolerance"]) for r in texels["runs"]] == [(1, None), (2, 0.2)]
+    assert texels["patch"] == 300 and all(0 <= r["mae"] <= 1 for r in texels["runs"])
+    assert texels["cache"]["texels"] > 0
     assert all(0 <= r["mae"] <= 1 and np.isfinite(r["s_per_mpair"]) for r in result["rows"])
     assert result["convex_ball"]["unoccluded"] and len(result["binning"]) == 7
     assert {p.rsplit("/", 1)[-1] for p in result["files"]} == {"visibility.json", "visibility.md", "visibility.png"}
