@@ -105,8 +105,8 @@ def load_light(path: str):
 
 
 # Subsampling of a view's surface points for --visibility shared (relight.visibility.adaptive).
-VIEW_STEP = 4
-VIEW_TOLERANCE = 0.2
+VIEW_STEP = 2
+VIEW_TOLERANCE = 0.1
 _OCCLUDER: dict[int, tuple] = {}
 
 
@@ -145,8 +145,8 @@ def visibility_mode(mode: str, mesh) -> tuple[str, str | None]:
     if mode != "auto":
         return mode, None
     report = _occluder(mesh).is_unoccluded(
-        torch.as_tensor(np.asarray(mesh.vertices), dtype=torch.float32),
-        torch.as_tensor(np.asarray(mesh.vertex_normals), dtype=torch.float32),
+        torch.tensor(np.asarray(mesh.vertices), dtype=torch.float32),
+        torch.tensor(np.asarray(mesh.vertex_normals), dtype=torch.float32),
     )
     if report:
         return "off", f"visibility: auto, {report.message}"

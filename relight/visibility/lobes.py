@@ -21,8 +21,12 @@ the horizon is narrowed to `horizon` × its elevation, so it does not read the s
 on. Cones start `offset` voxels along the normal (the voxelised surface is inflated by half a
 voxel on average) and `start` voxels along the cone; offset 1.25 gave the smallest bias on the
 bunny and the teapot (1.0: −0.01 and −0.03; 1.5: +0.01 on the bunny at 256³). "rays": Embree
-shadow rays drawn from the lobe (`reference`), `rays` per pair. Both chunk the work so memory
-stays bounded (about `max_cones` cones, or 4M rays, at a time) whatever P × K.
+shadow rays drawn from the lobe (`reference`), `rays` per pair. "shared": one jittered HEALPix
+grid of rays per point (`ray_nside`, 6·ray_nside² rays above the horizon) serves every lobe through
+the lobes' footprints on the grid's pyramid; lobes sharper than the grid get `sharp_rays` of
+their own (0: read at the grid; `shared`). It runs on the CPU (Embree) and the result is moved to
+the points' device. All chunk the work so memory stays bounded (about `max_cones` cones, or 4M
+rays, at a time) whatever P × K.
 """
 
 from __future__ import annotations

@@ -48,7 +48,7 @@ from torch import Tensor
 from relight.sphere import healpix
 from relight.sphere.directions import frame, normalize
 
-DEFAULT_RAY_NSIDE = 16
+DEFAULT_RAY_NSIDE = 8
 FOOTPRINT_RESOLUTION = 0.75
 FOOTPRINT_CUT = 1e-4
 SHARP_LIMIT = 1.0
@@ -79,7 +79,7 @@ def is_sharp(lam: Tensor, ray_nside: int) -> Tensor:
 class Level:
     nside: int
     lobes: Tensor  # int64 [K_l]: which lobes of the basis are read at this level
-    weights: "scipy.sparse.csr_matrix"  # float32 [S_l, K_l]
+    weights: "scipy.sparse.csr_matrix"  # float32 [K_l, S_l]
 
 
 @dataclass
@@ -119,9 +119,9 @@ class Footprints:
             w = torch.cat(rows)
             count = int((w > 0).sum())
             nnz += count
-            # SciPy's dense @ CSR product: 4× torch's dense and 2.4× its CSR product on the
+            # SciPy's CSR @ dense product: 4× torch's dense and 2.4× its CSR product on the
             # finest level of a 1020-lobe basis (the footprints are ~2 % full).
-            levels.append(Level(nside, members, scipy.sparse.csr_matrix(w.T.numpy())))
+            levels.append(Level(nside, members, scipy.sparse.csr_matrix(w.numpy())))
         return cls(ray_nside, levels, nnz)
 
 
@@ -144,7 +144,20 @@ def _tangents(centres: Tensor) -> tuple[Tensor, Tensor]:
     return f[..., 0], f[..., 1]
 
 
+_CULL: dict[bytes, Tensor] = {}
+
+
 def cull_cosines(lam: Tensor) -> Tensor:
+    """`_cull_cosines`, memoised on the sharpness (a few bases per process at most)."""
+    key = lam.detach().cpu().double().numpy().tobytes()
+    if key not in _CULL:
+        if len(_CULL) > 8:
+            _CULL.clear()
+        _CULL[key] = _cull_cosines(lam)
+    return _CULL[key]
+
+
+def _cull_cosines(lam: Tensor) -> Tensor:
     """Per lobe, the smallest n·ξ at which `culling.hemisphere_mask` keeps it (float64 [K]):
     the kept fraction of the lobe above the horizon grows with n·ξ, so a bisection on it turns
     the [P, K] mask into one comparison with n @ ξᵀ (−2 when every n·ξ is kept)."""
@@ -174,8 +187,8 @@ def hemisphere_keep(normals: Tensor, xi: Tensor, cull: Tensor) -> Tensor:
 
 
 def _apply(weights, counts: Tensor) -> Tensor:
-    """counts [M, S_l] @ a level's weights [S_l, K_l] → [M, K_l]."""
-    return torch.from_numpy(np.ascontiguousarray(counts.numpy() @ weights, dtype=np.float32))
+    """A level's weights [K_l, S_l] @ counts [S_l, M] (C-contiguous) → [K_l, M]."""
+    return torch.from_numpy(weights @ counts.contiguous().numpy()).to(torch.float32)
 
 
 JITTER_POOL = 64
@@ -197,8 +210,8 @@ def jittered_grids(ray_nside: int) -> Float[Tensor, "J S 3"]:
 
 
 def trace_counts(caster, points: Tensor, normals: Tensor, ray_nside: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
-    """Rays above the horizon `a` and escaping rays `v` per ray-grid pixel: float32 [P, S] each
-    (S = 12·ray_nside², NESTED). points [P, 3]; normals unit or zero [P, 3]. Each point draws
+    """Rays above the horizon `a` and escaping rays `v` per ray-grid pixel: float32 [S, P] each
+    (S = 12·ray_nside², NESTED; pixel-major, the layout the sparse products read). points [P, 3]; normals unit or zero [P, 3]. Each point draws
     one of `JITTER_POOL` jittered grids at random."""
     from relight.geometry.rays import offset_origins
 
@@ -218,9 +231,9 @@ def trace_counts(caster, points: Tensor, normals: Tensor, ray_nside: int, genera
     if bad.any():
         origins[bad] = offset_origins(p.numpy()[pair.numpy()[bad]], np.zeros((int(bad.sum()), 3)), d[bad], scale)
     blocked = torch.from_numpy(caster.occluded(origins, d, unit=True))
-    a = above.to(torch.float32)
+    a = above.T.to(torch.float32).contiguous()
     v = torch.zeros_like(a)
-    v[pair, ray] = (~blocked).to(torch.float32)
+    v[ray, pair] = (~blocked).to(torch.float32)
     return a, v
 
 
@@ -228,22 +241,17 @@ def grid_visibility(
     a: Tensor, v: Tensor, prints: Footprints, n_lobes: int, brdf: Tensor | None = None
 ) -> tuple[Tensor, Tensor]:
     """Visible fraction [P, K] (float32) and a mask [P, K] of pairs with a footprint above the
-    horizon, from counts a, v [P, S] (NESTED at prints.ray_nside). `brdf` [P, S]: per-point
+    horizon, from counts a, v [S, P] (NESTED at prints.ray_nside). `brdf` [S, P]: per-point
     weights on the ray grid (then every level must be the ray grid's)."""
-    n_points, s = a.shape
+    s, n_points = a.shape
     out = torch.ones(n_points, n_lobes, dtype=torch.float32)
     ok = torch.zeros(n_points, n_lobes, dtype=torch.bool)
+    both = torch.cat([v, a], 1) if brdf is None else torch.cat([v * brdf, a * brdf], 1)  # [S, 2P]
     for level in prints.levels:
         group = s // (12 * level.nside**2)
-        if brdf is not None:
-            aa, vv = a * brdf, v * brdf
-        else:
-            aa, vv = a, v
-        if group > 1:
-            aa = aa.reshape(n_points, -1, group).sum(-1)
-            vv = vv.reshape(n_points, -1, group).sum(-1)
-        r = _apply(level.weights, torch.cat([vv, aa]))  # [2P, K_l]
-        num, den = r[:n_points], r[n_points:]
+        x = both.reshape(-1, group, 2 * n_points).sum(1) if group > 1 else both
+        r = _apply(level.weights, x)  # [K_l, 2P]
+        num, den = r[:, :n_points].T, r[:, n_points:].T
         has = den > 0
         out[:, level.lobes] = torch.where(has, (num / den.clamp_min(1e-30)).clamp(0.0, 1.0), 1.0)
         ok[:, level.lobes] = has
@@ -296,7 +304,7 @@ def shared_visibility(
             if brdf_xi is not None:
                 cos = brdf_xi[sl] @ centres.T  # [p, S]
                 lb = brdf_lam[sl, None]
-                weight = torch.exp(lb * (cos - cos.max(-1, keepdim=True).values))
+                weight = torch.exp(lb * (cos - cos.max(-1, keepdim=True).values)).T
             grid, _ = grid_visibility(a, v, prints, n_lobes, weight)
             values = torch.where(keep & ~own, grid, values)
         pair_p, pair_k = torch.nonzero(own, as_tuple=True)

@@ -82,3 +82,29 @@ def test_bad_input_is_one_line_status_2_and_writes_nothing(inputs, tmp_path, cap
     assert status == 2 and stdout == ""
     assert len(stderr.strip().splitlines()) == 1 and message in stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_visibility_auto_picks_shared_rays_or_skips_and_says_why():
+    import trimesh
+
+    from relight.render.cli import visibility_mode
+
+    ball_on_floor = trimesh.util.concatenate([
+        trimesh.creation.icosphere(subdivisions=2, radius=0.3).apply_translation([0, 0.35, 0]),
+        trimesh.creation.box([1.5, 0.05, 1.5]),
+    ])  # fmt: skip
+    method, note = visibility_mode("auto", ball_on_floor)
+    assert method == "shared" and "shared" in note and "occluded" in note
+    assert visibility_mode("shared", ball_on_floor) == ("shared", None)
+    # An open, flat sheet: not a closed convex mesh, but nothing can occlude it.
+    sheet = trimesh.Trimesh([[-1, 0, -1], [1, 0, -1], [1, 0, 1], [-1, 0, 1]], [[0, 2, 1], [0, 3, 2]], process=False)
+    method, note = visibility_mode("auto", sheet)
+    assert method == "off" and "skipped" in note
+
+
+def test_sg_with_shared_visibility(inputs, tmp_path, capsys):
+    status, stdout, stderr = _render(capsys, inputs, "--light", str(inputs / "sky.exr"), "--out", str(tmp_path),
+                                     "--visibility", "shared", "--json")
+    assert status == 0, stderr
+    result = json.loads(stdout)
+    assert result["visibility"] == "shared" and len(result["images"]) == 2

@@ -100,7 +100,7 @@ def test_footprints_cover_every_lobe():
     seen = torch.cat([level.lobes for level in prints.levels])
     assert sorted(seen.tolist()) == list(range(40))
     for level in prints.levels:
-        w = torch.from_numpy(level.weights.toarray()).T
+        w = torch.from_numpy(level.weights.toarray())
         assert level.nside <= 16 and w.shape == (len(level.lobes), 12 * level.nside**2)
         assert torch.all(w.amax(1) == 1.0) and torch.all(torch.isfinite(w))
     assert prints.levels[0].nside == 1  # λ = 1e-6 is read on the 12 base pixels
