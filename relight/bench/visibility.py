@@ -33,6 +33,7 @@ binning table on our HEALPix hierarchy.
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
 import math
 import subprocess
@@ -63,6 +64,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--texel-faces", type=int, default=8000, help="faces the texel stage's mesh is decimated to")
     parser.add_argument("--texel-probes", type=int, default=16, help="patch texels with a reference")
     parser.add_argument("--steps", type=_ints, default=[2, 4], help="subsampling steps swept")
+    parser.add_argument("--texel-nsides", type=_ints, default=[8, 16], help="shared ray nsides of the subsampled texel runs")
     parser.add_argument("--tolerances", type=lambda t: [float(x) for x in t.split(",") if x], default=[0.1, 0.2],
                         help="subsampling tolerances swept")
     parser.add_argument("--device", default="cpu", help="device for the cones (cpu, cuda)")
@@ -297,6 +299,7 @@ def _texel_stage(args, mesh_name, mesh, xi, lam, rng, rows, log, parametrize, te
     import torch
 
     from relight.visibility import Occluder, culling, lobe_visibility
+    from relight.visibility.shared import DEFAULT_RAY_NSIDE
 
     (small, atlas, resolution, pos, nrm, atlas_texels), atlas_s = _timed(_texel_patch, mesh, args, rng)
     occluder = Occluder.from_mesh(small)
@@ -304,27 +307,31 @@ def _texel_stage(args, mesh_name, mesh, xi, lam, rng, rows, log, parametrize, te
     count = len(points)
     log(f"{mesh_name} texels: atlas {resolution}² ({atlas_texels} texels, {atlas_s:.1f} s), patch of {count}")
 
-    def compute(index):
+    def compute(index, ray_nside=DEFAULT_RAY_NSIDE):
         index = torch.as_tensor(index, dtype=torch.int64)
-        return lobe_visibility(occluder, points[index], normals[index], xi, lam, "shared", seed=int(index[0]))
+        return lobe_visibility(occluder, points[index], normals[index], xi, lam, "shared", seed=int(index[0]), ray_nside=ray_nside)
 
     probe = torch.from_numpy(rng.choice(count, min(args.texel_probes, count), replace=False))
     ref = lobe_visibility(occluder, points[probe], normals[probe], xi, lam, "rays", rays=args.reference_rays, seed=args.seed + 7)
     traced = culling.hemisphere_mask(normals[probe], xi, lam)
     all_traced = culling.hemisphere_mask(normals, xi, lam)
     exact, exact_s = _timed(compute, torch.arange(count))
-    runs = [{"step": 1, "tolerance": None, "s": exact_s, "computed_fraction": 1.0,
+    runs = [{"ray_nside": DEFAULT_RAY_NSIDE, "step": 1, "tolerance": None, "s": exact_s, "computed_fraction": 1.0,
              "mae": float((exact[probe] - ref)[traced].abs().mean()), "vs_exact_mae": 0.0}]  # fmt: skip
-    for step in args.steps:
-        for tol in args.tolerances:
-            (value, stats), seconds = _timed(adaptive.adaptive_visibility, compute, points, normals, len(xi), step, tol, args.seed)
-            runs.append({"step": step, "tolerance": tol, "s": seconds, "computed_fraction": stats.computed_fraction,
-                         "mae": float((value[probe] - ref)[traced].abs().mean()),
-                         "vs_exact_mae": float((value - exact)[all_traced].abs().mean())})  # fmt: skip
+    for ray_nside in args.texel_nsides:
+        lobe_visibility(occluder, points[:2], normals[:2], xi, lam, "shared", ray_nside=ray_nside)  # footprints
+        for step in args.steps:
+            for tol in args.tolerances:
+                (value, stats), seconds = _timed(adaptive.adaptive_visibility, functools.partial(compute, ray_nside=ray_nside),
+                                                 points, normals, len(xi), step, tol, args.seed)  # fmt: skip
+                runs.append({"ray_nside": ray_nside, "step": step, "tolerance": tol, "s": seconds,
+                             "computed_fraction": stats.computed_fraction,
+                             "mae": float((value[probe] - ref)[traced].abs().mean()),
+                             "vs_exact_mae": float((value - exact)[all_traced].abs().mean())})  # fmt: skip
     for r in runs:
         r["s_per_100k"] = r["s"] / count * 1e5
         r["s_per_1m"] = r["s"] / count * 1e6
-        log(f"{mesh_name} texels step {r['step']} tol {r['tolerance']}: {r['s_per_100k']:.1f} s/100k, "
+        log(f"{mesh_name} texels nside {r['ray_nside']} step {r['step']} tol {r['tolerance']}: {r['s_per_100k']:.1f} s/100k, "
             f"computed {100 * r['computed_fraction']:.0f} %, MAE {r['mae']:.4f} ({r['vs_exact_mae']:.4f} vs exact)")  # fmt: skip
     # The cache: texel_visibility twice on a small atlas of the same mesh.
     tiny, _ = parametrize(small, 64)
@@ -373,7 +380,7 @@ def _panels(result: dict) -> list:
             elif r["method"] == "shared":
                 series.setdefault("shared (nside)", []).append((x, r["mae"], str(r["ray_nside"])))
         series[MEASURED] = [
-            (r["s_per_100k"], r["mae"], "1" if r["step"] == 1 else f"{r['step']}/{r['tolerance']:g}")
+            (r["s_per_100k"], r["mae"], "all" if r["step"] == 1 else f"{r['ray_nside']}:{r['step']}/{r['tolerance']:g}")
             for r in sorted(tex["runs"], key=lambda r: r["s_per_100k"])
         ]  # fmt: skip
         panels.append((f"seconds per 100k texels ({tex['lobes']} lobes)", f"{tex['mesh']}: MAE vs 4096 rays/lobe", series))
@@ -385,7 +392,7 @@ def _panels(result: dict) -> list:
     return panels
 
 
-MEASURED = "shared, measured on all / subsampled samples (step/tol)"
+MEASURED = "shared, measured: all samples / subsampled (nside:step/tol)"
 
 
 def subsample_default() -> int:
@@ -400,6 +407,31 @@ def _setting(r: dict) -> str:
     if r["method"] == "shared":
         return f"ray nside {r['ray_nside']} ({r['rays_per_point']} rays / point)"
     return f"{r['resolution']}³, nside {r['nside']}"
+
+
+def _targets(result: dict) -> list[str]:
+    """The issue's targets, per mesh, at the defaults (shared ray nside, the render's view
+    subsampling, texel_visibility's step and tolerance)."""
+    d = result["defaults"]
+    lines = ["", "## Targets at the defaults", "",
+             f"Shared rays at ray nside {d['ray_nside']}; a view as `relight render` runs it (step {d['view_step']}, "
+             f"tolerance {d['view_tolerance']}); texels as `texel_visibility` runs them (step {d['texel_step']}, "
+             f"tolerance {d['texel_tolerance']}), 1M texels extrapolated from the patch.", "",
+             "| mesh | MAE, points (≤ 0.05) | view: s (≤ 5) | view: MAE | 1M texels: s (≤ 180) | texels: MAE |",
+             "|---|---|---|---|---|---|"]  # fmt: skip
+    for s in result["meshes"]:
+        name = s["mesh"]
+        shared = [r for r in result["rows"] if r["mesh"] == name and r["method"] == "shared" and r["ray_nside"] == d["ray_nside"]]
+        view = next((v for v in result["views"] if v["mesh"] == name), None)
+        tex = next((t for t in result["texels"] if t["mesh"] == name), None)
+        run = None if tex is None else next((r for r in tex["runs"] if r["ray_nside"] == d["ray_nside"]
+                                             and r["step"] == d["texel_step"] and r["tolerance"] == d["texel_tolerance"]), None)  # fmt: skip
+        cells = [f"{shared[0]['mae']:.4f}" if shared else "n/a",
+                 f"{view['render_s']:.1f} ({view['points']} points)" if view else "n/a",
+                 f"{view['render_mae']:.4f}" if view else "n/a",
+                 f"{run['s_per_1m']:.0f}" if run else "n/a", f"{run['mae']:.4f}" if run else "n/a"]  # fmt: skip
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _markdown(result: dict) -> str:
@@ -436,6 +468,7 @@ def _markdown(result: dict) -> str:
             f"{s['default_cones_mae']:.4f} | {eq} | {ratio} | "
             f"{'skip' if s['unoccluded'] else 'needed'} ({100 * s['occluded_fraction']:.1f} % rays occluded) |"
         )
+    lines += _targets(result)
     if result["views"]:
         lines += ["", "## One view (as `relight render` sees it)", "",
                   "Shared rays measured on every surface point of the view (\"all\") and as `relight render "
@@ -455,16 +488,16 @@ def _markdown(result: dict) -> str:
                   "Times per 100k and per 1M texels are the patch's time scaled linearly (same density). "
                   "\"vs exact\": MAE of the subsampled table against every texel computed (the cost in error "
                   "of subsampling, including the two runs' noise).", "",
-                  "| mesh | atlas | patch | lobes | step | tolerance | computed | s / 100k | s / 1M | MAE | MAE vs exact |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+                  "| mesh | atlas | patch | lobes | ray nside | step | tolerance | computed | s / 100k | s / 1M | MAE | MAE vs exact |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for t in result["texels"]:
             for r in t["runs"]:
                 tol = "" if r["tolerance"] is None else f"{r['tolerance']:g}"
                 lines.append(f"| {t['mesh']} | {t['resolution']}², {t['faces']} faces | {t['patch']} | {t['lobes']} | "
-                             f"{r['step']} | {tol} | {100 * r['computed_fraction']:.0f} % | {r['s_per_100k']:.1f} | "
+                             f"{r['ray_nside']} | {r['step']} | {tol} | {100 * r['computed_fraction']:.0f} % | {r['s_per_100k']:.1f} | "
                              f"{r['s_per_1m']:.0f} | {r['mae']:.4f} | {r['vs_exact_mae']:.4f} |")  # fmt: skip
             for key, e in t["extrapolated"].items():
-                lines.append(f"| {t['mesh']} | | | {t['lobes']} | {key} (extrapolated) | | 100 % | {e['s_per_100k']:.0f} | "
+                lines.append(f"| {t['mesh']} | | | {t['lobes']} | {key} (extrapolated) | | | 100 % | {e['s_per_100k']:.0f} | "
                              f"{10 * e['s_per_100k']:.0f} | {e['mae']:.4f} | |")  # fmt: skip
         lines += ["", "Cache (`texel_visibility` twice on a 64² atlas of the same mesh): " + ", ".join(
             f"{t['mesh']} {t['cache']['texels']} texels {t['cache']['first_s']:.2f} s computed, "

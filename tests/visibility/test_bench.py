@@ -21,7 +21,7 @@ def test_bench_visibility_small(tmp_path, capsys):
     argv = ["bench", "visibility", "--json", "--out", str(out), "--meshes", str(path), "--points", "6",
             "--levels", "1", "--reference-rays", "256", "--resolutions", "32", "--nsides", "2", "--rays", "4,16",
             "--shared-nsides", "4,8", "--view-size", "24", "--view-probes", "4", "--texels", "300",
-            "--texel-density", "3000", "--texel-faces", "2000", "--texel-probes", "4", "--steps", "2",
+            "--texel-density", "3000", "--texel-faces", "2000", "--texel-probes", "4", "--steps", "2", "--texel-nsides", "4",
             "--tolerances", "0.2"]  # fmt: skip
     assert main(argv) == 0
     result = json.loads(capsys.readouterr().out)
