@@ -91,6 +91,21 @@ def test_points_on_a_closed_surface_see_nothing_of_their_own_side(ball):
     assert traced.float().mean() > 0.5 and torch.all(inside[traced] < 0.01)
 
 
+def test_grazing_normals_and_horizon_lobes_agree_with_rays(scene):
+    """Normals within 1e-6 of the lobes' great circle, lobes on the horizon (half above it):
+    finite, in [0, 1], and within noise of the per-lobe ray reference."""
+    occluder = scene[0]
+    p = torch.zeros(8, 3)
+    n = torch.nn.functional.normalize(torch.tensor([[0.0, 1.0, 1e-6], [1e-6, 1.0, 0.0]]).repeat(4, 1), dim=-1)
+    xi = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.6, 0.8, 0.0], [1.0, 1e-4, 0.0]])
+    xi = torch.cat([xi, torch.tensor(CAP_AXIS).float()[None]])
+    lam = torch.tensor([30.0, 300.0, 5.0, 1e5, 60.0])
+    v = lobe_visibility(occluder, p, n, xi, lam, "shared", ray_nside=16, sharp_rays=64)
+    ref = lobe_visibility(occluder, p, n, xi, lam, "rays", rays=4096)
+    assert torch.all(torch.isfinite(v)) and torch.all((v >= 0) & (v <= 1))
+    assert (v - ref).abs().mean() < 0.05
+
+
 def test_footprints_cover_every_lobe():
     """Each lobe reads a level no finer than the rays; each footprint row is non-empty, even for
     λ = 1e-6 (uniform) and λ = 1e7 (one pixel)."""
