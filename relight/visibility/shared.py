@@ -4,9 +4,10 @@ Rays. Each point casts one ray per pixel of HEALPix `ray_nside` (NESTED order) a
 horizon: the pixel centre jittered by a random tangent offset of up to ±½ the pixel spacing along
 each axis of a frame at the centre (stratified: one ray per equal-area cell; the jitter turns
 the grid's aliasing into noise that averages out between points). The jittered grids come from
-a fixed pool of `JITTER_POOL`, one drawn per point (so generating directions costs a gather). A ray counts as "above" when
-its jittered direction has n·ω > 0; a point with a zero normal uses the whole sphere. Origins
-move off the surface along the normal (`relight.geometry.rays.offset_origins`), once per point.
+a fixed pool of `JITTER_POOL`, one drawn per point (so generating directions costs a gather).
+A ray counts as "above" when its jittered direction has n·ω > 0; a point with a zero normal uses
+the whole sphere. Origins move off the surface along the normal
+(`relight.geometry.rays.offset_origins`), once per point.
 
 Grid. Per point the rays give two counts per pixel: rays above the horizon `a` and rays above it
 that escape `v`. NESTED order makes a pyramid of them free: the counts of a pixel at nside/2 are
@@ -19,19 +20,22 @@ with c_r the ray-grid centres in pixel s (a quadrature of the lobe's integral ov
 m_k = the largest c_r·ξ_k, so the nearest pixel weighs 1 and no lobe underflows to an empty
 footprint). Weights below `FOOTPRINT_CUT` are dropped; the footprints of a lobe basis are
 built once (`Footprints`, cached per basis) and applied as one sparse product per level for a
-chunk of points (SciPy CSR). The denominator restricts the lobe to the hemisphere with the same rays as the
-numerator (a ratio estimator, as `reference`).
+chunk of points (SciPy CSR). The denominator restricts the lobe to the hemisphere with the same
+rays as the numerator (a ratio estimator, as `reference`).
 
 Sharp lobes. A lobe with σ_k < `SHARP_LIMIT` × the ray spacing (the sun, peak lobes, a finest
 level finer than the rays) is sharper than the grid can resolve: with `sharp_rays` > 0 it gets
-its own rays drawn from the lobe (`reference.ray_visibility`), with 0 it is read at the ray grid.
+its own rays drawn from the lobe (`reference.ray_visibility`), with 0 (the default) it is read at
+the ray grid, where its footprint is the one or few pixels nearest its axis.
 
 BRDF lobes. With a BRDF lobe per point, every lobe is read at the ray grid with the per-point
 weight W_ks·G_B(c_s) (the product lobe light × BRDF, evaluated at the pixel centres); a pair whose
-product lobe is sharp gets its own rays of the product lobe as above.
+product lobe is sharp gets its own rays of the product lobe (max(`sharp_rays`, 16) of them).
 
-Culled pairs (`relight.visibility.culling`) and pairs with no ray of their footprint above the
-horizon hold 1, as in `lobes.lobe_visibility`.
+Culled pairs (`relight.visibility.culling`'s hemisphere test, applied as one threshold on n·ξ per
+lobe, `cull_cosines`) and pairs with no ray of their footprint above the horizon hold 1, as in
+`lobes.lobe_visibility`. Accuracy against the per-lobe ray reference and run time are measured
+by `relight bench visibility`.
 """
 
 from __future__ import annotations
