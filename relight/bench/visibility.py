@@ -154,6 +154,7 @@ def run(args: argparse.Namespace) -> dict:
     from relight.visibility import Occluder, adaptive, culling, lobe_visibility, subsample, texel_visibility
     from relight.visibility.occluder import DEFAULT_RESOLUTION
     from relight.visibility.shared import DEFAULT_RAY_NSIDE
+    from relight.visibility.texels import TEXEL_RAY_NSIDE
 
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -230,7 +231,8 @@ def run(args: argparse.Namespace) -> dict:
         "settings": {k: v for k, v in vars(args).items() if k not in ("json", "out")},
         "defaults": {"resolution": DEFAULT_RESOLUTION, "nside": subsample.DEFAULT_NSIDE, "ray_nside": DEFAULT_RAY_NSIDE,
                      "view_step": render_cli.VIEW_STEP, "view_tolerance": render_cli.VIEW_TOLERANCE,
-                     "texel_step": adaptive.DEFAULT_STEP, "texel_tolerance": adaptive.DEFAULT_TOLERANCE},
+                     "texel_step": adaptive.DEFAULT_STEP, "texel_tolerance": adaptive.DEFAULT_TOLERANCE,
+                     "texel_ray_nside": TEXEL_RAY_NSIDE},
         "meshes": meshes, "rows": rows, "views": views, "texels": texel_rows,
         "convex_ball": {"unoccluded": convex.unoccluded, "message": convex.message},
         "binning": binning, "binning_s": binning_s,
@@ -379,10 +381,11 @@ def _panels(result: dict) -> list:
                 series.setdefault("cones (time extrapolated)", []).append((x, r["mae"], f"{r['resolution']}"))
             elif r["method"] == "shared":
                 series.setdefault("shared (nside)", []).append((x, r["mae"], str(r["ray_nside"])))
-        series[MEASURED] = [
-            (r["s_per_100k"], r["mae"], "all" if r["step"] == 1 else f"{r['ray_nside']}:{r['step']}/{r['tolerance']:g}")
-            for r in sorted(tex["runs"], key=lambda r: r["s_per_100k"])
-        ]  # fmt: skip
+        for ray_nside in sorted({r["ray_nside"] for r in tex["runs"]}):
+            series[f"shared nside {ray_nside} on texels, measured (all / step/tol)"] = [
+                (r["s_per_100k"], r["mae"], "all" if r["step"] == 1 else f"{r['step']}/{r['tolerance']:g}")
+                for r in sorted(tex["runs"], key=lambda r: r["s_per_100k"]) if r["ray_nside"] == ray_nside
+            ]  # fmt: skip
         panels.append((f"seconds per 100k texels ({tex['lobes']} lobes)", f"{tex['mesh']}: MAE vs 4096 rays/lobe", series))
     if not panels:  # points only
         series = {}
@@ -392,7 +395,7 @@ def _panels(result: dict) -> list:
     return panels
 
 
-MEASURED = "shared, measured: all samples / subsampled (nside:step/tol)"
+MEASURED = "shared (default nside), measured: all points / as rendered"
 
 
 def subsample_default() -> int:
@@ -415,8 +418,9 @@ def _targets(result: dict) -> list[str]:
     d = result["defaults"]
     lines = ["", "## Targets at the defaults", "",
              f"Shared rays at ray nside {d['ray_nside']}; a view as `relight render` runs it (step {d['view_step']}, "
-             f"tolerance {d['view_tolerance']}); texels as `texel_visibility` runs them (step {d['texel_step']}, "
-             f"tolerance {d['texel_tolerance']}), 1M texels extrapolated from the patch.", "",
+             f"tolerance {d['view_tolerance']}); texels as `texel_visibility` runs them (ray nside "
+             f"{d['texel_ray_nside']}, step {d['texel_step']}, tolerance {d['texel_tolerance']}), 1M texels "
+             "extrapolated from the patch.", "",
              "| mesh | MAE, points (≤ 0.05) | view: s (≤ 5) | view: MAE | 1M texels: s (≤ 180) | texels: MAE |",
              "|---|---|---|---|---|---|"]  # fmt: skip
     for s in result["meshes"]:
@@ -424,7 +428,7 @@ def _targets(result: dict) -> list[str]:
         shared = [r for r in result["rows"] if r["mesh"] == name and r["method"] == "shared" and r["ray_nside"] == d["ray_nside"]]
         view = next((v for v in result["views"] if v["mesh"] == name), None)
         tex = next((t for t in result["texels"] if t["mesh"] == name), None)
-        run = None if tex is None else next((r for r in tex["runs"] if r["ray_nside"] == d["ray_nside"]
+        run = None if tex is None else next((r for r in tex["runs"] if r["ray_nside"] == d["texel_ray_nside"]
                                              and r["step"] == d["texel_step"] and r["tolerance"] == d["texel_tolerance"]), None)  # fmt: skip
         cells = [f"{shared[0]['mae']:.4f}" if shared else "n/a",
                  f"{view['render_s']:.1f} ({view['points']} points)" if view else "n/a",

@@ -95,20 +95,33 @@ def adaptive_visibility(compute, points, normals, n_lobes: int, step: float = DE
     dist, nb = cKDTree(p[coarse]).query(p[rest], k=k)
     dist, nb = dist.reshape(len(rest), k), nb.reshape(len(rest), k)
     usable = (dist <= REACH * cell) & ((n[coarse][nb] * n[rest][:, None]).sum(-1) >= NORMAL_COS)
+    # Unusable neighbours are replaced by the nearest usable one (no effect on the max − min
+    # spread) and weigh 0 in the blend; samples with too few usable neighbours are refined.
+    enough = usable.sum(1) >= MIN_NEIGHBOURS
+    first = np.argmax(usable, axis=1)
+    nb = np.where(usable, nb, np.take_along_axis(nb, first[:, None], 1))
+    weight = np.where(usable, 1.0 / (dist + 1e-3 * cell) ** 2, 0.0)
+    weight = weight / np.maximum(weight.sum(1, keepdims=True), 1e-30)
     agree = np.zeros(len(rest), bool)
-    for begin in range(0, len(rest), CHUNK):
-        sl = slice(begin, min(begin + CHUNK, len(rest)))
-        values = out[torch.from_numpy(coarse[nb[sl]])]  # [r, k, K]
-        use = torch.from_numpy(usable[sl])
-        big = torch.where(use[..., None], values, -1.0).amax(1)
-        small = torch.where(use[..., None], values, 2.0).amin(1)
-        spread = (big - small).clamp_min(0.0)
-        ok = (use.sum(1) >= MIN_NEIGHBOURS) & (spread.mean(1) <= tolerance) & (spread.amax(1) <= MAX_SPREAD)
-        weight = torch.from_numpy(np.where(usable[sl], 1.0 / (dist[sl] + 1e-3 * cell) ** 2, 0.0)).float()
-        blend = (weight[..., None] * values).sum(1) / weight.sum(1, keepdim=True).clamp_min(1e-30)
+    candidates = np.nonzero(enough)[0]
+    for begin in range(0, len(candidates), CHUNK):
+        rows = candidates[begin : begin + CHUNK]
+        w = torch.from_numpy(weight[rows]).float()
+        v = out.index_select(0, torch.from_numpy(coarse[nb[rows, 0]]))
+        big, small, blend = v.clone(), v.clone(), v.mul_(w[:, :1])
+        for j in range(1, k):
+            v = out.index_select(0, torch.from_numpy(coarse[nb[rows, j]]))
+            torch.maximum(big, v, out=big)
+            torch.minimum(small, v, out=small)
+            blend.add_(v.mul_(w[:, j : j + 1]))
+        blend = torch.minimum(torch.maximum(blend, small), big)  # a convex combination, to rounding
+        spread = big.sub_(small)
+        ok = spread.mean(1) <= tolerance
+        if MAX_SPREAD < 1.0:
+            ok &= spread.amax(1) <= MAX_SPREAD
         pick = torch.nonzero(ok).squeeze(1)
-        out[torch.from_numpy(rest[sl])[pick]] = blend[pick]
-        agree[sl] = ok.numpy()
+        out[torch.from_numpy(rest[rows])[pick]] = blend[pick]
+        agree[rows] = ok.numpy()
     interp = np.nonzero(agree)[0]
     refine = rest[~agree]
     if len(refine):

@@ -31,11 +31,14 @@ from torch import Tensor
 from relight.visibility import adaptive
 from relight.visibility.lobes import lobe_visibility
 from relight.visibility.occluder import Occluder
-from relight.visibility.shared import DEFAULT_RAY_NSIDE, DEFAULT_SHARP_RAYS
+from relight.visibility.shared import DEFAULT_SHARP_RAYS
 
 log = logging.getLogger(__name__)
 
 CACHE_VERSION = 1
+# Texels are computed once per scene and subsampled, so they can afford a finer ray grid than a
+# view (`relight bench visibility` reports both).
+TEXEL_RAY_NSIDE = 16
 
 
 def cache_key(mesh, xi: Tensor, lam: Tensor, params: dict) -> str:
@@ -78,7 +81,7 @@ def texel_visibility(
     lam: Float[Tensor, "K"],
     *,
     method: str = "shared",
-    ray_nside: int = DEFAULT_RAY_NSIDE,
+    ray_nside: int = TEXEL_RAY_NSIDE,
     sharp_rays: int = DEFAULT_SHARP_RAYS,
     rays: int = 64,
     step: float = adaptive.DEFAULT_STEP,
