@@ -364,7 +364,7 @@ def _panels(result: dict) -> list:
             elif r["method"] == "cones" and r["nside"] == subsample_default():
                 series.setdefault("cones (time extrapolated)", []).append((x, r["mae"], f"{r['resolution']}"))
             elif r["method"] == "shared":
-                series.setdefault("shared (nside)", []).append((x, r["mae"], str(r["ray_nside"])))
+                series.setdefault("shared, ray nside (time extrapolated)", []).append((x, r["mae"], str(r["ray_nside"])))
         series[MEASURED] = [(view["render_s"], view["render_mae"], f"step {view['step']}"),
                             (view["shared_exact_s"], view["shared_exact_mae"], "all")]  # fmt: skip
         panels.append((f"seconds per {view['size']}^2 view ({view['points']} points, {view['lobes']} lobes)",
@@ -380,7 +380,7 @@ def _panels(result: dict) -> list:
             elif r["method"] == "cones" and r["nside"] == subsample_default():
                 series.setdefault("cones (time extrapolated)", []).append((x, r["mae"], f"{r['resolution']}"))
             elif r["method"] == "shared":
-                series.setdefault("shared (nside)", []).append((x, r["mae"], str(r["ray_nside"])))
+                series.setdefault("shared, ray nside (time extrapolated)", []).append((x, r["mae"], str(r["ray_nside"])))
         for ray_nside in sorted({r["ray_nside"] for r in tex["runs"]}):
             series[f"shared nside {ray_nside} on texels, measured (all / step/tol)"] = [
                 (r["s_per_100k"], r["mae"], "all" if r["step"] == 1 else f"{r['step']}/{r['tolerance']:g}")
@@ -490,8 +490,9 @@ def _markdown(result: dict) -> str:
     if result["texels"]:
         lines += ["", "## Texels (a patch at the texel spacing of a 1M-texel atlas)", "",
                   "Times per 100k and per 1M texels are the patch's time scaled linearly (same density). "
-                  "\"vs exact\": MAE of the subsampled table against every texel computed (the cost in error "
-                  "of subsampling, including the two runs' noise).", "",
+                  "\"vs exact\": MAE of the subsampled table against every texel computed at the default ray "
+                  f"nside {result['defaults']['ray_nside']} (the cost in error of subsampling plus both runs' noise; "
+                  "the MAE against the reference is the cleaner measure).", "",
                   "| mesh | atlas | patch | lobes | ray nside | step | tolerance | computed | s / 100k | s / 1M | MAE | MAE vs exact |",
                   "|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for t in result["texels"]:
