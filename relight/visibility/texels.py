@@ -99,10 +99,13 @@ def texel_visibility(
     `sharp_rays`, `rays`: as `lobe_visibility`; `step`, `tolerance`: the subsampling
     (`relight.visibility.adaptive`; `step=1`: every texel exact). Accuracy: that of the method
     at the texels computed, plus the interpolation error elsewhere; `relight bench visibility`
-    measures both against a 4096-ray reference.
+    measures both against a 4096-ray reference. Memory: the table itself, 4·N·K bytes (4 GB for
+    1M texels × 1020 lobes), plus bounded working chunks.
     """
     from relight.geometry.atlas import texel_samples
 
+    if not all(hasattr(mesh, name) for name in ("vertices", "faces", "normals", "uv", "resolution")):
+        raise ValueError(f"mesh must be an atlas.AtlasMesh (vertices, faces, normals, uv, resolution), got {type(mesh).__name__}")
     xi = torch.as_tensor(xi).detach().cpu()
     lam = torch.as_tensor(lam).detach().cpu()
     if xi.dim() != 2 or xi.shape[-1] != 3 or lam.shape != xi.shape[:1]:

@@ -107,3 +107,5 @@ def test_bad_arguments(atlas):
         texel_visibility(atlas, xi[:, :2], lam)
     with pytest.raises(ValueError, match="method"):
         texel_visibility(atlas, xi, lam, method="magic")
+    with pytest.raises(ValueError, match="AtlasMesh"):
+        texel_visibility(atlas.to_trimesh(), xi, lam)
