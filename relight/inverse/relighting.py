@@ -46,7 +46,7 @@ def render_run(run, cameras, lights, aovs=(), quality: str = "default", progress
     texel_row = None
     if run.info.get("visibility", "off") != "off":
         samples = atlas.texel_samples(mesh)
-        V, _ = texel_visibility(mesh, samples, xi, lam, run.info["visibility"], run.root / "cache" / "relight_visibility.safetensors")
+        V, _ = texel_visibility(mesh, samples, xi, lam, run.info["visibility"], run.root / "cache")
         texel_row = np.full(mesh.resolution ** 2, -1, np.int64)
         texel_row[samples.texel] = np.arange(len(samples.texel))
     albedo, weights = (torch.from_numpy(a) for a in run.materials.flat())

@@ -111,7 +111,9 @@ def light_step(
             gram[c * n : (c + 1) * n, e * n : (e + 1) * n] = block
         rhs[c * n : (c + 1) * n] = rhss[c] + r * mu0[cols, c].double()
     start = None if mu_start is None else mu_start[cols].T.reshape(-1, 1)
-    x = nnls(gram, rhs[:, None], start, iterations)[:, 0].reshape(3, n).T
+    # the chroma prior's null space holds the all-ones vector: seed the power iteration elsewhere
+    seed = torch.rand(3 * n, generator=torch.Generator().manual_seed(3 * n), dtype=torch.float64) + 0.5
+    x = nnls(gram, rhs[:, None], start, iterations, eigen_start=seed)[:, 0].reshape(3, n).T
     mu = torch.zeros(J, 3)
     mu[cols] = x.float()
     return mu, level
@@ -318,10 +320,12 @@ def objective(
     The material prior is Σ_t Σ_k ρ_k ḡ_k (x_tk − mean of x_k over t's finest group)²."""
     pred = transfer.radiance(mu, albedo[texel], weights[texel])
     data = (weight * (pred - rgb).square().sum(-1)).mean()
-    x = torch.cat([albedo, weights], 1)
+    # the priors in float64: weights up to 1e6 on squared radiances overflow float32
+    x = torch.cat([albedo, weights], 1).double()
     spread = (x - group_means(x, groups)).square()
+    rho_gbar, mu, mu0 = rho_gbar.double(), mu.double(), mu0.double()
     terms = {
-        "data": data,
+        "data": data.double(),
         "prior_albedo": (spread[:, :3] * rho_gbar[:3]).sum(),
         "prior_weights": (spread[:, 3:] * rho_gbar[3:]).sum(),
         "light_ridge": ridge * ridge_level * (mu - mu0).square().sum(),

@@ -367,15 +367,13 @@ def texel_visibility(mesh, samples, xi: Tensor, lam: Tensor, mode: str, cache: P
         if test:
             return None, f"visibility: left out — {test.message}"
     method = "shared" if mode == "auto" else mode
-    if hasattr(visibility, "texel_visibility"):
-        ids, V = visibility.texel_visibility(mesh, xi, lam, method=method, cache=cache)
-        lookup = {int(t): i for i, t in enumerate(ids.tolist())}
-        order = torch.tensor([lookup[int(t)] for t in samples.texel])
-        return V[order], f"visibility: {method} per texel ({len(samples.texel)} texels × {len(lam)} lobes)"
-    method = "rays" if method == "shared" else method
-    V = visibility.lobe_visibility(occluder, torch.from_numpy(samples.position).float(),
-                                   torch.from_numpy(samples.normal).float(), xi, lam, method=method, rays=16)
-    return V, f"visibility: {method} per texel ({len(samples.texel)} texels × {len(lam)} lobes)"
+    ids, V = visibility.texel_visibility(mesh, xi, lam, method=method, cache=cache, occluder=occluder)
+    rows = np.full(mesh.resolution ** 2, -1, np.int64)
+    rows[np.asarray(ids)] = np.arange(len(ids))
+    order = torch.from_numpy(rows[samples.texel])
+    if bool((order < 0).any()):
+        raise ValueError("texel_visibility did not cover every texel sample")
+    return V[order], f"visibility: {method} per texel ({len(samples.texel)} texels × {len(lam)} lobes)"
 
 
 # --- checkpoints and caches -----------------------------------------------------------------------
@@ -505,7 +503,7 @@ class Trainer:
         if s.peaks is not None:
             tensors["peaks.xi"], tensors["peaks.lam"] = s.peaks
         _save_tensors(folder / f"step_{s.step:06d}.safetensors", tensors,
-                      {"step": s.step, "stage": stage, "elapsed": elapsed})
+                      {"step": s.step, "stage": stage, "elapsed": elapsed, "ridge_level": self.ridge_level})
         for old in _checkpoints(self.run)[:-2]:
             old.unlink(missing_ok=True)
 
@@ -559,7 +557,10 @@ class Trainer:
         """Joint Adam on log μ (relative steps) and projected Adam on albedo and weights."""
         c = self.config
         total = c.iterations + c.refine.steps
-        scale = float(s.mu.mean().clamp_min(1e-30))
+        # the log-space parametrisation is fixed when refinement starts (and kept for --resume)
+        if "scale" not in s.adam:
+            s.adam["scale"] = s.mu.mean().clamp_min(1e-30).reshape(1).double()
+        scale = float(s.adam["scale"])
         floor = 1e-6 * scale
         params = {"log_mu": (s.mu.clamp_min(floor) / scale).log(), "albedo": s.albedo.clone(), "weights": s.weights.clone()}
         if "log_mu.m" not in s.adam:
@@ -678,7 +679,7 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
         notes.append(f"light: fixed to {config.light.fixed} ({len(lam)} lobes), not recovered")
     else:
         xi, lam = light_basis(config.light.levels)
-    V, vis_note = texel_visibility(mesh, samples, xi, lam, config.visibility, run / "cache" / "visibility.safetensors")
+    V, vis_note = texel_visibility(mesh, samples, xi, lam, config.visibility, run / "cache")
     notes.append(vis_note)
     stage("visibility", t0)
 
@@ -702,7 +703,7 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
         """The packed transfer of every training pixel for the lobes (xi_c, lam_c)."""
         V_c = V
         if V is not None and len(lam_c) != V.shape[1]:
-            V_c, _ = texel_visibility(mesh, samples, xi_c, lam_c, config.visibility, run / "cache" / "peaks.safetensors")
+            V_c, _ = texel_visibility(mesh, samples, xi_c, lam_c, config.visibility, run / "cache")
         vis = [None if V_c is None else V_c[obs.texel[sl]] for sl in slices]
         return pack(surfaces, xi_c.float(), lam_c.float(), list(config.material.alphas), vis, config.quality,
                     progress=progress)
@@ -735,12 +736,7 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
         kept = [ln for ln in lines if ln.strip() and json.loads(ln)["step"] <= state.step]
         atomic_write_text(trainer.metrics_path, "".join(ln + "\n" for ln in kept))
         notes.append(f"resumed from step {state.step}")
-        # the ridge level is recomputed by the light step; refinement needs it: recompute once
-        if state.step >= config.iterations and fixed is None:
-            generator = torch.Generator().manual_seed(config.seed * 100003 + config.iterations - 1)
-            _, trainer.ridge_level = solve.light_step(
-                trainer.transfer, obs.rgb, trainer.weight, obs.texel, state.albedo, state.weights, trainer.mu0,
-                config.light.ridge, config.light.chroma, config.light.rows, generator, state.mu, 1)
+        trainer.ridge_level = float(meta.get("ridge_level", 1.0))
     else:
         trainer.metrics_path.unlink(missing_ok=True)
     total = config.iterations + config.refine.steps

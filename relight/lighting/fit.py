@@ -342,18 +342,21 @@ def nnls(
     b: Float[Tensor, "K C"],
     x0: Float[Tensor, "K C"] | None = None,
     iterations: int = NNLS_ITERATIONS,
+    eigen_start: Float[Tensor, "K"] | None = None,
 ) -> Float[Tensor, "K C"]:
     """argmin_{x ≥ 0} ½ xᵀAx − bᵀx for each column of b, by Jacobi-scaled FISTA with restart.
 
     `A` must be symmetric positive semi-definite. FISTA runs on `z = D^½ x` (the same
     orthant), `D = diag(A)`, with the step `1/λ_max(D^-½ A D^-½)` from power iteration: every
     lobe steps by its own curvature (one step for all is set by the broadest lobes; module
-    notes). Runs in A's dtype; returns b's dtype.
+    notes). Runs in A's dtype; returns b's dtype. `eigen_start` seeds the power iteration (default
+    all ones; a matrix with a null space containing that vector, such as a prior on the colour
+    of lobes, needs another start, or the step comes out too long and FISTA diverges).
     """
     tiny = torch.finfo(A.dtype).tiny
     scale = A.diagonal().clamp_min(tiny).rsqrt()
     A = scale[:, None] * A * scale[None, :]
-    step = 1.0 / _largest_eigenvalue(A)
+    step = 1.0 / _largest_eigenvalue(A, start=eigen_start)
     A = A * step
     out = []
     for j in range(b.shape[1]):
@@ -374,10 +377,10 @@ def nnls(
     return torch.stack(out, dim=1).to(b.dtype)
 
 
-def _largest_eigenvalue(A: Float[Tensor, "K K"], iterations: int = 30) -> float:
+def _largest_eigenvalue(A: Float[Tensor, "K K"], iterations: int = 30, start: Tensor | None = None) -> float:
     """λ_max of a symmetric PSD matrix by power iteration, padded by 2 % (a step of 1/λ must
     not exceed the true 1/λ_max, and 30 iterations from the all-ones start under-estimate)."""
-    v = torch.ones(A.shape[0], dtype=A.dtype)
+    v = torch.ones(A.shape[0], dtype=A.dtype) if start is None else start.to(A.dtype)
     for _ in range(iterations):
         v = A @ v
         v = v / torch.linalg.vector_norm(v).clamp_min(torch.finfo(A.dtype).tiny)
