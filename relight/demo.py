@@ -1,126 +1,175 @@
-"""Run the main job on a built-in scene: a procedural pebble under a procedural HDR sky with a
-sun (no data files), the light fitted (SRBF + peak), rendered with SG triple products and with
-the Monte Carlo reference; error and times printed; `report.md`, a side-by-side PNG
-(SG | MC reference | 4 × |difference|) and an error-vs-time plot written to `--out`.
+"""Run the main job on a built-in scene: a small synthetic capture is made, trained and relit.
 
-The reference is MC through the pixel centres at `--ref-spp`; the sweep renders SG at the three
-quality presets and MC at lower spp, each scored by relative RMSE inside the object mask.
+1. Capture (no data files): a procedural pebble with painted, spatially varying materials
+   (`relight.inverse.synthetic`: albedo patches and gradients, two specular lobes) under a
+   procedural sky with a sun, rendered by the SG renderer for `--views` cameras around it
+   (the same renderer the trainer uses: the demo shows the chain, the benchmark `relight bench
+   inverse` measures it on Mitsuba 3 captures).
+2. `relight train` on it with the default config (light levels 0–2 to stay within minutes).
+3. `relight relight` of the run for two held-out cameras at twice the training size under two
+   new skies (a low sun, an overcast sky), against the truth rendered the same way.
+4. `report.md` in `--out`: the scores (PSNR of the relit views and of the albedo,
+   scale-aligned per channel as Stanford-ORB does), the times, and the pictures —
+   input | reconstruction | error, relit | truth under each new sky, the recovered light
+   next to the true one.
 """
 
 from __future__ import annotations
 
 import argparse
-import logging
+import math
 import sys
 import time
 from pathlib import Path
 
-log = logging.getLogger(__name__)
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs/demo", help="output folder (default: %(default)s)")
-    parser.add_argument("--size", type=int, default=64, help="view size in pixels (default: %(default)s)")
-    parser.add_argument("--ref-spp", type=int, default=1024, help="reference spp (default: %(default)s)")
+    parser.add_argument("--size", type=int, default=128, help="training view size in pixels (default: %(default)s)")
+    parser.add_argument("--views", type=int, default=12, help="training views (default: %(default)s)")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads (default: %(default)s; 2 threads on 2 shared cores spin-wait under load)")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+
+def _cameras(count: int, size: int, offset: float, prefix: str, distance: float = 3.2):
+    """Cameras around the origin on alternating elevations (+30° / −5°), 40° field of view."""
+    import numpy as np
+
+    from relight.geometry.cameras import Camera
+
+    focal = 0.5 * size / math.tan(math.radians(20.0))
+    K = np.array([[focal, 0.0, size / 2], [0.0, focal, size / 2], [0.0, 0.0, 1.0]])
+    out = []
+    for i in range(count):
+        az = 2 * math.pi * (i + offset) / count
+        el = math.radians(30.0 if i % 2 == 0 else -5.0)
+        centre = distance * np.array([math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az)])
+        forward = -centre / np.linalg.norm(centre)
+        right = np.cross(forward, [0.0, 1.0, 0.0])
+        right /= np.linalg.norm(right)
+        R = np.stack([right, np.cross(forward, right), forward])
+        out.append(Camera(f"{prefix}{i:02d}.png", size, size, K, R, -R @ centre))
+    return out
+
+
+def _psnr(pred, truth, mask) -> float:
+    """Masked PSNR in linear RGB after the per-channel least-squares scale (Stanford-ORB's
+    alignment), both clipped to [0, 1] after dividing by the truth's 99th percentile."""
+    import numpy as np
+
+    p, t = pred[mask].astype(np.float64), truth[mask].astype(np.float64)
+    scale = (p * t).sum(0) / np.maximum((p * p).sum(0), 1e-30)
+    white = max(float(np.percentile(t, 99)), 1e-12)
+    mse = float(np.mean((np.clip(p * scale / white, 0, 1) - np.clip(t / white, 0, 1)) ** 2))
+    return 10 * math.log10(1.0 / max(mse, 1e-20))
 
 
 def run(args: argparse.Namespace) -> dict:
     import numpy as np
     import torch
 
-    from relight.bench.report import machine, plot_panels
-    from relight.files import atomic_write_text
+    from relight import config as cfg
+    from relight.bench.report import machine
     from relight.errors import UserError
-    from relight.lighting import envmap, fit
-    from relight.render import reference, shading
+    from relight.files import atomic_write_text
+    from relight.geometry import atlas, gbuffer
+    from relight.inverse import report as rep
+    from relight.inverse import rundir, synthetic
+    from relight.inverse.relighting import render_run
+    from relight.inverse.train import TrainConfig, train
+    from relight.lighting import fit
     from relight.render import scene as sc
 
-    if args.size < 8 or args.ref_spp < 4 or args.threads < 1:
-        raise UserError("--size must be ≥ 8, --ref-spp ≥ 4 and --threads ≥ 1")
+    if args.size < 16 or args.views < 2 or args.threads < 1:
+        raise UserError("--size must be ≥ 16, --views ≥ 2 and --threads ≥ 1")
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     start = time.perf_counter()
-    sky = sc.demo_sky(128)
-    light = fit.fit(torch.from_numpy(sky), levels=4)
-    fit_s = time.perf_counter() - start
-    scene = sc.Scene(sc.demo_mesh(), sc.Material((0.55, 0.42, 0.3), 0.25, 0.3))
-    camera = sc.demo_cameras(1, args.size)[0]
-    o, d = camera.pixel_rays()
-    g = scene.trace(o.reshape(-1, 3), d.reshape(-1, 3))
-    print(f"demo: light fitted ({len(light)} lobes, {len(light.meta['peaks'])} peak) in {fit_s:.1f} s; "
-          f"reference MC {args.ref_spp} spp …", file=sys.stderr)
-    t = time.perf_counter()
-    ref_image, _ = reference.render(scene, camera, sky, args.ref_spp, seed=1)
-    ref_s = time.perf_counter() - t
-    ref = ref_image.reshape(-1, 3)[g.hit]
 
-    def error(values):
-        return float(np.sqrt(((values - ref) ** 2).sum(-1).mean() / (ref**2).sum(-1).mean()))
+    def say(text: str) -> None:
+        print(f"demo: {text} ({time.perf_counter() - start:.0f} s)", file=sys.stderr)
 
-    rows, images = [], {}
-    surface = sc.surface(g)
-    for preset in ("draft", "default", "high"):
-        t = time.perf_counter()
-        xi, lam, (mu,), _ = shading.lobe_union([(light.axes, light.sharpness, light.amplitudes)],
-                                               shading.PRESETS[preset].energy_tol)
-        transfer = shading.precompute(surface, xi, lam, quality=preset)
-        precompute_s = time.perf_counter() - t
-        shading.relight(transfer, mu)  # warm-up: the first call pays one-off allocations
-        t = time.perf_counter()
-        values = shading.relight(transfer, mu).numpy()
-        relight_s = time.perf_counter() - t
-        images[preset] = values
-        rows.append({"method": f"sg {preset}", "time_s": precompute_s + relight_s,
-                     "precompute_s": precompute_s, "relight_s": relight_s, "lobes": len(lam),
-                     "rel_rmse": error(values), "left_out": transfer.report["left_out"]})
-    for spp in (4, 16, 64, 256):
-        t = time.perf_counter()
-        image, _ = reference.render(scene, camera, sky, spp, seed=2)
-        rows.append({"method": f"mc {spp} spp", "time_s": time.perf_counter() - t,
-                     "rel_rmse": error(image.reshape(-1, 3)[g.hit])})
-    H = W = args.size
+    # 1. the capture
+    mesh, _ = atlas.parametrize(sc.demo_mesh(4), 128)
+    alphas = (0.12, 0.35)
+    truth = synthetic.procedural_materials(mesh, seed=1, patches=8, alphas=alphas)
+    skies = {
+        "noon": sc.demo_sky(128),
+        "low_sun": sc.demo_sky(128, sun_elevation_deg=8.0, sun_azimuth_deg=200.0, sun_radiance=2.0e4),
+        "overcast": sc.demo_sky(128, sun_radiance=2.0, sun_radius_deg=20.0),
+    }
+    lights = {name: fit.fit(torch.from_numpy(sky), levels=3) for name, sky in skies.items()}
+    cameras = _cameras(args.views, args.size, 0.0, "view_")
+    capture = out / "capture"
+    say(f"rendering the capture: {args.views} views of {args.size}²")
+    views = synthetic.render_views(mesh, truth, lights["noon"], cameras, "default")
+    synthetic.write_capture(capture, mesh, cameras, views)
 
-    def full(values):
-        rgb = np.zeros((H * W, 3), np.float32)
-        rgb[g.hit] = values
-        return rgb.reshape(H, W, 3)
+    # 2. train
+    run_dir = out / "run"
+    config = cfg.load(TrainConfig, None, [f"data.texture_resolution={mesh.resolution}", "light.levels=3",
+                                          f"material.alphas=[{alphas[0]}, {alphas[1]}]"])
+    say("training")
+    summary = train(capture, run_dir, config, force=True)
+    say(f"trained: {summary['steps']} steps, training PSNR {summary['train_psnr']:.1f} dB")
 
-    sg_image = full(images["default"])
-    side = np.concatenate([sg_image, ref_image, 4.0 * np.abs(sg_image - ref_image)], axis=1)
-    exposure = 0.8 / max(float(np.percentile(ref[:, 1], 99)), 1e-6)
-    envmap.write(out / "side_by_side.png", np.clip(side * exposure, 0.0, 1.0))
-    envmap.write(out / "sg_default.exr", sg_image)
-    envmap.write(out / "mc_reference.exr", ref_image)
-    plot_panels(out / "error_vs_time.png", [("time (s)", "relative RMSE in the mask", {
-        "SG presets": [(r["time_s"], r["rel_rmse"], r["method"][3:]) for r in rows[:3]],
-        "SG relight only": [(r["relight_s"], r["rel_rmse"], r["method"][3:]) for r in rows[:3]],
-        "Monte Carlo": [(r["time_s"], r["rel_rmse"], r["method"][3:]) for r in rows[3:]],
-    })])
-    table = ["| method | time (s) | precompute (s) | relight (s) | rel. RMSE |", "|---|---|---|---|---|"]
-    for r in rows:
-        pre = f"{r['precompute_s']:.2f}" if "precompute_s" in r else "–"
-        rel = f"{r['relight_s']:.3f}" if "relight_s" in r else "–"
-        table.append(f"| {r['method']} | {r['time_s']:.2f} | {pre} | {rel} | {100 * r['rel_rmse']:.2f} % |")
+    # 3. relight held-out views under new skies, against the truth
+    test = _cameras(2, 2 * args.size, 0.5, "test_")
+    trained = rundir.Run.load(run_dir)
+    new = ["low_sun", "overcast"]
+    say("relighting two held-out views under two new skies")
+    relit = render_run(trained, test, [lights[n] for n in new], aovs=("albedo",))
+    truth_views = {n: synthetic.render_views(mesh, truth, lights[n], test, "default") for n in new}
+    scores, rows = {n: [] for n in new}, []
+    albedo_scores = []
+    for v, (camera, r) in enumerate(zip(test, relit, strict=True)):
+        mask = r.alpha > 0
+        g = gbuffer.cast(mesh, [camera])[0]
+        albedo_truth = np.zeros((camera.height * camera.width, 3), np.float32)
+        albedo_truth[g.hit.reshape(-1)] = truth.albedo.reshape(-1, 3)[g.texel[g.hit]]
+        albedo_truth = albedo_truth.reshape(camera.height, camera.width, 3)
+        albedo_scores.append(_psnr(r.aovs["albedo"], albedo_truth, mask))
+        for k, name in enumerate(new):
+            image, _ = truth_views[name][v]
+            scores[name].append(_psnr(r.images[k], image, mask))
+            white = rep.white_point(image, mask)
+            s = (r.images[k][mask] * image[mask]).sum(0) / np.maximum((r.images[k][mask] ** 2).sum(0), 1e-30)
+            rows.append(np.concatenate([rep.tonemap(r.images[k] * s, white), rep.tonemap(image, white)], 1))
+        rows.append(np.concatenate([rep.tonemap(r.aovs["albedo"], 1.0), rep.tonemap(albedo_truth, 1.0)], 1))
+    rep.write_png(out / "relit.png", np.concatenate(rows, 0))
+    true_env = fit.render(lights["noon"], 64, 128).numpy()
+    got_env = fit.render(trained.light, 64, 128).numpy()
+    got_env *= true_env.sum() / max(float(got_env.sum()), 1e-30)
+    white = rep.white_point(true_env)
+    rep.write_png(out / "light.png", np.concatenate([rep.tonemap(true_env, white), rep.tonemap(got_env, white)], 0))
+
     m = machine()
-    report = "\n".join([
-        "# relight demo", "",
-        (f"Procedural pebble ({len(scene.mesh.faces)} faces, albedo 0.55/0.42/0.30 + GGX specular 0.25, "
-         f"α 0.3), procedural sky with a sun, one {W}×{H} view; light: {len(light)} SG lobes "
-         f"({len(light.meta['peaks'])} peak), fitted in {fit_s:.1f} s. Reference: Monte Carlo "
-         f"{args.ref_spp} spp through the pixel centres ({ref_s:.1f} s; its own noise is part of every "
-         f"error below). Machine: {m['cpu']}, {m['cores']} cores, torch threads {m['torch_threads']}."), "",
+    elapsed = time.perf_counter() - start
+    table = ["| new sky | relit PSNR (dB), 2 held-out views |", "|---|---|"]
+    for name in new:
+        table.append(f"| {name} | {', '.join(f'{x:.2f}' for x in scores[name])} |")
+    table.append(f"| albedo | {', '.join(f'{x:.2f}' for x in albedo_scores)} |")
+    lines = [
+        "# relight demo: a synthetic capture trained and relit", "",
+        f"A procedural pebble ({len(mesh.faces)} faces, {mesh.resolution}² atlas) with painted materials "
+        f"(albedo patches with gradients, specular weights on GGX α {alphas}), {args.views} views of "
+        f"{args.size}² under a procedural sky with a sun, rendered by the SG renderer. Trained with the "
+        f"default config (light levels 0–2 + a peak search) in {summary['time_s']:.0f} s of optimisation "
+        f"({summary['wall_s']:.0f} s with the transfer), relit for 2 held-out views of {2 * args.size}².",
+        f"Machine: {m['cpu']}, {m['cores']} cores, torch threads {m['torch_threads']}; demo {elapsed:.0f} s.", "",
+        "Scores (masked PSNR after a per-channel least-squares scale, as Stanford-ORB aligns):", "",
         *table, "",
-        "Left out by the SG default preset: " + "; ".join(rows[1]["left_out"]) + ".", "",
-        "![side by side: SG default | MC reference | 4×|difference|](side_by_side.png)", "",
-        "![error vs time](error_vs_time.png)", "",
-    ])
-    atomic_write_text(out / "report.md", report)
-    return {"rows": rows, "fit_s": fit_s, "reference_s": ref_s, "reference_spp": args.ref_spp,
-            "size": args.size, "time_s": time.perf_counter() - start, "out": str(out),
-            "table": "\n".join(table)}
+        "Training: input | reconstruction | 4 × |error| (the run's own report: `run/report.md`):", "",
+        "![training views](run/views.png)", "",
+        "Held-out views, relit (scale-aligned) | truth: low sun, overcast, then recovered | true albedo:", "",
+        "![relit](relit.png)", "",
+        "The training light: true (top) and recovered (bottom, at the true energy):", "",
+        "![light](light.png)", "",
+    ]
+    atomic_write_text(out / "report.md", "\n".join(lines))
+    return {"out": str(out), "time_s": elapsed, "train": {k: summary[k] for k in ("steps", "loss", "train_psnr", "time_s")},
+            "relit_psnr": scores, "albedo_psnr": albedo_scores, "table": "\n".join(table)}
 
 
 def summarize(result: dict) -> str:

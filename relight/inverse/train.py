@@ -315,21 +315,26 @@ PEAK_LEVEL = 5  # candidates for compact sources: HEALPix level-5 centres (1.8°
 PEAK_ROUND = 2  # the round after which they are looked for (levels 0–1 solved)
 
 
-def peak_candidates(xi: Tensor, lam: Tensor, mu: Tensor, count: int) -> tuple[Tensor, Tensor]:
-    """Sharp lobes where the light concentrates: for each of the `count` lobes carrying the
-    most energy (luminance of ∫G μ), the level-`PEAK_LEVEL` grid lobes within one spacing of
-    its 1/e half-width; their sharpness is that level's (`fit.level_lobes`)."""
-    from relight.lighting import fit
-    from relight.sphere import sg
+PEAK_CANDIDATES = 48  # at most this many candidates per peak
 
-    energy = sg.integral(lam.double()[:, None], mu.double()) @ torch.tensor(solve.LUMA, dtype=torch.float64)
+
+def peak_candidates(xi: Tensor, lam: Tensor, mu: Tensor, count: int) -> tuple[Tensor, Tensor]:
+    """Sharp lobes where the light concentrates: for each of the `count` lobes of highest
+    radiance (luminance of μ: the sharpest lobes that carry a source win over broad ones that
+    carry more energy), the level-`PEAK_LEVEL` grid lobes within its 1/e half-width, at most
+    `PEAK_CANDIDATES` nearest to its axis; their sharpness is that level's (`fit.level_lobes`)."""
+    from relight.lighting import fit
+
+    radiance = mu.double() @ torch.tensor(solve.LUMA, dtype=torch.float64)
     axes, sharp = fit.level_lobes(PEAK_LEVEL)
     picked = torch.zeros(len(axes), dtype=torch.bool)
-    for j in torch.argsort(energy, descending=True)[:count].tolist():
-        if float(energy[j]) <= 0:
+    for j in torch.argsort(radiance, descending=True)[:count].tolist():
+        if float(radiance[j]) <= 0:
             break
         width = math.sqrt(2.0 / float(lam[j]))  # 1/e half-width of the lobe (radians)
-        picked |= (axes @ xi[j].double()) >= math.cos(width)
+        cos = axes @ xi[j].double()
+        near = torch.nonzero(cos >= math.cos(width)).flatten()
+        picked[near[torch.argsort(cos[near], descending=True)[:PEAK_CANDIDATES]]] = True
     return axes[picked], sharp[picked]
 
 
