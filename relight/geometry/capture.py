@@ -43,7 +43,7 @@ def _image_size(path: Path) -> tuple[int, int]:
     if path.suffix.lower() == ".exr":
         from relight.lighting import envmap
 
-        height, width = envmap.read(path).shape[:2]
+        height, width = envmap._read_exr(path).shape[:2]  # an image, not a map: no 2:1 check
         return width, height
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
