@@ -254,17 +254,6 @@ def make_capture(
 
     Returns the contents of `truth/truth.json`. Raises `UserError` for a missing mesh or map, a
     bad number, or an `out` that exists and is not an empty folder."""
-    import torch
-
-    from relight.geometry import gbuffer as gb
-    from relight.geometry.atlas import parametrize
-    from relight.geometry.cameras import write_colmap
-    from relight.geometry.mesh import load_mesh, unit_ball
-    from relight.inverse.rundir import save_materials
-    from relight.inverse.synthetic import procedural_materials
-    from relight.lighting import envmap as em
-
-    torch.set_num_threads(1)
     views = _positive_int(views, "views")
     test_views = _positive_int(test_views, "test_views")
     size = _positive_int(size, "size", 8)
@@ -284,6 +273,20 @@ def make_capture(
     stems = [p.stem for p in test_paths]
     if len(set(stems)) != len(stems) or any(s in ("albedo", "sparse", "masks") for s in stems):
         raise UserError(f"test_envmaps: map stems must be distinct and not albedo/sparse/masks, got {stems}")
+    for path, what in [(mesh_path, "mesh file"), (train_path, "environment map")] + [(p, "environment map") for p in test_paths]:
+        if not path.is_file():  # before the slow imports below
+            raise UserError(f"{path}: no such {what}")
+    import torch
+
+    from relight.geometry import gbuffer as gb
+    from relight.geometry.atlas import parametrize
+    from relight.geometry.cameras import write_colmap
+    from relight.geometry.mesh import load_mesh, unit_ball
+    from relight.inverse.rundir import save_materials
+    from relight.inverse.synthetic import procedural_materials
+    from relight.lighting import envmap as em
+
+    torch.set_num_threads(1)
     start = time.perf_counter()
     raw = load_mesh(mesh_path)
     train_map = _read_map(train_path)
