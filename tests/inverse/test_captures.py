@@ -198,6 +198,10 @@ def test_tiny_capture_layout_and_contents(tmp_path):
     mesh = load_mesh(out / "mesh.ply")
     assert np.abs(mesh.vertices).max() <= 1.0 + 1e-6
     atlas = AtlasMesh.from_trimesh(mesh, truth["texture_resolution"])
+    # the saved normals are the rendered ones, smooth across the atlas seams (copies of a vertex agree)
+    _, first, inverse = np.unique(np.round(atlas.vertices, 6), axis=0, return_index=True, return_inverse=True)
+    assert len(first) < len(atlas.vertices)  # there are seams
+    assert np.abs(atlas.normals - atlas.normals[first][inverse.ravel()]).max() < 1e-5
     materials = load_materials(out / "truth" / "materials.safetensors")
     assert materials.resolution == 64 and materials.weights.shape == (64, 64, 2)
     # masks are the primary hits through pixel centres of the saved mesh; the images are
@@ -295,3 +299,19 @@ def test_script_bad_input_exits_2_with_one_line(tmp_path):
     assert run.returncode == 2 and run.stdout == ""
     assert run.stderr.strip().count("\n") == 0 and "no such mesh file" in run.stderr
     assert not (tmp_path / "cap").exists()
+
+
+DATA = __import__("pathlib").Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
+
+
+@pytest.mark.skipif(not (DATA / "mesh" / "suzanne.obj").is_file(), reason="shared data not present")
+def test_script_resolves_bare_names_in_the_shared_data():
+    import importlib.util
+
+    root = __import__("pathlib").Path(__file__).resolve().parents[2]
+    spec = importlib.util.spec_from_file_location("make_capture", root / "tools" / "make_capture.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    assert tool._resolve("suzanne", "mesh", ".obj").resolve() == (DATA / "mesh" / "suzanne.obj").resolve()
+    assert tool._resolve("noon_grass_1k", "hdri", ".hdr").is_file()
+    assert str(tool._resolve("some/where.obj", "mesh", ".obj")) == "some/where.obj"  # paths stay paths
