@@ -228,6 +228,111 @@ def _albedo_image(gbuffer, materials) -> np.ndarray:
     return out
 
 
+def _test_maps(test_envmaps) -> tuple[list[Path], list[str]]:
+    if not test_envmaps:
+        raise UserError("test_envmaps: at least one test map is needed")
+    paths = [Path(p) for p in test_envmaps]
+    stems = [p.stem for p in paths]
+    if len(set(stems)) != len(stems) or any(s in ("albedo", "sparse", "masks") for s in stems):
+        raise UserError(f"test_envmaps: map stems must be distinct and not albedo/sparse/masks, got {stems}")
+    return paths, stems
+
+
+def render_truth(root: str | os.PathLike, test_envmaps: list[str | os.PathLike], spp: int, seed: int = 0,
+                 noise_check: bool = True, progress: bool = True, maps: list[np.ndarray] | None = None,
+                 _say=None) -> dict:
+    """Render the held-out truth of the capture `root` (its `mesh.ply`, `truth/sparse`,
+    `truth/materials.safetensors`): `truth/<map stem>/NAME.exr` under each of `test_envmaps` at
+    `spp`, `truth/albedo/NAME.exr` and `truth/masks/NAME.png`. The mesh is the one read back from
+    `mesh.ply`, exactly what a benchmark loads. Returns {test_maps, test_spp, test_spp_asked,
+    noise_test (per map, see `make_capture`), times_s}; `maps` (already read, in the order of
+    `test_envmaps`) saves reading them again. `noise_test[stem]`: the scores of test view 0
+    against a second render at spp/4 (`pair`) and the estimate of the truth's own PSNRs against
+    the converged image (`est_vs_converged`, in the code's notes)."""
+    import sys
+
+    from relight.geometry import gbuffer as gb
+    from relight.geometry.atlas import AtlasMesh
+    from relight.geometry.cameras import read_colmap
+    from relight.geometry.mesh import load_mesh
+    from relight.inverse.metrics import relit_scores
+    from relight.inverse.rundir import load_materials
+    from relight.lighting import envmap as em
+
+    root = Path(root)
+    paths, stems = _test_maps(test_envmaps)
+    maps = maps if maps is not None else [_read_map(p) for p in paths]
+    materials = load_materials(root / "truth" / "materials.safetensors")
+    mesh = AtlasMesh.from_trimesh(load_mesh(root / "mesh.ply"), materials.resolution)
+    cameras = read_colmap(root / "truth" / "sparse")
+    say = _say or (lambda text: print(f"render_truth {root.name}: {text}", file=sys.stderr) if progress else None)
+    gbuffers = gb.cast(mesh, cameras)
+    for cam, g in zip(cameras, gbuffers):
+        em.write(root / "truth" / "albedo" / cam.name, _albedo_image(g, materials))
+        _write_mask(root / "truth" / "masks" / f"{Path(cam.name).stem}.png", g.hit)
+    t = time.perf_counter()
+    times, noise, used = {}, {}, spp
+    for path, light in zip(paths, maps):
+        t_map = time.perf_counter()
+        scene = MitsubaScene(mesh, materials, light)
+        first = None
+        for i, cam in enumerate(cameras):
+            image = scene.render(cam, spp, seed=seed * 100003 + 50000 + i)
+            first = image if i == 0 else first
+            em.write(root / "truth" / path.stem / cam.name, image)
+        used = scene.spp
+        times[path.stem] = time.perf_counter() - t_map
+        if noise_check and gbuffers[0].hit.any():
+            # the second render at a quarter of the samples (4 × cheaper): with MSE(a, b) =
+            # σ_a² + σ_b² and σ² ∝ 1/spp, σ_a² = MSE / (1 + n_a/n_b), so the PSNR of the truth
+            # against the converged image is the pair's + 10 log10(1 + n_a/n_b)
+            t_noise = time.perf_counter()
+            again = scene.render(cameras[0], max(1, spp // 4), seed=seed * 100003 + 77777)
+            try:
+                pair = relit_scores(first, again, gbuffers[0].hit)
+            except ValueError:  # an object too small for the eroded mask
+                pair = None
+            if pair is not None:
+                gain = 10.0 * math.log10(1.0 + used / scene.spp)
+                noise[path.stem] = {"pair": pair, "spp_pair": [used, scene.spp],
+                                    "est_vs_converged": {k: v + gain for k, v in pair.items() if k.startswith("psnr")},
+                                    "seconds": time.perf_counter() - t_noise}
+        say(f"test views under {path.stem}")
+    return {"test_maps": stems, "test_spp": used, "test_spp_asked": spp, "noise_test": noise,
+            "times_s": {"test_render": time.perf_counter() - t, "test_render_per_map": times}}
+
+
+def rerender_truth(root: str | os.PathLike, test_envmaps: list[str | os.PathLike], spp: int,
+                   noise_check: bool = True, progress: bool = True) -> dict:
+    """Render the held-out truth of an existing capture `root` again (`render_truth`), e.g. at
+    more samples or under other maps, and update `truth/truth.json` (maps no longer listed lose
+    their folder). Returns the new truth.json contents."""
+    import shutil
+
+    from relight.files import atomic_write_text, read_json
+
+    root = Path(root)
+    spp = _positive_int(spp, "spp")
+    paths, stems = _test_maps(test_envmaps)
+    for p in paths:
+        if not p.is_file():
+            raise UserError(f"{p}: no such environment map")
+    truth_path = root / "truth" / "truth.json"
+    if not truth_path.is_file():
+        raise UserError(f"{truth_path}: no such file (not a capture made by make_capture)")
+    truth = read_json(truth_path)
+    part = render_truth(root, paths, spp, seed=int(truth["seed"]), noise_check=noise_check, progress=progress)
+    for old in truth.get("test_maps", []):
+        if old not in stems and (root / "truth" / old).is_dir():
+            shutil.rmtree(root / "truth" / old)
+    times = {**truth.get("times_s", {}), **part.pop("times_s")}
+    truth.update(part)
+    truth["times_s"] = times
+    truth["load_average_rerender"] = list(os.getloadavg())
+    atomic_write_text(truth_path, json.dumps(truth, indent=2) + "\n")
+    return truth
+
+
 def make_capture(
     mesh_path: str | os.PathLike,
     out: str | os.PathLike,
@@ -237,6 +342,7 @@ def make_capture(
     test_views: int = 5,
     size: int = 256,
     spp: int = 128,
+    test_spp: int | None = None,
     seed: int = 0,
     texture_resolution: int = 512,
     patches: int = 12,
@@ -247,10 +353,13 @@ def make_capture(
     """Render a synthetic capture folder `out` (layout in the module notes) of the mesh file
     `mesh_path` with procedural known materials (seeded by `seed`), `views` training views under
     the map `envmap` and `test_views` held-out views under each of `test_envmaps`, at `size`²
-    pixels and `spp` samples per pixel (Mitsuba seeds derived from `seed`). With `noise_check`
-    the first training view is rendered once more with another seed and the scores of one
-    render against the other (`metrics.relit_scores`) go to truth.json's `noise`: the noise of
-    two renders, i.e. about 3 dB below that of one render against the converged image.
+    pixels and `spp` samples per pixel, the held-out truth at `test_spp` (default 4 × `spp`:
+    those are the references every score is taken against; 10 views cost as much as 40 training
+    views). Mitsuba seeds derive from `seed`. With `noise_check` the first training view is
+    rendered once more with another seed and the scores of one render against the other
+    (`metrics.relit_scores`) go to truth.json's `noise_two_renders` (the noise of two renders,
+    about 3 dB below that of one render against the converged image); the first test view under
+    each test map likewise at a quarter of `test_spp` (`noise_test`, see `render_truth`).
 
     Returns the contents of `truth/truth.json`. Raises `UserError` for a missing mesh or map, a
     bad number, or an `out` that exists and is not an empty folder."""
@@ -263,16 +372,12 @@ def make_capture(
     patches = _positive_int(patches, "patches")
     if not alphas or any(not (0.0 < float(a) <= 1.0) for a in alphas):
         raise UserError(f"alphas: expected GGX α values in (0, 1], got {list(alphas)!r}")
-    if not test_envmaps:
-        raise UserError("test_envmaps: at least one test map is needed")
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise UserError(f"{out}: exists and is not an empty folder")
     mesh_path, train_path = Path(mesh_path), Path(envmap)
-    test_paths = [Path(p) for p in test_envmaps]
-    stems = [p.stem for p in test_paths]
-    if len(set(stems)) != len(stems) or any(s in ("albedo", "sparse", "masks") for s in stems):
-        raise UserError(f"test_envmaps: map stems must be distinct and not albedo/sparse/masks, got {stems}")
+    test_paths, stems = _test_maps(test_envmaps)
+    test_spp = 4 * spp if test_spp is None else _positive_int(test_spp, "test_spp")
     for path, what in [(mesh_path, "mesh file"), (train_path, "environment map")] + [(p, "environment map") for p in test_paths]:
         if not path.is_file():  # before the slow imports below
             raise UserError(f"{path}: no such {what}")
@@ -319,7 +424,6 @@ def make_capture(
 
     caster = RayCaster(mesh.vertices, mesh.faces)
     train_g = gb.cast(mesh, train_cams, caster)
-    test_g = gb.cast(mesh, test_cams, caster)
 
     def say(text):
         if progress:
@@ -361,34 +465,24 @@ def make_capture(
     for cam, img in zip(train_cams, images):
         _write_ldr(out / "images_ldr" / f"{Path(cam.name).stem}.png", img, exposure)
 
-    t = time.perf_counter()
-    test_times = {}
-    for path, light in zip(test_paths, test_maps):
-        t_map = time.perf_counter()
-        scene = MitsubaScene(mesh, materials, light)
-        for i, cam in enumerate(test_cams):
-            em.write(out / "truth" / path.stem / cam.name, scene.render(cam, spp, seed=seed * 100003 + 50000 + i))
-        test_times[path.stem] = time.perf_counter() - t_map
-        say(f"test views under {path.stem}")
-    test_s = time.perf_counter() - t
-    for cam, g in zip(test_cams, test_g):
-        em.write(out / "truth" / "albedo" / cam.name, _albedo_image(g, materials))
-        _write_mask(out / "truth" / "masks" / f"{Path(cam.name).stem}.png", g.hit)
+    truth_part = render_truth(out, test_paths, test_spp, seed=seed, noise_check=noise_check, progress=progress,
+                              maps=test_maps, _say=say)
+    train_spp = scene.spp
 
     truth = {
         "mesh": mesh_path.name, "train_map": train_path.stem, "test_maps": stems,
-        "views": views, "test_views": test_views, "size": size, "spp": scene.spp, "spp_asked": spp, "seed": seed,
+        "views": views, "test_views": test_views, "size": size, "spp": train_spp, "spp_asked": spp, "seed": seed,
         "texture_resolution": texture_resolution, "patches": patches, "alphas": [float(a) for a in alphas],
         "fov_deg": FOV_DEG, "camera_distance": DISTANCE, "min_train_test_separation_deg": separation,
         "renderer": "mitsuba scalar_rgb, path max_depth=2 (direct light), box filter, envmap repeated nearest "
                     f"to width ≥ {MAP_WIDTH}, BSDF nearest-texel textures",
         "albedo_truth": "texel under each pixel centre (G-buffer of mesh.ply), not Mitsuba's aov",
-        "sampler": SAMPLER, "noise_two_renders": noise,
+        "sampler": SAMPLER, "noise_two_renders": noise, **{k: v for k, v in truth_part.items() if k != "times_s"},
         "ldr_exposure": exposure, "ldr_saturated_max": max(saturated),
         "object_pixels_mean": float(np.mean([g.hit.mean() for g in train_g])),
         "atlas": {k: (float(v) if isinstance(v, (float, np.floating)) else int(v)) for k, v in stats.items()},
-        "times_s": {"prepare": prepare_s, "train_render": train_s, "test_render": test_s,
-                    "test_render_per_map": test_times, "total": time.perf_counter() - start},
+        "times_s": {"prepare": prepare_s, "train_render": train_s, "noise_check": noise["seconds"] if noise else 0.0,
+                    **truth_part["times_s"], "total": time.perf_counter() - start},
         "load_average": list(os.getloadavg()),
     }
     from relight.files import atomic_write_text

@@ -222,9 +222,19 @@ def test_tiny_capture_layout_and_contents(tmp_path):
         for stem in ("dim", "grey"):
             assert read_image(out / "truth" / stem / cam.name).shape == (32, 32, 3)
     saved = json.loads((out / "truth" / "truth.json").read_text())
-    assert saved["train_map"] == "sky" and saved["test_maps"] == ["dim", "grey"] and saved["spp"] == 4 == saved["spp_asked"]
+    assert saved["train_map"] == "sky" and saved["test_maps"] == ["dim", "grey"] and saved["spp"] == 4 == saved["spp_asked"] and saved["test_spp"] == 16
     assert saved["ldr_saturated_max"] <= captures.SATURATED
     assert set(saved["times_s"]) >= {"train_render", "test_render", "total"}
+    assert set(saved["noise_test"]) <= {"dim", "grey"}
+    # the held-out truth again, under one map at other spp: the other map's folder goes
+    before = read_image(out / "truth" / "grey" / "test_000.exr")
+    again = captures.rerender_truth(out, [tmp_path / "grey.exr"], 9)
+    assert again["test_maps"] == ["grey"] and again["test_spp"] == 9 and not (out / "truth" / "dim").exists()
+    assert json.loads((out / "truth" / "truth.json").read_text()) == again
+    assert again["views"] == 3 and again["spp"] == 4  # the training part is kept
+    assert not np.array_equal(read_image(out / "truth" / "grey" / "test_000.exr"), before)
+    with pytest.raises(UserError, match="no such environment map"):
+        captures.rerender_truth(out, [tmp_path / "none.exr"], 9)
 
 
 def test_furnace_diffuse_sphere_radiance_is_its_albedo():
