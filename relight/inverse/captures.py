@@ -26,7 +26,9 @@ centres, as the G-buffer of `geometry.gbuffer.cast`).
 Sampler: `multijitter` (stratified; it rounds spp up to a product a·b, truth.json has the count
 used). Measured at 128² on Suzanne, two renders of one view with different seeds, PSNR-H
 (`metrics.relit_scores`) independent → multijitter: noon_grass 36.9 → 45.6 dB at 64 spp,
-43.4 → 52.4 dB at 256; studio_small_05 36.6 → 41.9 at 64, 42.0 → 48.5 at 256.
+43.4 → 52.4 dB at 256; studio_small_05 36.6 → 41.9 at 64, 42.0 → 48.5 at 256. Maps with many
+small lights need more: at 256², 132 spp, a Suzanne test view under dancing_hall measured 38.7 dB
+(hilly_terrain 44.6), hence the held-out truth at 4 × the training spp by default.
 
 Capture folder (`make_capture`; written as `out`.partial and renamed when complete):
     images/view_NNN.exr       linear RGB [H, W, 3] float32 (background 0), training map
@@ -36,9 +38,10 @@ Capture folder (`make_capture`; written as `out`.partial and renamed when comple
     sparse/                   COLMAP text model of the training views (names view_NNN.exr)
     mesh.ply                  the atlas mesh (unit ball), atlas UVs (v down from the top row)
     truth/materials.safetensors   `rundir.save_materials` (albedo, weights, alphas, observed)
-    truth/truth.json          maps, spp, seeds, sizes, exposure, timings, stats
+    truth/truth.json          maps, spp / test_spp (used; `*_asked` as given), seed, sizes,
+                              LDR exposure, noise checks, timings (s), load average, atlas stats
     truth/sparse/             COLMAP text model of the held-out views (names test_NNN.exr)
-    truth/<map stem>/test_NNN.exr  held-out views under each test map (linear RGB)
+    truth/<map stem>/test_NNN.exr  held-out views under each test map (linear RGB), test_spp
     truth/albedo/test_NNN.exr      their albedo: the texel under each pixel centre (G-buffer
                                    of the atlas mesh, `materials.albedo`), 0 off the object
     truth/masks/test_NNN.png       their masks (as masks/)
@@ -60,7 +63,8 @@ from relight.errors import UserError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["make_capture", "mitsuba_bsdf", "render_view", "sphere_cameras"]
+__all__ = ["MitsubaScene", "make_capture", "mitsuba_bsdf", "render_truth", "render_view", "rerender_truth",
+           "sphere_cameras"]
 
 FOV_DEG = 40.0
 DISTANCE = 3.0  # camera distance from the origin (unit ball: asin(1/3) = 19.5° < 20° half FOV)
