@@ -325,7 +325,9 @@ def rerender_truth(root: str | os.PathLike, test_envmaps: list[str | os.PathLike
     if not truth_path.is_file():
         raise UserError(f"{truth_path}: no such file (not a capture made by make_capture)")
     truth = read_json(truth_path)
+    start = time.perf_counter()
     part = render_truth(root, paths, spp, seed=int(truth["seed"]), noise_check=noise_check, progress=progress)
+    part["times_s"]["rerender_total"] = time.perf_counter() - start  # `total` stays make_capture's
     for old in truth.get("test_maps", []):
         if old not in stems and (root / "truth" / old).is_dir():
             shutil.rmtree(root / "truth" / old)
