@@ -30,6 +30,11 @@ used). Measured at 128² on Suzanne, two renders of one view with different seed
 small lights need more: at 256², 132 spp, a Suzanne test view under dancing_hall measured 38.7 dB
 (hilly_terrain 44.6), hence the held-out truth at 4 × the training spp by default.
 
+Cost (2 shared cores at load ≈ 4, i.e. about 0.6 of a core for us): 256², 132 spp, 17–25 s a
+view; 24 training views 376–601 s; the truth at 528 spp 388–414 s per map of 5 views (bunny),
+at 399 spp 116–270 s. User CPU ≈ 15 s per 132-spp view, so an idle 2-core machine makes a
+default capture (24 + noise check + 2 × 5 × 4 spp-equivalents) in about 8 minutes.
+
 Capture folder (`make_capture`; written as `out`.partial and renamed when complete):
     images/view_NNN.exr       linear RGB [H, W, 3] float32 (background 0), training map
     images_ldr/view_NNN.png   the same, sRGB 8-bit, one exposure for all views (truth.json)
