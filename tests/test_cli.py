@@ -58,10 +58,10 @@ def test_json_flag_prints_exactly_one_object(tmp_path):
 
 
 def test_demo_runs_and_writes_its_results(tmp_path):
-    out = _relight("demo", "--out", str(tmp_path), "--size", "24", "--ref-spp", "16", "--json")
+    out = _relight("demo", "--out", str(tmp_path), "--size", "24", "--views", "4", "--json")
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
-    assert [row["method"] for row in result["rows"]][:3] == ["sg draft", "sg default", "sg high"]
-    assert all(0 < row["rel_rmse"] < 1 for row in result["rows"])
-    for name in ("report.md", "side_by_side.png", "error_vs_time.png"):
-        assert (tmp_path / name).exists()
+    assert set(result["relit_psnr"]) == {"low_sun", "overcast"}
+    assert all(len(v) == 2 and all(p > 5 for p in v) for v in result["relit_psnr"].values())
+    for name in ("report.md", "relit.png", "light.png", "run/views.png", "run/run.json", "capture/sparse/images.txt"):
+        assert (tmp_path / name).exists(), name

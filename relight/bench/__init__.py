@@ -19,6 +19,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "visibility": ("relight.bench.visibility", "lobe visibility: voxel cones vs embree rays, error vs time"),
     "render": ("relight.bench.render", "SG renderer vs Monte Carlo and Mitsuba 3: error vs time"),
     "intrinsic": ("relight.bench.intrinsic", "single-image decomposition on MIT intrinsic images: LMSE"),
+    "inverse": ("relight.bench.inverse", "inverse rendering on Mitsuba captures: relit/albedo PSNR vs time, oracle and baseline"),
     "export": ("relight.bench.export", "ONNX relighter: onnxruntime frame time vs error (rank, fp16) vs torch"),
 }
 

@@ -1,0 +1,61 @@
+# relight train: inverse rendering (relight/inverse/train.py, TrainConfig; the objective and the
+# solvers are in relight/inverse/solve.py). Use:
+#   relight train CAPTURE --out RUN --config configs/train.yaml [--set key=value ...]
+# Values below are the defaults. The run directory keeps the resolved config (RUN/config.yaml).
+
+data:
+  # Images and cameras are resized by this factor before training (0.5: a quarter of the pixels).
+  image_scale: 1.0
+  # Atlas resolution for a mesh given with UVs or made here by xatlas (a scene folder keeps its own).
+  texture_resolution: 256
+  # Mask erosion in pixels: silhouette pixels mix object and background.
+  erode: 1
+  # Use only the first N views (0: all).
+  max_views: 0
+light:
+  # HEALPix levels 0..levels-1 of the SRBF basis (fit-light's grid: 4 levels = 1020 lobes).
+  levels: 4
+  # Initial light (level 0 only): the intrinsic light prior's mean shape, or constant; its level
+  # is set from the images' brightness at albedo 0.5. It is also the ridge's target.
+  init: prior
+  # Ridge towards the initial light, relative to a lobe's data curvature (fixes the scale gauge).
+  ridge: 0.01
+  # White-balance prior: each lobe's colour towards grey, relative to the data.
+  chroma: 0.1
+  # Round i of the alternation recovers levels 0..i only.
+  coarse_to_fine: true
+  # Training pixels subsampled for each light step's normal equations.
+  rows: 65536
+  # FISTA iterations of each light step's non-negative least squares.
+  nnls_iterations: 300
+  # A light.json or HDR map to keep fixed instead of recovering the light (a known light).
+  fixed: null
+  # Compact sources to look for after round 2: level-5 lobes around the brightest lobe.
+  peaks: 1
+material:
+  # GGX alpha of the basis specular lobes; each texel has a non-negative weight per lobe.
+  alphas: [0.08, 0.2, 0.5]
+  # Upper bounds of the albedo and of each specular weight.
+  albedo_max: 1.0
+  weight_max: 4.0
+  # Priors: each texel pulled towards its coarser 3-D group's value (albedo, weights), relative
+  # to a typical texel's data (solve.material_step).
+  prior_albedo: 0.01
+  prior_weights: 0.01
+  # Levels of 3-D groups, coarse to fine (cells of 2^levels … 2 texel spacings).
+  levels: 4
+refine:
+  # Joint Adam steps after the alternation (0: off); log μ, albedo and weights together.
+  steps: 100
+  # Adam step: absolute for albedo and weights, relative for the light (log space).
+  lr: 0.01
+# Alternation rounds (light step + materials step).
+iterations: 6
+# Visibility per texel × lobe: auto = left out when nothing occludes, else shared rays.
+visibility: auto
+# Renderer tolerances (relight.render.shading.PRESETS).
+quality: default
+# Checkpoint every N steps (and at the end).
+checkpoint_every: 25
+seed: 0
+threads: 1

@@ -1,0 +1,157 @@
+"""Inverse rendering on synthetic captures with known answers (Mitsuba 3 renders made by
+`tools/make_capture.py`): relit and albedo scores on the held-out views, Stanford-ORB's way
+(`relight.inverse.metrics`), against the time each row took.
+
+Rows per capture:
+- oracle: the true materials and the training map fitted by `fit-light` — the ceiling of the
+  representation and the renderer;
+- trivial: albedo from the images under a constant white light (the light fixed, one
+  alternation round), no specular;
+- ours: the default config's alternation (no refinement);
+- ours + refinement: the same followed by the joint Adam refinement.
+Every row is relit under the capture's test maps (fitted with `fit-light`'s defaults) for its
+held-out cameras. `--image-scale` trains (and scores) on resized images to fit a session.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--captures", nargs="+", required=True, help="capture folders made by tools/make_capture.py")
+    parser.add_argument("--work", default="runs/bench_inverse", help="run directories (default: %(default)s)")
+    parser.add_argument("--image-scale", type=float, default=0.5, help="training and scoring scale (default: %(default)s)")
+    parser.add_argument("--set", dest="overrides", nargs="*", default=[], help="train config overrides for our rows")
+    parser.add_argument("--test-views", type=int, default=3, help="held-out views scored (default: %(default)s)")
+    parser.add_argument("--maps", default="../shared/data/hdri", help="folder of the captures' HDR maps (%(default)s)")
+
+
+def _truth_views(capture: Path, maps: list[str], scale: float, count: int):
+    import cv2
+    import numpy as np
+
+    from relight.geometry.cameras import read_colmap
+    from relight.lighting import envmap
+
+    cameras = read_colmap(capture / "truth" / "sparse")[:count]
+    out = []
+    for camera in cameras:
+        stem = Path(camera.name).stem
+        small = camera.scaled(scale)
+        size = (small.width, small.height)
+        images = {m: cv2.resize(envmap.read_image(capture / "truth" / m / f"{stem}.exr"), size, interpolation=cv2.INTER_AREA)
+                  for m in maps}
+        albedo = cv2.resize(envmap.read_image(capture / "truth" / "albedo" / f"{stem}.exr"), size, interpolation=cv2.INTER_AREA)
+        mask = cv2.imread(str(capture / "truth" / "masks" / f"{stem}.png"), cv2.IMREAD_GRAYSCALE)
+        mask = cv2.resize((mask > 0).astype(np.float32), size, interpolation=cv2.INTER_AREA) > 0.999
+        out.append((small, images, albedo, mask))
+    return out
+
+
+def _score(run_dir: Path, truth, lights: dict) -> dict:
+    import numpy as np
+
+    from relight.inverse import metrics
+    from relight.inverse.relighting import render_run
+    from relight.inverse.rundir import Run
+
+    run = Run.load(run_dir)
+    t0 = time.perf_counter()
+    rendered = render_run(run, [t[0] for t in truth], list(lights.values()), aovs=("albedo",))
+    render_s = time.perf_counter() - t0
+    relit = {k: [] for k in ("psnr_h", "psnr_l", "ssim", "psnr_h_masked")}
+    albedo = []
+    for (camera, images, albedo_truth, mask), r in zip(truth, rendered, strict=True):
+        mask = mask & (r.alpha > 0)
+        for k, name in enumerate(lights):
+            s = metrics.relit_scores(images[name], r.images[k], mask)
+            for key in relit:
+                relit[key].append(s[key])
+        albedo.append(metrics.albedo_scores(albedo_truth, r.aovs["albedo"], mask)["albedo_psnr"])
+    out = {key: float(np.mean(v)) for key, v in relit.items()}
+    out["albedo_psnr"] = float(np.mean(albedo))
+    out["relight_plan_s_per_view"] = float(np.mean([r.plan_s for r in rendered]))
+    out["render_s"] = render_s
+    return out
+
+
+def run(args: argparse.Namespace) -> dict:
+    import numpy as np
+    import torch
+
+    from relight import config as cfg
+    from relight.bench.report import machine, plot_panels, write_results
+    from relight.errors import UserError
+    from relight.geometry import atlas
+    from relight.geometry.cameras import read_colmap
+    from relight.geometry.mesh import load_mesh
+    from relight.inverse import rundir
+    from relight.inverse.train import TrainConfig, train
+    from relight.lighting import envmap, fit
+
+    torch.set_num_threads(1)
+    work = Path(args.work)
+    rows = []
+    for capture in map(Path, args.captures):
+        info_path = capture / "truth" / "truth.json"
+        if not info_path.is_file():
+            raise UserError(f"{capture}: not a synthetic capture (truth/truth.json is missing)")
+        info = json.loads(info_path.read_text())
+        hdri = Path(args.maps)
+        maps = {m: fit.fit(torch.from_numpy(envmap.read(hdri / f"{m}.hdr")), levels=4) for m in info["test_maps"]}
+        truth = _truth_views(capture, list(maps), args.image_scale, args.test_views)
+        name = capture.name
+        print(f"bench inverse: {name}", flush=True)
+        # oracle: true materials, the training map fitted, the same renderer
+        materials = rundir.load_materials(capture / "truth" / "materials.safetensors")
+        mesh = atlas.AtlasMesh.from_trimesh(load_mesh(capture / "mesh.ply"), materials.resolution)
+        t0 = time.perf_counter()
+        train_light = fit.fit(torch.from_numpy(envmap.read(hdri / f"{info['train_map']}.hdr")), levels=4)
+        oracle_dir = work / name / "oracle"
+        rundir.write_run(oracle_dir, mesh, read_colmap(capture / "sparse"), train_light, materials, kind="known",
+                         info={"visibility": "shared"})
+        rows.append({"capture": name, "row": "oracle", "train_s": time.perf_counter() - t0,
+                     **_score(oracle_dir, truth, maps)})
+        print(f"  oracle {rows[-1]}", flush=True)
+        base = [f"data.image_scale={args.image_scale}", f"data.texture_resolution={materials.resolution // 2}",
+                f"material.alphas=[{', '.join(str(a) for a in info['alphas'])}]"]
+        constant = work / name / "constant_light.json"
+        fit.save(constant, fit.Light(*fit.level_lobes(0), torch.ones(12, 3, dtype=torch.float64)))
+        configs = {
+            "trivial": base + [f"light.fixed={constant}", "iterations=1", "refine.steps=0", "material.weight_max=1e-6"],
+            "ours": base + ["refine.steps=0", *args.overrides],
+            "ours + refinement": base + [*args.overrides],
+        }
+        for row, overrides in configs.items():
+            run_dir = work / name / row.replace(" + ", "_")
+            summary = train(capture, run_dir, cfg.load(TrainConfig, None, overrides), force=True)
+            rows.append({"capture": name, "row": row, "train_s": summary["time_s"], "wall_s": summary["wall_s"],
+                         "train_psnr": summary["train_psnr"], **_score(run_dir, truth, maps)})
+            print(f"  {row} {rows[-1]}", flush=True)
+    m = machine()
+    table = ["| capture | row | train (s) | relit PSNR-H | PSNR-L | SSIM | masked PSNR-H | albedo PSNR |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        table.append(f"| {r['capture']} | {r['row']} | {r['train_s']:.1f} | {r['psnr_h']:.2f} | {r['psnr_l']:.2f} | "
+                     f"{r['ssim']:.3f} | {r['psnr_h_masked']:.2f} | {r['albedo_psnr']:.2f} |")
+    load = list(np.round(np.loadavg() if hasattr(np, "loadavg") else __import__("os").getloadavg(), 2))
+    markdown = "\n".join([
+        "# bench inverse", "",
+        f"Machine: {m['cpu']}, {m['cores']} cores, torch threads {m['torch_threads']}, load average {load}.",
+        f"Captures: Mitsuba 3 renders (tools/make_capture.py); trained and scored at {args.image_scale} × their size, "
+        f"{args.test_views} held-out views × the capture's test maps. Scores per Stanford-ORB (relight.inverse.metrics).",
+        "", *table, "",
+        "![PSNR-H against training time](inverse.png)", "",
+    ])
+    out = Path(getattr(args, "out", "experiments/results"))
+    series: dict = {}
+    for r in rows:
+        series.setdefault(r["row"], []).append((max(r["train_s"], 1e-2), r["psnr_h"], ""))
+    plot_panels(out / "inverse.png", [("training time (s)", "relit PSNR-H (dB)", series)])
+    files = write_results(out, "inverse", {"machine": m, "load": load, "image_scale": args.image_scale, "rows": rows},
+                          markdown + "\n")
+    return {"rows": rows, "files": files, "table": "\n".join(table)}
