@@ -32,27 +32,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
 
-def _cameras(count: int, size: int, offset: float, prefix: str, distance: float = 3.2):
-    """Cameras around the origin on alternating elevations (+30° / −5°), 40° field of view."""
-    import numpy as np
-
-    from relight.geometry.cameras import Camera
-
-    focal = 0.5 * size / math.tan(math.radians(20.0))
-    K = np.array([[focal, 0.0, size / 2], [0.0, focal, size / 2], [0.0, 0.0, 1.0]])
-    out = []
-    for i in range(count):
-        az = 2 * math.pi * (i + offset) / count
-        el = math.radians(30.0 if i % 2 == 0 else -5.0)
-        centre = distance * np.array([math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az)])
-        forward = -centre / np.linalg.norm(centre)
-        right = np.cross(forward, [0.0, 1.0, 0.0])
-        right /= np.linalg.norm(right)
-        R = np.stack([right, np.cross(forward, right), forward])
-        out.append(Camera(f"{prefix}{i:02d}.png", size, size, K, R, -R @ centre))
-    return out
-
-
 def _psnr(pred, truth, mask) -> float:
     """Masked PSNR in linear RGB after the per-channel least-squares scale (Stanford-ORB's
     alignment), both clipped to [0, 1] after dividing by the truth's 99th percentile."""
@@ -100,7 +79,7 @@ def run(args: argparse.Namespace) -> dict:
         "overcast": sc.demo_sky(128, sun_radiance=2.0, sun_radius_deg=20.0),
     }
     lights = {name: fit.fit(torch.from_numpy(sky), levels=3) for name, sky in skies.items()}
-    cameras = _cameras(args.views, args.size, 0.0, "view_")
+    cameras = synthetic.orbit_cameras(args.views, args.size, 0.0, "view_")
     capture = out / "capture"
     say(f"rendering the capture: {args.views} views of {args.size}²")
     views = synthetic.render_views(mesh, truth, lights["noon"], cameras, "default")
@@ -116,7 +95,7 @@ def run(args: argparse.Namespace) -> dict:
     say(f"trained: {summary['steps']} steps, training PSNR {summary['train_psnr']:.1f} dB")
 
     # 3. relight held-out views under new skies, against the truth
-    test = _cameras(2, 2 * args.size, 0.5, "test_")
+    test = synthetic.orbit_cameras(2, 2 * args.size, 0.5, "test_")
     trained = rundir.Run.load(run_dir)
     new = ["low_sun", "overcast"]
     say("relighting two held-out views under two new skies")

@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> dict:
 
     from relight.bench.report import machine, plot_panels, write_results
     from relight.errors import UserError
-    from relight.export import envio, graph, onnx_export, transfer
+    from relight.export import graph, onnx_export, transfer
     from relight.geometry.atlas import parametrize
     from relight.geometry.cameras import Camera
     from relight.inverse.rundir import Run, write_run

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -105,7 +106,7 @@ def run(args: argparse.Namespace) -> dict:
         maps = {m: fit.fit(torch.from_numpy(envmap.read(hdri / f"{m}.hdr")), levels=4) for m in info["test_maps"]}
         truth = _truth_views(capture, list(maps), args.image_scale, args.test_views)
         name = capture.name
-        print(f"bench inverse: {name}", flush=True)
+        print(f"bench inverse: {name}", file=sys.stderr, flush=True)
         # oracle: true materials, the training map fitted, the same renderer
         materials = rundir.load_materials(capture / "truth" / "materials.safetensors")
         mesh = atlas.AtlasMesh.from_trimesh(load_mesh(capture / "mesh.ply"), materials.resolution)
@@ -116,7 +117,7 @@ def run(args: argparse.Namespace) -> dict:
                          info={"visibility": "shared"})
         rows.append({"capture": name, "row": "oracle", "train_s": time.perf_counter() - t0,
                      **_score(oracle_dir, truth, maps)})
-        print(f"  oracle {rows[-1]}", flush=True)
+        print(f"  oracle {rows[-1]}", file=sys.stderr, flush=True)
         base = [f"data.image_scale={args.image_scale}", f"data.texture_resolution={materials.resolution // 2}",
                 f"material.alphas=[{', '.join(str(a) for a in info['alphas'])}]"]
         constant = work / name / "constant_light.json"
@@ -131,7 +132,7 @@ def run(args: argparse.Namespace) -> dict:
             summary = train(capture, run_dir, cfg.load(TrainConfig, None, overrides), force=True)
             rows.append({"capture": name, "row": row, "train_s": summary["time_s"], "wall_s": summary["wall_s"],
                          "train_psnr": summary["train_psnr"], **_score(run_dir, truth, maps)})
-            print(f"  {row} {rows[-1]}", flush=True)
+            print(f"  {row} {rows[-1]}", file=sys.stderr, flush=True)
     m = machine()
     table = ["| capture | row | train (s) | relit PSNR-H | PSNR-L | SSIM | masked PSNR-H | albedo PSNR |",
              "|---|---|---|---|---|---|---|---|"]

@@ -34,10 +34,10 @@ class Rendered:
 def render_run(run, cameras, lights, aovs=(), quality: str = "default", progress=None) -> list[Rendered]:
     """`run`: `rundir.Run`; `lights`: `relight.lighting.fit.Light` list; returns one `Rendered`
     per camera (module notes)."""
-    from relight.geometry import atlas, gbuffer
+    from relight.geometry import atlas
     from relight.inverse.train import texel_visibility
-    from relight.inverse.transfer import pack
-    from relight.render.shading import PRESETS, Surface, lobe_union
+    from relight.inverse.transfer import pack, view_surface
+    from relight.render.shading import PRESETS, lobe_union
 
     mesh = run.scene.mesh
     xi, lam, amplitudes, _ = lobe_union([(lt.axes, lt.sharpness, lt.amplitudes) for lt in lights],
@@ -54,19 +54,12 @@ def render_run(run, cameras, lights, aovs=(), quality: str = "default", progress
     out = []
     for c, camera in enumerate(cameras):
         t0 = time.perf_counter()
-        g = gbuffer.cast(mesh, [camera])[0]
+        g, surface, texel = view_surface(mesh, camera)
         hit = g.hit.reshape(-1)
-        position = g.position.reshape(-1, 3)[hit].astype(np.float64)
-        direction = camera.center[None] - position
-        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-        n = torch.from_numpy(g.normal.reshape(-1, 3)[hit]).float()
-        d = torch.from_numpy(direction).float()
-        texel = torch.from_numpy(g.texel.reshape(-1)[hit]).long()
         vis = None
         if V is not None:
             rows = torch.from_numpy(texel_row[texel.numpy()])
             vis = torch.where((rows >= 0)[:, None], V[rows.clamp_min(0)], torch.ones(1, V.shape[1]))
-        surface = Surface(n, d, torch.ones_like(n), torch.ones_like(n[:, :1]), torch.ones_like(n[:, 0]))
         transfer = pack([surface], xi.float(), lam.float(), alphas, [vis], quality)
         plan_s = time.perf_counter() - t0
         a, w = albedo[texel], weights[texel]
@@ -85,7 +78,7 @@ def render_run(run, cameras, lights, aovs=(), quality: str = "default", progress
                 "albedo": a.numpy(),
                 "specular": np.repeat(w.sum(-1, keepdim=True).numpy(), 3, -1),
                 "alpha": np.repeat(run.materials.alpha.reshape(-1)[texel.numpy()][:, None], 3, -1),
-                "normal": n.numpy(),
+                "normal": surface.normals.numpy(),
             }[name]
             image = np.zeros((camera.height * camera.width, 3), np.float32)
             image[hit] = values

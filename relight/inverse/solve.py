@@ -33,7 +33,6 @@ problems in 3 + M unknowns, coupled only by the smoothness prior, solved by Jaco
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import torch

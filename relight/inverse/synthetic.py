@@ -56,6 +56,29 @@ def procedural_materials(
     return Materials(albedo.reshape(r, r, 3), weights, np.asarray(alphas, np.float32), observed.reshape(r, r))
 
 
+def orbit_cameras(count: int, size: int, offset: float = 0.0, prefix: str = "view_",
+                  elevations: tuple[float, float] = (30.0, -5.0), distance: float = 3.2):
+    """`count` square cameras of `size`² around the origin, 40° field of view, azimuths
+    2π(i + offset)/count, elevations alternating between the two `elevations` (degrees)."""
+    import math
+
+    from relight.geometry.cameras import Camera
+
+    focal = 0.5 * size / math.tan(math.radians(20.0))
+    K = np.array([[focal, 0.0, size / 2], [0.0, focal, size / 2], [0.0, 0.0, 1.0]])
+    out = []
+    for i in range(count):
+        az = 2 * math.pi * (i + offset) / count
+        el = math.radians(elevations[i % 2])
+        centre = distance * np.array([math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az)])
+        forward = -centre / np.linalg.norm(centre)
+        right = np.cross(forward, [0.0, 1.0, 0.0])
+        right /= np.linalg.norm(right)
+        R = np.stack([right, np.cross(forward, right), forward])
+        out.append(Camera(f"{prefix}{i:02d}.png", size, size, K, R, -R @ centre))
+    return out
+
+
 def render_views(mesh: AtlasMesh, materials: Materials, light, cameras, quality: str = "high",
                  visibility=None) -> list[tuple[np.ndarray, np.ndarray]]:
     """Images of the object under an SG `light` (`relight.lighting.fit.Light`) by the SG
@@ -65,24 +88,15 @@ def render_views(mesh: AtlasMesh, materials: Materials, light, cameras, quality:
     visibility: None, or a callable (points [P, 3], normals [P, 3]) → V [P, J] for the light's lobes."""
     import torch
 
-    from relight.geometry import gbuffer
-    from relight.inverse.transfer import pack
-    from relight.render.shading import Surface
+    from relight.inverse.transfer import pack, view_surface
 
     albedo, weights = (torch.from_numpy(a) for a in materials.flat())
     xi, lam, mu = light.axes.float(), light.sharpness.float(), light.amplitudes.float()
     out = []
     for camera in cameras:
-        g = gbuffer.cast(mesh, [camera])[0]
+        g, surface, texel = view_surface(mesh, camera)
         hit = g.hit.reshape(-1)
-        position = g.position.reshape(-1, 3)[hit].astype(np.float64)
-        direction = camera.center[None] - position
-        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-        n = torch.from_numpy(g.normal.reshape(-1, 3)[hit]).float()
-        d = torch.from_numpy(direction).float()
-        texel = torch.from_numpy(g.texel.reshape(-1)[hit]).long()
-        vis = None if visibility is None else visibility(position, g.normal.reshape(-1, 3)[hit])
-        surface = Surface(n, d, torch.ones_like(n), torch.ones_like(n[:, :1]), torch.ones_like(n[:, 0]))
+        vis = None if visibility is None else visibility(g.position.reshape(-1, 3)[hit], g.normal.reshape(-1, 3)[hit])
         t = pack([surface], xi, lam, [float(a) for a in materials.alphas], [vis], quality)
         with torch.no_grad():
             rgb = t.radiance(mu, albedo[texel], weights[texel]).numpy()

@@ -26,7 +26,6 @@ seed on one thread).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import math

@@ -145,6 +145,25 @@ class PackedTransfer:
         return out
 
 
+def view_surface(mesh, camera):
+    """The pixels of `camera` that the `AtlasMesh` covers, as a unit-material `Surface` of the
+    renderer (shading normals, unit directions to the eye), with the view's G-buffer and the
+    pixels' texel ids [P] (`relight.geometry.gbuffer`)."""
+    import numpy as np
+
+    from relight.geometry import gbuffer
+
+    g = gbuffer.cast(mesh, [camera])[0]
+    hit = g.hit.reshape(-1)
+    position = g.position.reshape(-1, 3)[hit].astype(np.float64)
+    direction = camera.center[None] - position
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    n = torch.from_numpy(g.normal.reshape(-1, 3)[hit]).float()
+    d = torch.from_numpy(direction).float()
+    surface = shading.Surface(n, d, torch.ones_like(n), torch.ones_like(n[:, :1]), torch.ones_like(n[:, 0]))
+    return g, surface, torch.from_numpy(g.texel.reshape(-1)[hit]).long()
+
+
 def _triplets(blocks: list[shading.Block], offset: int) -> tuple[Tensor, Tensor, Tensor]:
     rows = [b.points.repeat_interleave(len(b.lobes)) + offset for b in blocks]
     cols = [b.lobes.repeat(len(b.points)) for b in blocks]

@@ -10,7 +10,6 @@ import json
 import numpy as np
 import onnx
 import onnxruntime as ort
-import pytest
 import torch
 
 from relight.export import graph, onnx_export, transfer

@@ -1,8 +1,6 @@
 """method="shared": every lobe of a point from one set of rays, against closed forms and rays."""
 
-import math
 
-import numpy as np
 import pytest
 import torch
 
