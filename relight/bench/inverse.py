@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -81,7 +82,6 @@ def _score(run_dir: Path, truth, lights: dict) -> dict:
 
 
 def run(args: argparse.Namespace) -> dict:
-    import numpy as np
     import torch
 
     from relight import config as cfg
@@ -139,7 +139,7 @@ def run(args: argparse.Namespace) -> dict:
     for r in rows:
         table.append(f"| {r['capture']} | {r['row']} | {r['train_s']:.1f} | {r['psnr_h']:.2f} | {r['psnr_l']:.2f} | "
                      f"{r['ssim']:.3f} | {r['psnr_h_masked']:.2f} | {r['albedo_psnr']:.2f} |")
-    load = list(np.round(np.loadavg() if hasattr(np, "loadavg") else __import__("os").getloadavg(), 2))
+    load = [round(x, 2) for x in os.getloadavg()]
     markdown = "\n".join([
         "# bench inverse", "",
         f"Machine: {m['cpu']}, {m['cores']} cores, torch threads {m['torch_threads']}, load average {load}.",
