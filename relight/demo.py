@@ -25,8 +25,8 @@ from pathlib import Path
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs/demo", help="output folder (default: %(default)s)")
-    parser.add_argument("--size", type=int, default=128, help="training view size in pixels (default: %(default)s)")
-    parser.add_argument("--views", type=int, default=12, help="training views (default: %(default)s)")
+    parser.add_argument("--size", type=int, default=112, help="training view size in pixels (default: %(default)s)")
+    parser.add_argument("--views", type=int, default=10, help="training views (default: %(default)s)")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads (default: %(default)s; 2 threads on 2 shared cores spin-wait under load)")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
@@ -95,12 +95,12 @@ def run(args: argparse.Namespace) -> dict:
     say(f"trained: {summary['steps']} steps, training PSNR {summary['train_psnr']:.1f} dB")
 
     # 3. relight held-out views under new skies, against the truth
-    test = synthetic.orbit_cameras(2, 2 * args.size, 0.5, "test_")
+    test = synthetic.orbit_cameras(2, max(256, 2 * args.size) if args.size >= 64 else 2 * args.size, 0.5, "test_")
     trained = rundir.Run.load(run_dir)
     new = ["low_sun", "overcast"]
     say("relighting two held-out views under two new skies")
     relit = render_run(trained, test, [lights[n] for n in new], aovs=("albedo",))
-    truth_views = {n: synthetic.render_views(mesh, truth, lights[n], test, "default") for n in new}
+    truth_views = synthetic.render_views(mesh, truth, [lights[n] for n in new], test, "default")
     scores, rows = {n: [] for n in new}, []
     albedo_scores = []
     for v, (camera, r) in enumerate(zip(test, relit, strict=True)):
@@ -111,7 +111,7 @@ def run(args: argparse.Namespace) -> dict:
         albedo_truth = albedo_truth.reshape(camera.height, camera.width, 3)
         albedo_scores.append(_psnr(r.aovs["albedo"], albedo_truth, mask))
         for k, name in enumerate(new):
-            image, _ = truth_views[name][v]
+            image = truth_views[v][0][k]
             scores[name].append(_psnr(r.images[k], image, mask))
             white = rep.white_point(image, mask)
             s = (r.images[k][mask] * image[mask]).sum(0) / np.maximum((r.images[k][mask] ** 2).sum(0), 1e-30)
@@ -136,7 +136,7 @@ def run(args: argparse.Namespace) -> dict:
         f"(albedo patches with gradients, specular weights on GGX α {alphas}), {args.views} views of "
         f"{args.size}² under a procedural sky with a sun, rendered by the SG renderer. Trained with the "
         f"default config (light levels 0–2 + a peak search) in {summary['time_s']:.0f} s of optimisation "
-        f"({summary['wall_s']:.0f} s with the transfer), relit for 2 held-out views of {2 * args.size}².",
+        f"({summary['wall_s']:.0f} s with the transfer), relit for 2 held-out views of {test[0].width}².",
         f"Machine: {m['cpu']}, {m['cores']} cores, torch threads {m['torch_threads']}; demo {elapsed:.0f} s.", "",
         "Scores (masked PSNR after a per-channel least-squares scale, as Stanford-ORB aligns):", "",
         *table, "",

@@ -5,30 +5,32 @@ Model (per training pixel p, texel t(p)): `I_p ≈ a_t ⊙ (D μ)_p + Σ_m w_{t,
 packed transfer (`transfer.PackedTransfer`), lobe amplitudes μ [J, 3] ≥ 0, per-texel albedo
 a [T, 3] ∈ [0, albedo_max] and basis-lobe weights w [T, M] ∈ [0, weight_max].
 
-Objective (what both solvers minimise):
+Objective (what both solvers minimise; `objective` returns each term):
 
-    E = Σ_p ω_p ‖r_p‖² / P                                         data (ω: `pixel_weights`)
-      + ρ_a Σ_(t,u) ‖a_t − a_u‖² / E_n + ρ_w Σ_(t,u) ‖w_t − w_u‖² / E_n   smoothness over the
-                                                                  3-D texel graph (`texel_graph`)
-      + ρ_L · d̄ ‖μ − μ₀‖² / J                                      light ridge towards μ₀
+    E = Σ_p ω_p ‖r_p‖² / P                               data (ω: `pixel_weights`)
+      + Σ_t Σ_k ρ_k ḡ_k (x_tk − x̄_k(group of t))²         materials prior, x = [a, w]
+      + ρ_L d̄ ‖μ − μ₀‖² + ρ_c d̄ Σ_j ‖μ_j − mean_c μ_j‖²    light ridge and chroma (white balance)
 
-`ω_p = 1/(lum(I_p) + ε)²`, normalised so that Σ ω‖I‖²/P = 1: the residual is measured
-relative to the pixel's brightness (close to a log-space loss, but quadratic), so a sun's
-highlight does not outweigh the rest of the object. The texel graph links texels whose
-surface points are within ~1.5 texel spacings in 3-D, so atlas seams do not matter. With
-E_n edges and T texels, ρ = 0.1 weighs the prior at about 20 % of a texel's data. d̄ is the mean
-diagonal of the light step's data Gram, so ρ_L is relative to the data whatever the units.
+`ω_p = 1/(lum(I_p) + ε)²`, normalised so that Σ ω‖I‖²/P = 1: the residual is measured relative
+to the pixel's brightness (close to a log-space loss, but quadratic), so a sun's highlight does
+not outweigh the rest of the object. ḡ_k is the median over texels of their data Gram's
+diagonal and d̄ the light step's mean Gram diagonal, so every ρ is relative to the data: ρ = 1
+weighs a prior like one typical texel's (or lobe's) data. Groups are 3-D cells that follow the
+surface (`texel_groups`), so atlas seams and chart borders do not matter.
 
 Gauge. Albedo × light is ambiguous up to a scale (and weakly, up to a colour the white
 specular pins down). The ridge towards μ₀ — the initial light, whose level is set from the
 images' brightness at albedo 0.5 — fixes the scale, and the upper bound `albedo_max` keeps it
-from drifting where the light would otherwise shrink. Scores are scale-aligned anyway.
+from drifting. Scores are scale-aligned anyway.
 
-Alternation (`light_step`, `material_step`): the light given the materials is a non-negative
-least-squares problem in J × 3 unknowns (normal equations from a random subsample of pixels,
-`relight.lighting.fit.nnls`); the materials given the light are T independent box-constrained
-problems in 3 + M unknowns, coupled only by the smoothness prior, solved by Jacobi sweeps
-(neighbours fixed at the previous sweep) of batched Jacobi-scaled FISTA.
+Alternation (`light_step`, `material_step`): the light given the materials is one
+non-negative least-squares problem in J × 3 unknowns (normal equations from a random subsample
+of pixels, `relight.lighting.fit.nnls`); the materials given the light are T box-constrained
+problems in 3 + M unknowns, solved exactly (`box_qp`), coarse to fine over the groups.
+Where it breaks down: a texel seen by one or two pixels is under-determined in albedo versus
+specular, and with an unknown light a small light error moves the albedo a lot (measured in
+`experiments/results/inverse.md` and the trainer's tests: the known-light oracle recovers the
+albedo, the joint problem much less well).
 """
 
 from __future__ import annotations

@@ -80,29 +80,37 @@ def orbit_cameras(count: int, size: int, offset: float = 0.0, prefix: str = "vie
 
 
 def render_views(mesh: AtlasMesh, materials: Materials, light, cameras, quality: str = "high",
-                 visibility=None) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Images of the object under an SG `light` (`relight.lighting.fit.Light`) by the SG
-    renderer (`transfer.pack`, per-texel materials at the nearest texel): per camera a linear
-    `[H, W, 3]` float32 image (black background) and its coverage mask `[H, W]`.
+                 visibility=None) -> list[tuple]:
+    """Images of the object under an SG `light` (`relight.lighting.fit.Light`, or a list of
+    them: one plan per camera serves them all) by the SG renderer (`transfer.pack`, per-texel
+    materials at the nearest texel): per camera a linear `[H, W, 3]` float32 image (a list of
+    them for a list of lights; black background) and its coverage mask `[H, W]`.
 
-    visibility: None, or a callable (points [P, 3], normals [P, 3]) → V [P, J] for the light's lobes."""
+    visibility: None, or a callable (points [P, 3], normals [P, 3]) → V [P, J] for the lights' lobes."""
     import torch
 
     from relight.inverse.transfer import pack, view_surface
 
+    from relight.render.shading import lobe_union
+
     albedo, weights = (torch.from_numpy(a) for a in materials.flat())
-    xi, lam, mu = light.axes.float(), light.sharpness.float(), light.amplitudes.float()
+    lights = light if isinstance(light, list) else [light]
+    xi, lam, amplitudes, _ = lobe_union([(lt.axes, lt.sharpness, lt.amplitudes) for lt in lights])
+    xi, lam = xi.float(), lam.float()
     out = []
     for camera in cameras:
         g, surface, texel = view_surface(mesh, camera)
         hit = g.hit.reshape(-1)
         vis = None if visibility is None else visibility(g.position.reshape(-1, 3)[hit], g.normal.reshape(-1, 3)[hit])
         t = pack([surface], xi, lam, [float(a) for a in materials.alphas], [vis], quality)
-        with torch.no_grad():
-            rgb = t.radiance(mu, albedo[texel], weights[texel]).numpy()
-        image = np.zeros((camera.height * camera.width, 3), np.float32)
-        image[hit] = rgb
-        out.append((image.reshape(camera.height, camera.width, 3), g.hit.copy()))
+        images = []
+        for mu in amplitudes:
+            with torch.no_grad():
+                rgb = t.radiance(mu.float(), albedo[texel], weights[texel]).numpy()
+            image = np.zeros((camera.height * camera.width, 3), np.float32)
+            image[hit] = rgb
+            images.append(image.reshape(camera.height, camera.width, 3))
+        out.append((images if isinstance(light, list) else images[0], g.hit.copy()))
     return out
 
 
