@@ -100,7 +100,8 @@ def run(args: argparse.Namespace) -> dict:
     new = ["low_sun", "overcast"]
     say("relighting two held-out views under two new skies")
     relit = render_run(trained, test, [lights[n] for n in new], aovs=("albedo",))
-    truth_views = synthetic.render_views(mesh, truth, [lights[n] for n in new], test, "default")
+    # the truth on the same plan (same pixels, lobes and basis α; the pebble occludes nothing)
+    truth_albedo, truth_weights = (torch.from_numpy(a) for a in truth.flat())
     scores, rows = {n: [] for n in new}, []
     albedo_scores = []
     for v, (camera, r) in enumerate(zip(test, relit, strict=True)):
@@ -111,7 +112,11 @@ def run(args: argparse.Namespace) -> dict:
         albedo_truth = albedo_truth.reshape(camera.height, camera.width, 3)
         albedo_scores.append(_psnr(r.aovs["albedo"], albedo_truth, mask))
         for k, name in enumerate(new):
-            image = truth_views[v][0][k]
+            with torch.no_grad():
+                rgb = r.transfer.radiance(r.amplitudes[k].float(), truth_albedo[r.texel], truth_weights[r.texel])
+            image = np.zeros((camera.height * camera.width, 3), np.float32)
+            image[r.alpha.reshape(-1) > 0] = rgb.numpy()
+            image = image.reshape(camera.height, camera.width, 3)
             scores[name].append(_psnr(r.images[k], image, mask))
             white = rep.white_point(image, mask)
             s = (r.images[k][mask] * image[mask]).sum(0) / np.maximum((r.images[k][mask] ** 2).sum(0), 1e-30)

@@ -29,6 +29,11 @@ class Rendered:
     aovs: dict
     plan_s: float
     relight_s: list[float]
+    # the plan, to evaluate other materials on the same pixels: the packed transfer of the
+    # covered pixels (row-major order) and their texel ids, and the lights' amplitudes
+    transfer: object = None
+    texel: object = None
+    amplitudes: list | None = None
 
 
 def render_run(run, cameras, lights, aovs=(), quality: str = "default", progress=None) -> list[Rendered]:
@@ -83,7 +88,7 @@ def render_run(run, cameras, lights, aovs=(), quality: str = "default", progress
             image = np.zeros((camera.height * camera.width, 3), np.float32)
             image[hit] = values
             maps[name] = image.reshape(camera.height, camera.width, 3)
-        out.append(Rendered(images, g.hit.astype(np.float32), maps, plan_s, times))
+        out.append(Rendered(images, g.hit.astype(np.float32), maps, plan_s, times, transfer, texel, amplitudes))
         if progress is not None:
             progress(c)
     return out
