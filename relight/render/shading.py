@@ -63,7 +63,7 @@ Adaptivity (all governed by the tolerances of a `Quality` preset, all reported i
   non-negative, so dropping one loses its energy, and folding it into a coarser level changes
   the light at the scale of that level's own lobes. Their pairs far from the BRDF lobe are
   culled as above, which is where the saving is; near it they are needed.
-- The specular term is skipped where specular = 0; the visibility multiply is skipped in
+- The specular term is skipped where specular = 0 everywhere, the diffuse term where albedo = 0; the visibility multiply is skipped in
   blocks where V ≥ 1 − `visibility_tol`.
 
 Chunking bounds memory: a block holds at most `BLOCK_PAIRS` point × lobe pairs in flight.
@@ -427,6 +427,7 @@ def precompute(
         raise UserError(f"visibility: expected shape [{P}, {J}], got {list(visibility.shape)}")
     V = None if visibility is None else visibility.to(dtype=dtype, device=device)
     specular_on = bool((surface.specular.detach() > 0).any())
+    diffuse_on = bool((surface.albedo.detach() > 0).any())
     n = normalize(surface.normals)
     # one-sided BRDF (as `brdf.models`): nothing is reflected towards a view below the horizon
     front = ((n * surface.view).sum(-1) > 0).to(dtype)
@@ -438,7 +439,7 @@ def precompute(
 
     diffuse = []
     order = _morton_order(n)
-    for s in range(0, P, step):
+    for s in range(0, P, step) if diffuse_on else ():
         idx = order[s : s + step]
         keep = torch.nonzero(_above_some_horizon(xi_d, reach_d, n[idx])).flatten()
         D = sg.clamped_cosine_integral(xi[keep][None], lam[keep][None], one, n[idx][:, None]) / math.pi
@@ -527,9 +528,12 @@ def precompute(
     left_out = []
     if not specular_on:
         left_out.append("specular term: specular = 0 everywhere")
+    if not diffuse_on:
+        left_out.append("diffuse term: albedo = 0 everywhere")
     if P * J:
-        saved_d = 1.0 - counts["diffuse_pairs"] / (P * J)
-        left_out.append(f"diffuse: {100 * saved_d:.1f} % of point × lobe pairs below every horizon")
+        if diffuse_on:
+            saved_d = 1.0 - counts["diffuse_pairs"] / (P * J)
+            left_out.append(f"diffuse: {100 * saved_d:.1f} % of point × lobe pairs below every horizon")
         if specular_on:
             saved_s = 1.0 - counts["specular_pairs"] / (P * J * q.brdf_lobes)
             left_out.append(f"specular: {100 * saved_s:.1f} % of point × lobe × BRDF-lobe SG products culled or"
