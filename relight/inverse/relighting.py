@@ -40,7 +40,7 @@ def render_run(run, cameras, lights, aovs=(), quality: str = "default", progress
     """`run`: `rundir.Run`; `lights`: `relight.lighting.fit.Light` list; returns one `Rendered`
     per camera (module notes)."""
     from relight.geometry import atlas
-    from relight.inverse.train import texel_visibility
+    from relight.inverse.train import scene_visibility
     from relight.inverse.transfer import pack, view_surface
     from relight.render.shading import PRESETS, lobe_union
 
@@ -51,7 +51,7 @@ def render_run(run, cameras, lights, aovs=(), quality: str = "default", progress
     texel_row = None
     if run.info.get("visibility", "off") != "off":
         samples = atlas.texel_samples(mesh)
-        V, _ = texel_visibility(mesh, samples, xi, lam, run.info["visibility"], run.root / "cache")
+        V, _ = scene_visibility(mesh, samples, xi, lam, run.info["visibility"], run.root / "cache")
         texel_row = np.full(mesh.resolution ** 2, -1, np.int64)
         texel_row[samples.texel] = np.arange(len(samples.texel))
     albedo, weights = (torch.from_numpy(a) for a in run.materials.flat())

@@ -14,7 +14,7 @@
     RUN/materials/{albedo,specular,roughness}.{exr,png}   the atlas images (roughness = √α)
     RUN/checkpoints/*.safetensors   training state, newest last (train only)
     RUN/metrics.jsonl               one JSON object per logged step (train only)
-    RUN/mesh.glb                    glTF 2.0 PBR (when the writer is available)
+    RUN/mesh.glb                    glTF 2.0 PBR — not written yet (no glTF writer)
     RUN/report.md                   (train only)
 
 The material model per texel (row, col of the `AtlasMesh` atlas, v down from the top row):
@@ -218,14 +218,6 @@ def write_run(root: str | Path, mesh, cameras, light, materials: Materials, kind
     envmap.write(root / "light/env.exr", fit.render(light, *ENV_SIZE).to(torch.float32))
     save_materials(root / MATERIALS_FILE, materials)
     write_material_images(root / "materials", materials)
-    glb = None
-    try:
-        from relight.inverse import gltf
-    except ImportError:  # the glTF writer is optional in this layer
-        gltf = None
-    if gltf is not None:
-        glb = str(root / "mesh.glb")
-        gltf.write_glb(glb, mesh, materials)
     summary = {
         "kind": kind,
         "texture_resolution": int(mesh.resolution),
@@ -233,7 +225,6 @@ def write_run(root: str | Path, mesh, cameras, light, materials: Materials, kind
         "light_lobes": len(light),
         "views": len(cameras),
         "observed_texels": int(materials.observed.sum()),
-        "mesh_glb": glb,
         **(info or {}),
     }
     atomic_write_text(root / "run.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")

@@ -42,14 +42,14 @@ from jaxtyping import Float, Int
 from torch import Tensor
 
 from relight.inverse.transfer import PackedTransfer
+from relight.lighting.fit import LUMINANCE
 
-LUMA = (0.2126, 0.7152, 0.0722)
 
 
 def pixel_weights(rgb: Float[Tensor, "P 3"], eps_fraction: float = 0.05) -> Float[Tensor, "P"]:
     """ω_p = 1/(lum_p + ε)², ε = `eps_fraction` × the mean luminance, normalised so that
     Σ ω ‖I‖² / P = 1 (module notes)."""
-    lum = rgb @ torch.tensor(LUMA, dtype=rgb.dtype)
+    lum = rgb @ torch.tensor(LUMINANCE, dtype=rgb.dtype)
     eps = eps_fraction * float(lum.mean().clamp_min(1e-12))
     w = 1.0 / (lum.clamp_min(0.0) + eps) ** 2
     norm = float((w * rgb.square().sum(-1)).mean())
@@ -171,12 +171,11 @@ def spd_solve(A: Float[Tensor, "T K K"], b: Float[Tensor, "T K"]) -> Float[Tenso
 
 
 def box_qp(
-    gram: Float[Tensor, "T K K"], rhs: Float[Tensor, "T K"], upper: Float[Tensor, "K"], x0: Float[Tensor, "T K"] | None = None,
+    gram: Float[Tensor, "T K K"], rhs: Float[Tensor, "T K"], upper: Float[Tensor, "K"],
 ) -> Float[Tensor, "T K"]:
     """argmin_{x ≥ 0} ½ xᵀGx − bᵀx for each texel exactly (G positive definite), then clipped
     to `upper`: every one of the 2^K free sets is solved in one batched solve and the KKT point
-    kept (x_F ≥ 0, gradient ≥ 0 on the fixed variables), K ≤ 8. float64 inside. `x0` is
-    accepted for interface symmetry and not needed."""
+    kept (x_F ≥ 0, gradient ≥ 0 on the fixed variables), K ≤ 8. float64 inside."""
     T, K = rhs.shape
     if K > 8:
         raise ValueError(f"box_qp enumerates free sets: K ≤ 8, got {K}")
@@ -185,7 +184,6 @@ def box_qp(
     eye = torch.eye(K, dtype=torch.float64)
     best = torch.zeros(T, K, dtype=torch.float64)
     best_value = torch.zeros(T, dtype=torch.float64)  # x = 0 is feasible with value 0
-    found = torch.zeros(T, dtype=torch.bool)
     tol = 1e-9 * G.diagonal(dim1=1, dim2=2).abs().amax(-1).clamp_min(1e-300)
     for free in subsets:
         f = free.double()
@@ -199,7 +197,6 @@ def box_qp(
         better = feasible & (value < best_value)
         best = torch.where(better[:, None], x.clamp_min(0.0), best)
         best_value = torch.where(better, value, best_value)
-        found |= feasible
     return best.clamp(max=upper.double()).to(rhs.dtype)
 
 
@@ -303,13 +300,12 @@ def material_step(
 
 
 def objective(
-    transfer: PackedTransfer,
+    pred: Tensor,
     mu: Tensor,
     albedo: Tensor,
     weights: Tensor,
     rgb: Tensor,
     weight: Tensor,
-    texel: Tensor,
     groups: Tensor,
     rho_gbar: Tensor,
     mu0: Tensor,
@@ -317,9 +313,10 @@ def objective(
     chroma: float,
     ridge_level: float,
 ) -> dict[str, Tensor]:
-    """Each term of E (module notes) and their sum `loss`; differentiable in μ, albedo, w.
-    The material prior is Σ_t Σ_k ρ_k ḡ_k (x_tk − mean of x_k over t's finest group)²."""
-    pred = transfer.radiance(mu, albedo[texel], weights[texel])
+    """Each term of E (module notes) and their sum `loss` for the model's prediction `pred
+    [P, 3]` (`PackedTransfer.radiance(mu, albedo[texel], weights[texel])`, which the caller
+    keeps); differentiable in μ, albedo, w. The material prior is
+    Σ_t Σ_k ρ_k ḡ_k (x_tk − mean of x_k over t's finest group)²."""
     data = (weight * (pred - rgb).square().sum(-1)).mean()
     # the priors in float64: weights up to 1e6 on squared radiances overflow float32
     x = torch.cat([albedo, weights], 1).double()

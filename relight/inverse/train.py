@@ -44,6 +44,7 @@ from relight.files import atomic_output, atomic_write_text
 from relight.inverse import solve
 from relight.inverse.rundir import Materials, write_run
 from relight.inverse.transfer import PackedTransfer, SparseMatrix, pack
+from relight.lighting.fit import LUMINANCE
 
 log = logging.getLogger(__name__)
 
@@ -324,7 +325,7 @@ def peak_candidates(xi: Tensor, lam: Tensor, mu: Tensor, count: int) -> tuple[Te
     `PEAK_CANDIDATES` nearest to its axis; their sharpness is that level's (`fit.level_lobes`)."""
     from relight.lighting import fit
 
-    radiance = mu.double() @ torch.tensor(solve.LUMA, dtype=torch.float64)
+    radiance = mu.double() @ torch.tensor(LUMINANCE, dtype=torch.float64)
     axes, sharp = fit.level_lobes(PEAK_LEVEL)
     picked = torch.zeros(len(axes), dtype=torch.bool)
     for j in torch.argsort(radiance, descending=True)[:count].tolist():
@@ -359,7 +360,7 @@ def initial_light(xi: Tensor, lam: Tensor, levels: int, init: str, brightness: f
 # --- visibility -----------------------------------------------------------------------------------
 
 
-def texel_visibility(mesh, samples, xi: Tensor, lam: Tensor, mode: str, cache: Path) -> tuple[Tensor | None, str]:
+def scene_visibility(mesh, samples, xi: Tensor, lam: Tensor, mode: str, cache: Path) -> tuple[Tensor | None, str]:
     """V [T, J] at the texel samples (None: unoccluded) and what was done, for the report."""
     from relight import visibility
 
@@ -459,7 +460,7 @@ def _psnr(pred: Tensor, rgb: Tensor) -> float:
     clipped to [0, 1], over the training pixels."""
     from relight.lighting.envmap import linear_to_srgb
 
-    white = float(torch.quantile((rgb @ torch.tensor(solve.LUMA))[:: max(1, len(rgb) // 100000)], 0.99).clamp_min(1e-12))
+    white = float(torch.quantile((rgb @ torch.tensor(LUMINANCE))[:: max(1, len(rgb) // 100000)], 0.99).clamp_min(1e-12))
     a = linear_to_srgb(np.clip(pred.detach().numpy() / white, 0, 1))
     b = linear_to_srgb(np.clip(rgb.numpy() / white, 0, 1))
     mse = float(np.mean((a - b) ** 2))
@@ -485,9 +486,9 @@ class Trainer:
     def terms(self, s: State) -> dict[str, float]:
         c = self.config
         with torch.no_grad():
-            t = solve.objective(self.transfer, s.mu, s.albedo, s.weights, self.obs.rgb, self.weight, self.obs.texel,
-                                self.groups[-1], self.rho * s.gbar, self.mu0, c.light.ridge, c.light.chroma, self.ridge_level)
             pred = self.transfer.radiance(s.mu, s.albedo[self.obs.texel], s.weights[self.obs.texel])
+            t = solve.objective(pred, s.mu, s.albedo, s.weights, self.obs.rgb, self.weight, self.groups[-1],
+                                self.rho * s.gbar, self.mu0, c.light.ridge, c.light.chroma, self.ridge_level)
         out = {k: float(v) for k, v in t.items()}
         out["train_psnr"] = _psnr(pred, self.obs.rgb)
         return out
@@ -575,9 +576,11 @@ class Trainer:
         for step in range(s.step, total):
             leaves = {k: v.detach().requires_grad_(True) for k, v in params.items()}
             mu = scale * leaves["log_mu"].exp()
-            terms = solve.objective(self.transfer, mu, leaves["albedo"], leaves["weights"], self.obs.rgb, self.weight,
-                                    self.obs.texel, self.groups[-1], self.rho * s.gbar, self.mu0, c.light.ridge,
-                                    c.light.chroma, self.ridge_level)
+            texel = self.obs.texel
+            pred = self.transfer.radiance(mu, leaves["albedo"][texel], leaves["weights"][texel])
+            terms = solve.objective(pred, mu, leaves["albedo"], leaves["weights"], self.obs.rgb, self.weight,
+                                    self.groups[-1], self.rho * s.gbar, self.mu0, c.light.ridge, c.light.chroma,
+                                    self.ridge_level)
             terms["loss"].backward()
             n = step - c.iterations + 1
             for k, leaf in leaves.items():
@@ -683,7 +686,7 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
         notes.append(f"light: fixed to {config.light.fixed} ({len(lam)} lobes), not recovered")
     else:
         xi, lam = light_basis(config.light.levels)
-    V, vis_note = texel_visibility(mesh, samples, xi, lam, config.visibility, run / "cache")
+    V, vis_note = scene_visibility(mesh, samples, xi, lam, config.visibility, run / "cache")
     notes.append(vis_note)
     stage("visibility", t0)
 
@@ -707,7 +710,7 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
         """The packed transfer of every training pixel for the lobes (xi_c, lam_c)."""
         V_c = V
         if V is not None and len(lam_c) != V.shape[1]:
-            V_c, _ = texel_visibility(mesh, samples, xi_c, lam_c, config.visibility, run / "cache")
+            V_c, _ = scene_visibility(mesh, samples, xi_c, lam_c, config.visibility, run / "cache")
         vis = [None if V_c is None else V_c[obs.texel[sl]] for sl in slices]
         return pack(surfaces, xi_c.float(), lam_c.float(), list(config.material.alphas), vis, config.quality,
                     progress=progress)
