@@ -25,6 +25,9 @@ def _is_config(tp) -> bool:
     return isinstance(tp, type) and dataclasses.is_dataclass(tp)
 
 
+YAML_BOOLEANS = {True: ("on", "yes", "true", "y"), False: ("off", "no", "false", "n")}
+
+
 def _convert(value: Any, tp, key: str):
     """`value` checked against (and lightly coerced to) the annotation `tp`."""
     origin = typing.get_origin(tp)
@@ -45,6 +48,10 @@ def _convert(value: Any, tp, key: str):
         raise UserError(errors[0] if errors else f"{key}: expected None, got {value!r}")
     if origin is typing.Literal:
         choices = typing.get_args(tp)
+        if isinstance(value, bool) and value not in choices:
+            # YAML 1.1 reads a bare off/on/no/yes as a boolean: take the choice that spells it
+            spelled = [c for c in choices if isinstance(c, str) and c.lower() in (YAML_BOOLEANS[value])]
+            value = spelled[0] if len(spelled) == 1 else value
         if value not in choices:
             raise UserError(f"{key}: expected one of {list(choices)}, got {value!r}")
         return value

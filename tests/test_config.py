@@ -78,3 +78,19 @@ def test_command_line_arguments():
     config.add_config_arguments(parser)
     args = parser.parse_args(["--set", "steps=2", "prior.weight=0.5"])
     assert config.from_args(Run, args) == Run(steps=2, prior=Prior(weight=0.5))
+
+
+@dataclass
+class Switch:
+    visibility: Literal["auto", "off", "rays"] = "auto"
+    answer: Literal["yes", "maybe"] = "maybe"
+
+
+def test_yaml_booleans_spell_a_choice(tmp_path):
+    # YAML 1.1 reads a bare `off` / `yes` as a boolean: a choice spelled that way is meant
+    assert config.load(Switch, None, ["visibility=off", "answer=yes"]) == Switch("off", "yes")
+    path = tmp_path / "s.yaml"
+    path.write_text("visibility: off\n")
+    assert config.load(Switch, path).visibility == "off"
+    with pytest.raises(UserError, match="visibility: expected one of"):
+        config.load(Switch, None, ["visibility=on"])  # no choice spells `on`
