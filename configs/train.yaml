@@ -32,6 +32,10 @@ light:
   fixed: null
   # Compact sources to look for after round 2: level-5 lobes around the brightest lobe.
   peaks: 1
+  # The light step from round 1 on: "alternate" — the light with the materials held fixed;
+  # "reduced" — Gauss–Newton on the light with the materials' response eliminated per texel
+  # (moves light and albedo together), damped Levenberg–Marquardt style.
+  solver: alternate
 material:
   # GGX alpha of the basis specular lobes; each texel has a non-negative weight per lobe.
   alphas: [0.08, 0.2, 0.5]

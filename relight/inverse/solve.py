@@ -120,6 +120,146 @@ def light_step(
     return mu, level
 
 
+def _projected_newton(gram: Float[Tensor, "N N"], rhs: Float[Tensor, "N"], x: Float[Tensor, "N"],
+                      rounds: int = 6) -> Float[Tensor, "N"]:
+    """argmin_{x ≥ 0} ½ xᵀAx − bᵀx approximately by an active set (Bertsekas' projected Newton):
+    variables at 0 whose gradient points outward are held at 0, the others solved directly
+    (Cholesky), negatives clipped and held; a few rounds. float64."""
+    x = x.double().clamp_min(0.0)
+    held = torch.zeros_like(x, dtype=torch.bool)
+    for _ in range(rounds):
+        grad = gram @ x - rhs
+        held = held | ((x <= 0) & (grad > 0))
+        free = ~held
+        if not bool(free.any()):
+            break
+        sub = gram[free][:, free]
+        jitter = 1e-12 * float(sub.diagonal().abs().max().clamp_min(1e-300))
+        solution = torch.linalg.solve(sub + jitter * torch.eye(len(sub), dtype=sub.dtype), rhs[free])
+        x = torch.zeros_like(x)
+        x[free] = solution
+        negative = x < 0
+        if not bool(negative.any()):
+            break
+        held = held | negative
+        x = x.clamp_min(0.0)
+    return x
+
+
+def light_reduced_step(
+    transfer: PackedTransfer,
+    rgb: Float[Tensor, "P 3"],
+    weight: Float[Tensor, "P"],
+    texel: Int[Tensor, "P"],
+    texels: int,
+    albedo: Float[Tensor, "T 3"],
+    weights: Float[Tensor, "T M"],
+    mu: Float[Tensor, "J 3"],
+    mu0: Float[Tensor, "J 3"],
+    ridge: float,
+    chroma: float,
+    material_ridge: Float[Tensor, "K"],
+    upper: Float[Tensor, "K"],
+    rows: int,
+    generator: torch.Generator,
+    damping: float,
+    level: float,
+    iterations: int = 300,
+    active: Tensor | None = None,
+) -> Float[Tensor, "J 3"]:
+    """One Gauss–Newton step of the reduced problem min_μ min_x E(μ, x) (variable projection):
+    the light's step with the materials' first-order response to it eliminated per texel.
+
+    Joint Gauss–Newton on (x, μ) has the normal equations [H C; Cᵀ G][Δx; Δμ] = [g_x; g_μ]
+    with H block-diagonal over texels (each texel's K × K data Gram in x = [a, w]); eliminating
+    Δx gives (G − Σ_t C_tᵀ H_t⁻¹ C_t) Δμ = g_μ − Σ_t C_tᵀ H_t⁻¹ g_{x,t}, the Schur complement
+    (as bundle adjustment eliminates points). Unlike the alternation's light step (`light_step`,
+    which holds x fixed and so cannot move along the albedo × light valley), this step moves
+    the light and, implicitly, the materials together. Solved with μ + Δμ ≥ 0 (NNLS), with the
+    ridge and chroma priors of `light_step` and a Levenberg–Marquardt term `damping` × the
+    data Gram's mean diagonal on Δμ. Materials at a bound (0, `upper`) are held there.
+
+    Rows: all pixels of random texels, until `rows` pixels (per texel the Gram needs all its
+    pixels). `material_ridge [K]` (ρ_k ḡ_k of `material_step`) keeps each H_t positive
+    definite. The reduced Gram is ill-conditioned along the very directions this step is for
+    (a first-order NNLS barely moves along them), so it is solved directly, with the bound by
+    a few rounds of projected Newton (`_projected_newton`). `level` is the d̄ the priors are relative to (`light_step`'s, kept fixed so that
+    the objective does not change between steps). Returns μ_new [J, 3] (inactive lobes 0)."""
+    P, J = transfer.points, transfer.lobes
+    M = weights.shape[1]
+    K = 3 + M
+    cols = torch.arange(J) if active is None else torch.nonzero(active).flatten()
+    n = len(cols)
+    # random texels, all their pixels
+    order = torch.randperm(texels, generator=generator)
+    counts = torch.bincount(texel, minlength=texels)
+    take = order[: int(torch.searchsorted(counts[order].cumsum(0), min(rows, P))) + 1]
+    chosen = torch.zeros(texels, dtype=torch.bool)
+    chosen[take] = True
+    index = torch.nonzero(chosen[texel]).flatten()
+    N = len(index)
+    local = torch.full((texels,), -1, dtype=torch.long)
+    local[take] = torch.arange(len(take))
+    t = local[texel[index]]
+    T = len(take)
+    d = transfer.diffuse.rows(index)[:, cols].double()  # [N, n]
+    spec = [m.rows(index)[:, cols].double() for m in transfer.specular]
+    mu_c = mu[cols].double()
+    a, w = albedo[take].double(), weights[take].double()
+    om = weight[index].double() / N
+    dm = d @ mu_c  # [N, 3] x-Jacobian of the albedo
+    sm = [s @ mu_c for s in spec]  # M × [N, 3] x-Jacobians of the weights
+    pred = a[t] * dm + sum((w[t, m : m + 1] * sm[m] for m in range(M)), torch.zeros_like(dm))
+    r = rgb[index].double() - pred
+    # which material variables move (those at a bound stay)
+    x = torch.cat([a, w], 1)
+    hi = upper.double()[None]
+    free = ((x > 1e-6 * hi) & (x < hi * (1 - 1e-6))).double()  # [T, K]
+    G = torch.zeros(3 * n, 3 * n, dtype=torch.float64)
+    g_mu = torch.zeros(3 * n, dtype=torch.float64)
+    H = torch.zeros(T, K, K, dtype=torch.float64)
+    C = torch.zeros(T, K, 3 * n, dtype=torch.float64)
+    g_x = torch.zeros(T, K, dtype=torch.float64)
+    for c in range(3):
+        R = a[t, c : c + 1] * d + sum((w[t, m : m + 1] * spec[m] for m in range(M)), torch.zeros_like(d))  # [N, n]
+        Rw = R * om[:, None]
+        G[c * n : (c + 1) * n, c * n : (c + 1) * n] = R.T @ Rw
+        g_mu[c * n : (c + 1) * n] = Rw.T @ r[:, c]
+        jx = [dm[:, c]] + [sm[m][:, c] for m in range(M)]  # the pixel's x-Jacobian entries for channel c
+        ks = [c] + [3 + m for m in range(M)]
+        for i, ki in zip(jx, ks, strict=True):
+            C[:, ki, c * n : (c + 1) * n].index_add_(0, t, Rw * i[:, None])
+            g_x[:, ki].index_add_(0, t, om * i * r[:, c])
+            for j2, kj in zip(jx, ks, strict=True):
+                H[:, ki, kj].index_add_(0, t, om * i * j2)
+    # held variables: identity rows in H, no coupling, no gradient
+    f2 = free[:, :, None] * free[:, None, :]
+    eye_k = torch.eye(K, dtype=torch.float64)
+    H = H * f2 + eye_k * (1 - free[:, :, None]) + torch.diag_embed(material_ridge.double().expand(T, K) * free)
+    C = C * free[:, :, None]
+    g_x = g_x * free
+    H_inv = torch.stack([spd_solve(H, eye_k[k].expand(T, K)) for k in range(K)], -1)  # [T, K, K]
+    H_inv = torch.nan_to_num(H_inv, nan=0.0, posinf=0.0, neginf=0.0)
+    Y = H_inv @ C  # [T, K, 3n]
+    S = G - C.reshape(T * K, 3 * n).T @ Y.reshape(T * K, 3 * n)
+    S = 0.5 * (S + S.T)
+    b = g_mu - (Y.transpose(1, 2) @ g_x[..., None])[..., 0].sum(0)
+    # priors (as light_step) and the LM term, in μ_new = μ + Δμ
+    rr, q = ridge * level, chroma * level
+    lm = damping * max(float(G.diagonal().mean()), 1e-30)
+    eye = torch.eye(n, dtype=torch.float64)
+    gram = S + (rr + lm) * torch.eye(3 * n, dtype=torch.float64)
+    for c in range(3):
+        for e in range(3):
+            gram[c * n : (c + 1) * n, e * n : (e + 1) * n] += ((2.0 / 3.0) if c == e else (-1.0 / 3.0)) * q * eye
+    flat_mu = mu_c.T.reshape(-1)
+    rhs = S @ flat_mu + b + rr * mu0[cols].double().T.reshape(-1) + lm * flat_mu
+    new = _projected_newton(gram, rhs, flat_mu).reshape(3, n).T
+    out = torch.zeros(J, 3)
+    out[cols] = new.float()
+    return out
+
+
 # --- the materials given the light ---------------------------------------------------------------
 
 

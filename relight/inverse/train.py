@@ -74,6 +74,7 @@ class LightConfig:
     nnls_iterations: int = 300
     fixed: str | None = None  # a light.json or HDR map to keep fixed (known light; the oracle)
     peaks: int = 1  # compact sources to look for (sharp lobes added where the light concentrates)
+    solver: Literal["alternate", "reduced"] = "alternate"  # light step: the plain alternation, or reduced Gauss–Newton
 
 
 @dataclass
@@ -315,7 +316,8 @@ PEAK_LEVEL = 5  # candidates for compact sources: HEALPix level-5 centres (1.8°
 PEAK_ROUND = 2  # the round after which they are looked for (levels 0–1 solved)
 
 
-PEAK_CANDIDATES = 48  # at most this many candidates per peak
+PEAK_CANDIDATES = 48
+LM_TRIES = 4  # at most this many candidates per peak
 
 
 def peak_candidates(xi: Tensor, lam: Tensor, mu: Tensor, count: int) -> tuple[Tensor, Tensor]:
@@ -453,6 +455,7 @@ class State:
     peaks: tuple[Tensor, Tensor] | None = None  # peak lobes added to the basis (axes, sharpness)
     adam: dict[str, Tensor] = field(default_factory=dict)
     elapsed: float = 0.0
+    damping: float = 1e-3  # the reduced light step's Levenberg–Marquardt damping (Trainer.reduced_step)
 
 
 def _psnr(pred: Tensor, rgb: Tensor) -> float:
@@ -508,7 +511,8 @@ class Trainer:
         if s.peaks is not None:
             tensors["peaks.xi"], tensors["peaks.lam"] = s.peaks
         _save_tensors(folder / f"step_{s.step:06d}.safetensors", tensors,
-                      {"step": s.step, "stage": stage, "elapsed": elapsed, "ridge_level": self.ridge_level})
+                      {"step": s.step, "stage": stage, "elapsed": elapsed, "ridge_level": self.ridge_level,
+                       "damping": s.damping})
         for old in _checkpoints(self.run)[:-2]:
             old.unlink(missing_ok=True)
 
@@ -537,20 +541,49 @@ class Trainer:
         self.xi, self.lam = torch.cat([self.xi, xi_p.to(self.xi.dtype)]), torch.cat([self.lam, lam_p.to(self.lam.dtype)])
         self.mu0 = torch.cat([self.mu0, torch.zeros(len(lam_p), 3)])
 
+    def materials(self, s: State) -> None:
+        x, s.gbar = solve.material_step(self.transfer, s.mu, self.obs.rgb, self.weight, self.obs.texel,
+                                        self.texels, self.groups, self.rho, self.upper)
+        s.albedo, s.weights = x[:, :3].contiguous(), x[:, 3:].contiguous()
+
+    def reduced_step(self, s: State, it: int, generator: torch.Generator) -> None:
+        """The light by a reduced Gauss–Newton step (`solve.light_reduced_step`), then the
+        materials; Levenberg–Marquardt: a step that does not lower the objective is retried
+        with 4× the damping (at most `LM_TRIES` times, else the state is kept), an accepted
+        one divides it by 3."""
+        c = self.config
+        before = self.terms(s)["loss"]
+        for _ in range(LM_TRIES):
+            mu = solve.light_reduced_step(
+                self.transfer, self.obs.rgb, self.weight, self.obs.texel, self.texels, s.albedo, s.weights, s.mu,
+                self.mu0, c.light.ridge, c.light.chroma, self.rho * s.gbar, self.upper, c.light.rows, generator,
+                s.damping, self.ridge_level, c.light.nnls_iterations, self.active(it))
+            trial = State(s.step, mu, s.albedo, s.weights, s.gbar, s.peaks, s.adam, s.elapsed, s.damping)
+            self.materials(trial)
+            after = self.terms(trial)["loss"]
+            log.debug("reduced step: damping %.3g loss %.6g -> %.6g", s.damping, before, after)
+            if after < before:
+                s.mu, s.albedo, s.weights, s.gbar = trial.mu, trial.albedo, trial.weights, trial.gbar
+                s.damping = max(s.damping / 3.0, 1e-6)
+                return
+            s.damping *= 4.0
+
     def alternate(self, s: State, start: float, progress) -> State:
         c = self.config
         for it in range(s.step, c.iterations):
             if it == PEAK_ROUND and c.light.peaks and not self.light_fixed and s.peaks is None:
                 self.add_peaks(s)
             generator = torch.Generator().manual_seed(c.seed * 100003 + it)
-            if not self.light_fixed:
+            if self.light_fixed:
+                self.materials(s)
+            elif c.light.solver == "reduced" and it > 0:
+                self.reduced_step(s, it, generator)
+            else:
                 s.mu, self.ridge_level = solve.light_step(
                     self.transfer, self.obs.rgb, self.weight, self.obs.texel, s.albedo, s.weights, self.mu0,
                     c.light.ridge, c.light.chroma, c.light.rows, generator, s.mu, c.light.nnls_iterations,
                     self.active(it))
-            x, s.gbar = solve.material_step(self.transfer, s.mu, self.obs.rgb, self.weight, self.obs.texel,
-                                            self.texels, self.groups, self.rho, self.upper)
-            s.albedo, s.weights = x[:, :3].contiguous(), x[:, 3:].contiguous()
+                self.materials(s)
             s.step = it + 1
             record = self.log(s, "alternation", start)
             progress(s.step, record)
@@ -744,6 +777,7 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
         atomic_write_text(trainer.metrics_path, "".join(ln + "\n" for ln in kept))
         notes.append(f"resumed from step {state.step}")
         trainer.ridge_level = float(meta.get("ridge_level", 1.0))
+        state.damping = float(meta.get("damping", state.damping))
     else:
         trainer.metrics_path.unlink(missing_ok=True)
     total = config.iterations + config.refine.steps

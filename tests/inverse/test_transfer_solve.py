@@ -152,3 +152,40 @@ def test_black_images_give_zero_not_nan():
     x, _ = solve.material_step(transfer, mu, zero, w, texel, T, [torch.zeros(T, dtype=torch.long)],
                                torch.full((3 + M,), 0.01), torch.tensor([1.0] * 3 + [4.0] * M))
     assert torch.isfinite(x).all() and float(x.abs().max()) < 1e-6
+
+
+def test_reduced_light_step_is_the_joint_gauss_newton_step():
+    """With the materials free (inside their bounds) and the step inside μ ≥ 0, the reduced
+    step equals the μ part of the joint Gauss–Newton step on (albedo, weights, μ), solved
+    densely in float64 with the same ridges."""
+    transfer, texel, mu, albedo, weights, rgb = _linear_problem(seed=3, texels=12, per_texel=8, lobes=6)
+    g = torch.Generator().manual_seed(4)
+    T, M, J = albedo.shape[0], weights.shape[1], mu.shape[0]
+    mu_c = mu * (1 + 0.1 * torch.rand(J, 3, generator=g))
+    a_c = albedo * (1 + 0.1 * torch.rand(T, 3, generator=g))
+    w_c = weights * (1 + 0.1 * torch.rand(T, M, generator=g))
+    weight = solve.pixel_weights(rgb)
+    ridge, mat_ridge = 1e-3, torch.full((3 + M,), 1e-4)
+    upper = torch.tensor([10.0] * (3 + M))
+    mu0 = torch.full_like(mu, 0.5)
+    new = solve.light_reduced_step(transfer, rgb, weight, texel, T, a_c, w_c, mu_c, mu0, ridge, 0.0, mat_ridge,
+                                   upper, 10**6, torch.Generator().manual_seed(0), 0.0, 1.0, 20000)
+
+    def f(a, w, m):
+        return transfer.radiance(m, a[texel], w[texel])
+
+    args = (a_c.double(), w_c.double(), mu_c.double())
+    jac = torch.autograd.functional.jacobian(lambda a, w, m: f(a.float(), w.float(), m.float()).double(), args)
+    P = rgb.shape[0]
+    Jm = torch.cat([j.reshape(P * 3, -1) for j in jac], 1)  # [P·3, T·3 + T·M + J·3]
+    om = (weight.double() / P).repeat_interleave(3)
+    r = (rgb.double() - f(a_c, w_c, mu_c).double()).reshape(-1)
+    Hs = Jm.T @ (om[:, None] * Jm)
+    grad = Jm.T @ (om * r)
+    nx = T * 3 + T * M
+    diag = torch.cat([mat_ridge[:3].double().repeat(T), mat_ridge[3:].double().repeat(T), torch.full((J * 3,), ridge)])
+    grad[nx:] += ridge * (mu0.double() - mu_c.double()).reshape(-1)
+    step = torch.linalg.solve(Hs + torch.diag(diag), grad)
+    expected = mu_c.double() + step[nx:].reshape(J, 3)
+    assert (expected > 0).all()
+    assert torch.allclose(new.double(), expected, rtol=1e-3, atol=1e-4), (new - expected).abs().max()
