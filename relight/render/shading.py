@@ -84,17 +84,21 @@ from torch import Tensor
 from relight.brdf import DEFAULT
 from relight.brdf import microfacet as mf
 from relight.errors import UserError
+from relight.render.packed import pack_blocks
 from relight.sphere import sg
 from relight.sphere.directions import frame, normalize
 from relight.sphere.numerics import exp_neg
 
 __all__ = [
     "PRESETS",
+    "Plan",
     "Quality",
     "Surface",
     "Transfer",
     "dense",
+    "evaluate",
     "lobe_union",
+    "plan",
     "precompute",
     "relight",
     "shade",
@@ -188,6 +192,9 @@ class Transfer:
     diffuse: list[Block]
     specular: list[Block]
     report: dict = field(default_factory=dict)
+    # the packed form `relight` reads (diffuse, specular `render.packed.PackedTerm`); built
+    # by `evaluate`, or from the blocks on first use when None
+    packed: tuple | None = None
 
 
 def lobe_union(
@@ -396,79 +403,112 @@ def _sharpness_ratio(xi: Tensor, lam: Tensor, mirror: Tensor, alpha: Tensor) -> 
     return lam[None] * spread / core
 
 
-def _visible(V: Tensor | None, idx: Tensor, tol: float) -> Tensor | None:
-    """The block's rows of the visibility, or None where they are all ≥ 1 − tol (skipped)."""
-    if V is None:
-        return None
-    rows = V[idx]
-    return None if bool((rows.detach() >= 1.0 - tol).all()) else rows
+@dataclass
+class DiffusePlan:
+    """One diffuse block: its points `[p]`, the lobes kept `[j]`, whether V multiplies it."""
+
+    points: Int[Tensor, "p"]
+    lobes: Int[Tensor, "j"]
+    visible: bool
 
 
-def precompute(
+@dataclass
+class SpecularPlan:
+    """One specular block (module notes): its points `[p]`; the block's columns `union [u]`
+    (lobe ids, ascending) and per BRDF lobe k the lobes its SG products take (`keeps`); the
+    block rows on SG products (`lobed`) and on slice-following nodes (`oblique`, with the
+    columns `cols` of the union they take there); the exact route's lobes `exact [e]`, its
+    pairs `use [p, e]` and the pairs on the fine rule `fine [m, 2]` (row, index into exact);
+    whether V multiplies it."""
+
+    points: Int[Tensor, "p"]
+    union: Int[Tensor, "u"]
+    keeps: list[Int[Tensor, "k"]]
+    lobed: Int[Tensor, "l"]
+    oblique: Int[Tensor, "o"]
+    cols: Int[Tensor, "c"]
+    exact: Int[Tensor, "e"]
+    use: Tensor
+    fine: Int[Tensor, "m 2"]
+    visible: bool
+
+
+@dataclass
+class Plan:
+    """The detached choices of a precompute (module notes, "Plan and evaluation"): for P points
+    and a basis of J lobes, the blocks of each term with their culling and routes, built from
+    the geometry, the view directions, the lobe basis, the visibility and the materials it
+    was planned for. `evaluate` computes the values on it; `report` says what was left out."""
+
+    quality: Quality
+    points: int
+    lobes: int
+    visibility: bool
+    diffuse: list[DiffusePlan]
+    specular: list[SpecularPlan]
+    report: dict = field(default_factory=dict)
+
+
+def plan(
     surface: Surface,
     xi: Float[Tensor, "J 3"],
     lam: Float[Tensor, "J"],
     visibility: Float[Tensor, "P J"] | None = None,
     quality: str | Quality = "default",
-) -> Transfer:
-    """Unit-amplitude responses of every point to every basis lobe, culled (module notes).
+) -> Plan:
+    """The culling, routes and blocks of a precompute (detached; module notes).
 
-    `surface` fixes dtype and device; `xi`, `lam` (and `visibility`) are converted to them.
-    Differentiable in the surface (normals and view only through the culling-free values),
-    α, the lobe axes and sharpness, and the visibility.
+    Reads the surface's normals, view directions and α, which terms its albedo and specular
+    need (a term is planned where they are > 0 somewhere), and, with `visibility`, which
+    blocks are fully visible. A plan serves any later materials of the same points with
+    `evaluate`: the specular culling and the exact route were chosen for the α planned with,
+    so plan with the α (and a specular > 0) the evaluations will be near.
     """
     q = _quality(quality)
     start = time.perf_counter()
-    dtype, device = surface.normals.dtype, surface.normals.device
-    xi = normalize(xi.to(dtype=dtype, device=device))
-    lam = lam.to(dtype=dtype, device=device)
     P, J = len(surface), xi.shape[0]
     if visibility is not None and tuple(visibility.shape) != (P, J):
         raise UserError(f"visibility: expected shape [{P}, {J}], got {list(visibility.shape)}")
-    V = None if visibility is None else visibility.to(dtype=dtype, device=device)
+    V = None if visibility is None else visibility.detach()
     specular_on = bool((surface.specular.detach() > 0).any())
     diffuse_on = bool((surface.albedo.detach() > 0).any())
-    n = normalize(surface.normals)
-    # one-sided BRDF (as `brdf.models`): nothing is reflected towards a view below the horizon
-    front = ((n * surface.view).sum(-1) > 0).to(dtype)
-    lam_d, xi_d = lam.detach().double(), xi.detach().double()
+    n = normalize(surface.normals.detach())
+    view = surface.view.detach()
+    front = (n * view).sum(-1) > 0
+    # the choices in float64 from the values `evaluate` will use (normalised in their dtype)
+    xi_d = normalize(xi.detach().to(dtype=n.dtype, device=n.device)).double()
+    lam_d = lam.detach().to(dtype=n.dtype, device=n.device).double()
     reach_d = _reach(lam_d, q.cull_tol)
     counts = {"diffuse_pairs": 0, "specular_pairs": 0, "exact_pairs": 0, "exact_fine_pairs": 0, "visibility_blocks_skipped": 0, "blocks": 0}
-    one = torch.ones((), dtype=dtype, device=device)
     step = max(1, min(BLOCK_POINTS, BLOCK_PAIRS // max(J, 1)))
+
+    def visible(idx) -> bool:
+        return V is not None and not bool((V[idx] >= 1.0 - q.visibility_tol).all())
 
     diffuse = []
     order = _morton_order(n)
     for s in range(0, P, step) if diffuse_on else ():
         idx = order[s : s + step]
         keep = torch.nonzero(_above_some_horizon(xi_d, reach_d, n[idx])).flatten()
-        D = sg.clamped_cosine_integral(xi[keep][None], lam[keep][None], one, n[idx][:, None]) / math.pi
-        D = D * front[idx, None]
-        rows = _visible(V, idx, q.visibility_tol)
-        if rows is not None:
-            D = D * rows[:, keep]
-        counts["visibility_blocks_skipped"] += V is not None and rows is None
+        seen = visible(idx)
+        counts["visibility_blocks_skipped"] += V is not None and not seen
         counts["blocks"] += 1
         counts["diffuse_pairs"] += len(idx) * len(keep)
-        diffuse.append(Block(idx, keep, D))
+        diffuse.append(DiffusePlan(idx, keep, seen))
 
     specular = []
     if specular_on:
-        bxi, blam, bmu = _ggx_lobes(surface, q.brdf_lobes)
-        # back-facing points reflect nothing; their lobes may be degenerate (λ = ∞, μ = 0)
-        facing = front[:, None] > 0
-        blam = torch.where(facing, blam, torch.ones_like(blam))
-        log_mu = torch.log(torch.where(facing, bmu, torch.ones_like(bmu)).clamp_min(torch.finfo(dtype).tiny))
-        bxi_d, blam_d = normalize(bxi.detach().double()), blam.detach().double()
-        mirror = mf.reflect(surface.view.detach().double(), n.detach().double())
+        geometry = Surface(surface.normals.detach(), view, surface.albedo.detach(), surface.specular.detach(),
+                           surface.alpha.detach())
+        bxi, blam, _ = _ggx_lobes(geometry, q.brdf_lobes)
+        blam = torch.where(front[:, None], blam, torch.ones_like(blam))
+        bxi_d, blam_d = normalize(bxi.double()), blam.double()
+        mirror = mf.reflect(view.double(), n.double())
         order = _morton_order(bxi_d[:, 0])
         # at oblique views the slice is squeezed across the plane of incidence by cos θo, its
         # sharpness there ∝ 1/cos²θo: the fine rule's ratio counts it (Quality.oblique_cos)
-        cos_view = (surface.view.detach() * n.detach()).sum(-1).double().clamp(0.0, 1.0)
+        cos_view = (view * n).sum(-1).double().clamp(0.0, 1.0)
         squeeze = cos_view.square() if q.oblique_cos is not None else torch.ones_like(cos_view)
-        # the exact route's ring rules on every lobe, once (they do not depend on the point)
-        coarse = _ring_nodes(xi, lam, EXACT_COARSE)
-        fine_nodes, fine_weights = _ring_nodes(xi, lam, EXACT_FINE)
         for s in range(0, P, step):
             idx = order[s : s + step]
             # exact BRDF for the pairs where the slice is smooth across the light lobe (module
@@ -486,44 +526,17 @@ def precompute(
             # the others get SG products
             slanted = (cos_view[idx] < q.oblique_cos) if q.oblique_cos is not None else torch.zeros_like(idx, dtype=torch.bool)
             lobed = torch.nonzero(~slanted).flatten()
-            points = idx[lobed]
-            S = torch.zeros(len(lobed), len(union), dtype=dtype, device=device)
-            for k, keep in enumerate(keeps):
-                # log_product stays in the input dtype (product() widens to float64, 5× slower
-                # here); the pair's exponent is ≤ 0 and O(100) at most: float32 keeps ~1e-5.
-                p_xi, p_lam, p_log_mu = sg.log_product(
-                    bxi[points, k][:, None], blam[points, k][:, None], log_mu[points, k][:, None],
-                    xi[keep][None], lam[keep][None], torch.zeros((), dtype=dtype, device=device),
-                )
-                pair = sg.hemisphere_integral(p_xi, p_lam, p_log_mu.exp(), n[points][:, None])
-                S = S.index_add(1, torch.searchsorted(union, keep), pair)
-                counts["specular_pairs"] += len(points) * len(keep)
-            if len(lobed) < len(idx):
-                oblique = torch.nonzero(slanted).flatten()
-                points = idx[oblique]
-                # only the columns that some oblique point does not take exactly (most of the
-                # union is sharp lobes far out in the tail, exact for every point)
-                cols = torch.nonzero(~use[oblique][:, union].all(0)).flatten()
-                T = torch.zeros(len(oblique), len(union), dtype=dtype, device=device).index_copy(1, cols, _slice_specular(
-                    n[points], surface.view[points], surface.alpha[points], xi[union[cols]], lam[union[cols]], SLICE_SIDE))
-                S = torch.zeros(len(idx), len(union), dtype=dtype, device=device).index_copy(0, lobed, S).index_copy(0, oblique, T)
+            oblique = torch.nonzero(slanted).flatten()
+            # only the columns that some oblique point does not take exactly (most of the
+            # union is sharp lobes far out in the tail, exact for every point)
+            cols = torch.nonzero(~use[oblique][:, union].all(0)).flatten() if len(oblique) else oblique
+            counts["specular_pairs"] += len(lobed) * sum(len(keep) for keep in keeps)
+            # the pairs whose lobe is only a few times sharper than the slice: fine rule
+            fine = torch.nonzero(use[:, exact] & (ratio[:, exact] * squeeze[idx, None] < EXACT_FINE_RATIO))
             if len(exact):
-                E = _exact_specular(n[idx], surface.view[idx], surface.alpha[idx], *(r[exact] for r in coarse))
-                # the pairs whose lobe is only a few times sharper than the slice: fine rule
-                fine = torch.nonzero(use[:, exact] & (ratio[:, exact] * squeeze[idx, None] < EXACT_FINE_RATIO))
-                if len(fine):
-                    i, j = idx[fine[:, 0]], exact[fine[:, 1]]
-                    E = E.index_put((fine[:, 0], fine[:, 1]), _exact_specular_paired(
-                        n[i], surface.view[i], surface.alpha[i], fine_nodes[j], fine_weights[j]))
-                at = torch.searchsorted(union, exact)
-                S = S.index_copy(1, at, torch.where(use[:, exact].to(device), E, S[:, at]))
                 counts["exact_pairs"] += int(use.sum())
                 counts["exact_fine_pairs"] += len(fine)
-            S = S * front[idx, None]
-            rows = _visible(V, idx, q.visibility_tol)
-            if rows is not None:
-                S = S * rows[:, union]
-            specular.append(Block(idx, union.to(device), S))
+            specular.append(SpecularPlan(idx, union, keeps, lobed, oblique, cols, exact, use[:, exact], fine, visible(idx)))
 
     left_out = []
     if not specular_on:
@@ -554,9 +567,121 @@ def precompute(
         "pairs": P * J,
         **counts,
         "left_out": left_out,
-        "precompute_s": time.perf_counter() - start,
+        "plan_s": time.perf_counter() - start,
     }
-    return Transfer(surface, J, diffuse, specular, report)
+    return Plan(q, P, J, V is not None, diffuse, specular, report)
+
+
+def evaluate(
+    plan: Plan,
+    surface: Surface,
+    xi: Float[Tensor, "J 3"],
+    lam: Float[Tensor, "J"],
+    visibility: Float[Tensor, "P J"] | None = None,
+) -> Transfer:
+    """The unit-amplitude responses on a `plan` (module notes): the differentiable values.
+
+    `surface`: the plan's points (same normals and views), with any α `[P]`; its albedo and
+    specular are the transfer's defaults for `relight`. `surface` fixes dtype and device; `xi`,
+    `lam` and `visibility` (given iff the plan was made with one) are converted to them.
+    Differentiable in α, the normals and views (through the values, not the choices), the
+    lobe axes and sharpness, and the visibility. Returns a `Transfer` with its packed form.
+    """
+    start = time.perf_counter()
+    q = plan.quality
+    dtype, device = surface.normals.dtype, surface.normals.device
+    P, J = len(surface), xi.shape[0]
+    if (P, J) != (plan.points, plan.lobes):
+        raise UserError(f"evaluate: the plan is for {plan.points} points × {plan.lobes} lobes, got {P} × {J}")
+    if (visibility is not None) != plan.visibility:
+        raise UserError("evaluate: give visibility exactly when the plan was made with it")
+    if visibility is not None and tuple(visibility.shape) != (P, J):
+        raise UserError(f"visibility: expected shape [{P}, {J}], got {list(visibility.shape)}")
+    xi = normalize(xi.to(dtype=dtype, device=device))
+    lam = lam.to(dtype=dtype, device=device)
+    V = None if visibility is None else visibility.to(dtype=dtype, device=device)
+    n = normalize(surface.normals)
+    # one-sided BRDF (as `brdf.models`): nothing is reflected towards a view below the horizon
+    front = ((n * surface.view).sum(-1) > 0).to(dtype)
+    one = torch.ones((), dtype=dtype, device=device)
+
+    diffuse = []
+    for b in plan.diffuse:
+        idx, keep = b.points.to(device), b.lobes.to(device)
+        D = sg.clamped_cosine_integral(xi[keep][None], lam[keep][None], one, n[idx][:, None]) / math.pi
+        D = D * front[idx, None]
+        if b.visible:
+            D = D * V[idx][:, keep]
+        diffuse.append(Block(idx, keep, D))
+
+    specular = []
+    if plan.specular:
+        bxi, blam, bmu = _ggx_lobes(surface, q.brdf_lobes)
+        # back-facing points reflect nothing; their lobes may be degenerate (λ = ∞, μ = 0)
+        facing = front[:, None] > 0
+        blam = torch.where(facing, blam, torch.ones_like(blam))
+        log_mu = torch.log(torch.where(facing, bmu, torch.ones_like(bmu)).clamp_min(torch.finfo(dtype).tiny))
+        # the exact route's ring rules on every lobe, once (they do not depend on the point)
+        coarse = _ring_nodes(xi, lam, EXACT_COARSE)
+        fine_nodes, fine_weights = _ring_nodes(xi, lam, EXACT_FINE)
+        zero = torch.zeros((), dtype=dtype, device=device)
+        for b in plan.specular:
+            idx, union = b.points.to(device), b.union.to(device)
+            lobed, oblique, exact = b.lobed.to(device), b.oblique.to(device), b.exact.to(device)
+            points = idx[lobed]
+            S = torch.zeros(len(lobed), len(union), dtype=dtype, device=device)
+            for k, keep in enumerate(b.keeps):
+                keep = keep.to(device)
+                # log_product stays in the input dtype (product() widens to float64, 5× slower
+                # here); the pair's exponent is ≤ 0 and O(100) at most: float32 keeps ~1e-5.
+                p_xi, p_lam, p_log_mu = sg.log_product(
+                    bxi[points, k][:, None], blam[points, k][:, None], log_mu[points, k][:, None],
+                    xi[keep][None], lam[keep][None], zero,
+                )
+                pair = sg.hemisphere_integral(p_xi, p_lam, p_log_mu.exp(), n[points][:, None])
+                S = S.index_add(1, torch.searchsorted(union, keep), pair)
+            if len(oblique):
+                points = idx[oblique]
+                cols = b.cols.to(device)
+                T = torch.zeros(len(oblique), len(union), dtype=dtype, device=device).index_copy(1, cols, _slice_specular(
+                    n[points], surface.view[points], surface.alpha[points], xi[union[cols]], lam[union[cols]], SLICE_SIDE))
+                S = torch.zeros(len(idx), len(union), dtype=dtype, device=device).index_copy(0, lobed, S).index_copy(0, oblique, T)
+            if len(exact):
+                E = _exact_specular(n[idx], surface.view[idx], surface.alpha[idx], *(r[exact] for r in coarse))
+                fine = b.fine.to(device)
+                if len(fine):
+                    i, j = idx[fine[:, 0]], exact[fine[:, 1]]
+                    E = E.index_put((fine[:, 0], fine[:, 1]), _exact_specular_paired(
+                        n[i], surface.view[i], surface.alpha[i], fine_nodes[j], fine_weights[j]))
+                at = torch.searchsorted(union, exact)
+                S = S.index_copy(1, at, torch.where(b.use.to(device), E, S[:, at]))
+            S = S * front[idx, None]
+            if b.visible:
+                S = S * V[idx][:, union]
+            specular.append(Block(idx, union, S))
+
+    packed = (pack_blocks(diffuse, P, J), pack_blocks(specular, P, J))
+    evaluate_s = time.perf_counter() - start
+    report = {**plan.report, "evaluate_s": evaluate_s, "precompute_s": plan.report.get("plan_s", 0.0) + evaluate_s,
+              "packed_entries": packed[0].entries + packed[1].entries}
+    return Transfer(surface, J, diffuse, specular, report, packed)
+
+
+def precompute(
+    surface: Surface,
+    xi: Float[Tensor, "J 3"],
+    lam: Float[Tensor, "J"],
+    visibility: Float[Tensor, "P J"] | None = None,
+    quality: str | Quality = "default",
+) -> Transfer:
+    """Unit-amplitude responses of every point to every basis lobe, culled (module notes):
+    `evaluate(plan(...), ...)`.
+
+    `surface` fixes dtype and device; `xi`, `lam` (and `visibility`) are converted to them.
+    Differentiable in the surface (normals and view only through the culling-free values),
+    α, the lobe axes and sharpness, and the visibility.
+    """
+    return evaluate(plan(surface, xi, lam, visibility, quality), surface, xi, lam, visibility)
 
 
 def dense(transfer: Transfer) -> tuple[Float[Tensor, "P J"], Float[Tensor, "P J"] | None]:
@@ -573,25 +698,44 @@ def dense(transfer: Transfer) -> tuple[Float[Tensor, "P J"], Float[Tensor, "P J"
     return scatter(transfer.diffuse), (scatter(transfer.specular) if transfer.specular else None)
 
 
-def relight(transfer: Transfer, mu: Float[Tensor, "J C"]) -> Float[Tensor, "P C"]:
+def relight(
+    transfer: Transfer,
+    mu: Float[Tensor, "J C"],
+    albedo: Float[Tensor, "P C"] | None = None,
+    specular: Float[Tensor, "P C"] | None = None,
+) -> Float[Tensor, "P C"]:
     """Radiance `[P, C]` at the transfer's points under amplitudes `mu` of its lobe basis
-    (C = 3 for RGB; converted to the surface's dtype and device). Differentiable in `mu`,
-    the surface's albedo and specular, and everything the transfer was built from."""
+    (C = 3 for RGB; converted to the surface's dtype and device): albedo ⊙ (D μ) +
+    specular ⊙ (S μ), one batched product per term on the packed transfer (`render.packed`).
+
+    `albedo`, `specular` `[P, C]` or `[P]` (C = 1 or 3): per-point materials replacing the
+    surface's (default). Differentiable in `mu`, the materials and everything the transfer was
+    built from."""
     surface = transfer.surface
     if mu.shape[0] != transfer.lobes:
         raise UserError(f"amplitudes: expected {transfer.lobes} lobes, got {mu.shape[0]}")
-    mu = mu.to(dtype=surface.normals.dtype, device=surface.normals.device)
+    dtype, device = surface.normals.dtype, surface.normals.device
+    mu = mu.to(dtype=dtype, device=device)
 
-    def gather(blocks: list[Block]) -> Tensor:
-        out = mu.new_zeros(len(surface), mu.shape[-1])
-        for b in blocks:
-            out = out.index_add(0, b.points, b.values @ mu[b.lobes])
-        return out
+    def material(value, default, name):
+        if value is None:
+            return default
+        value = value.to(dtype=dtype, device=device)
+        value = value[:, None] if value.dim() == 1 else value
+        if value.dim() != 2 or value.shape[0] != len(surface) or value.shape[1] not in (1, 3):
+            raise UserError(f"{name}: expected [{len(surface)}] or [{len(surface)}, 1 | 3], got {list(value.shape)}")
+        return value
 
-    value = surface.albedo * gather(transfer.diffuse)
-    if transfer.specular:
-        value = value + surface.specular * gather(transfer.specular)
-    channels = torch.broadcast_shapes(mu.shape[-1:], surface.albedo.shape[-1:], surface.specular.shape[-1:])
+    albedo = material(albedo, surface.albedo, "albedo")
+    specular = material(specular, surface.specular, "specular")
+    if transfer.packed is None:
+        transfer.packed = (pack_blocks(transfer.diffuse, len(surface), transfer.lobes),
+                           pack_blocks(transfer.specular, len(surface), transfer.lobes))
+    d, s = (term.apply(mu) for term in transfer.packed)
+    value = albedo * d if d is not None else mu.new_zeros(len(surface), 1)
+    if s is not None:
+        value = value + specular * s
+    channels = torch.broadcast_shapes(mu.shape[-1:], albedo.shape[-1:], specular.shape[-1:])
     return value.expand(-1, *channels)
 
 
