@@ -14,6 +14,18 @@ albedo on spherical UVs). One view per scene at `--size`² (256 by default).
 - cross-check of the reference itself: the mean over the (eroded) mask of MC with pixel
   jitter vs Mitsuba 3 at the same spp.
 Error: `‖SG − ref‖ / ‖ref‖` over the masked pixels (RGB), i.e. relative RMSE.
+
+`--end-to-end` (issue "visibility at the speed of the rest"): `relight render` itself, with its
+defaults (visibility auto → shared rays, quality default, the HDR map fitted on load), on one
+`--size`² view of a self-occluding shared mesh (`--e2e-mesh`) under a shared map (`--e2e-map`),
+timed from the call to the written EXR, beside Mitsuba 3 (`mitsuba_render`, scene build
+included, drjit's default thread count) at increasing spp until its error is at most ours, the
+time at equal error interpolated log-log between the bracketing spp. Both errors are against
+Mitsuba at `--e2e-ref-spp` over the hit pixels eroded by one pixel (Mitsuba integrates the pixel
+area, we shade its centre: the silhouette pixels are left out). Further lights: a second call
+with `--e2e-further` maps given as light.json (fitted beforehand; the fit is timed apart), whose
+per-light relight and relight + EXR write are reported. Writes
+`experiments/results/render_end_to_end.{md,json}`.
 """
 
 from __future__ import annotations
@@ -49,6 +61,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--materials", default=",".join(MATERIALS), help="materials (default: %(default)s)")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads (default: %(default)s; 2 on 2 shared cores spin-wait under load)")
+    parser.add_argument("--end-to-end", action="store_true", help="only the `relight render` vs Mitsuba stage (module notes)")
+    parser.add_argument("--e2e-mesh", default="stanford-bunny", help="mesh of ../shared/data/mesh (default: %(default)s)")
+    parser.add_argument("--e2e-map", default="brown_photostudio_02_1k", help="map of ../shared/data/hdri")
+    parser.add_argument("--e2e-further", default="aerodynamics_workshop_1k,noon_grass_1k,autoshop_01_1k",
+                        help="further maps (as light.json) for the per-light times")
+    parser.add_argument("--e2e-materials", default="diffuse,glossy0.3", help="materials (default: %(default)s)")
+    parser.add_argument("--e2e-ref-spp", type=int, default=2048, help="Mitsuba reference spp (default: %(default)s)")
+    parser.add_argument("--e2e-spp", default="4,16,64,128,256,512,1024", help="Mitsuba spp tried, ascending")
 
 
 def data_dir() -> Path:
@@ -177,8 +197,168 @@ def _camera(size: int):
     return sc.demo_cameras(1, size, distance=3.2)[0]
 
 
+def _equal_error_time(points: list[tuple[float, float]], error: float) -> float | None:
+    """Time at `error` from (time, error) points, log-log between the bracketing pair."""
+    pts = sorted(points)
+    for (t0, e0), (t1, e1) in zip(pts, pts[1:]):
+        if e1 <= error <= e0 and e0 > e1 > 0:
+            w = (math.log(e0) - math.log(error)) / (math.log(e0) - math.log(e1))
+            return math.exp(math.log(t0) + w * (math.log(t1) - math.log(t0)))
+    return None
+
+
+def _read_rgba(path) -> np.ndarray:
+    """An RGBA EXR as float32 `[H, W, 4]` (as `relight render` writes them)."""
+    import OpenEXR
+
+    with OpenEXR.File(str(path)) as f:
+        channels = f.channels()
+        if "RGBA" in channels:
+            return np.asarray(channels["RGBA"].pixels, np.float32)
+        return np.stack([np.asarray(channels[c].pixels, np.float32) for c in "RGBA"], -1)
+
+
+def end_to_end(args: argparse.Namespace) -> dict:
+    """`relight render` end to end against Mitsuba 3 at equal error (module notes)."""
+    import os
+    import tempfile
+    from argparse import Namespace
+
+    import scipy.ndimage
+    import torch
+
+    from relight.bench.report import machine, write_results
+    from relight.bench.visibility import _camera as framing
+    from relight.errors import UserError
+    from relight.geometry.cameras import Camera, write_colmap
+    from relight.geometry.mesh import load_mesh
+    from relight.lighting import envmap, fit
+    from relight.render import cli as render_cli
+    from relight.render import scene as sc
+
+    torch.set_num_threads(args.threads)
+    data = data_dir()
+    mesh_path, map_path = data / "mesh" / f"{args.e2e_mesh}.obj", data / "hdri" / f"{args.e2e_map}.hdr"
+    for path in (mesh_path, map_path):
+        if not path.is_file():
+            raise UserError(f"{path}: not found (bench render --end-to-end needs the shared data)")
+    unknown = set(args.e2e_materials.split(",")) - set(MATERIALS)
+    if unknown:
+        raise UserError(f"--e2e-materials: unknown {sorted(unknown)} (expected {sorted(MATERIALS)})")
+    spps = [int(x) for x in args.e2e_spp.split(",") if x]
+    load_start = os.getloadavg()
+    start = time.perf_counter()
+    mesh = load_mesh(mesh_path)
+    image = envmap.read(map_path)
+    c = framing(mesh, args.size)
+    camera = Camera("view.png", c.width, c.height, c.K, c.R, c.t)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        write_colmap([camera], tmp / "sparse")
+        further, fit_s = [], []
+        for name in [m for m in args.e2e_further.split(",") if m]:
+            t = time.perf_counter()
+            light = fit.fit(torch.from_numpy(envmap.read(data / "hdri" / f"{name}.hdr")), levels=render_cli.FIT_LEVELS)
+            fit_s.append(time.perf_counter() - t)
+            fit.save(tmp / f"{name}.json", light)
+            further.append(str(tmp / f"{name}.json"))
+        for material in args.e2e_materials.split(","):
+            m = MATERIALS[material]
+
+            def call(lights, out, m=m):
+                ns = Namespace(mesh=str(mesh_path), scene=None, light=lights, cameras=str(tmp / "sparse"), out=str(out),
+                               albedo=",".join(str(a) for a in m["albedo"]), albedo_texture=None,
+                               specular=m["specular"], alpha=m["alpha"], method="sg", quality="default",
+                               visibility="auto", spp=64, device="cpu", json=True)
+                t = time.perf_counter()
+                result = render_cli.run(ns)
+                return result, time.perf_counter() - t
+
+            first, first_s = call([str(map_path)], tmp / material / "first")
+            ours = _read_rgba(first["images"][0])
+            log.info("%s: relight render %.1f s", material, first_s)
+            again, _ = call(further, tmp / material / "further") if further else (None, None)
+            scene = sc.Scene(mesh, sc.Material(**m))
+            t = time.perf_counter()
+            ref = mitsuba_render(scene, camera, image, args.e2e_ref_spp, seed=11)
+            ref_s = time.perf_counter() - t
+            log.info("%s: Mitsuba reference %d spp %.1f s", material, args.e2e_ref_spp, ref_s)
+            mask = scipy.ndimage.binary_erosion(ours[..., 3] >= 1.0, iterations=1)
+
+            def error(values, ref=ref, mask=mask):
+                d, r = values[..., :3][mask] - ref[mask], ref[mask]
+                return float(np.sqrt((d**2).sum(-1).mean() / (r**2).sum(-1).mean()))
+
+            ours_error = error(ours)
+            sweep = []
+            for spp in spps:
+                t = time.perf_counter()
+                theirs = mitsuba_render(scene, camera, image, spp, seed=spp)
+                sweep.append({"spp": spp, "time_s": time.perf_counter() - t, "rel_rmse": error(theirs)})
+                log.info("%s: Mitsuba %d spp %.1f s, error %.2f %% (ours %.2f %%)", material, spp,
+                         sweep[-1]["time_s"], 100 * sweep[-1]["rel_rmse"], 100 * ours_error)  # fmt: skip
+                if sweep[-1]["rel_rmse"] <= ours_error:
+                    break
+            equal = _equal_error_time([(r["time_s"], r["rel_rmse"]) for r in sweep], ours_error)
+            # the reference's own noise, extrapolated as 1/√spp from the sweep's last point
+            ref_noise = sweep[-1]["rel_rmse"] * math.sqrt(sweep[-1]["spp"] / args.e2e_ref_spp)
+            further_light_s = again["relight_s_per_light"] if again else None
+            rows.append({
+                "material": material, **m, "points": int((ours[..., 3] >= 1).sum()), "error_pixels": int(mask.sum()),
+                "lobes": first["lobes"], "visibility": first["visibility"], "ours_rel_rmse": ours_error,
+                "ours_first_s": first_s, "ours_breakdown": {k: first[k] for k in (
+                    "light_load_s", "visibility_s", "precompute_s", "relight_s_per_light", "image_s_per_light")},
+                "further_relight_s": further_light_s,
+                "further_image_s": again["image_s_per_light"] if again else None,
+                "further_lights": len(further), "mitsuba_ref_spp": args.e2e_ref_spp, "mitsuba_ref_s": ref_s,
+                "mitsuba_ref_noise_estimate": ref_noise, "mitsuba_sweep": sweep, "mitsuba_equal_error_s": equal,
+                "first_ratio": (equal / first_s) if equal else None,
+                "further_speedup": (equal / further_light_s) if equal and further_light_s else None,
+                "left_out": first["left_out"],
+            })
+            print(f"bench render --end-to-end: {material} done, {time.perf_counter() - start:.0f} s", file=sys.stderr)
+    load_end = os.getloadavg()
+    mach = machine()
+    lines = [
+        "# `relight render` end to end vs Mitsuba 3 at equal error", "",
+        f"Machine: {mach['cpu']}, {mach['cores']} cores, torch threads {args.threads} (Embree and Mitsuba use their "
+        f"own thread pools), GPU: {mach['gpu'] or 'none'}; load average {load_start[0]:.1f} at the start, "
+        f"{load_end[0]:.1f} at the end (other jobs share the cores: every time is wall clock under that load). "
+        f"Mesh {args.e2e_mesh}, map {args.e2e_map} (fitted by `relight render` on load, {render_cli.FIT_LEVELS} levels), "
+        f"one {args.size}² view; `relight render` defaults (visibility auto, quality default). Errors: relative RMSE "
+        f"against Mitsuba at {args.e2e_ref_spp} spp over the hit pixels eroded by 1. Further lights: "
+        f"{', '.join(m for m in args.e2e_further.split(',') if m)} as light.json (fit per map "
+        f"{np.mean(fit_s) if fit_s else float('nan'):.1f} s, not included). Total {time.perf_counter() - start:.0f} s.", "",
+        "| material | lobes | ours: error | ours: first render (s) | of which fit / visibility / precompute / relight (s) "
+        "| Mitsuba spp → error (s) | Mitsuba at equal error (s) | first: Mitsuba / ours | further light: relight (ms) "
+        "| relight + EXR (ms) | further: Mitsuba / relight |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        b = r["ours_breakdown"]
+        sweep = ", ".join(f"{x['spp']} → {100 * x['rel_rmse']:.2f} % ({x['time_s']:.1f})" for x in r["mitsuba_sweep"])
+        eq = f"{r['mitsuba_equal_error_s']:.1f}" if r["mitsuba_equal_error_s"] else "not bracketed"
+        lines.append(
+            f"| {r['material']} | {r['lobes']} | {100 * r['ours_rel_rmse']:.2f} % | {r['ours_first_s']:.1f} | "
+            f"{b['light_load_s']:.1f} / {b['visibility_s']:.1f} / {b['precompute_s']:.1f} / {b['relight_s_per_light']:.3f} | "
+            f"{sweep} | {eq} | {r['first_ratio'] or float('nan'):.2f} | "
+            f"{1e3 * (r['further_relight_s'] or float('nan')):.1f} | {1e3 * (r['further_image_s'] or float('nan')):.1f} | "
+            f"{r['further_speedup'] or float('nan'):.0f}× |")
+    lines += ["", "Mitsuba reference noise (extrapolated 1/√spp from the sweep's last point): " + ", ".join(
+        f"{r['material']} {100 * r['mitsuba_ref_noise_estimate']:.2f} %" for r in rows) + ".", ""]
+    markdown = "\n".join(lines) + "\n"
+    result = {"machine": mach, "load_average": {"start": list(load_start), "end": list(load_end)}, "size": args.size,
+              "mesh": args.e2e_mesh, "map": args.e2e_map, "fit_s_per_map": fit_s, "rows": rows, "table": markdown}
+    write_results(Path(args.out), "render_end_to_end", result, markdown)
+    return result
+
+
 def run(args: argparse.Namespace) -> dict:
     import torch
+
+    if args.end_to_end:
+        return end_to_end(args)
 
     from relight.bench.report import machine, plot_panels, write_results
     from relight.errors import UserError

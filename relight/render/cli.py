@@ -1,12 +1,19 @@
 """Render a mesh under HDR lights for the cameras of a COLMAP model, with SG triple products
 (`--method sg`, precompute once per view, relight per light) or the Monte Carlo reference
-(`--method mc`, environment + BRDF sampling with MIS, ray-traced shadows).
+(`--method mc`, environment + BRDF sampling with MIS, ray-traced shadows), of a mesh (`--mesh`)
+or of a reconstructed scene folder (`--scene`, `relight reconstruct`).
 
 LIGHT is an `.hdr`/`.exr` map (fitted on the fly: 4 HEALPix levels and peaks) or a light.json
 (`relight fit-light`); for `--method mc` a light.json is rendered to a 256 × 512 map first.
 Writes one linear RGBA EXR per image of the model, `DIR/<image>.exr` (`DIR/<light stem>/…`
 when several lights are given), alpha = coverage of the pixel centre. The BRDF is DESIGN.md's
 `albedo/π + specular·GGX(α)`; an albedo texture is sRGB-decoded and looked up by the mesh's UVs.
+
+With `--scene`, shading reads the scene's G-buffers (stored ones where the camera matches, cast
+otherwise; `--cameras` defaults to the scene's own), the texture is an image of the scene's atlas
+(an R × R one is read per texel by the G-buffer's texel ids, any other size bilinearly at the
+atlas UVs), and visibility is computed once per scene at the texel centres
+(`relight.visibility.texel_visibility`, cached in `SCENE/cache/`) and gathered by texel id.
 
 Example: relight render --mesh ../shared/data/mesh/suzanne.obj --cameras sparse/ \\
              --light ../shared/data/hdri/noon_grass_1k.hdr --out renders/ --json
@@ -22,21 +29,25 @@ from pathlib import Path
 import numpy as np
 
 from relight.errors import UserError
+from relight.render.lights import FIT_LEVELS, load_light  # noqa: F401  (the old names)
+from relight.render.shadows import VIEW_STEP, VIEW_TOLERANCE, lobe_visibility, visibility_mode  # noqa: F401
 
 log = logging.getLogger(__name__)
 
-FIT_LEVELS = 4
 MC_MAP_HEIGHT = 256
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from relight.cli import add_json_flag
 
-    parser.add_argument("--mesh", required=True, help="triangle mesh (OBJ/PLY/GLB/OFF; quads are triangulated)")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--mesh", help="triangle mesh (OBJ/PLY/GLB/OFF; quads are triangulated)")
+    source.add_argument("--scene", help="scene folder of `relight reconstruct` (mesh with atlas, G-buffers, cameras)")
     parser.add_argument(
         "--light", required=True, action="append", help="HDR map (.hdr/.exr) or light.json; repeat for several"
     )
-    parser.add_argument("--cameras", required=True, help="COLMAP model folder (text or binary, pinhole)")
+    parser.add_argument("--cameras", help="COLMAP model folder (text or binary, pinhole); with --scene default "
+                        "SCENE/sparse")
     parser.add_argument("--out", required=True, help="output folder")
     albedo = parser.add_mutually_exclusive_group()
     albedo.add_argument("--albedo", default="0.5,0.5,0.5", help="linear RGB albedo R,G,B (default: %(default)s)")
@@ -92,106 +103,92 @@ def _device(name: str):
     return torch.device(name)
 
 
-def load_light(path: str):
-    """(light, map or None): a light.json as is, an HDR map fitted (and kept for MC)."""
-    import torch
+class _Views:
+    """Per camera, the pixels a renderer shades: the mesh path traces the mesh (`render.scene`),
+    the scene path reads the scene's G-buffers (`geometry.scene`, texel ids)."""
 
-    from relight.lighting import envmap, fit
+    def __init__(self, args, material):
+        from relight.geometry.cameras import read_colmap
+        from relight.render.scene import Scene
 
-    if Path(path).suffix.lower() == ".json":
-        return fit.load(path), None
-    image = envmap.read(path)
-    return fit.fit(torch.from_numpy(image), levels=FIT_LEVELS), image
+        self.material, self.scene = material, None
+        if args.scene is not None:
+            from relight.geometry.scene import Scene as SceneFolder
 
+            self.scene = SceneFolder.load(args.scene)
+            self.mesh = self.scene.mesh.to_trimesh()
+            self.cameras = read_colmap(args.cameras) if args.cameras else self.scene.cameras
+            r = self.scene.mesh.resolution
+            if material.texture is not None and material.texture.shape[:2] != (r, r):
+                log.info("albedo texture %s² ≠ the atlas %d²: looked up bilinearly at the atlas UVs",
+                         "×".join(map(str, material.texture.shape[:2])), r)
+            # the Monte Carlo renderer reads UVs as OBJ (v up): the atlas's v runs down
+            mc_mesh = self.mesh.copy()
+            mc_mesh.visual.uv = np.column_stack([self.scene.mesh.uv[:, 0], 1.0 - self.scene.mesh.uv[:, 1]])
+        else:
+            from relight.geometry.mesh import load_mesh
 
-# Subsampling of a view's surface points for --visibility shared (relight.visibility.adaptive).
-VIEW_STEP = 2
-VIEW_TOLERANCE = 0.1
-_OCCLUDER: dict[int, tuple] = {}
+            if not args.cameras:
+                raise UserError("--cameras: required with --mesh")
+            self.mesh = mc_mesh = load_mesh(args.mesh)
+            self.cameras = read_colmap(args.cameras)
+        self.tracer = Scene(mc_mesh, material)
 
-
-def _occluder(mesh):
-    """The mesh's `Occluder`, built once per mesh (every view reuses its Embree scene)."""
-    from relight import visibility
-
-    held = _OCCLUDER.get(id(mesh))
-    if held is None or held[0] is not mesh:
-        _OCCLUDER.clear()
-        held = _OCCLUDER[id(mesh)] = (mesh, visibility.Occluder.from_mesh(mesh))
-    return held[1]
-
-
-def visibility_mode(mode: str, mesh) -> tuple[str, str | None]:
-    """The visibility actually used and a note saying which and why (None when given explicitly).
-
-    auto: off for a closed convex mesh, or when `Occluder.is_unoccluded` finds (almost) no
-    hemisphere ray from the mesh's vertices blocked; otherwise "shared" (every lobe from one set
-    of Embree rays per point: on this project's CPUs it met the error target at a fraction of
-    the time of per-lobe rays and of cones, see experiments/results/visibility.md). Rays run on
-    the CPU whatever --device says; cones on a GPU were not measured against it.
-    """
-    if mode == "off":
-        return "off", "visibility: off (--visibility off)"
-    if mode == "auto" and mesh.is_watertight and mesh.is_convex:
-        return "off", "visibility: convex closed mesh, nothing occludes"
-    try:
+    def view(self, camera, dtype, device):
+        """(hit [H·W] bool, positions [M, 3], `shading.Surface` of the M hits, texel ids [M] or None)."""
         import torch
 
-        import relight.visibility  # noqa: F401
-    except ImportError:
-        if mode == "auto":
-            return "off", "visibility: relight.visibility not available, rendered unoccluded"
-        raise UserError(f"--visibility {mode}: relight.visibility is not available in this installation") from None
-    if mode != "auto":
-        return mode, None
-    report = _occluder(mesh).is_unoccluded(
-        torch.tensor(np.asarray(mesh.vertices), dtype=torch.float32),
-        torch.tensor(np.asarray(mesh.vertex_normals), dtype=torch.float32),
-    )
-    if report:
-        return "off", f"visibility: auto, {report.message}"
-    return "shared", (
-        f"visibility: auto chose shared rays (one ray grid per point for all lobes, subsampled where "
-        f"smooth; the fastest method at the error target on the CPU) because {report.message}"
-    )
+        from relight.render import shading
+        from relight.render.scene import surface
+
+        if self.scene is None:
+            o, d = camera.pixel_rays()
+            g = self.tracer.trace(o.reshape(-1, 3), d.reshape(-1, 3))
+            return g.hit, g.position, surface(g, dtype, device), None
+        g = self.scene.gbuffers([camera])[0]
+        hit = g.hit.reshape(-1)
+        position = g.position.reshape(-1, 3)[hit].astype(np.float64)
+        view = camera.center[None] - position
+        view /= np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-30)
+        texel = g.texel.reshape(-1)[hit]
+        m, r = self.material, self.scene.mesh.resolution
+        if m.texture is not None and m.texture.shape[:2] == (r, r):
+            albedo = m.texture.reshape(-1, 3)[texel]
+        else:  # Material.albedo_at reads v up (OBJ); the atlas's v runs down
+            uv = g.uv.reshape(-1, 2)[hit].astype(np.float64)
+            albedo = m.albedo_at(np.column_stack([uv[:, 0], 1.0 - uv[:, 1]]), len(texel))
+
+        def t(x):
+            return torch.as_tensor(np.ascontiguousarray(x), dtype=dtype, device=device)
+
+        n = len(texel)
+        s = shading.Surface(t(g.normal.reshape(-1, 3)[hit]), t(view), t(albedo), t(np.full((n, 1), m.specular)),
+                            t(np.full(n, m.alpha)).clamp(1e-4, 1.0))
+        return hit, position, s, torch.from_numpy(texel)
 
 
-def lobe_visibility(mesh, points: np.ndarray, surface, xi, lam, method: str):
-    """[P, J] visible fraction of each lobe at the surface points (`relight.visibility`).
-
-    "shared" computes it at a subset of the points and interpolates where neighbours agree
-    (`relight.visibility.adaptive`, VIEW_STEP, VIEW_TOLERANCE); the other methods at every point.
-    """
-    import torch
+def _scene_visibility(views: _Views, xi, lam, method: str):
+    """The scene's per-texel table for `method`, cached in SCENE/cache/ when writable."""
+    import os
 
     from relight import visibility
-    from relight.visibility import adaptive
+    from relight.render.shadows import occluder
 
-    occluder = _occluder(mesh)
-    points = torch.as_tensor(points, dtype=torch.float32)
-    normals = surface.normals.detach().cpu()
-    if method == "shared":
-
-        def compute(index):
-            index = torch.as_tensor(index, dtype=torch.int64)
-            return visibility.lobe_visibility(occluder, points[index], normals[index], xi, lam, method="shared")
-
-        v, stats = adaptive.adaptive_visibility(compute, points, normals, len(xi), VIEW_STEP, VIEW_TOLERANCE)
-        log.info("visibility: shared rays at %d of %d points (%d coarse, %d refined), the rest interpolated",
-                 stats.coarse + stats.refined, stats.samples, stats.coarse, stats.refined)  # fmt: skip
-    else:
-        v = visibility.lobe_visibility(occluder, points, normals, xi, lam, method=method)
-    return torch.as_tensor(v, dtype=surface.normals.dtype, device=surface.normals.device)
+    cache = views.scene.root / "cache"
+    if not os.access(views.scene.root, os.W_OK):
+        log.warning("%s: not writable, texel visibility is not cached", views.scene.root)
+        cache = None
+    return visibility.texel_visibility(views.scene.mesh, xi, lam, method=method, cache=cache,
+                                       occluder=occluder(views.mesh))
 
 
 def run(args: argparse.Namespace) -> dict:
     import torch
 
-    from relight.geometry.cameras import read_colmap
-    from relight.geometry.mesh import load_mesh
     from relight.lighting import envmap, fit
     from relight.render import reference, shading
-    from relight.render.scene import Material, Scene, surface
+    from relight.render.scene import Material
+    from relight.render.shadows import occluder, texel_lookup
 
     start = time.perf_counter()
     if args.specular < 0 or not np.isfinite(args.specular):
@@ -203,19 +200,22 @@ def run(args: argparse.Namespace) -> dict:
     device = _device(args.device)
     texture = _texture(args.albedo_texture) if args.albedo_texture else None
     material = Material(_albedo(args.albedo), args.specular, args.alpha, texture)
-    mesh = load_mesh(args.mesh)
-    cameras = read_colmap(args.cameras)
     stems = [Path(p).stem for p in args.light]
     if len(set(stems)) != len(stems):
         raise UserError(f"--light: light names must differ (output folders), got {stems}")
-    scene = Scene(mesh, material)
+    views = _Views(args, material)
+    mesh, cameras = views.mesh, views.cameras
+    t = time.perf_counter()
     lights = [load_light(p) for p in args.light]
+    light_s = time.perf_counter() - t
     vis_method, vis_note = visibility_mode(args.visibility, mesh) if args.method == "sg" else ("rays", None)
     out = Path(args.out)
-    images, precompute_s, relight_s = [], 0.0, []
+    images, first_view_s = [], None
+    seconds = {"visibility": 0.0, "precompute": 0.0, "texel_visibility": 0.0}
+    relight_s, per_light_s = [], []
     left_out = [] if vis_note is None else [vis_note]
     quality = shading.PRESETS[args.quality]
-    lobes = None
+    lobes, table = None, None
     if args.method == "sg":
         xi, lam, amplitudes, union = shading.lobe_union(
             [(lt.axes, lt.sharpness, lt.amplitudes) for lt, _ in lights], quality.energy_tol
@@ -224,50 +224,87 @@ def run(args: argparse.Namespace) -> dict:
         left_out.append(f"energy: {union['energy_left_out_lobes']} lobes below {quality.energy_tol:g} of their light")
         for lt, _ in lights:
             left_out += [f"light: {note}" for note in lt.meta.get("left_out", [])]
+        if views.scene is not None and vis_method != "off":
+            t = time.perf_counter()
+            table = _scene_visibility(views, xi, lam, vis_method)
+            seconds["texel_visibility"] = time.perf_counter() - t
+            left_out.append(f"visibility: per texel of the scene ({len(table[0])} texels, {vis_method}), "
+                            f"gathered by the G-buffers' texel ids")
     else:
         maps = [image if image is not None else fit.render(lt, MC_MAP_HEIGHT, 2 * MC_MAP_HEIGHT).numpy()
                 for lt, image in lights]
         samplers = [reference.EnvironmentSampler(m) for m in maps]
+    fallback_pixels = 0
     for c, camera in enumerate(cameras):
         log.info("view %d/%d: %s", c + 1, len(cameras), camera.name)
-        o, d = camera.pixel_rays()
-        g = scene.trace(o.reshape(-1, 3), d.reshape(-1, 3))
-        alpha = g.hit.reshape(camera.height, camera.width).astype(np.float32)
-        results = []
-        if args.method == "sg":
-            s = surface(g, torch.float32, device)
-            t = time.perf_counter()
-            vis = None if vis_method == "off" else lobe_visibility(mesh, g.position, s, xi, lam, vis_method)
-            transfer = shading.precompute(s, xi, lam, vis, quality)
-            precompute_s += time.perf_counter() - t
-            for k in range(len(lights)):
-                t = time.perf_counter()
-                radiance = shading.relight(transfer, amplitudes[k]).cpu().numpy()
-                relight_s.append(time.perf_counter() - t)
-                results.append(radiance)
-            if c == 0:
-                left_out += transfer.report["left_out"]
-        else:
-            for k in range(len(lights)):
-                image, alpha = reference.render(scene, camera, maps[k], args.spp, seed=c, sampler=samplers[k])
-                results.append(image.reshape(-1, 3)[g.hit])
-        for k, radiance in enumerate(results):
+        hit, position, s, texel = views.view(camera, torch.float32, device)
+        alpha = hit.reshape(camera.height, camera.width).astype(np.float32)
+        name = Path(camera.name).with_suffix(".exr")
+
+        def write(k, radiance, hit=hit, alpha=alpha, camera=camera, name=name):
             rgb = np.zeros((camera.height * camera.width, 3), np.float32)
-            rgb[g.hit] = radiance
-            name = Path(camera.name).with_suffix(".exr")
+            rgb[hit] = radiance
             path = out / name if len(lights) == 1 else out / stems[k] / name
             rgba = np.concatenate([rgb.reshape(camera.height, camera.width, 3), alpha[..., None]], -1)
             envmap.write(path, rgba)  # linear RGBA EXR, atomically
             images.append(str(path))
+
+        if args.method == "sg":
+            t = time.perf_counter()
+            vis = None
+            if table is not None:
+                points = torch.as_tensor(position, dtype=torch.float32)
+                normals = s.normals.detach().cpu()
+
+                def at_pixels(index, points=points, normals=normals):
+                    from relight import visibility
+
+                    return visibility.lobe_visibility(occluder(mesh), points[index], normals[index], xi, lam,
+                                                      method=vis_method)
+
+                vis, missing = texel_lookup(table, texel, at_pixels)
+                vis = vis.to(dtype=s.normals.dtype, device=s.normals.device)
+                fallback_pixels += missing
+            elif vis_method != "off":
+                vis = lobe_visibility(mesh, position, s, xi, lam, vis_method)
+            seconds["visibility"] += time.perf_counter() - t
+            t = time.perf_counter()
+            transfer = shading.precompute(s, xi, lam, vis, quality)
+            seconds["precompute"] += time.perf_counter() - t
+            for k in range(len(lights)):
+                t = time.perf_counter()
+                radiance = shading.relight(transfer, amplitudes[k]).cpu().numpy()
+                relight_s.append(time.perf_counter() - t)
+                write(k, radiance)
+                per_light_s.append(time.perf_counter() - t)
+                first_view_s = first_view_s or time.perf_counter() - start
+            if c == 0:
+                left_out += transfer.report["left_out"]
+        else:
+            for k in range(len(lights)):
+                t = time.perf_counter()
+                image, _ = reference.render(views.tracer, camera, maps[k], args.spp, seed=c, sampler=samplers[k])
+                write(k, image.reshape(-1, 3)[hit])
+                per_light_s.append(time.perf_counter() - t)
+                first_view_s = first_view_s or time.perf_counter() - start
+    if fallback_pixels:
+        left_out.append(f"visibility: {fallback_pixels} pixels on texels outside the atlas's samples, computed there")
+    sg = args.method == "sg"
     return {
         "images": images,
         "method": args.method,
-        "quality": args.quality if args.method == "sg" else None,
-        "visibility": vis_method if args.method == "sg" else "rays",
+        "source": "scene" if views.scene is not None else "mesh",
+        "quality": args.quality if sg else None,
+        "visibility": vis_method if sg else "rays",
         "spp": args.spp if args.method == "mc" else None,
         "time_s": time.perf_counter() - start,
-        "precompute_s": precompute_s / len(cameras) if args.method == "sg" else None,
+        "first_image_s": first_view_s,
+        "light_load_s": light_s,
+        "texel_visibility_s": seconds["texel_visibility"] if sg else None,
+        "visibility_s": seconds["visibility"] / len(cameras) if sg and cameras else None,
+        "precompute_s": seconds["precompute"] / len(cameras) if sg and cameras else None,
         "relight_s_per_light": float(np.mean(relight_s)) if relight_s else None,
+        "image_s_per_light": float(np.mean(per_light_s)) if per_light_s else None,
         "lobes": lobes,
         "lights": len(lights),
         "views": len(cameras),
@@ -276,9 +313,9 @@ def run(args: argparse.Namespace) -> dict:
 
 
 def summarize(result: dict) -> str:
-    timing = (
-        f"precompute {result['precompute_s']:.2f} s/view, relight {result['relight_s_per_light']:.3f} s/light"
-        if result["method"] == "sg"
-        else f"{result['spp']} spp"
-    )
+    if result["method"] == "sg":
+        timing = (f"visibility {result['visibility_s']:.2f} s/view, precompute {result['precompute_s']:.2f} s/view, "
+                  f"relight {1e3 * result['relight_s_per_light']:.1f} ms/light")
+    else:
+        timing = f"{result['spp']} spp"
     return f"{len(result['images'])} images ({result['method']}, {timing}) in {result['time_s']:.1f} s"

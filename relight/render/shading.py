@@ -735,8 +735,9 @@ def relight(
     value = albedo * d if d is not None else mu.new_zeros(len(surface), 1)
     if s is not None:
         value = value + specular * s
-    channels = torch.broadcast_shapes(mu.shape[-1:], albedo.shape[-1:], specular.shape[-1:])
-    return value.expand(-1, *channels)
+    # max of the channel counts (each 1 or C): torch.broadcast_shapes imports sympy on first use (~1 s)
+    channels = max(mu.shape[-1], albedo.shape[-1], specular.shape[-1])
+    return value.expand(-1, channels)
 
 
 def shade(
