@@ -279,7 +279,7 @@ def end_to_end(args: argparse.Namespace) -> dict:
             ours = _read_rgba(first["images"][0])
             log.info("%s: relight render %.1f s", material, first_s)
             again, _ = call(further, tmp / material / "further") if further else (None, None)
-            scene = sc.Scene(mesh, sc.Material(**m))
+            scene = sc.ShadedMesh(mesh, sc.Material(**m))
             t = time.perf_counter()
             ref = mitsuba_render(scene, camera, image, args.e2e_ref_spp, seed=11)
             ref_s = time.perf_counter() - t
@@ -383,7 +383,7 @@ def run(args: argparse.Namespace) -> dict:
         full_xi, full_lam, _, _ = shading.lobe_union([(light.axes, light.sharpness, light.amplitudes)])
         vis_method, _ = visibility_mode("auto", mesh)
         o, d = camera.pixel_rays()
-        g = sc.Scene(mesh, sc.Material()).trace(o.reshape(-1, 3), d.reshape(-1, 3))
+        g = sc.ShadedMesh(mesh, sc.Material()).trace(o.reshape(-1, 3), d.reshape(-1, 3))
         t = time.perf_counter()
         V_full = None if vis_method == "off" else lobe_visibility(
             mesh, g.position, sc.surface(g), full_xi, full_lam, "rays")
@@ -391,7 +391,7 @@ def run(args: argparse.Namespace) -> dict:
         for material in args.materials.split(","):
             params = dict(MATERIALS[material])
             texture = _checker() if material == "textured" else None
-            scene = sc.Scene(mesh, sc.Material(texture=texture, **params))
+            scene = sc.ShadedMesh(mesh, sc.Material(texture=texture, **params))
             o, d = camera.pixel_rays()
             g = scene.trace(o.reshape(-1, 3), d.reshape(-1, 3))
             t = time.perf_counter()

@@ -150,7 +150,7 @@ def run(args: argparse.Namespace) -> dict:
     from relight.geometry.mesh import load_mesh
     from relight.lighting.fit import level_lobes
     from relight.render import shadows as render_cli
-    from relight.render.scene import Material, Scene
+    from relight.render.scene import Material, ShadedMesh
     from relight.visibility import Occluder, adaptive, culling, lobe_visibility, subsample, texel_visibility
     from relight.visibility.occluder import DEFAULT_RESOLUTION
     from relight.visibility.shared import DEFAULT_RAY_NSIDE
@@ -220,7 +220,7 @@ def run(args: argparse.Namespace) -> dict:
             "unoccluded": skip.unoccluded, "occluded_fraction": skip.occluded_fraction,
         })  # fmt: skip
         if args.view_size > 0:
-            views.append(_view_stage(args, path.stem, mesh, occluder, xi, lam, rows, render_cli, Material, Scene, log))
+            views.append(_view_stage(args, path.stem, mesh, occluder, xi, lam, rows, render_cli, Material, ShadedMesh, log))
         if args.texels > 0:
             texel_rows.append(_texel_stage(args, path.stem, mesh, xi, lam, rng, rows, log, parametrize, texel_visibility, adaptive))
     ball = trimesh.creation.icosphere(subdivisions=4)
@@ -246,7 +246,7 @@ def run(args: argparse.Namespace) -> dict:
     return result
 
 
-def _view_stage(args, mesh_name, mesh, occluder, xi, lam, rows, render_cli, Material, Scene, log) -> dict:
+def _view_stage(args, mesh_name, mesh, occluder, xi, lam, rows, render_cli, Material, ShadedMesh, log) -> dict:
     """Time and error of visibility for one view's surface points (module notes)."""
     import numpy as np
     import torch
@@ -255,7 +255,7 @@ def _view_stage(args, mesh_name, mesh, occluder, xi, lam, rows, render_cli, Mate
 
     camera = _camera(mesh, args.view_size)
     o, d = camera.pixel_rays()
-    g = Scene(mesh, Material()).trace(o.reshape(-1, 3), d.reshape(-1, 3))
+    g = ShadedMesh(mesh, Material()).trace(o.reshape(-1, 3), d.reshape(-1, 3))
     points = torch.tensor(g.position, dtype=torch.float32)
     normals = torch.tensor(g.ns, dtype=torch.float32)
     count = len(points)

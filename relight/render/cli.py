@@ -109,7 +109,7 @@ class _Views:
 
     def __init__(self, args, material):
         from relight.geometry.cameras import read_colmap
-        from relight.render.scene import Scene
+        from relight.render.scene import ShadedMesh
 
         self.material, self.scene = material, None
         if args.scene is not None:
@@ -123,8 +123,11 @@ class _Views:
                 log.info("albedo texture %s² ≠ the atlas %d²: looked up bilinearly at the atlas UVs",
                          "×".join(map(str, material.texture.shape[:2])), r)
             # the Monte Carlo renderer reads UVs as OBJ (v up): the atlas's v runs down
-            mc_mesh = self.mesh.copy()
-            mc_mesh.visual.uv = np.column_stack([self.scene.mesh.uv[:, 0], 1.0 - self.scene.mesh.uv[:, 1]])
+            import trimesh
+
+            a = self.scene.mesh
+            mc_mesh = trimesh.Trimesh(a.vertices, a.faces, vertex_normals=a.normals, process=False,
+                                      visual=trimesh.visual.TextureVisuals(uv=np.column_stack([a.uv[:, 0], 1.0 - a.uv[:, 1]])))
         else:
             from relight.geometry.mesh import load_mesh
 
@@ -132,7 +135,7 @@ class _Views:
                 raise UserError("--cameras: required with --mesh")
             self.mesh = mc_mesh = load_mesh(args.mesh)
             self.cameras = read_colmap(args.cameras)
-        self.tracer = Scene(mc_mesh, material)
+        self.tracer = ShadedMesh(mc_mesh, material)
 
     def view(self, camera, dtype, device):
         """(hit [H·W] bool, positions [M, 3], `shading.Surface` of the M hits, texel ids [M] or None)."""

@@ -94,7 +94,7 @@ def _power(a: Tensor, b: Tensor) -> Tensor:
 
 
 def shade_points(scene, g, sampler: EnvironmentSampler, generator: torch.Generator) -> Float[Tensor, "M 3"]:
-    """One two-strategy MIS sample of direct light at each G-buffer point `g` (`scene.GBuffer`)."""
+    """One two-strategy MIS sample of direct light at each G-buffer point `g` (`scene.SurfaceHits`)."""
     m = len(g.position)
     if m == 0:
         return torch.zeros(0, 3, dtype=torch.float64)
@@ -136,7 +136,7 @@ def render(
     sampler: EnvironmentSampler | None = None,
     progress: bool = False,
 ) -> tuple[Float[np.ndarray, "H W 3"], Float[np.ndarray, "H W"]]:
-    """Direct illumination of `scene` (`relight.render.scene.Scene`) seen by `camera` under the
+    """Direct illumination of `scene` (`relight.render.scene.ShadedMesh`) seen by `camera` under the
     lat-long map `image`: (radiance [H, W, 3], coverage [H, W]), float32.
 
     Without `jitter` every sample goes through the pixel centre (the points the SG renderer

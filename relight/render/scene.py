@@ -1,5 +1,11 @@
-"""Scenes for the renderers: a mesh with smooth normals and a DEFAULT-BRDF material, primary
-hits per view (the G-buffer of a camera), and the procedural demo scene (mesh + HDR sky).
+"""What the renderers shade: a mesh with smooth normals and a DEFAULT-BRDF material
+(`ShadedMesh`), the surface it shows along rays (`SurfaceHits`: per view, the primary hits of
+its pixel rays), and the procedural demo scene (mesh + HDR sky).
+
+Not to be confused with the scene *folder* of `relight reconstruct` (`relight.geometry.scene.Scene`)
+and its per-view G-buffers (`relight.geometry.gbuffer.GBuffer`: hits, faces, texel ids, no
+material); `relight render --scene` reads those. `Scene` and `GBuffer` here are the old names
+of `ShadedMesh` and `SurfaceHits`, kept for callers outside the renderer.
 
 Shading normals are trimesh's area-weighted vertex normals interpolated by the barycentrics of
 the hit; every renderer (SG, Monte Carlo, the Mitsuba cross-check) receives the same ones.
@@ -18,7 +24,7 @@ from jaxtyping import Float
 
 from relight.errors import UserError
 
-__all__ = ["GBuffer", "Material", "Scene", "demo_cameras", "demo_mesh", "demo_sky", "surface"]
+__all__ = ["GBuffer", "Material", "Scene", "ShadedMesh", "SurfaceHits", "demo_cameras", "demo_mesh", "demo_sky", "surface"]
 
 
 @dataclass(frozen=True)
@@ -48,7 +54,7 @@ class Material:
 
 
 @dataclass
-class GBuffer:
+class SurfaceHits:
     """Surface samples of a set of rays: `hit [N]`, and for the hits (M of them) `position`,
     geometric normal `ng`, shading normal `ns`, `view` ωo (unit, towards the eye) `[M, 3]`,
     `albedo [M, 3]`, `specular [M]`, `alpha [M]` (float64 numpy)."""
@@ -62,14 +68,14 @@ class GBuffer:
     specular: np.ndarray
     alpha: np.ndarray
 
-    def repeat(self, count: int) -> "GBuffer":
+    def repeat(self, count: int) -> "SurfaceHits":
         """The hits repeated `count` times (for several samples per point in one batch)."""
         fields = ("position", "ng", "ns", "view", "albedo", "specular", "alpha")
         tiled = {f: np.concatenate([getattr(self, f)] * count) for f in fields}
-        return GBuffer(hit=np.tile(self.hit, count), **tiled)
+        return SurfaceHits(hit=np.tile(self.hit, count), **tiled)
 
 
-class Scene:
+class ShadedMesh:
     """A triangle mesh (`trimesh.Trimesh`) with one material, and its Embree ray caster."""
 
     def __init__(self, mesh, material: Material):
@@ -85,8 +91,8 @@ class Scene:
         uv = getattr(mesh.visual, "uv", None)
         self.uv = None if uv is None else np.asarray(uv, dtype=np.float64)
 
-    def trace(self, origins: Float[np.ndarray, "N 3"], directions: Float[np.ndarray, "N 3"]) -> GBuffer:
-        """Closest hits of the rays and the surface there (see `GBuffer`)."""
+    def trace(self, origins: Float[np.ndarray, "N 3"], directions: Float[np.ndarray, "N 3"]) -> SurfaceHits:
+        """Closest hits of the rays and the surface there (see `SurfaceHits`)."""
         hits = self.caster.intersect(origins, directions)
         hit = hits.hit
         d = directions[hit]
@@ -98,7 +104,7 @@ class Scene:
         uv = None if self.uv is None else self.caster.interpolate(sub, self.uv)
         m = self.material
         count = int(hit.sum())
-        return GBuffer(
+        return SurfaceHits(
             hit=hit,
             position=position,
             ng=self.face_normals[sub.face],
@@ -108,6 +114,11 @@ class Scene:
             specular=np.full(count, m.specular),
             alpha=np.full(count, m.alpha),
         )
+
+
+# the old names (module notes)
+Scene = ShadedMesh
+GBuffer = SurfaceHits
 
 
 # --- the procedural demo scene ------------------------------------------------------------------
@@ -170,8 +181,8 @@ def demo_cameras(count: int = 2, size: int = 128, distance: float = 3.2):
     return cameras
 
 
-def surface(g: GBuffer, dtype=None, device=None):
-    """The G-buffer's points as a `relight.render.shading.Surface` (torch, float32 default)."""
+def surface(g: SurfaceHits, dtype=None, device=None):
+    """The hits as a `relight.render.shading.Surface` (torch, float32 default)."""
     import torch
 
     from relight.render.shading import Surface

@@ -11,41 +11,39 @@ Outgoing radiance at a point (normal n, view ωo) under an SG light `L = Σ_j G(
   integral is clipped at the horizon (`sg.hemisphere_integral`): the warped lobe of a grazing
   view leaks half its mass below the horizon, where the ground of an outdoor map is bright.
 - Exact route where SG products fail: GGX's power-law tail and its core are what 2–4
-  Gaussians miss most (`relight.brdf` bench), and a bright compact light — the sun, a lamp —
-  shows exactly that error as a highlight. A (point, light lobe) pair whose light lobe is much
-  sharper than the slice is there takes the *exact* GGX slice, integrated over the light lobe
-  by a ring rule on the light lobe: 4 nodes, or 4 × 8 where the lobe is less than
-  `EXACT_FINE_RATIO` × sharper than the slice (`_sharpness_ratio`). "Much sharper": λ_j ≥
-  `exact_ratio` × the slice's local sharpness at the lobe (1/α² at the mirror direction,
-  falling as 4/θ² into the tail). Exact pairs are culled only below the
-  horizon, not by the tail: a sun deep in it still counts. On the demo pebble (48², MC
-  1024 spp) this took GGX α 0.1 from 11.3 % to 0.9 % and α 0.3 from 5.7 % to 0.9 %, the
-  level of the light fit and the reference's noise; one glossy point (n = +Y, view 40°,
-  α 0.1) under the demo sky is within 0.7 % of brute-force quadrature, where SG products
-  alone give half its radiance. The SG lobes still carry the pairs near the slice's core.
+  Gaussians miss most, and a bright compact light — the sun, a lamp — shows exactly that
+  error as a highlight. A (point, light lobe) pair whose light lobe is much sharper than the
+  slice is there takes the *exact* GGX slice, integrated over the light lobe by a ring rule
+  on the light lobe: 4 nodes, or 4 × 8 where the lobe is less than `EXACT_FINE_RATIO` ×
+  sharper than the slice (`_sharpness_ratio`). "Much sharper": λ_j ≥ `exact_ratio` × the
+  slice's local sharpness at the lobe (1/α² at the mirror direction, falling as 4/θ² into
+  the tail). Exact pairs are culled only below the horizon, not by the tail: a sun deep in it
+  still counts. The SG lobes still carry the pairs near the slice's core.
 - Oblique views (`Quality.oblique_cos`, on in `high`): beyond it the isotropic SG lobes miss
   the slice, squeezed by cos θo across the plane of incidence and clipped at the horizon. The
   pairs left to them (light lobes broader than `exact_ratio` × the slice) are integrated on
   nodes that follow the slice instead (`_slice_specular`: 8 × 8 visible-normal samples per
   point, where the slice over the density is Smith's G1, at midpoints in √(1 − u₁) so that
   they reach the tail), and the fine-rule ratio of the exact pairs counts the squeeze
-  (× cos²θo). bench brdf (20 maps, K = 3, views ≤ 70°, 8 azimuths, worst map): `high` α 0.1
-  1.9 %, 0.2 2.3 %, 0.4 2.6 %, 0.8 2.0 %; `default`, without the route, 8.5 / 7.1 / 3.0 /
-  2.0 % (aristea_wreck_puresky, a pure sky, and drachenfels_cellar at 70°). On those worst
-  maps the route in `default` gives ≤ 2.3 % at α 0.1–0.4, but costs 1.8× its precompute
-  (the demo's 256² view: 9.6 → 17–18 s, against a 10 s target), hence only in `high`
-  (58 → 22 s there with the cheaper route): its cost is the oblique points × lobes × 64
-  nodes plus the squeezed pairs' fine rule (14–18 % of pairs instead of 3–5 %).
+  (× cos²θo). Only in `high`: it costs about twice the precompute.
 - Visibility `V [P, J]` is the visible fraction of light lobe j at each point (from
   `relight.visibility`), i.e. the triple product in the per-lobe form; None means unoccluded.
+The measurements behind these choices (errors against quadrature and Monte Carlo, costs) are
+in experiments/results/render_shading_notes.md and the `relight bench brdf` / `render` results.
 
-Precompute/relight split. Everything except the light amplitudes — BRDF lobes, visibility,
-the per-pair integrals — depends only on the geometry, the view, α and the light's lobe *basis*
-(axes, sharpness). `precompute` evaluates the unit-amplitude responses once (a `Transfer`);
-`relight` then costs one small matrix product per block: `albedo ⊙ (D μ) + specular ⊙ (S μ)`.
-Fitted lights share their HEALPix grid, so many maps relight one precompute (`lobe_union`).
-`shade` is precompute + relight in one call and is differentiable in everything: light axes,
-sharpness and amplitudes, albedo, specular, α and visibility.
+Plan and evaluation. Everything except the light amplitudes and the albedo/specular weights —
+BRDF lobes, visibility, the per-pair integrals — depends only on the geometry, the view, α and
+the light's lobe *basis* (axes, sharpness). `plan` makes the detached choices once (blocks,
+culling, exact and oblique routes, which blocks need the visibility multiply: a `Plan`);
+`evaluate(plan, surface, xi, lam, V)` computes the differentiable unit-amplitude responses on
+it (a `Transfer`), for per-point α `[P]`, so materials can change every step without a new
+plan; `precompute` is the two in one call. `relight(transfer, mu, albedo, specular)` then
+costs one batched product per term on the packed transfer (`relight.render.packed`):
+`albedo ⊙ (D μ) + specular ⊙ (S μ)`, with per-point albedo `[P, C]` and specular `[P]` or
+`[P, C]` (default: the surface's). Fitted lights share their HEALPix grid, so many maps
+relight one precompute (`lobe_union`). `shade` is precompute + relight in one call and is
+differentiable in everything: light axes, sharpness and amplitudes, albedo, specular, α and
+visibility.
 
 Adaptivity (all governed by the tolerances of a `Quality` preset, all reported in
 `Transfer.report`):
@@ -385,18 +383,14 @@ def _sharpness_ratio(xi: Tensor, lam: Tensor, mirror: Tensor, alpha: Tensor) -> 
     Around the mirror direction the GGX slice falls like (1 + θ²/(4α²))⁻² (D's Cauchy-squared
     in θ ≈ 2θ_h), whose log-curvature — the slice's local sharpness — is λ_B / (1 + λ_B θ²/4)
     with λ_B = 1/α²: λ_B at the core, 4/θ² in the power-law tail. A pair goes exact where the
-    ratio is ≥ `exact_ratio`; a broad lobe qualifies only far into the tail (a pure sky, α 0.1,
-    view 70°: 15.7 % → 4.9 % against the exact slice with 4 nodes). The tail is not culled: a
-    sun 10⁴ × the sky at 10⁻⁴ of the slice's peak still counts (the amplitudes are unknown
-    here), and on the demo sky a 10⁻³ tail cull lost half of a glossy point's radiance.
+    ratio is ≥ `exact_ratio`; a broad lobe qualifies only far into the tail. The tail is not
+    culled: a sun 10⁴ × the sky at 10⁻⁴ of the slice's peak still counts (the amplitudes are
+    unknown here).
 
     The ratio also picks the ring rule: the slice varies across a lobe only ~4× sharper than
-    it, where 4 nodes miss by several % (bench brdf, worst map, α 0.1 at view 70°: 14.7 % with
-    4 nodes, 1.7–1.9 % with 3 × 12 or 3 × 8 nodes below a ratio of 16, no better below 64 or
-    256; two radial nodes left 1.4–1.6 % on level-3 lobes where three leave 0.4 %; at oblique
-    views three left brown_photostudio_01 at 60° at 3.6–4.0 % where four leave 0.5 %), so
-    pairs below `EXACT_FINE_RATIO` take `EXACT_FINE`, pair by pair (per block column, the
-    rule would cover 4× more pairs than need it)."""
+    it, where 4 nodes miss by several %, so pairs below `EXACT_FINE_RATIO` take `EXACT_FINE`,
+    pair by pair (per block column, the rule would cover 4× more pairs than need it). The
+    measurements behind both: experiments/results/render_shading_notes.md."""
     core = 1.0 / alpha.square()[:, None]  # [p, 1]
     theta = torch.acos((mirror @ xi.T).clamp(-1.0, 1.0))  # [p, J]
     spread = 1.0 + core * theta.square() / 4.0

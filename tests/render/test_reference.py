@@ -35,7 +35,7 @@ def test_environment_sampler_pdf_and_integral():
 
 
 def test_furnace_diffuse_convex_mesh_reflects_its_albedo():
-    scene = sc.Scene(sc.demo_mesh(3), sc.Material((0.6, 0.5, 0.4), 0.0, 0.3))
+    scene = sc.ShadedMesh(sc.demo_mesh(3), sc.Material((0.6, 0.5, 0.4), 0.0, 0.3))
     camera = sc.demo_cameras(1, 24)[0]
     image, cover = reference.render(scene, camera, np.ones((16, 32, 3), np.float32), 32)
     mean = image[cover > 0].mean(0)
@@ -48,7 +48,7 @@ def _view(scene, camera):
 
 
 def test_sg_diffuse_agrees_with_the_reference_under_a_sunny_sky():
-    scene = sc.Scene(sc.demo_mesh(3), sc.Material((0.6, 0.5, 0.4), 0.0, 0.3))
+    scene = sc.ShadedMesh(sc.demo_mesh(3), sc.Material((0.6, 0.5, 0.4), 0.0, 0.3))
     camera = sc.demo_cameras(1, 24)[0]
     sky = sc.demo_sky(64)
     light = fit.fit(torch.from_numpy(sky), levels=3)
@@ -66,7 +66,7 @@ def test_shadowed_path_with_ray_visibility_matches_the_reference():
     ground = trimesh.creation.box(extents=(6.0, 0.1, 6.0))
     ground.apply_translation((0.0, -0.9, 0.0))
     mesh = trimesh.util.concatenate([sc.demo_mesh(3), ground])
-    scene = sc.Scene(mesh, sc.Material((0.5, 0.5, 0.5), 0.0, 0.3))
+    scene = sc.ShadedMesh(mesh, sc.Material((0.5, 0.5, 0.5), 0.0, 0.3))
     camera = sc.demo_cameras(1, 32, distance=4.5)[0]
     full = sc.demo_sky(64, sun_radiance=2000.0, sun_radius_deg=3.0)
     sky = np.where(full > 1e3, full, 0.0).astype(np.float32)  # the sun alone: hard shadows
@@ -97,7 +97,7 @@ def shadowed_glossy():
     ground = trimesh.creation.box(extents=(6.0, 0.1, 6.0))
     ground.apply_translation((0.0, -0.9, 0.0))
     mesh = trimesh.util.concatenate([sc.demo_mesh(3), ground])
-    scene = sc.Scene(mesh, sc.Material((0.5, 0.5, 0.5), 0.3, 0.3))
+    scene = sc.ShadedMesh(mesh, sc.Material((0.5, 0.5, 0.5), 0.3, 0.3))
     camera = sc.demo_cameras(1, 16, distance=4.5)[0]  # ~170 points: the cone tracer's cost
     sky = sc.demo_sky(64, sun_radiance=300.0, sun_radius_deg=5.0)
     light = fit.fit(torch.from_numpy(sky), levels=2)
@@ -126,7 +126,7 @@ def test_reference_agrees_with_mitsuba():
     pytest.importorskip("mitsuba")
     from relight.bench.render import mitsuba_render
 
-    scene = sc.Scene(sc.demo_mesh(3), sc.Material((0.4, 0.3, 0.2), 0.5, 0.3))
+    scene = sc.ShadedMesh(sc.demo_mesh(3), sc.Material((0.4, 0.3, 0.2), 0.5, 0.3))
     camera = sc.demo_cameras(1, 24)[0]
     sky = sc.demo_sky(64, sun_radiance=50.0, sun_radius_deg=4.0)
     theirs = mitsuba_render(scene, camera, sky, 256)
@@ -144,7 +144,7 @@ def test_reference_agrees_with_mitsuba_under_a_tiny_sun_near_the_zenith():
     pytest.importorskip("mitsuba")
     from relight.bench.render import mitsuba_render
 
-    scene = sc.Scene(sc.demo_mesh(3), sc.Material((0.5, 0.5, 0.5), 0.0, 0.3))
+    scene = sc.ShadedMesh(sc.demo_mesh(3), sc.Material((0.5, 0.5, 0.5), 0.0, 0.3))
     camera = sc.demo_cameras(1, 24)[0]
     sky = sc.demo_sky(64, sun_elevation_deg=82.0, sun_radiance=2.0e4, sun_radius_deg=2.0)
     theirs = mitsuba_render(scene, camera, sky, 256)

@@ -45,3 +45,14 @@ def test_bench_visibility_missing_mesh_is_a_user_error(tmp_path, capsys):
     assert main(["bench", "visibility", "--out", str(tmp_path), "--meshes", str(tmp_path / "none.obj")]) == 2
     assert "none.obj" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
+
+
+def test_render_end_to_end_equal_error_interpolation():
+    """`bench render --end-to-end`: Mitsuba's time at our error, log-log between the bracketing spp."""
+    from relight.bench.render import _equal_error_time
+
+    # Monte Carlo: error ∝ t^-1/2, so the interpolation is exact on such points
+    points = [(t, 0.4 / t**0.5) for t in (1.0, 4.0, 16.0)]
+    assert abs(_equal_error_time(points, 0.4 / 3.0) - 9.0) < 1e-9
+    assert _equal_error_time(points, 0.01) is None  # not reached: not bracketed
+    assert _equal_error_time(points, 0.5) is None
