@@ -218,6 +218,56 @@ def _read_rgba(path) -> np.ndarray:
         return np.stack([np.asarray(channels[c].pixels, np.float32) for c in "RGBA"], -1)
 
 
+RELIGHT_REPEATS = 20
+
+
+def _relight_op(mesh, camera, material: dict, lights: list[str]) -> dict:
+    """The relight operation alone on the view `relight render` shades (the further lights'
+    basis, shared visibility): packed `shading.relight`, best of `RELIGHT_REPEATS` per light,
+    and the loop over blocks it replaces (one product per block), best of 3."""
+    import torch
+
+    from relight.lighting import fit
+    from relight.render import scene as sc
+    from relight.render import shading, shadows
+
+    q = shading.PRESETS["default"]
+    loaded = [fit.load(p) for p in lights]
+    xi, lam, amplitudes, _ = shading.lobe_union([(lt.axes, lt.sharpness, lt.amplitudes) for lt in loaded], q.energy_tol)
+    o, d = camera.pixel_rays()
+    hits = sc.ShadedMesh(mesh, sc.Material(**material)).trace(o.reshape(-1, 3), d.reshape(-1, 3))
+    s = sc.surface(hits)
+    V = shadows.lobe_visibility(mesh, hits.position, s, xi, lam, "shared")
+    transfer = shading.precompute(s, xi, lam, V, q)
+
+    def loop(mu):
+        mu = mu.float()
+        out = []
+        for blocks in (transfer.diffuse, transfer.specular):
+            acc = mu.new_zeros(len(s), 3)
+            for b in blocks:
+                acc = acc.index_add(0, b.points, b.values @ mu[b.lobes])
+            out.append(acc)
+        return s.albedo * out[0] + s.specular * out[1]
+
+    def best(fn, mu, repeats):
+        fn(mu)
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            fn(mu)
+            times.append(time.perf_counter() - t)
+        return min(times)
+
+    packed = [best(lambda mu: shading.relight(transfer, mu), mu, RELIGHT_REPEATS) for mu in amplitudes]
+    blocks = [best(loop, mu, 3) for mu in amplitudes]
+    error = max(float((shading.relight(transfer, mu) - loop(mu)).abs().max() / loop(mu).abs().max().clamp_min(1e-30))
+                for mu in amplitudes)
+    return {"relight_op_lobes": len(lam), "relight_op_points": len(s), "relight_packed_best_s": packed,
+            "relight_blocks_best_s": blocks, "relight_packed_vs_blocks_max_rel": error,
+            "packed_entries": transfer.report["packed_entries"]}
+
+
 def end_to_end(args: argparse.Namespace) -> dict:
     """`relight render` end to end against Mitsuba 3 at equal error (module notes)."""
     import os
@@ -279,6 +329,7 @@ def end_to_end(args: argparse.Namespace) -> dict:
             ours = _read_rgba(first["images"][0])
             log.info("%s: relight render %.1f s", material, first_s)
             again, _ = call(further, tmp / material / "further") if further else (None, None)
+            op = _relight_op(mesh, camera, m, further) if further else {}
             scene = sc.ShadedMesh(mesh, sc.Material(**m))
             t = time.perf_counter()
             ref = mitsuba_render(scene, camera, image, args.e2e_ref_spp, seed=11)
@@ -311,7 +362,8 @@ def end_to_end(args: argparse.Namespace) -> dict:
                     "light_load_s", "visibility_s", "precompute_s", "relight_s_per_light", "image_s_per_light")},
                 "further_relight_s": further_light_s,
                 "further_image_s": again["image_s_per_light"] if again else None,
-                "further_lights": len(further), "mitsuba_ref_spp": args.e2e_ref_spp, "mitsuba_ref_s": ref_s,
+                "further_lights": len(further), "further_lobes": again["lobes"] if again else None, **op,
+                "mitsuba_ref_spp": args.e2e_ref_spp, "mitsuba_ref_s": ref_s,
                 "mitsuba_ref_noise_estimate": ref_noise, "mitsuba_sweep": sweep, "mitsuba_equal_error_s": equal,
                 "first_ratio": (equal / first_s) if equal else None,
                 "further_speedup": (equal / further_light_s) if equal and further_light_s else None,
@@ -345,6 +397,16 @@ def end_to_end(args: argparse.Namespace) -> dict:
             f"{sweep} | {eq} | {r['first_ratio'] or float('nan'):.2f} | "
             f"{1e3 * (r['further_relight_s'] or float('nan')):.1f} | {1e3 * (r['further_image_s'] or float('nan')):.1f} | "
             f"{r['further_speedup'] or float('nan'):.0f}× |")
+    lines += ["", f"The relight operation alone (the further lights' basis, on the same view and visibility): packed "
+              f"`shading.relight` best of {RELIGHT_REPEATS}, against the loop over blocks it replaces (best of 3):", "",
+              "| material | points | lobes | packed entries | packed relight (ms per light) | block loop (ms per light) "
+              "| speed-up | max rel. difference |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if "relight_packed_best_s" in r:
+            p, b = r["relight_packed_best_s"], r["relight_blocks_best_s"]
+            lines.append(f"| {r['material']} | {r['relight_op_points']} | {r['relight_op_lobes']} | {r['packed_entries']} | "
+                         f"{', '.join(f'{1e3 * x:.1f}' for x in p)} | {', '.join(f'{1e3 * x:.0f}' for x in b)} | "
+                         f"{np.mean(b) / np.mean(p):.0f}× | {r['relight_packed_vs_blocks_max_rel']:.1e} |")
     lines += ["", "Mitsuba reference noise (extrapolated 1/√spp from the sweep's last point): " + ", ".join(
         f"{r['material']} {100 * r['mitsuba_ref_noise_estimate']:.2f} %" for r in rows) + ".", ""]
     markdown = "\n".join(lines) + "\n"
