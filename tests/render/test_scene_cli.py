@@ -115,3 +115,13 @@ def test_texel_visibility_is_cached_in_the_scene_and_matches_per_view_shadows(in
         assert darkened > 0.02
         # texel centres against the view's own surface points: the same shadows to a few %
         assert abs(a[..., :3][hit].sum() / view[..., :3][hit].sum() - 1) < 0.03
+
+
+def test_bad_scene_or_missing_cameras_exit_2_with_one_line(inputs, tmp_path, capsys):
+    root, _, _ = inputs
+    for args in (["--scene", str(tmp_path / "nothing")], ["--mesh", str(root / "pebble" / "mesh.ply")]):
+        capsys.readouterr()
+        status = cli.main(["render", *args, "--light", str(root / "sky.exr"), "--out", str(tmp_path / "out")])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert status == 2 and len(err) == 1 and "Traceback" not in err[0], err
+    assert not (tmp_path / "out").exists()
