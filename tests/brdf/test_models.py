@@ -52,7 +52,8 @@ def view_at(theta_deg, n=None):
 
 @pytest.fixture(scope="module")
 def mi():
-    mitsuba = pytest.importorskip("mitsuba")
+    import mitsuba
+
     mitsuba.set_variant("scalar_rgb")
     return mitsuba
 

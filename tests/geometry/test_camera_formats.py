@@ -51,7 +51,8 @@ def test_colmap_text_round_trip(tmp_path):
 
 
 def test_colmap_binary_model_reads_the_same(tmp_path):
-    pycolmap = pytest.importorskip("pycolmap")
+    import pycolmap
+
     cameras = _random_cameras()
     write_colmap(cameras, tmp_path / "text")
     model = pycolmap.Reconstruction(str(tmp_path / "text"))

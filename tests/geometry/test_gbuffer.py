@@ -16,7 +16,8 @@ SPP = 64
 def _mitsuba_aov(mesh: atlas.AtlasMesh, camera):
     """Mitsuba's pixel averages (box filter, SPP samples): coverage [H, W] and, over covered
     samples, position [H, W, 3], shading normal [H, W, 3], uv [H, W, 2]."""
-    mi = pytest.importorskip("mitsuba")
+    import mitsuba as mi
+
     mi.set_variant("scalar_rgb")
     props = mi.Properties()
     # A unit area emitter on the mesh makes the nested path integrator's RGB the coverage.

@@ -131,7 +131,8 @@ def test_lookup_reproduces_pixel_centres_and_wraps():
 
 
 def _mitsuba_envmap(tmp_path, image):
-    mi = pytest.importorskip("mitsuba")
+    import mitsuba as mi
+
     mi.set_variant("scalar_rgb")
     envmap.write(tmp_path / "probe.exr", image)
     emitter = mi.load_dict({"type": "envmap", "filename": str(tmp_path / "probe.exr")})

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import math
 
+import mpmath as mp
 import numpy as np
 import pytest
+import scipy.optimize as so
 import torch
 
 from relight.errors import UserError
@@ -25,7 +27,6 @@ def _angle(a, b):
 
 
 def test_nnls_matches_scipy():
-    so = pytest.importorskip("scipy.optimize")
     rng = np.random.default_rng(0)
     axes, lam = fit.level_lobes(1, 2.0)  # a well-conditioned Gram
     one = torch.ones((), dtype=F64)
@@ -116,7 +117,6 @@ def test_single_pixel_sun_and_seam():
 def test_nnls_reaches_the_optimum_on_the_multilevel_gram(spectral_weight):
     """Default iterations reach scipy's optimum, also with the spectral term, whose normal
     matrix (entries of both signs, nearly redundant directions) converges slowest."""
-    so = pytest.importorskip("scipy.optimize")
     gram = fit._grid_lobes(3, fit.SHARPNESS_C, 100.0, spectral_weight)[2]
     A = gram.double()
     rng = np.random.default_rng(1)
@@ -238,7 +238,6 @@ def test_warm_start_reproduces_the_cold_fit():
 
 @pytest.mark.parametrize("lam", [0.01, 1.0, 7.6, 489.0, 1e5])
 def test_sg_legendre_matches_mpmath(lam):
-    mp = pytest.importorskip("mpmath")
     degrees = [0, 1, 2, 5, 17, 31]
     got = fit._sg_legendre(torch.tensor([lam], dtype=F64), 32)[0]
     for l in degrees:
@@ -317,7 +316,6 @@ def test_spectral_term_reproduces_the_low_order_sh_of_a_band_limited_map():
 
 
 def test_nnls_with_a_mixed_sign_gram_matches_scipy():
-    so = pytest.importorskip("scipy.optimize")
     rng = np.random.default_rng(5)
     B = rng.normal(size=(40, 60))
     A = torch.from_numpy(B @ B.T)  # PSD with entries of both signs, as Gram + spectral term

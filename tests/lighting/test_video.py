@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import json
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -82,7 +83,6 @@ def test_resume_skips_done_frames_and_drops_a_cut_line(tmp_path):
 
 
 def test_video_file_is_srgb_decoded(tmp_path):
-    cv2 = pytest.importorskip("cv2")
     path = tmp_path / "sky.avi"
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (W, H))
     if not writer.isOpened():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import re
 
+import healpy as hp
 import numpy as np
 import pytest
 import torch
@@ -12,7 +13,6 @@ import torch
 from relight.sphere import healpix
 from relight.sphere.directions import frame
 
-hp = pytest.importorskip("healpy")
 
 # The documented axis mapping, written out independently of the module:
 # world x = healpy x, world y = healpy z, world z = −healpy y.

@@ -6,14 +6,14 @@ DESIGN.md: the exporter lowers expm1/log1p/erfc to forms that lose up to 100 % i
 
 from __future__ import annotations
 
+import onnxruntime as ort
+import onnxscript  # noqa: F401  (torch's ONNX exporter needs it)
 import pytest
 import torch
 
 from relight.bench.sphere import stiff_grid
 from relight.sphere import sg
 
-ort = pytest.importorskip("onnxruntime")
-pytest.importorskip("onnxscript")
 
 
 class _Kernels(torch.nn.Module):

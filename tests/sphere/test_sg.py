@@ -5,13 +5,13 @@ from __future__ import annotations
 import itertools
 import math
 
+import mpmath as mp
 import numpy as np
 import pytest
 import torch
 
 from relight.sphere import quadrature, sg
 
-mp = pytest.importorskip("mpmath")
 mp.mp.dps = 40
 
 LAMBDAS = [1e-6, 1e-3, 0.1, 1.0, 10.0, 88.0, 1e3, 1e5, 1e7]

@@ -6,15 +6,15 @@ from __future__ import annotations
 import itertools
 import math
 
+import mpmath
 import numpy as np
 import pytest
+import scipy.special as scipy_special
 import torch
 
 from relight.sphere import sh
 from relight.sphere.quadrature import product_rule
 
-mpmath = pytest.importorskip("mpmath")
-scipy_special = pytest.importorskip("scipy.special")
 
 TILTED_POLE = torch.tensor([0.3, -0.5, 0.8], dtype=torch.float64)
 
@@ -235,7 +235,8 @@ def _complex_to_real(m: int) -> dict[int, complex]:
 
 
 def test_gaunt_matches_sympy():
-    wigner = pytest.importorskip("sympy.physics.wigner")
+    from sympy.physics import wigner
+
     bands = 4
     lm = [(l, m) for l in range(bands) for m in range(-l, l + 1)]
     dense = sh.gaunt(bands).to_dense().numpy()

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 
+import mpmath as mp
 import numpy as np
 import pytest
 import torch
@@ -13,7 +14,6 @@ import torch
 from relight.sphere import quadrature, sg, srbf
 from relight.sphere.srbf import Kernel
 
-mp = pytest.importorskip("mpmath")
 mp.mp.dps = 40
 
 F64 = torch.float64
@@ -413,7 +413,6 @@ def test_invalid_arguments():
 
 @pytest.mark.slow
 def test_stored_sharpness_table_is_reproduced():
-    pytest.importorskip("scipy")
     for kind, n_lobes in [("poisson", 3), ("multiquadric", 2)]:
         fitted = srbf._fit_sharpness_table(kind, n_lobes)
         torch.testing.assert_close(fitted, srbf._sharpness_table(kind, n_lobes), rtol=0, atol=2e-3)

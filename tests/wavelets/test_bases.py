@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import pywt
 import torch
 
 from relight.wavelets import bases
 
-pywt = pytest.importorskip("pywt")
 
 FAMILIES = bases.FAMILIES
 

@@ -11,7 +11,6 @@ import pytest
 from relight.wavelets import bases
 from relight.wavelets.binding import binding_tensor
 
-pytest.importorskip("pywt")
 
 TRIPLES = ["haar", "db2", "db3", "coif1", ("haar", "db2", "db2"), ("db2", "haar", "coif1")]
 VARIANTS = [

@@ -10,7 +10,6 @@ import torch
 from relight.lighting.envmap import directions, solid_angles
 from relight.wavelets import sphere_map
 
-pytest.importorskip("pywt")
 
 
 def random_dirs(n: int, seed: int) -> torch.Tensor:

@@ -11,7 +11,6 @@ from relight.wavelets import bases
 from relight.wavelets.binding import binding_tensor
 from relight.wavelets.triple import product_matrix, shade, triple_product
 
-pytest.importorskip("pywt")
 
 
 def random_images(n: int, res: int, seed: int) -> torch.Tensor:
