@@ -148,7 +148,7 @@ def run(args: argparse.Namespace) -> dict:
     from relight.bench.report import machine, plot_panels, write_results
     from relight.geometry.atlas import parametrize
     from relight.geometry.mesh import load_mesh
-    from relight.lighting.fit import level_lobes
+    from relight.lighting.light import level_lobes
     from relight.render import cli as render_cli
     from relight.render.scene import Material, Scene
     from relight.visibility import Occluder, adaptive, culling, lobe_visibility, subsample, texel_visibility

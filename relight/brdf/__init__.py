@@ -1,6 +1,7 @@
 """Analytic BRDFs (exact references, importance sampling) and their spherical-Gaussian
 approximations. Conventions are in `relight.brdf.models`; the SG construction in
-`relight.brdf.sg_fit`; microfacet pieces in `relight.brdf.microfacet`."""
+`relight.brdf.lobes` (tables fitted by `tools/fit_brdf_lobes.py`); exact
+microfacet pieces and lobe profiles in `relight.brdf.microfacet`."""
 
 from relight.brdf.models import (
     BRDF,

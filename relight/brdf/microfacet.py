@@ -1,4 +1,5 @@
-"""Microfacet pieces: GGX and Beckmann normal distributions, Smith masking, Fresnel, sampling.
+"""Exact BRDF pieces: GGX and Beckmann normal distributions, Smith masking, Fresnel, sampling,
+and the isotropic lobe profiles the SG approximations (`relight.brdf.lobes`) are fitted to.
 
 Every function works in world space with a unit normal `n` and unit directions pointing away
 from the surface (callers normalise). Cosines are `c = n·v`; the squared sine `s² = ‖n × v‖²`
@@ -24,6 +25,7 @@ from relight.sphere.directions import frame, normalize
 
 __all__ = [
     "NDFS",
+    "PROFILES",
     "dot",
     "sin2",
     "reflect",
@@ -36,9 +38,13 @@ __all__ = [
     "ggx_cosine_slice",
     "sample_ggx_visible",
     "sample_around",
+    "cosine_power",
+    "ward_lobe",
+    "profile",
 ]
 
 NDFS = ("ggx", "beckmann")
+PROFILES = ("phong", "ggx", "beckmann", "ward")  # the lobe shapes of `profile`
 
 
 def dot(a: Float[Tensor, "*B 3"], b: Float[Tensor, "*B 3"]) -> Float[Tensor, "*B"]:
@@ -200,3 +206,41 @@ def sample_around(
     phi = 2.0 * math.pi * u1
     local = torch.stack([sin_theta * torch.cos(phi), sin_theta * torch.sin(phi), cos_theta], -1)
     return _to_world(axis, local)
+
+
+def cosine_power(one_minus_t: Float[Tensor, "*B"], exponent: Float[Tensor, "*B"]) -> Float[Tensor, "*B"]:
+    """t^p for t = 1 − one_minus_t > 0, else 0, formed as exp(p log1p(−(1 − t))) so that sharp
+    lobes (p up to 1e6, 1 − t ~ 1e-6) keep their precision."""
+    up = 1.0 - one_minus_t > 0
+    value = torch.exp(exponent * torch.log1p(-torch.where(up, one_minus_t, torch.zeros_like(one_minus_t))))
+    return torch.where(up, value, torch.zeros_like(value))
+
+
+def _tangent2(one_minus_t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """(t > 0 mask, t with non-positive entries replaced by 1, sin² = (1 − t)(1 + t))."""
+    t = 1.0 - one_minus_t
+    up = t > 0
+    return up, torch.where(up, t, torch.ones_like(t)), one_minus_t * (1.0 + t)  # 1 − t², no cancellation
+
+
+def ward_lobe(one_minus_t: Float[Tensor, "*B"], alpha: Float[Tensor, "*B"]) -> Float[Tensor, "*B"]:
+    """Ward's half-vector lobe exp(−tan²θ/α²) at t = cos θ = 1 − one_minus_t; 0 for t ≤ 0."""
+    up, ts, s2 = _tangent2(one_minus_t)
+    value = torch.exp(-s2 / (alpha * alpha * ts * ts))
+    return torch.where(up, value, torch.zeros_like(value))
+
+
+def profile(name: str, param: Tensor, one_minus_t: Tensor) -> Tensor:
+    """An isotropic lobe (unnormalised, as in the BRDF) at 1 − t, t = cos(angle to its axis).
+
+    `name` in PROFILES: "phong" `max(0, t)^p` (param = exponent p); "ggx" and "beckmann" the
+    normal distribution `D(t)`, "ward" `exp(−tan²θ/α²)` (param = α); all 0 for t ≤ 0.
+    `one_minus_t` is taken as given so that sharp profiles keep their precision."""
+    if name == "phong":
+        return cosine_power(one_minus_t, param)
+    if name == "ward":
+        return ward_lobe(one_minus_t, param)
+    if name not in NDFS:
+        raise ValueError(f"profile: expected one of {PROFILES}, got {name!r}")
+    _, _, s2 = _tangent2(one_minus_t)
+    return (ggx_d if name == "ggx" else beckmann_d)(1.0 - one_minus_t, s2, param)

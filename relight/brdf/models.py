@@ -17,7 +17,7 @@ Conventions:
   (such samples carry no value and must be discarded), so it integrates to ≤ 1.
 - `to_sg(n, wo, params, lobes=K)` returns `(xi [*B, L, 3], lam [*B, L], mu [*B, L, C])`:
   L = K lobes (K ∈ 1..4) whose sum approximates the cosine-weighted slice as a function of ωi
-  on the whole sphere (see `relight.brdf.sg_fit` for the construction and grazing behaviour).
+  on the whole sphere (see `relight.brdf.lobes` for the construction and grazing behaviour).
 
 Models (parameters; f):
 - `Lambert` (albedo): albedo/π. Its SG lobes fit the clamped cosine; for SG lighting render it
@@ -52,7 +52,7 @@ from jaxtyping import Float
 from torch import Tensor
 
 from relight.brdf import microfacet as mf
-from relight.brdf import sg_fit
+from relight.brdf import lobes as sg_lobes  # (`lobes` is the lobe count below)
 from relight.errors import UserError
 from relight.sphere import sg
 from relight.sphere.directions import normalize
@@ -124,7 +124,7 @@ def _one_minus_cos_power(u: Tensor, exponent: Tensor) -> Tensor:
 
 def _cosine_power(one_minus_t: Tensor, exponent: Tensor) -> Tensor:
     """t^p for t = 1 − one_minus_t > 0, else 0 (formed as exp(p log1p(−(1−t))))."""
-    return sg_fit.profile("phong", exponent, one_minus_t)
+    return mf.cosine_power(one_minus_t, exponent)
 
 
 class BRDF:
@@ -199,7 +199,7 @@ class Lambert(BRDF):
         n = normalize(n)
         albedo = p["albedo"]
         one = torch.ones(n.shape[:-1], dtype=n.dtype, device=n.device)
-        lam, mu = sg_fit.profile_lobes("phong", one, lobes)
+        lam, mu = sg_lobes.profile_lobes("phong", one, lobes)
         xi = n[..., None, :].expand(*lam.shape, 3)
         return xi, lam, mu[..., None] * albedo[..., None, :] / math.pi
 
@@ -255,10 +255,10 @@ class Phong(BRDF):
         p = self.validate(params)
         n, wo = normalize(n), normalize(wo)
         e = p["exponent"]
-        lam, mu = sg_fit.profile_lobes("phong", e, lobes)
+        lam, mu = sg_lobes.profile_lobes("phong", e, lobes)
         c_o = mf.dot(n, wo)
         r = normalize(mf.reflect(wo, n))
-        xi, lam, factor = sg_fit.times_cosine_power(r[..., None, :].expand(*lam.shape, 3), lam, n, 1.0)
+        xi, lam, factor = sg_lobes.times_cosine_power(r[..., None, :].expand(*lam.shape, 3), lam, n, 1.0)
         scale = _masked((e + 2.0) / (2.0 * math.pi), c_o > 0)[..., None] * mu * factor
         return xi, lam, scale[..., None] * p["specular"][..., None, :]
 
@@ -295,8 +295,8 @@ class _HalfVectorLobe(BRDF):
     def _lobe_sg(self, n, wo, param, lobes):
         """Warped profile lobes: (n, c_o, axes, sharpness, profile amplitudes)."""
         n, wo = normalize(n), normalize(wo)
-        lam_h, mu = sg_fit.profile_lobes(self.profile, param, lobes)
-        r, c, lam = sg_fit.warp(n, wo, lam_h)
+        lam_h, mu = sg_lobes.profile_lobes(self.profile, param, lobes)
+        r, c, lam = sg_lobes.warp(n, wo, lam_h)
         return n, mf.dot(n, wo), r[..., None, :].expand(*lam.shape, 3), lam, mu
 
 
@@ -332,7 +332,7 @@ class BlinnPhong(_HalfVectorLobe):
         p = self.validate(params)
         e = p["exponent"]
         n, c_o, xi, lam, mu = self._lobe_sg(n, wo, e, lobes)
-        xi, lam, factor = sg_fit.times_cosine_power(xi, lam, n, 1.0)
+        xi, lam, factor = sg_lobes.times_cosine_power(xi, lam, n, 1.0)
         scale = _masked(_blinn_phong_norm(e), c_o > 0)[..., None] * mu * factor
         return xi, lam, scale[..., None] * p["specular"][..., None, :]
 
@@ -356,7 +356,7 @@ class Ward(_HalfVectorLobe):
         n, wi, wo, c_i, c_o, up = _geometry(n, wi, wo)
         h = mf.half_vector(wi, wo)
         a = p["alpha"]
-        lobe = sg_fit.profile("ward", a, 0.5 * (n - h).square().sum(-1))
+        lobe = mf.ward_lobe(0.5 * (n - h).square().sum(-1), a)
         cc = torch.where(up, c_i * c_o, torch.ones_like(c_i))
         value = lobe / (4.0 * math.pi * a * a * torch.sqrt(cc))
         return _masked(value, up)[..., None] * p["specular"]
@@ -373,8 +373,8 @@ class Ward(_HalfVectorLobe):
         p = self.validate(params)
         a = p["alpha"]
         n, c_o, xi, lam, mu = self._lobe_sg(n, wo, a, lobes)
-        xi, lam, factor = sg_fit.times_cosine_power(xi, lam, n, 0.5)
-        c = c_o.clamp_min(sg_fit.GRAZING_EPS)
+        xi, lam, factor = sg_lobes.times_cosine_power(xi, lam, n, 0.5)
+        c = c_o.clamp_min(sg_lobes.GRAZING_EPS)
         scale = _masked(1.0 / (4.0 * math.pi * a * a * torch.sqrt(c)), c_o > 0)[..., None] * mu * factor
         return xi, lam, scale[..., None] * p["specular"][..., None, :]
 
@@ -428,16 +428,16 @@ class CookTorrance(_HalfVectorLobe):
         return _beckmann_sample_h(n, p["alpha"], u)
 
     def to_sg(self, n, wo, params: Params, lobes: int = 1) -> SGLobes:
-        """GGX: lobes fitted to the cosine-weighted slice itself (`sg_fit.slice_lobes`), axes in
+        """GGX: lobes fitted to the cosine-weighted slice itself (`lobes.slice_lobes`), axes in
         the plane of incidence, × specular (or Schlick's F at each lobe's half vector).
         Beckmann: warped NDF lobes × specular·F·G1(ωo)²/(4 n·ωo), all taken at the centre
         ωi = r (there n·ωi = n·ωo, and the slice's cosine cancels f's 1/(n·ωi))."""
         p = self.validate(params)
         a = p["alpha"]
-        if self.ndf in sg_fit.SLICE_NDFS:
+        if self.ndf in sg_lobes.SLICE_NDFS:
             return self._slice_sg(n, wo, p, lobes)
         n, c_o, xi, lam, mu = self._lobe_sg(n, wo, a, lobes)
-        c = c_o.clamp_min(sg_fit.GRAZING_EPS)
+        c = c_o.clamp_min(sg_lobes.GRAZING_EPS)
         g1 = self._g1(c, (1.0 - c * c).clamp_min(0.0), a)
         scale = _masked(g1 * g1 / (4.0 * c), c_o > 0)[..., None] * mu
         colour = self._fresnel(p["specular"], c)
@@ -448,7 +448,7 @@ class CookTorrance(_HalfVectorLobe):
         c_o = mf.dot(n, wo)
         s_o = torch.sqrt(mf.sin2(n, wo).clamp_min(torch.finfo(c_o.dtype).tiny))  # no NaN grad at 0
         alpha, theta_o = torch.broadcast_tensors(p["alpha"], torch.atan2(s_o, c_o))
-        angle, lam, mu = sg_fit.slice_lobes(self.ndf, alpha, theta_o, lobes)
+        angle, lam, mu = sg_lobes.slice_lobes(self.ndf, alpha, theta_o, lobes)
         # unit tangent towards the mirror direction (zero at normal view, where the angles are 0)
         t = normalize(c_o[..., None] * n - wo)
         xi = normalize(torch.cos(angle)[..., None] * n[..., None, :] + torch.sin(angle)[..., None] * t[..., None, :])

@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> dict:
     from relight import config as configs
     from relight.intrinsic import io
     from relight.intrinsic.optimise import IntrinsicConfig, decompose
-    from relight.lighting import fit
+    from relight.lighting import light as lights
 
     config = configs.from_args(IntrinsicConfig, args)
     image = io.read_image(args.image, args.encoding)
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> dict:
         "reflectance.png": result.reflectance / max(float(result.reflectance.max()), 1e-12),
         "shading.png": result.shading / max(float(result.shading.max()), 1e-12),
         "normals.png": np.where(mask[..., None], 0.5 * result.normals + 0.5, 0.0),
-        "light.json": json.dumps(fit.to_dict(light), allow_nan=False) + "\n",
+        "light.json": json.dumps(lights.to_dict(light), allow_nan=False) + "\n",
         "config.yaml": yaml.safe_dump(configs.to_dict(config), sort_keys=False),
     })
     log.info("intrinsic: %.1f s, %d iterations -> %s", result.meta["time_s"], result.meta["iterations"], args.out)

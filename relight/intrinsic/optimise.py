@@ -120,7 +120,7 @@ class Decomposition:
     model_shading: Float[np.ndarray, "H W 3"]  # the rendered S(h, L), before `refine`
     normals: Float[np.ndarray, "H W 3"]
     depth: Float[np.ndarray, "H W"]
-    light: object  # relight.lighting.fit.Light
+    light: object  # relight.lighting.light.Light
     meta: dict
 
 
@@ -254,7 +254,7 @@ def decompose(
 
     Sets torch's CPU thread count to `config.threads` (when > 0).
     """
-    from relight.lighting.fit import Light
+    from relight.lighting.light import Light
 
     config = config or IntrinsicConfig()
     start = time.perf_counter()

@@ -8,19 +8,31 @@ import numpy as np
 import pytest
 import torch
 
-from relight.brdf import MODELS, sg_fit
+from relight.brdf import MODELS
+from relight.brdf import lobes as sg_lobes
 from relight.brdf._sg_tables import SLICE_TABLES, TABLES
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "hdri"
 
 
-@pytest.mark.parametrize("name", list(sg_fit.PROFILES))
+def _fitter():
+    """tools/fit_brdf_lobes.py (a script, not part of the package)."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[2] / "tools" / "fit_brdf_lobes.py"
+    spec = importlib.util.spec_from_file_location("fit_brdf_lobes", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("name", list(sg_lobes.PROFILES))
 @pytest.mark.parametrize("lobes", [1, 2, 3, 4])
 def test_tables_are_smooth_along_the_grid(name, lobes):
     """Warm-started fits describe the same lobes from one grid point to the next, so the
     linear interpolation between them is meaningful."""
     table = np.array(TABLES[name][lobes])
-    assert table.shape == (len(sg_fit.PROFILES[name][1]), 2, lobes)
+    assert table.shape == (len(sg_lobes.PROFILES[name][1]), 2, lobes)
     mu = np.exp(table[:, 1])
     weighted_jump = np.abs(np.diff(table[:, 0], axis=0)) * np.minimum(mu[1:], mu[:-1])
     # ≤ 1: near α = 1 (GGX fills the hemisphere) the multi-lobe optimum reshuffles its lobes
@@ -29,12 +41,12 @@ def test_tables_are_smooth_along_the_grid(name, lobes):
 
 def test_profile_lobes_interpolate_and_extrapolate():
     alpha = torch.tensor([1e-4, 0.05, 1.0], dtype=torch.float64, requires_grad=True)
-    lam, mu = sg_fit.profile_lobes("ggx", alpha, 3)
+    lam, mu = sg_lobes.profile_lobes("ggx", alpha, 3)
     assert lam.shape == (3, 3) and (lam > 0).all() and (mu >= 0).all()
     (lam.sum() + mu.sum()).backward()
     assert torch.isfinite(alpha.grad).all()
     with pytest.raises(ValueError, match="lobes"):
-        sg_fit.profile_lobes("ggx", alpha, 5)
+        sg_lobes.profile_lobes("ggx", alpha, 5)
 
 
 def _slice_l2(name, value, view_deg, lobes):
@@ -75,7 +87,7 @@ def test_slice_tables_are_finite_and_smooth(lobes):
     """Neighbouring grid entries describe the same lobes (what the interpolation needs): along
     both axes, the jumps of log λ and of the offset of lobes that carry energy stay small."""
     table = np.array(SLICE_TABLES["ggx"][lobes])
-    assert table.shape == (len(sg_fit.SLICE_ALPHAS), len(sg_fit.SLICE_VIEWS), 3, lobes)
+    assert table.shape == (len(sg_lobes.SLICE_ALPHAS), len(sg_lobes.SLICE_VIEWS), 3, lobes)
     assert np.isfinite(table).all()
     assert (table[:, 0, 0] == 0).all()  # normal view: the slice is symmetric about n
     weight = np.exp(table[:, :, 2] - table[:, :, 2].max(-1, keepdims=True))  # amplitude share
@@ -89,8 +101,8 @@ def test_slice_tables_are_finite_and_smooth(lobes):
 def test_slice_interpolation_between_grid_points():
     """Half-way between grid points (in log α and θo) the interpolated lobes are about as
     accurate as at the grid points around them (L2 by quadrature)."""
-    a0, a1 = sg_fit.SLICE_ALPHAS[6], sg_fit.SLICE_ALPHAS[7]
-    v0, v1 = np.degrees(sg_fit.SLICE_VIEWS[4]), np.degrees(sg_fit.SLICE_VIEWS[5])
+    a0, a1 = sg_lobes.SLICE_ALPHAS[6], sg_lobes.SLICE_ALPHAS[7]
+    v0, v1 = np.degrees(sg_lobes.SLICE_VIEWS[4]), np.degrees(sg_lobes.SLICE_VIEWS[5])
     corners = max(_slice_l2("ggx", a, v, 3) for a in (a0, a1) for v in (v0, v1))
     middle = _slice_l2("ggx", float(np.sqrt(a0 * a1)), 0.5 * (v0 + v1), 3)
     assert middle < 1.3 * corners + 0.01, (middle, corners)
@@ -105,7 +117,7 @@ def test_slice_lobes_stiff_and_differentiable():
     for dtype in (torch.float32, torch.float64):
         ag = a.to(dtype).clone().requires_grad_(True)
         tg = t.to(dtype).clone().requires_grad_(True)
-        angle, lam, mu = sg_fit.slice_lobes("ggx", ag, tg, 3)
+        angle, lam, mu = sg_lobes.slice_lobes("ggx", ag, tg, 3)
         assert torch.isfinite(angle).all() and torch.isfinite(lam).all() and torch.isfinite(mu).all()
         assert (lam > 0).all() and (mu >= 0).all()
         assert (mu[:, -1] <= 1e-12 * mu.amax(-1)[:, :1]).all()  # 90°: the view is on the horizon
@@ -113,7 +125,7 @@ def test_slice_lobes_stiff_and_differentiable():
         assert torch.isfinite(ag.grad).all() and torch.isfinite(tg.grad).all()
     ag = torch.tensor([0.13, 0.3], dtype=torch.float64, requires_grad=True)
     tg = torch.tensor([0.4, 1.0], dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda x, y: sg_fit.slice_lobes("ggx", x, y, 2), (ag, tg))
+    assert torch.autograd.gradcheck(lambda x, y: sg_lobes.slice_lobes("ggx", x, y, 2), (ag, tg))
 
 
 def test_ggx_to_sg_fresnel_at_each_lobe():
@@ -189,7 +201,7 @@ def test_lambert_radiance_on_real_maps(renderer):
 
 @pytest.mark.slow
 def test_tables_are_reproducible():
-    tables = sg_fit.fit_tables()
+    tables = _fitter().fit_tables()
     for name, per_k in tables.items():
         for lobes, table in per_k.items():
             np.testing.assert_allclose(table, np.array(TABLES[name][lobes]), rtol=1e-5, atol=1e-6)
@@ -197,9 +209,9 @@ def test_tables_are_reproducible():
 
 @pytest.mark.slow
 def test_slice_tables_are_reproducible():
-    """`python -m relight.brdf.sg_fit --only slices` regenerates the committed GGX slice table
+    """`tools/fit_brdf_lobes.py --only slices` regenerates the committed GGX slice table
     (checked for K = 1, the quickest; thread counts may move the last digits of L-BFGS)."""
-    table = sg_fit.fit_slice_table("ggx", 1)
+    table = _fitter().fit_slice_table("ggx", 1)
     np.testing.assert_allclose(table, np.array(SLICE_TABLES["ggx"][1]), atol=1e-3)
 
 

@@ -1,143 +1,53 @@
-"""Spherical-Gaussian approximations of BRDF slices: fitted lobe profiles, the spherical warp.
+"""Fit the SG lobe tables of relight.brdf.lobes and rewrite relight/brdf/_sg_tables.py.
 
-Every model's cosine-weighted slice `ωi ↦ f(ωi, ωo)·(n·ωi)⁺` is built from an isotropic
-*profile* around one axis, fitted once by K ∈ 1..4 co-axial SGs, then placed and scaled:
+    .venv/bin/python tools/fit_brdf_lobes.py [--only profiles|slices]
 
-- The profile is a function of t = cos(angle to its axis): the Phong lobe `max(0, t)^p`
-  (around the mirror direction; p = 1 is Lambert's clamped cosine around n), or a
-  normal distribution in the half vector h (t = n·h): GGX `D`, Beckmann `D`, Ward's
-  `exp(−tan²θh/α²)`, Blinn-Phong's `(n·h)^p` (= the Phong profile).
-- It is approximated as `Σ_k μ_k exp(λ_k (t − 1))`. With `x = λ_ref (1 − t)` (λ_ref = p for
-  Phong, 2/α² for the NDFs) the profiles tend to fixed shapes as p → ∞ or α → 0, so the table
-  stores λ_k/λ_ref and μ_k/μ_ref (μ_ref = the profile's peak) on a grid of log p or log α and
-  interpolates linearly in between (constant outside: the shapes have converged there).
-  The fit minimises the sum of the relative L2 error over the sphere (the peak), for K ≥ 2
-  the mean squared log error where the profile exceeds LOG_FIT_FLOOR of its peak (the tail, which
-  dominates the render when the bright light is off the lobe) and the squared relative error
-  of the integral (the lobe energy, which dominates under broad light).
-- Half-vector profiles are moved to the ωi domain by the spherical warp of Wang et al. 2009:
-  axis → the mirror direction r of ωo, λ → λ/(4 n·ωo) (the Jacobian dωh/dωi = 1/(4 h·ωo) at
-  the lobe centre), and the slowly varying factors (G, F, 1/(4 n·ωi n·ωo), constants) are
-  evaluated at the centre ωi = r.
-- A cosine power `(n·ωi)^q` left in the slice (Phong, Blinn-Phong: q = 1; Ward: q = ½) is
-  not taken at the centre but folded in exactly to first order: `(n·ω)^q ≈ c^q e^{β(n·ω − c)}`
-  with c = n·r and β = q/c matches value and slope at r, is an SG in ω, and its product with
-  each lobe (`sg.log_product`) shifts the lobe towards n (the off-specular tilt). β is capped
-  at q/COS_FLOOR: the exponential tangent overshoots away from r (by c·e^{q(1−c)/c} at n),
-  which uncapped made a p = 10 Phong slice 100× too bright at 85° view.
+Profiles (`fit_tables`): K co-axial SGs per grid point of `lobes.PROFILES`, in the scaled
+variable x = λ_ref (1 − t), fitted by L-BFGS along each grid with warm starts (so that
+neighbouring entries describe the same lobes and interpolate sensibly). The loss is the
+relative L2 error over the sphere (the peak), for K ≥ 2 the mean squared log error where the
+profile exceeds LOG_FIT_FLOOR of its peak (the tail, which dominates the render when the bright
+light is off the lobe) and the squared relative error of the integral (the lobe energy, which
+dominates under broad light).
 
-Grazing view (n·ωo → 0): the warped lobe sits on the horizon and half of it leaks below; its
-isotropic shape misses the true stretch (2 × in the plane of incidence, 2 cos θo across it),
-which is the main error above ~70°. Microfacet amplitudes carry G1(ωo)² and go to 0 at
-grazing; n·ωo is clamped at `GRAZING_EPS` before dividing. A view at or below the horizon gives
-zero-amplitude lobes.
+GGX slices (`fit_slice_table`): K lobes with free axes in the plane of incidence, free
+sharpness and amplitude, fitted in float64 on SLICE_ALPHAS × SLICE_VIEWS. The loss is what a
+render measures (`SliceProblem.loss`): the relative error under a point light anywhere above
+the horizon on a uniform sky of SLICE_SKY of its power per steradian (so deep in the tail,
+where the sky dominates, only the absolute error counts), pooled by a SLICE_NORM-norm (near the
+worst direction), plus the energy error under uniform light (counting the leak below the
+horizon, which the true slice does not have) and the relative L2 error.
 
-GGX (the default model) does not use the warp: its cosine-weighted slice `f(ωi, ωo)(n·ωi)⁺`
-(Fresnel 1, specular 1) depends on (α, θo) only and is fitted directly in the ωi domain
-(`SLICE_TABLES`): K lobes with free axes in the plane of incidence (an offset from the mirror
-direction, towards n: the off-specular peak), free sharpness and amplitude, fitted offline in
-float64 by L-BFGS on a grid of (log α, θo) and interpolated by Catmull-Rom (C¹, so gradients in
-α are continuous). The loss is what a render measures (`_SliceProblem.loss`): the relative
-error under a point light anywhere above the horizon on a uniform sky of SLICE_SKY of its power
-per steradian (so deep in the tail, where the sky dominates, only the absolute error counts),
-pooled by an 8-norm (near the worst direction), plus the energy error under uniform light
-(counting the leak below the horizon, which the true slice does not have) and the relative L2
-error. What isotropic lobes cannot do, measured by `relight bench brdf`: follow GGX's power-law
-tail (a lamp at 1e-3 of the peak in the tail is off by tens of %), cut off at the horizon (broad
-α, lamps near the horizon), and the stretched, asymmetric lobe at oblique views. Beyond the last
-tabulated view (84°) the amplitudes fade ∝ cos θo to 0 at 90°.
-
-`python -m relight.brdf.sg_fit` refits the tables and rewrites `relight/brdf/_sg_tables.py`.
+The targets are the exact profiles and BRDFs (relight.brdf.microfacet, relight.brdf.models).
 """
 
 from __future__ import annotations
 
+import argparse
 import math
 import sys
 from pathlib import Path
 
 import numpy as np
 import torch
-from jaxtyping import Float
 from torch import Tensor
 
-from relight.sphere import sg
-from relight.sphere.directions import normalize
+from relight.brdf.lobes import MAX_LOBES, PROFILES, SLICE_ALPHAS, SLICE_NDFS, SLICE_VIEWS, reference_scales, slice_entries
+from relight.brdf.microfacet import profile
+from relight.brdf.models import CookTorrance
 
-__all__ = [
-    "PROFILES",
-    "MAX_LOBES",
-    "GRAZING_EPS",
-    "COS_FLOOR",
-    "profile",
-    "profile_lobes",
-    "warp",
-    "times_cosine_power",
-    "fit_tables",
-    "SLICE_NDFS",
-    "SLICE_ALPHAS",
-    "SLICE_VIEWS",
-    "slice_lobes",
-    "fit_slice_table",
-    "fit_slice_tables",
-]
+TABLES_FILE = Path(__file__).resolve().parents[1] / "relight" / "brdf" / "_sg_tables.py"
 
-MAX_LOBES = 4
-GRAZING_EPS = 1e-6
-COS_FLOOR = 0.5
 # The fit also minimises the mean squared log error where the profile exceeds this fraction of
 # its peak: bright lights in a heavy (GGX) tail dominate some renders, and an L2 fit alone
 # underestimates the tail there by 2×.
 LOG_FIT_FLOOR = 1e-3
-# profile name -> (parameter name, grid of the parameter)
-PROFILES = {
-    "phong": ("exponent", np.geomspace(1.0, 1e6, 37)),
-    "ggx": ("alpha", np.geomspace(1e-4, 1.0, 33)),
-    "beckmann": ("alpha", np.geomspace(1e-4, 1.0, 33)),
-    "ward": ("alpha", np.geomspace(1e-4, 1.0, 33)),
-}
-
-
-def _reference_scales(name: str, param: Tensor) -> tuple[Tensor, Tensor]:
-    """(λ_ref, μ_ref) of a profile: the sharpness scale and the peak value."""
-    if name == "phong":
-        return param, torch.ones_like(param)
-    a2 = param * param
-    peak = torch.ones_like(param) if name == "ward" else 1.0 / (math.pi * a2)
-    return 2.0 / a2, peak
-
-
-def profile(name: str, param: Tensor, one_minus_t: Tensor) -> Tensor:
-    """The profile (unnormalised, as in the BRDF) at 1 − t, t = cos(angle to the axis).
-
-    Phong `max(0, t)^p`; GGX and Beckmann `D(t)`; Ward `exp(−tan²θ/α²)`; all 0 for t ≤ 0.
-    `one_minus_t` is taken as given so that sharp profiles keep their precision."""
-    u = one_minus_t
-    t = 1.0 - u
-    up = t > 0
-    ts = torch.where(up, t, torch.ones_like(t))
-    if name == "phong":
-        value = torch.exp(param * torch.log1p(-torch.where(up, u, torch.zeros_like(u))))
-    else:
-        a2 = param * param
-        s2 = u * (1.0 + t)  # 1 − t², without cancellation
-        if name == "ggx":
-            denom = a2 * ts * ts + s2
-            value = a2 / (math.pi * denom * denom)
-        else:
-            value = torch.exp(-s2 / (a2 * ts * ts))
-            if name == "beckmann":
-                value = value / (math.pi * a2 * ts**4)
-    return torch.where(up, value, torch.zeros_like(value))
-
-
-# -- fitting ----------------------------------------------------------------------------------
 
 
 def _fit_one(name: str, param: float, lobes: int, init: Tensor | None) -> Tensor:
     """Fit `lobes` co-axial SGs to one profile: returns [2, K] (log λ/λ_ref, log μ/μ_ref)."""
     p = torch.tensor(param, dtype=torch.float64)
-    lam_ref, mu_ref = _reference_scales(name, p)
+    lam_ref, mu_ref = reference_scales(name, p)
     # x = λ_ref (1 − t) on a log grid from 1e-7 to 2λ_ref (the antipode); trapezoid in log x.
     log_x = torch.linspace(math.log(1e-7), math.log(2.0 * float(lam_ref)), 3000, dtype=torch.float64)
     x = torch.exp(log_x)
@@ -192,16 +102,8 @@ def fit_tables() -> dict[str, dict[int, np.ndarray]]:
     return tables
 
 
-# -- microfacet slices fitted in the ωi domain ------------------------------------------------
 
-# The cosine-weighted slice of an isotropic microfacet BRDF with Fresnel 1 depends on α and the
-# view angle θo only. SLICE_TABLES[ndf][K] holds K lobes per grid point: axes in the plane of
-# incidence at polar angle θo − α·d_k (d_k > 0: towards n), sharpness e^{ℓ_k}/α², amplitude
-# e^{m_k}/α² (these scalings make the entries converge as α → 0).
-SLICE_NDFS = ("ggx",)
-SLICE_ALPHAS = np.geomspace(0.01, 1.0, 11)  # log-uniform; below 0.01 the scaled shape has converged
-SLICE_VIEWS = np.radians(np.arange(0.0, 84.1, 6.0))  # uniform in θo
-# Loss (see `_SliceProblem.loss`): a point light of power P in any direction above the horizon plus a
+# Loss (see `SliceProblem.loss`): a point light of power P in any direction above the horizon plus a
 # uniform sky of radiance κP, for κ ≥ SLICE_SKY (1/sr); the worst case over κ is κ = SLICE_SKY
 # or κ = ∞ (the relative error is monotone in κ), i.e. a floored pointwise relative error and
 # the energy. The point-light errors are pooled by a SLICE_NORM-norm (close to the maximum).
@@ -237,18 +139,12 @@ def _slice_nodes(alpha: Tensor, theta_o: Tensor) -> tuple[Tensor, Tensor]:
     return dirs.reshape(len(alpha), -1, 3), weights.reshape(len(alpha), -1)
 
 
-def _slice_sg(theta: Tensor, alpha: Tensor, theta_o: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Table entries [*B, 3, K] → (polar angles of the axes, λ, μ) [*B, K]."""
-    a = alpha[..., None]
-    return theta_o[..., None] - a * theta[..., 0, :], theta[..., 1, :].exp() / (a * a), theta[..., 2, :].exp() / (a * a)
 
 
-class _SliceProblem:
+class SliceProblem:
     """The exact slices at a batch of (α, θo) on their quadrature nodes, and the fit loss."""
 
     def __init__(self, ndf: str, alpha: Tensor, theta_o: Tensor):
-        from relight.brdf.models import CookTorrance
-
         self.alpha, self.theta_o = alpha, theta_o
         self.dirs, self.w = _slice_nodes(alpha, theta_o)
         n = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
@@ -268,7 +164,7 @@ class _SliceProblem:
         # entries whose exponentials overflow
         d, ell, m = theta.unbind(-2)
         clamped = torch.stack([d.clamp(-20.0, 20.0), ell.clamp(-15.0, 6.0), m.clamp(-30.0, 6.0)], -2)
-        angle, lam, mu = _slice_sg(clamped, self.alpha, self.theta_o)
+        angle, lam, mu = slice_entries(clamped, self.alpha, self.theta_o)
         xi = _slice_axes(angle)  # [B, K, 3]
         dist2 = (self.dirs[:, :, None, :] - xi[:, None, :, :]).square().sum(-1)
         approx = (mu[:, None, :] * torch.exp(-0.5 * lam[:, None, :] * dist2)).sum(-1)
@@ -289,7 +185,7 @@ def _bounds_penalty(theta: Tensor, alpha: Tensor) -> Tensor:
     return sum(torch.relu(x).square().sum(-1) for x in excess)
 
 
-def _fit_slices(problem: _SliceProblem, init: Tensor, pinned: bool) -> tuple[Tensor, Tensor]:
+def _fit_slices(problem: SliceProblem, init: Tensor, pinned: bool) -> tuple[Tensor, Tensor]:
     """L-BFGS on the summed losses of a batch (independent problems); `pinned` keeps the axis
     offsets at 0 (normal view: a symmetric slice). Returns (entries [B, 3, K], losses [B])."""
     mask = torch.ones_like(init)
@@ -335,7 +231,7 @@ def fit_slice_table(ndf: str, lobes: int, verbose: bool = False) -> np.ndarray:
     ladders = [_initial_slices(len(alpha), lobes, s) for s in (3.0, 6.0, 12.0)]
     problems, columns, prev = [], [], None
     for j, view in enumerate(SLICE_VIEWS):
-        problem = _SliceProblem(ndf, alpha, torch.full_like(alpha, float(view)))
+        problem = SliceProblem(ndf, alpha, torch.full_like(alpha, float(view)))
         problems.append(problem)
         best, best_loss = None, None
         for init in ladders if prev is None else [prev]:
@@ -388,7 +284,6 @@ def _fit_worker(ndf: str, lobes: int, verbose: bool) -> np.ndarray:
 
 def fit_slice_tables(ndf: str = "ggx", verbose: bool = False, workers: int = 2) -> dict[int, np.ndarray]:
     """K -> fitted slice table for K = 1..MAX_LOBES, one process per K (`workers` at a time)."""
-    from concurrent.futures import ProcessPoolExecutor
 
     order = list(range(MAX_LOBES, 0, -1))  # the slowest first
     with ProcessPoolExecutor(workers) as pool:
@@ -420,12 +315,12 @@ def _write_tables(path: Path, profiles: bool, slices: bool, verbose: bool = Fals
     tables = fit_tables() if profiles else _sg_tables.TABLES
     slice_tables = {ndf: fit_slice_tables(ndf, verbose) for ndf in SLICE_NDFS} if slices else _sg_tables.SLICE_TABLES
     lines = [
-        '"""Fitted SG lobe tables (generated by `python -m relight.brdf.sg_fit`; do not edit).',
+        '"""Fitted SG lobe tables (generated by `tools/fit_brdf_lobes.py`; do not edit).',
         "",
-        "TABLES[profile][K] is a [P, 2, K] nested list over the grid `sg_fit.PROFILES[profile]`:",
+        "TABLES[profile][K] is a [P, 2, K] nested list over the grid `lobes.PROFILES[profile]`:",
         "row 0 log(λ_k/λ_ref), row 1 log(μ_k/μ_ref), lobes by decreasing sharpness.",
-        "SLICE_TABLES[ndf][K] is a [A, V, 3, K] nested list over `sg_fit.SLICE_ALPHAS` ×",
-        "`sg_fit.SLICE_VIEWS`: row 0 the axis offset from the mirror direction towards n in units",
+        "SLICE_TABLES[ndf][K] is a [A, V, 3, K] nested list over `lobes.SLICE_ALPHAS` ×",
+        "`lobes.SLICE_VIEWS`: row 0 the axis offset from the mirror direction towards n in units",
         "of α, row 1 log(λ_k α²), row 2 log(μ_k α²) (specular = 1, Fresnel = 1).",
         '"""',
         "",
@@ -439,131 +334,14 @@ def _write_tables(path: Path, profiles: bool, slices: bool, verbose: bool = Fals
     tmp.replace(path)
 
 
-# -- evaluation -------------------------------------------------------------------------------
 
-_TORCH_TABLES: dict = {}
-
-
-def _table(name: str, lobes: int, dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor]:
-    key = (name, lobes, dtype, device)
-    if key not in _TORCH_TABLES:
-        from relight.brdf._sg_tables import TABLES
-
-        grid = torch.tensor(np.log(PROFILES[name][1]), dtype=dtype, device=device)
-        table = torch.tensor(TABLES[name][lobes], dtype=dtype, device=device)
-        _TORCH_TABLES[key] = (grid, table)
-    return _TORCH_TABLES[key]
-
-
-def profile_lobes(
-    name: str, param: Float[Tensor, "*B"], lobes: int
-) -> tuple[Float[Tensor, "*B K"], Float[Tensor, "*B K"]]:
-    """(λ_k, μ_k) of the K-lobe fit `Σ μ_k exp(λ_k (t − 1))` to profile `name` at `param`.
-
-    Linear interpolation in log(param) of the fitted log λ/λ_ref and log μ/μ_ref
-    (differentiable in `param`); constant extrapolation outside the grid."""
-    if not 1 <= lobes <= MAX_LOBES:
-        raise ValueError(f"lobes must be in 1..{MAX_LOBES}, got {lobes}")
-    grid, table = _table(name, lobes, param.dtype, param.device)
-    log_p = torch.log(param).clamp(float(grid[0]), float(grid[-1]))
-    i = torch.searchsorted(grid, log_p.detach().contiguous()).clamp(1, len(grid) - 1)
-    g0, g1 = grid[i - 1], grid[i]
-    s = ((log_p - g0) / (g1 - g0))[..., None, None]
-    entry = table[i - 1] * (1.0 - s) + table[i] * s  # [*B, 2, K]
-    lam_ref, mu_ref = _reference_scales(name, param)
-    return entry[..., 0, :].exp() * lam_ref[..., None], entry[..., 1, :].exp() * mu_ref[..., None]
-
-
-def _catmull_rom(u: Tensor, size: int) -> tuple[Tensor, Tensor]:
-    """Taps [*B, 4] (clamped to 0..size−1) and weights [*B, 4] of uniform Catmull-Rom
-    interpolation at grid coordinate u (clamped to [0, size − 1]: constant outside).
-    C¹ in u, so gradients in α and θo are continuous."""
-    u = u.clamp(0.0, size - 1.0)
-    i = u.detach().floor().clamp(0, size - 2)
-    f = u - i
-    f2, f3 = f * f, f * f * f
-    weights = torch.stack([0.5 * (-f3 + 2 * f2 - f), 0.5 * (3 * f3 - 5 * f2 + 2),
-                           0.5 * (-3 * f3 + 4 * f2 + f), 0.5 * (f3 - f2)], -1)
-    taps = (i.long()[..., None] + torch.arange(-1, 3, device=u.device)).clamp(0, size - 1)
-    return taps, weights
-
-
-def _slice_table(ndf: str, lobes: int, dtype: torch.dtype, device: torch.device) -> Tensor:
-    key = ("slice", ndf, lobes, dtype, device)
-    if key not in _TORCH_TABLES:
-        from relight.brdf._sg_tables import SLICE_TABLES
-
-        table = torch.tensor(SLICE_TABLES[ndf][lobes], dtype=dtype, device=device)
-        _TORCH_TABLES[key] = table.reshape(len(SLICE_ALPHAS) * len(SLICE_VIEWS), 3 * lobes)
-    return _TORCH_TABLES[key]
-
-
-def slice_lobes(
-    ndf: str, alpha: Float[Tensor, "*B"], theta_o: Float[Tensor, "*B"], lobes: int
-) -> tuple[Float[Tensor, "*B K"], Float[Tensor, "*B K"], Float[Tensor, "*B K"]]:
-    """(polar angles of the axes from n, in the plane of incidence, positive towards the mirror
-    direction; λ_k; μ_k) of the K-lobe fit to the cosine-weighted slice (specular 1, Fresnel 1).
-
-    Catmull-Rom interpolation over (log α, θo) of the fitted entries (differentiable in α and
-    θo); outside the grid the entries are held constant (α < 0.01: the scaled shape has
-    converged), and beyond the last view (84°) the amplitudes fade ∝ cos θo to 0 at 90°."""
-    if not 1 <= lobes <= MAX_LOBES:
-        raise ValueError(f"lobes must be in 1..{MAX_LOBES}, got {lobes}")
-    table = _slice_table(ndf, lobes, alpha.dtype, alpha.device)
-    n_a, n_v = len(SLICE_ALPHAS), len(SLICE_VIEWS)
-    log_a = np.log(SLICE_ALPHAS)
-    ta, wa = _catmull_rom((torch.log(alpha) - log_a[0]) / (log_a[1] - log_a[0]), n_a)
-    tv, wv = _catmull_rom(theta_o / float(SLICE_VIEWS[1]), n_v)
-    entry = 0.0
-    for i in range(4):
-        for j in range(4):
-            weight = (wa[..., i] * wv[..., j])[..., None]
-            entry = entry + weight * table[ta[..., i] * n_v + tv[..., j]]
-    entry = entry.reshape(*alpha.shape, 3, lobes)
-    angle, lam, mu = _slice_sg(entry, alpha, theta_o)
-    fade = (torch.cos(theta_o) / math.cos(SLICE_VIEWS[-1])).clamp(0.0, 1.0)
-    return angle, lam, mu * fade[..., None]
-
-
-def warp(
-    n: Float[Tensor, "*B 3"], wo: Float[Tensor, "*B 3"], lam_h: Float[Tensor, "*B K"]
-) -> tuple[Float[Tensor, "*B 3"], Float[Tensor, "*B"], Float[Tensor, "*B K"]]:
-    """Spherical warp of half-vector lobes around unit n to the ωi domain (Wang et al. 2009).
-
-    Returns (mirror direction r, clamped n·ωo, warped sharpness λ/(4 max(n·ωo, GRAZING_EPS)))."""
-    c_o = (n * wo).sum(-1)
-    c = c_o.clamp_min(GRAZING_EPS)
-    r = normalize(2.0 * c_o[..., None] * n - wo)
-    return r, c, lam_h / (4.0 * c[..., None])
-
-
-def times_cosine_power(
-    xi: Float[Tensor, "*B K 3"],
-    lam: Float[Tensor, "*B K"],
-    n: Float[Tensor, "*B 3"],
-    power: float,
-) -> tuple[Float[Tensor, "*B K 3"], Float[Tensor, "*B K"], Float[Tensor, "*B K"]]:
-    """Unit-amplitude lobes times `(n·ω)^power`, linearised in the exponent at the lobe axes.
-
-    `(n·ω)^q ≈ c^q exp(β(n·ω − c))`, c = n·ξ (clamped at COS_FLOOR for β only), β = q/c:
-    exact value and slope at ω = ξ. Returns (ξ', λ', factor) with factor = the product lobe's
-    amplitude (≤ 1 for c ≤ 1, 0 for lobes at or below the horizon)."""
-    nn = n[..., None, :].expand_as(xi)
-    c = (xi * nn).sum(-1)
-    up = c > 0
-    cs = torch.where(up, c, torch.ones_like(c))
-    beta = power / cs.clamp_min(COS_FLOOR)
-    log_amp = power * torch.log(cs) + beta * (1.0 - cs)
-    xi2, lam2, log_mu = sg.log_product(xi, lam, torch.zeros_like(lam), nn, beta, log_amp)
-    return xi2, lam2, torch.where(up, log_mu.exp(), torch.zeros_like(log_mu))
-
-
-if __name__ == "__main__":
-    import argparse
-
+def main() -> None:
     parser = argparse.ArgumentParser(description="refit the SG tables into relight/brdf/_sg_tables.py")
     parser.add_argument("--only", choices=("profiles", "slices"), help="refit one kind, keep the other")
     args = parser.parse_args()
     torch.set_num_threads(min(2, torch.get_num_threads()))
-    _write_tables(Path(__file__).with_name("_sg_tables.py"), args.only != "slices", args.only != "profiles",
-                  verbose=True)
+    _write_tables(TABLES_FILE, args.only != "slices", args.only != "profiles", verbose=True)
+
+
+if __name__ == "__main__":
+    main()
