@@ -75,7 +75,7 @@ def main() -> None:
     args, options = parser.parse_known_args()
     if not DTU.is_dir():
         sys.exit(f"{DTU}: the shared DTU capture is not here")
-    from relight.bench.report import machine, write_results
+    from relight.report import machine, write_results
     from relight.cli import main as relight
 
     load_before = os.getloadavg()

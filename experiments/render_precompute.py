@@ -35,7 +35,7 @@ def best(fn, repeats: int) -> tuple[float, object]:
 
 def main() -> None:
     from relight.bench.render import MATERIALS, _camera, _scenes
-    from relight.bench.report import machine, write_results
+    from relight.report import machine, write_results
     from relight.lighting import fit
     from relight.render import scene as sc
     from relight.render import shading

@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 import torch
-from relight.bench.report import machine, write_results
+from relight.report import machine, write_results
 from relight.sphere import sg
 from relight.sphere.quadrature import sg_hemisphere_reference
 

@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> dict:
     import torch
 
     from relight import config as cfg
-    from relight.bench.report import machine
+    from relight.report import machine
     from relight.errors import UserError
     from relight.files import atomic_write_text
     from relight.geometry import atlas, gbuffer

@@ -589,7 +589,7 @@ def _render(args, stash: dict, budgets: list[int], families: list[str], ng_res: 
 
 
 def run(args: argparse.Namespace) -> dict:
-    from relight.bench.report import machine
+    from relight.report import machine
     from relight.errors import UserError
     from relight.lighting import envmap, fit
     from relight.render.shading import PRESETS
@@ -776,7 +776,7 @@ def write_report(out: Path, data: dict) -> dict:
 
     Separate from the measurement so a report can be redrawn from a saved `bases.json`.
     """
-    from relight.bench.report import plot_panels, write_results
+    from relight.report import plot_panels, write_results
 
     rows, names, budgets = data["rows"], data["maps"], data["budgets"]
     methods = list(dict.fromkeys(r["method"] for r in rows))

@@ -422,7 +422,7 @@ def target_summary(rows: list[dict]) -> list[dict]:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from relight.bench.report import machine, write_results
+    from relight.report import machine, write_results
 
     if args.target:
         for key, value in TARGET.items():

@@ -195,7 +195,7 @@ def _markdown(result: dict) -> str:
 
 def run(args: argparse.Namespace) -> dict:
     from relight import config as configs
-    from relight.bench.report import machine, write_results
+    from relight.report import machine, write_results
     from relight.errors import UserError
     from relight.intrinsic.optimise import IntrinsicConfig
 

@@ -118,7 +118,7 @@ def _video_coherence(image: torch.Tensor, levels: int) -> dict:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from relight.bench.report import machine, plot_panels, write_results
+    from relight.report import machine, plot_panels, write_results
     from relight.lighting import envmap, fit
 
     folder = Path(args.maps)

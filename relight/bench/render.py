@@ -180,7 +180,7 @@ def _camera(size: int):
 def run(args: argparse.Namespace) -> dict:
     import torch
 
-    from relight.bench.report import machine, plot_panels, write_results
+    from relight.report import machine, plot_panels, write_results
     from relight.errors import UserError
     from relight.lighting import fit
     from relight.render import reference, shading

@@ -122,7 +122,7 @@ def _time(fn, args, repeats: int) -> float:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from relight.bench.report import machine, write_results
+    from relight.report import machine, write_results
 
     methods = {
         "naive (float32)": (naive_triple_product, False),

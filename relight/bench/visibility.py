@@ -145,7 +145,7 @@ def run(args: argparse.Namespace) -> dict:
     import torch
     import trimesh
 
-    from relight.bench.report import machine, plot_panels, write_results
+    from relight.report import machine, plot_panels, write_results
     from relight.geometry.atlas import parametrize
     from relight.geometry.mesh import load_mesh
     from relight.lighting.light import level_lobes

@@ -112,7 +112,7 @@ def _time_triple_product(tensor) -> dict:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from relight.bench.report import machine, write_results
+    from relight.report import machine, write_results
     from relight.wavelets.binding import binding_tensor
 
     triples = _triples(args)
