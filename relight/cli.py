@@ -3,6 +3,13 @@
 Conventions (DESIGN.md): logs and progress go to stderr; a command that measures something
 accepts `--json` and then prints exactly one JSON object on stdout; user errors
 (`relight.errors.UserError`, bad arguments) print one line and exit with status 2.
+
+Threads and device are resolved here, once, for every command: `relight --threads N` (else
+$RELIGHT_THREADS, else 1) sets torch's intra-op threads and OMP_NUM_THREADS before the
+command runs — one thread is the fast default for the small tensor ops most commands do on a
+few shared cores (measured in experiments/results/threads.md); a command's own `--threads` or
+config `threads` still wins for that command. `relight --device auto|cpu|cuda` (else
+$RELIGHT_DEVICE, else auto) is handed to commands that take a `--device` and were left at auto.
 """
 
 from __future__ import annotations
@@ -11,6 +18,7 @@ import argparse
 import importlib
 import json
 import logging
+import os
 import sys
 from typing import NoReturn
 
@@ -79,12 +87,61 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="relight", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"relight {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
+    parser.add_argument(
+        "--threads", type=int, default=None,
+        help="torch/OpenMP CPU threads for the command (default: $RELIGHT_THREADS, else 1)",
+    )
+    parser.add_argument(
+        "--device", choices=DEVICES, default=None,
+        help="torch device for commands that take one (default: $RELIGHT_DEVICE, else auto)",
+    )
     add_choice(parser, "command", COMMANDS)
     return parser
 
 
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def resolve_threads(flag: int | None) -> int:
+    """--threads, else $RELIGHT_THREADS, else 1 (UserError for anything but a positive integer)."""
+    value = flag if flag is not None else os.environ.get("RELIGHT_THREADS", "1")
+    try:
+        threads = int(value)
+    except ValueError:
+        threads = 0
+    if threads < 1:
+        source = "--threads" if flag is not None else "RELIGHT_THREADS"
+        raise UserError(f"{source}: expected a positive integer, got {value!r}")
+    return threads
+
+
+def resolve_device(flag: str | None) -> str:
+    """--device, else $RELIGHT_DEVICE, else "auto" (one of DEVICES)."""
+    name = flag if flag is not None else os.environ.get("RELIGHT_DEVICE", "auto")
+    if name not in DEVICES:
+        raise UserError(f"RELIGHT_DEVICE: expected one of {', '.join(DEVICES)}, got {name!r}")
+    return name
+
+
+def configure(threads: int, device: str, args: argparse.Namespace) -> None:
+    """Apply the resolved threads to torch if the command module loaded it (`main` has set
+    OMP_NUM_THREADS, which torch reads when it loads later) and hand the device to a command's
+    own `--device` left at "auto"."""
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(threads)
+    if device != "auto" and getattr(args, "device", None) == "auto":
+        args.device = device
+
+
 def main(argv: list[str] | None = None) -> int:
     top = build_parser().parse_args(argv)
+    try:
+        threads, device = resolve_threads(top.threads), resolve_device(top.device)
+    except UserError as error:
+        print(f"relight: error: {error}", file=sys.stderr)
+        return 2
+    # OpenMP reads its variable when torch loads, which the command module may do on import
+    os.environ["OMP_NUM_THREADS"] = str(threads)
     module, args = parse_entry(COMMANDS, top.command, "relight", top.options)
     logging.basicConfig(
         level=logging.DEBUG if top.verbose else logging.INFO,
@@ -92,6 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         stream=sys.stderr,
     )
     try:
+        configure(threads, device, args)
         result = module.run(args)
     except UserError as error:
         print(f"relight {top.command}: error: {error}", file=sys.stderr)

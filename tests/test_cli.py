@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -65,3 +66,48 @@ def test_demo_runs_and_writes_its_results(tmp_path):
     assert all(len(v) == 2 and all(p > 5 for p in v) for v in result["relit_psnr"].values())
     for name in ("report.md", "relit.png", "light.png", "run/views.png", "run/run.json", "capture/sparse/images.txt"):
         assert (tmp_path / name).exists(), name
+
+
+def _seen_by_the_command(monkeypatch, argv, env=None):
+    """(torch threads, OMP_NUM_THREADS, args.device) as the command's run() sees them."""
+    import torch
+
+    seen = {}
+
+    def run(args):
+        seen.update(threads=torch.get_num_threads(), omp=os.environ["OMP_NUM_THREADS"], device=args.device)
+
+    monkeypatch.setattr("relight.render.cli.run", run)
+    for key in ("RELIGHT_THREADS", "RELIGHT_DEVICE"):
+        monkeypatch.delenv(key, raising=False)
+    for key, value in (env or {}).items():
+        monkeypatch.setenv(key, value)
+    monkeypatch.setenv("OMP_NUM_THREADS", "7")  # restored after the test, as torch's count below
+    before = torch.get_num_threads()
+    try:
+        assert cli.main(argv) == 0
+    finally:
+        torch.set_num_threads(before)
+    return seen["threads"], seen["omp"], seen["device"]
+
+
+RENDER = ["render", "--mesh", "m.obj", "--cameras", "c", "--light", "l.hdr", "--out", "o"]
+
+
+def test_threads_and_device_are_resolved_once_for_every_command(monkeypatch):
+    assert _seen_by_the_command(monkeypatch, RENDER) == (1, "1", "auto")  # the defaults
+    assert _seen_by_the_command(monkeypatch, ["--threads", "2", "--device", "cpu", *RENDER]) == (2, "2", "cpu")
+    env = {"RELIGHT_THREADS": "2", "RELIGHT_DEVICE": "cpu"}
+    assert _seen_by_the_command(monkeypatch, RENDER, env) == (2, "2", "cpu")
+    # the flag beats the environment; a command's own --device beats the global one
+    assert _seen_by_the_command(monkeypatch, ["--threads", "1", *RENDER, "--device", "cuda"], env) == (1, "1", "cuda")
+
+
+@pytest.mark.parametrize("args, env", [(("--threads", "0"), {}), ((), {"RELIGHT_THREADS": "two"}),
+                                       ((), {"RELIGHT_DEVICE": "tpu"})])
+def test_bad_threads_or_device_is_one_line_and_status_2(args, env):
+    out = subprocess.run([sys.executable, "-m", "relight.cli", *args, "fit-light", "x.hdr"], capture_output=True,
+                         text=True, timeout=120, env={**os.environ, **env})
+    assert out.returncode == 2 and out.stdout == ""
+    assert len(out.stderr.strip().splitlines()) == 1
+    assert "RELIGHT_" in out.stderr or "--threads" in out.stderr
