@@ -81,6 +81,16 @@ def test_json_summary_on_stdout(synthetic, tmp_path, capsys):
     assert set(result["stage_times"]) == {"capture", "sfm", "mesh", "clean", "atlas"}
     assert result["time_s"] >= sum(result["stage_times"].values()) * 0.99
 
+    # the library function the command runs (and train calls) builds the same scene
+    from relight.geometry.reconstruct import ReconstructOptions, reconstruct
+
+    options = ReconstructOptions(resolution=32, texture=64, gbuffer_scale=0.0)
+    direct = reconstruct(root, tmp_path / "d", options)
+    untimed = lambda r: {k: v for k, v in r.items() if k not in ("time_s", "stage_times", "out")}  # noqa: E731
+    assert untimed(direct) == untimed(result)
+    saved = [json.loads((tmp_path / name / "scene.json").read_text()) for name in ("s", "d")]
+    assert untimed(saved[0]) == untimed(saved[1]) and saved[0]["options"] == options.to_dict()
+
 
 def test_user_errors(synthetic, tmp_path, capsys):
     root, out, _, _ = synthetic
@@ -104,16 +114,16 @@ def test_given_mesh_is_registered_to_the_sparse_points():
     """SfM frames are arbitrary: points in a moved frame are brought back onto the mesh."""
     from scipy.spatial.transform import Rotation
 
-    from relight.geometry.cli import _register_mesh, _Stages
+    from relight.geometry.reconstruct import Stages, register_mesh
 
     mesh = scenes.brick_and_ball()  # asymmetric, unlike the blob
     points = mesh.sample(400, seed=1)
     points = points[points[:, 1] > -0.2]  # the cameras do not see the bottom
     R = Rotation.from_rotvec([0.3, -1.2, 0.4]).as_matrix()
     moved = 2.5 * points @ R.T + [1.0, 2.0, -3.0]
-    stages = _Stages()
+    stages = Stages()
     stages.begin("mesh", "registration test")
-    matrix = _register_mesh(mesh, moved, stages)
+    matrix = register_mesh(mesh, moved, stages)
     back = moved @ matrix[:3, :3].T + matrix[:3, 3]
     assert np.abs(back - points).max() < 0.02
 

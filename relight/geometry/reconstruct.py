@@ -1,0 +1,323 @@
+"""Capture folder → scene: COLMAP cameras, mesh, UV atlas, G-buffers (`reconstruct`).
+
+Stages (each reports on the `relight.geometry.reconstruct` logger): capture checks →
+structure from motion with pycolmap (SIFT with the masks, exhaustive or sequential matching,
+incremental mapping with bundle adjustment; skipped when the capture has sparse/) → mesh (the
+capture's mesh.{ply,obj} or `options.mesh`, registered to the sparse points when SfM ran here;
+else a visual hull of the masks, see relight.geometry.meshing) → cleaning and decimation →
+xatlas UV atlas → G-buffers by Embree ray casting. A scene reconstructed here is put in a frame
+with +Y up (the cameras' mean up) and the mesh in the unit ball.
+
+The scene is built in a temporary folder beside `out` and renamed at the end, so a failed run
+leaves nothing behind. Layout: see relight.geometry.scene. Problems with the capture or the
+options raise `UserError` naming the folder or the option.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import logging
+import math
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ReconstructOptions", "reconstruct", "register_mesh", "Stages"]
+
+
+@dataclass
+class ReconstructOptions:
+    """The knobs of `reconstruct` (the `relight reconstruct` options of the same names)."""
+
+    mesh: Path | None = None  # use this mesh (registered to the cameras) instead of building one
+    matcher: str = "exhaustive"  # "exhaustive" (photo sets) or "sequential" (video frames)
+    max_image_size: int = 1200  # longer image side for SIFT features (cameras stay full size)
+    max_features: int = 4096  # SIFT features per image
+    min_registered: float = 0.5  # fail unless this fraction of the images registers
+    principal_point: str = "auto"  # bundle adjustment: "auto" (refine with ≥ 20 images), "refine", "fixed"
+    resolution: int = 256  # visual hull: voxels along the object's longest side
+    tolerance: int = 0  # visual hull: a point survives being outside this many masks
+    min_views: float = 0.25  # visual hull: fraction of the views that must see a point
+    faces: int = 100_000  # decimate to at most this many faces
+    texture: int = 1024  # UV atlas resolution (square)
+    gbuffer_scale: float = 0.5  # G-buffer resolution relative to the images; 0 skips them
+    threads: int = 2  # CPU threads for pycolmap and the visual hull
+
+    def check(self) -> None:
+        """UserError naming the first option out of range (as its command-line flag)."""
+        from relight.errors import UserError
+
+        if self.matcher not in ("exhaustive", "sequential"):
+            raise UserError(f"--matcher: expected exhaustive or sequential, got {self.matcher!r}")
+        if self.principal_point not in ("auto", "refine", "fixed"):
+            raise UserError(f"--principal-point: expected auto, refine or fixed, got {self.principal_point!r}")
+        for name, ok in (("--max-image-size", self.max_image_size >= 64), ("--max-features", self.max_features >= 64),
+                         ("--min-registered", 0 < self.min_registered <= 1), ("--resolution", 16 <= self.resolution <= 1024),
+                         ("--tolerance", self.tolerance >= 0), ("--min-views", 0 < self.min_views <= 1),
+                         ("--faces", self.faces >= 100), ("--texture", 16 <= self.texture <= 16384),
+                         ("--gbuffer-scale", 0 <= self.gbuffer_scale <= 1), ("--threads", self.threads >= 1)):
+            if not ok:
+                raise UserError(f"{name}: value {getattr(self, name[2:].replace('-', '_'))} out of range")
+
+    def to_dict(self) -> dict:
+        """JSON-ready (the `options` of scene.json)."""
+        data = dataclasses.asdict(self)
+        data["mesh"] = None if self.mesh is None else str(self.mesh)
+        return data
+
+
+def reconstruct(capture: str | os.PathLike, out: str | os.PathLike, options: ReconstructOptions | None = None,
+                force: bool = False) -> dict:
+    """Build the scene folder `out` from the capture folder `capture` (DESIGN.md's layout).
+
+    Returns the summary also written to `out/scene.json`: image, registered-image, point,
+    face, vertex and texel counts, atlas utilisation, whether SfM and the mesh were given or
+    computed, the reprojection error (px), `time_s` and per-stage `stage_times`, `out`.
+    `force` replaces an existing `out`; without it an existing `out` is a UserError."""
+    from relight.errors import UserError
+    from relight.files import atomic_write_text
+    from relight.geometry import capture as capture_mod
+
+    options = options or ReconstructOptions()
+    options.check()
+    out = Path(out)
+    if out.exists() and not force:
+        raise UserError(f"{out}: already exists (use --force to replace it)")
+    stages = Stages()
+
+    stages.begin("capture", f"checking {capture}")
+    cap = capture_mod.open_capture(capture)
+    stages.end(f"{len(cap.names)} images {cap.width}x{cap.height}, masks {'yes' if cap.mask_dir else 'no'}, "
+               f"sparse {'given' if cap.sparse_dir else 'to compute'}, mesh {'given' if (options.mesh or cap.mesh_path) else 'to build'}")
+    mesh_path = Path(options.mesh) if options.mesh else cap.mesh_path
+    if mesh_path is None and cap.mask_dir is None:
+        raise UserError(f"{cap.root}: no mesh.{{ply,obj}} and no masks/: the CPU meshing path needs object masks (or give --mesh)")
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-"))
+    try:
+        result = _build(options, cap, mesh_path, work, stages)
+        result["time_s"] = round(stages.total, 3)
+        result["stage_times"] = stages.times
+        info = {**result, "capture": str(cap.root), "options": options.to_dict()}
+        atomic_write_text(work / "scene.json", json.dumps(info, indent=2) + "\n")
+        shutil.rmtree(work / "sfm", ignore_errors=True)
+        if out.exists():
+            shutil.rmtree(out)
+        work.rename(out)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    result["out"] = str(out)
+    log.info("scene -> %s in %.1f s", out, stages.total)
+    return result
+
+
+class Stages:
+    """Stage timing and progress lines on this module's logger."""
+
+    def __init__(self):
+        self.start = time.perf_counter()
+        self.times: dict[str, float] = {}
+        self._stage, self._t0 = None, None
+
+    def begin(self, name: str, what: str) -> None:
+        self._stage, self._t0 = name, time.perf_counter()
+        log.info("[%s] %s", name, what)
+
+    def note(self, text: str) -> None:
+        log.info("[%s]   %s", self._stage, text)
+
+    def end(self, summary: str = "") -> None:
+        seconds = time.perf_counter() - self._t0
+        self.times[self._stage] = round(self.times.get(self._stage, 0.0) + seconds, 3)
+        log.info("[%s] done in %.1f s%s", self._stage, seconds, f": {summary}" if summary else "")
+
+    @property
+    def total(self) -> float:
+        return time.perf_counter() - self.start
+
+
+def _up_rotation(cameras) -> np.ndarray:
+    """The smallest rotation taking the cameras' mean up direction (−y of the image) to +Y."""
+    from scipy.spatial.transform import Rotation
+
+    up = -np.mean([cam.R[1] for cam in cameras], axis=0)
+    up /= np.linalg.norm(up)
+    axis = np.cross(up, [0.0, 1.0, 0.0])
+    angle = math.atan2(np.linalg.norm(axis), up[1])
+    if np.linalg.norm(axis) < 1e-12:
+        return np.eye(3) if up[1] > 0 else np.diag([1.0, -1.0, -1.0])
+    return Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
+
+
+def register_mesh(mesh, points: np.ndarray, stages: Stages):
+    """Similarity taking the sparse points onto the given mesh: the points' oriented box onto
+    the mesh's in each of the 24 box rotations, each refined by ICP with scale against dense
+    surface samples; the best fit wins. Returns the 4×4 matrix points → mesh; UserError when the
+    points do not fit. (Samples rather than exact closest points: trimesh needs rtree for those.)"""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    from relight.errors import UserError
+
+    if len(points) < 20:
+        raise UserError(f"mesh registration: only {len(points)} sparse points")
+    surface = mesh.sample(50_000, seed=0)
+    points_to_box, points_extent = trimesh.bounds.oriented_bounds(points)
+    surface_to_box, surface_extent = trimesh.bounds.oriented_bounds(surface)
+    scale = np.linalg.norm(surface_extent) / np.linalg.norm(points_extent)
+    best = (np.inf, None)
+    # The 24 rotations of the cube: box axes of a partial cloud may come in any order.
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            flip = np.eye(3)[list(perm)] * signs
+            if np.linalg.det(flip) < 0:
+                continue
+            seed = np.eye(4)
+            seed[:3, :3] = scale * flip
+            initial = np.linalg.inv(surface_to_box) @ seed @ points_to_box
+            matrix, _, cost = trimesh.registration.icp(points, surface[::10], initial=initial, max_iterations=15,
+                                                       scale=True, reflection=False)
+            best = min(best, (cost, matrix), key=lambda c: c[0])
+    matrix, _, _ = trimesh.registration.icp(points, surface, initial=best[1], max_iterations=60,
+                                            scale=True, reflection=False)
+    distance, _ = cKDTree(surface).query(trimesh.transform_points(points, matrix))
+    radius = np.linalg.norm(mesh.vertices - mesh.bounds.mean(0), axis=1).max()
+    residual = float(np.median(distance) / radius)
+    stages.note(f"median point-to-mesh distance {100 * residual:.2f} % of the mesh radius")
+    if residual > 0.02:
+        raise UserError(f"mesh registration: the sparse points do not fit the mesh (median distance "
+                        f"{100 * residual:.1f} % of its radius); give sparse/ in the mesh's frame")
+    return matrix
+
+
+def _build(options: ReconstructOptions, cap, mesh_path: Path | None, work: Path, stages: Stages) -> dict:
+    """The stages after the capture check, writing into `work`; returns the summary."""
+    import pycolmap
+
+    from relight.errors import UserError
+    from relight.geometry import atlas, gbuffer, meshing, sfm
+    from relight.geometry import capture as capture_mod
+    from relight.geometry.cameras import read_colmap
+    from relight.geometry.mesh import load_mesh, unit_ball
+
+    masks = None
+    if cap.sparse_dir is not None:
+        stages.begin("sfm", f"using the capture's model {cap.sparse_dir}")
+        model = pycolmap.Reconstruction(str(cap.sparse_dir))
+        stages.end(f"{model.num_reg_images()} registered, {model.num_points3D()} points")
+    else:
+        masks = capture_mod.read_masks(cap)
+        stages.begin("sfm", f"pycolmap on {len(cap.names)} images ({options.matcher} matching, "
+                            f"features at ≤ {options.max_image_size} px{', masked' if masks else ''})")
+        model = sfm.reconstruct(
+            cap.image_dir, cap.names, work / "sfm", masks=masks, matcher=options.matcher,
+            max_image_size=options.max_image_size, max_features=options.max_features, threads=options.threads,
+            refine_principal_point={"auto": None, "refine": True, "fixed": False}[options.principal_point],
+            progress=lambda stage, seconds: stages.note(f"{stage} {seconds:.1f} s"),
+        )
+        stages.end(f"{model.num_reg_images()} of {len(cap.names)} registered, {model.num_points3D()} points, "
+                   f"reprojection error {model.compute_mean_reprojection_error():.2f} px")
+    registered = model.num_reg_images()
+    needed = math.ceil(options.min_registered * len(cap.names))
+    if registered < max(needed, 2):
+        raise UserError(f"{cap.image_dir}: only {registered} of {len(cap.names)} images registered "
+                        f"(need ≥ {max(needed, 2)}, --min-registered {options.min_registered}); more overlap or texture needed")
+    model.write_text(str(_mkdir(work / "sparse")))
+    cameras = read_colmap(work / "sparse")
+    points = np.array([p.xyz for p in model.points3D.values()]).reshape(-1, 3)
+
+    stages.begin("mesh", f"loading {mesh_path}" if mesh_path else
+                 f"visual hull of {len(cameras)} masks at {options.resolution} voxels")
+    if mesh_path is not None:
+        mesh = load_mesh(mesh_path)
+        if cap.sparse_dir is None:  # SfM's frame is arbitrary: move the model onto the mesh
+            matrix = register_mesh(mesh, points, stages)
+            scale = float(np.cbrt(np.linalg.det(matrix[:3, :3])))
+            transform = (scale, matrix[:3, :3] / scale, matrix[:3, 3])
+        else:
+            transform = None
+        stages.end(f"{len(mesh.faces)} faces")
+    else:
+        if masks is None:
+            masks = capture_mod.read_masks(cap, [cam.name for cam in cameras])
+        lo, hi = meshing.bounds_from_points(points, margin=0.25) if len(points) >= 10 else meshing.bounds_from_cameras(cameras)
+        mesh = meshing.visual_hull(
+            cameras, [masks[cam.name] for cam in cameras], lo, hi, resolution=options.resolution,
+            tolerance=options.tolerance, min_views=max(options.tolerance + 1, math.ceil(options.min_views * len(cameras))),
+            threads=options.threads, progress=stages.note,
+        )
+        stages.end(f"{len(mesh.faces)} faces")
+        transform = None
+        if cap.sparse_dir is None:  # our own frame: +Y up, the object in the unit ball
+            R = _up_rotation(cameras)
+            _, centre, scale = unit_ball(mesh.copy().apply_transform(_homogeneous(1.0, R, np.zeros(3))))
+            transform = (scale, R, -scale * centre)
+    if transform is not None:
+        s, R, t = transform
+        model.transform(pycolmap.Sim3d(s, pycolmap.Rotation3d(R), t))
+        if mesh_path is None:
+            mesh.apply_transform(_homogeneous(s, R, t))
+        model.write_text(str(work / "sparse"))
+        cameras = read_colmap(work / "sparse")
+        points = np.array([p.xyz for p in model.points3D.values()]).reshape(-1, 3)
+
+    stages.begin("clean", f"components, degenerate faces, decimation to ≤ {options.faces} faces")
+    before = len(mesh.faces)
+    mesh = meshing.clean(mesh, min_component=0.05 if mesh_path is None else 0.0, face_count=options.faces)
+    stages.end(f"{before} → {len(mesh.faces)} faces, watertight {mesh.is_watertight}")
+
+    stages.begin("atlas", f"xatlas at {options.texture}²")
+    atlas_mesh, atlas_stats = atlas.parametrize(mesh, resolution=options.texture)
+    atlas_mesh.to_trimesh().export(work / "mesh.ply")
+    stages.end(f"{atlas_stats['charts']} charts, {atlas_stats['texels']} texels used "
+               f"({100 * atlas_stats['utilization']:.1f} %)")
+
+    views = 0
+    if options.gbuffer_scale > 0:
+        from relight.geometry.rays import RayCaster
+
+        stages.begin("gbuffers", f"{len(cameras)} views at {options.gbuffer_scale} × {cap.width}x{cap.height}")
+        caster = RayCaster(atlas_mesh.vertices, atlas_mesh.faces)
+        for i, cam in enumerate(cameras):
+            g = gbuffer.cast(atlas_mesh, [cam.scaled(options.gbuffer_scale)], caster)[0]
+            gbuffer.save(g, work / "gbuffers" / f"{Path(cam.name).stem}.npz")
+            views += 1
+            if (i + 1) % 10 == 0 or i + 1 == len(cameras):
+                stages.note(f"{i + 1}/{len(cameras)} views")
+        stages.end()
+
+    result = {
+        "images": len(cap.names), "registered": registered, "points": len(points),
+        "faces": len(atlas_mesh.faces), "vertices": len(atlas_mesh.vertices),
+        "texels": atlas_stats["texels"], "texel_utilization": atlas_stats["utilization"],
+        "texture_resolution": options.texture, "charts": atlas_stats["charts"],
+        "watertight": bool(mesh.is_watertight), "gbuffer_views": views,
+        "gbuffer_scale": options.gbuffer_scale,
+        "sfm": "given" if cap.sparse_dir else "pycolmap",
+        "mesh": "given" if mesh_path else "visual_hull",
+        "reprojection_error_px": float(model.compute_mean_reprojection_error()),
+    }
+    return result
+
+
+def _mkdir(path: Path) -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _homogeneous(s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    matrix = np.eye(4)
+    matrix[:3, :3] = s * R
+    matrix[:3, 3] = t
+    return matrix
