@@ -23,8 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
+from relight.files import shared_data
+
 ROOT = Path(__file__).resolve().parents[1]
-DTU = ROOT / ".." / "shared" / "data" / "capture" / "dtu_scan37"
+DTU = shared_data("capture", "dtu_scan37")
 
 
 def cpu_seconds() -> float:
@@ -75,7 +77,7 @@ def main() -> None:
     args, options = parser.parse_known_args()
     if not DTU.is_dir():
         sys.exit(f"{DTU}: the shared DTU capture is not here")
-    from relight.report import machine, write_results
+    from relight.report import machine, machine_line, write_results
     from relight.cli import main as relight
 
     load_before = os.getloadavg()
@@ -106,8 +108,8 @@ def main() -> None:
     lines = [
         "# `relight reconstruct` on DTU scan 37 (49 × 1600×1200, masks), CPU path",
         "",
-        (f"Machine: {data['machine']['cpu']}, {data['machine']['cores']} cores (shared with other jobs: load "
-         f"average {load_before[0]:.1f} before, {load_after[0]:.1f} after). Options: `{' '.join(options) or 'defaults'}`."),
+        (f"{machine_line(data['machine'], load_after, load_before)} (shared with other jobs). "
+         f"Options: `{' '.join(options) or 'defaults'}`."),
         "",
         "| check | value | target | met |",
         "|---|---|---|---|",

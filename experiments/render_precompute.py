@@ -35,7 +35,7 @@ def best(fn, repeats: int) -> tuple[float, object]:
 
 def main() -> None:
     from relight.bench.render import MATERIALS, _camera, _scenes
-    from relight.report import machine, write_results
+    from relight.report import machine, machine_line, write_results
     from relight.lighting import fit
     from relight.render import scene as sc
     from relight.render import shading
@@ -90,8 +90,7 @@ def main() -> None:
     vis = [r["visibility_s"] for r in rows if r["visibility_s"]]
     markdown = "\n".join([
         "# SG precompute and relight at full view size", "",
-        (f"Machine: {info['cpu']}, {info['cores']} cores, torch threads 1, GPU: {info['gpu'] or 'none'}; "
-         f"load average {load_start[0]:.1f} at the start, {load_end[0]:.1f} at the end. View {args.size}², "
+        (f"{machine_line(info, load_end, load_start, threads=1)}. View {args.size}², "
          f"best of {args.repeats}."
          + (f" Suzanne's ray-traced lobe visibility (once per lobe basis, not in the precompute): "
             f"{max(vis):.0f} s." if vis else "")), "",

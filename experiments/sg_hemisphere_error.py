@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 import torch
-from relight.report import machine, write_results
+from relight.report import machine, machine_line, write_results
 from relight.sphere import sg
 from relight.sphere.quadrature import sg_hemisphere_reference
 
@@ -65,7 +65,7 @@ def main() -> None:
     lines += ["", "Per λ (clamped cosine):", "", "| λ | max rel err (c ≥ 0) | max abs err / ∫G |", "|---|---|---|"]
     for row in results["clamped_cosine_integral"]["per_lambda"][::4]:
         lines.append(f"| {row['lambda']:.3g} | {row['max_rel_err_above_horizon']:.2e} | {row['max_abs_err_over_total']:.2e} |")
-    markdown = "# SG hemisphere and clamped-cosine approximations: measured error\n\n" + f"Machine: {info['cpu']}, {info['cores']} cores.\n\n" + "\n".join(lines) + "\n\n" + __doc__
+    markdown = "# SG hemisphere and clamped-cosine approximations: measured error\n\n" + f"{machine_line(info)}.\n\n" + "\n".join(lines) + "\n\n" + __doc__
     write_results("experiments/results", "sg_hemisphere", {"machine": info, "results": results}, markdown)
     print("\n".join(lines))
 

@@ -1,5 +1,5 @@
-"""Atomic file outputs — a reader never sees half a file under its final name (DESIGN.md) —
-and the checked JSON read shared by the inputs."""
+"""Atomic file outputs — a reader never sees half a file under its final name (DESIGN.md) —,
+the checked JSON read shared by the inputs, and where the shared data is (`shared_data`)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,15 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+
+
+def shared_data(*parts: str) -> Path:
+    """A path in the shared test and benchmark data (meshes, HDR maps, captures, never
+    committed): under $RELIGHT_DATA when set, else `../shared/data` beside the source tree
+    (not the working directory). It may not exist: callers check and say what is missing."""
+    root = os.environ.get("RELIGHT_DATA")
+    base = Path(root) if root else Path(__file__).resolve().parents[1].parent / "shared" / "data"
+    return base.joinpath(*parts)
 
 
 @contextlib.contextmanager

@@ -44,8 +44,8 @@ def machine() -> dict:
 
 def machine_line(info: dict | None = None, load: tuple[float, ...] | list[float] | None = None,
                  load_start: tuple[float, ...] | list[float] | None = None, threads: int | None = None) -> str:
-    """The machine header of a results file: "Machine: CPU, N cores, torch threads T, GPU G;
-    load average …" — `info` from `machine()` (taken now when None), the 1-minute load average
+    """The machine header of a results file (no final full stop): "Machine: CPU, N cores, torch
+    threads T, GPU G, torch V; load average …" — `info` from `machine()` (taken now when None), the 1-minute load average
     at the end (`load`, now when None) and, when given, at the start; `threads` overrides the
     torch thread count recorded in `info`."""
     info = info or machine()
@@ -53,7 +53,7 @@ def machine_line(info: dict | None = None, load: tuple[float, ...] | list[float]
     threads = info["torch_threads"] if threads is None else threads
     where = f"{load_start[0]:.1f} at the start, {load[0]:.1f} at the end" if load_start is not None else f"{load[0]:.1f}"
     return (f"Machine: {info['cpu']}, {info['cores']} cores, torch threads {threads}, GPU {info['gpu'] or 'none'}, "
-            f"torch {info['torch']}; load average {where}.")
+            f"torch {info['torch']}; load average {where}")
 
 
 def write_results(out_dir: str | os.PathLike, name: str, data: dict, markdown: str) -> list[str]:

@@ -35,11 +35,11 @@ def _turn(azimuth: float) -> torch.Tensor:
 
 def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(ROOT))
-    from relight.files import atomic_write_text
+    from relight.files import atomic_write_text, shared_data
     from relight.lighting import envmap, fit
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--maps", default=str(ROOT / ".." / "shared" / "data" / "hdri"))
+    parser.add_argument("--maps", default=str(shared_data("hdri")))
     parser.add_argument("--out", default=str(ROOT / "relight" / "intrinsic" / "light_prior.json"))
     parser.add_argument("--azimuths", type=int, default=8)
     parser.add_argument("--shrink", type=float, default=0.1)

@@ -21,14 +21,15 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT / ".." / "shared" / "data"
 
 
 def _resolve(value: str, folder: str, suffix: str) -> Path:
     path = Path(value)
     if path.suffix or len(path.parts) > 1:
         return path
-    return DATA / folder / f"{value}{suffix}"
+    from relight.files import shared_data
+
+    return shared_data(folder, f"{value}{suffix}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -101,6 +101,8 @@ import numpy as np
 import torch
 
 from relight.bench.light import DIRECTIONS
+from relight.files import shared_data
+from relight.report import machine_line
 
 log = logging.getLogger(__name__)
 
@@ -120,7 +122,7 @@ DEFAULT_SUBSET = (
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--maps", default="../shared/data/hdri", help="folder of .hdr/.exr maps (%(default)s)"
+        "--maps", default=None, help="folder of .hdr/.exr maps (default: the shared data's hdri/)"
     )
     parser.add_argument("--limit", type=int, default=0, help="only the first N maps (0: all)")
     parser.add_argument(
@@ -150,7 +152,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--meshes", default=DEFAULT_MESHES,
         help="meshes (stems of --mesh-dir) for the rendered error ('': none; default: %(default)s)",
     )
-    parser.add_argument("--mesh-dir", default="", help="folder of the meshes (default: ../shared/data/mesh)")
+    parser.add_argument("--mesh-dir", default="", help="folder of the meshes (default: the shared data's mesh/)")
     parser.add_argument(
         "--render-maps", default=DEFAULT_SUBSET,
         help="map stems rendered on the meshes ('all': every map; default: %(default)s)",
@@ -454,7 +456,6 @@ def _with_material(g, material: str):
 
 def _render(args, stash: dict, budgets: list[int], families: list[str], ng_res: list[int]) -> tuple[list[dict], dict]:
     """Rendered rows for every mesh × map of `stash` × material × basis × budget (module notes)."""
-    from relight.bench.render import data_dir
     from relight.errors import UserError
     from relight.geometry.mesh import load_mesh, unit_ball
     from relight.render import shading
@@ -464,7 +465,7 @@ def _render(args, stash: dict, budgets: list[int], families: list[str], ng_res: 
     from relight.wavelets import binding_tensor, forward, shade
     from relight.wavelets.sphere_map import pixel_directions
 
-    folder = Path(args.mesh_dir) if args.mesh_dir else data_dir() / "mesh"
+    folder = Path(args.mesh_dir) if args.mesh_dir else shared_data("mesh")
     meshes = [m.strip() for m in args.meshes.split(",") if m.strip()]
     for name in meshes:
         if not (folder / f"{name}.obj").is_file():
@@ -596,7 +597,7 @@ def run(args: argparse.Namespace) -> dict:
     from relight.wavelets import bases as wavelet_bases
     from relight.wavelets import sphere_map
 
-    folder = Path(args.maps)
+    folder = Path(args.maps) if args.maps else shared_data("hdri")
     files = envmap.list_maps(folder, args.limit)
     budgets = _budgets(args.budgets)
     families = [f.strip() for f in args.families.split(",") if f.strip()]
@@ -823,9 +824,7 @@ def write_report(out: Path, data: dict) -> dict:
     mh, mw = data["metric_grid"]
     markdown = (
         "# Basis comparison at equal coefficient budgets\n\n"
-        f"Machine: {info['cpu']}, {info['cores']} cores ({info['torch_threads']} torch threads),"
-        f" GPU: {info['gpu'] or 'none'}; torch {info['torch']}; load average at the end"
-        f" {data['load_average']} (the cores were shared with another benchmark)."
+        f"{machine_line(info, data['load_average'])} (the cores were shared with other jobs)."
         f" Maps: {len(names)} from `{data['maps_folder']}`; metric grid {mw} × {mh};"
         f" {data['directions']} directions.\n\n"
         "Means and worst over maps (rel L2 as a fraction; the others in %, each the mean over"

@@ -39,6 +39,8 @@ import numpy as np
 import torch
 
 from relight.errors import UserError
+from relight.files import shared_data
+from relight.report import machine_line
 
 ALPHAS = [0.02, 0.05, 0.1, 0.2, 0.4, 0.8]
 EXPONENTS = [1.0, 10.0, 100.0, 1000.0]
@@ -63,7 +65,7 @@ TARGET = {"models": "ggx", "alphas": "0.1,0.2,0.4,0.8", "views": "0,10,20,30,40,
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--data", default=None, help="folder of .hdr/.exr maps (default: <repo>/../shared/data/hdri)"
+        "--data", default=None, help="folder of .hdr/.exr maps (default: the shared data's hdri/)"
     )
     parser.add_argument("--maps", type=int, default=0, help="use only the first N maps (0: all)")
     parser.add_argument("--downsample", type=int, default=2, help="map downsampling factor")
@@ -96,7 +98,7 @@ def _numbers(option: str, text: str | None, default: list, kind=float, low: floa
 
 
 def default_data() -> Path:
-    return Path(__file__).resolve().parents[2].parent / "shared" / "data" / "hdri"
+    return shared_data("hdri")
 
 
 def load_maps(folder: Path, limit: int = 0, downsample: int = 1) -> tuple[list[str], torch.Tensor]:
@@ -422,6 +424,7 @@ def target_summary(rows: list[dict]) -> list[dict]:
 
 
 def run(args: argparse.Namespace) -> dict:
+    from relight.brdf.microfacet import ALPHA_RANGE
     from relight.report import machine, write_results
 
     if args.target:
@@ -431,7 +434,7 @@ def run(args: argparse.Namespace) -> dict:
     unknown = [m for m in models if m not in SWEEP]
     if unknown:
         raise UserError(f"--models: unknown model {unknown[0]!r} (choose from {', '.join(SWEEP)})")
-    alphas = _numbers("alphas", args.alphas, ALPHAS, low=1e-4, high=1.0)
+    alphas = _numbers("alphas", args.alphas, ALPHAS, low=ALPHA_RANGE[0], high=ALPHA_RANGE[1])
     exponents = _numbers("exponents", args.exponents, EXPONENTS, low=1.0, high=1e6)
     views = _numbers("views", args.views, VIEWS, low=0.0, high=89.9)
     lobes = _numbers("lobes", args.lobes, LOBES, kind=int, low=1, high=4)
@@ -522,9 +525,7 @@ def run(args: argparse.Namespace) -> dict:
     info = machine()
     markdown = (
         "# BRDF slices as spherical Gaussians\n\n"
-        f"Machine: {info['cpu']}, {info['cores']} cores ({info['torch_threads']} torch threads),"
-        f" GPU: {info['gpu'] or 'none'}; torch {info['torch']}; load average {load[0]:.1f} / {load[1]:.1f}"
-        f" / {load[2]:.1f} (shared machine: timings are noisy). Maps: {len(names)} from"
+        f"{machine_line(info, load)} (shared machine: timings are noisy). Maps: {len(names)} from"
         f" {os.path.relpath(data_dir)} at {maps.shape[1]}×{maps.shape[0]}, {args.azimuths} view azimuths;"
         f" sweep {sweep_s:.0f} s.\n\n{table}\n\n{__doc__}\n"
     )

@@ -32,9 +32,12 @@ from pathlib import Path
 
 import numpy as np
 
+from relight.files import shared_data
+from relight.report import machine_line
+
 log = logging.getLogger(__name__)
 
-DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "intrinsic"
+DATA = shared_data("intrinsic")
 OFF = 1e9  # a threshold no gradient reaches: that cue is off
 SETS = ("mit-Laboratory", "mit-Natural")
 GRID_GRAY = (0.0, 0.2, 0.3, 0.5, OFF)  # 0: every gradient kept, i.e. no refinement
@@ -141,9 +144,8 @@ def _markdown(result: dict) -> str:
         "# bench intrinsic: single-image decomposition, LMSE (Grosse et al. 2009)",
         "",
         (
-            f"Machine: {m['cpu']}, {m['cores']} cores, torch threads {result['config']['threads']}, GPU {m['gpu']}; "
-            f"load average {result['load_before'][0]:.1f} before, {result['load_after'][0]:.1f} after "
-            "(the machine is shared: wall times include waiting for a core; CPU s is the process's own). "
+            machine_line(m, result["load_after"], result["load_before"], result["config"]["threads"])
+            + " (the machine is shared: wall times include waiting for a core; CPU s is the process's own). "
             f"Input: {result['input']}. Working resolution: longest side of the mask's box ≤ "
             f"{result['config']['max_size']} px."
         ),

@@ -40,6 +40,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from relight.files import shared_data
+from relight.report import machine_line
+
 log = logging.getLogger(__name__)
 
 SH_BANDS = {1: 3, 2: 8, 3: 16, 4: 32, 5: 64, 6: 128}
@@ -51,7 +54,7 @@ SUN_ENERGY_FRACTION = 0.05
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--maps", default="../shared/data/hdri", help="folder of .hdr/.exr maps (%(default)s)"
+        "--maps", default=None, help="folder of .hdr/.exr maps (default: the shared data's hdri/)"
     )
     parser.add_argument("--max-levels", type=int, default=4, help="largest L (levels 0..L−1)")
     parser.add_argument("--limit", type=int, default=0, help="only the first N maps (0: all)")
@@ -121,7 +124,7 @@ def run(args: argparse.Namespace) -> dict:
     from relight.report import machine, plot_panels, write_results
     from relight.lighting import envmap, fit
 
-    folder = Path(args.maps)
+    folder = Path(args.maps) if args.maps else shared_data("hdri")
     files = envmap.list_maps(folder, args.limit)
     levels_list = list(range(1, args.max_levels + 1))
     main_levels = min(4, args.max_levels)  # the per-map table: 1020 lobes, the thesis budget
@@ -256,10 +259,7 @@ def run(args: argparse.Namespace) -> dict:
     setup_line = ", ".join(f"L={k}: {v:.2f} s" for k, v in setup.items())
     markdown = (
         "# SRBF lighting fit: error against time\n\n"
-        f"Machine: {info['cpu']}, {info['cores']} cores ({info['torch_threads']} torch threads),"
-        f" GPU: {info['gpu'] or 'none'}; torch {info['torch']}; load average (1/5/15 min)"
-        f" {'/'.join(f'{x:.1f}' for x in load_start)} at the start,"
-        f" {'/'.join(f'{x:.1f}' for x in info['loadavg_end'])} at the end (shared cores: timings are noisy)."
+        f"{machine_line(info, info['loadavg_end'], load_start)} (shared cores: timings are noisy)."
         f" Maps: {len(files)} from `{folder}`.\n\n"
         f"Per map at L = 4 (levels 0–3, 1020 grid lobes + peaks; SH32 = 1024 coefficients):\n\n{table}\n\n"
         f"Sweep (means over maps):\n\n{sweep_table}\n\n"

@@ -27,6 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
+from relight.files import shared_data
+from relight.report import machine_line
+
 log = logging.getLogger(__name__)
 
 MATERIALS = {
@@ -52,7 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def data_dir() -> Path:
-    return Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
+    return shared_data()
 
 
 def mitsuba_render(scene, camera, image: np.ndarray, spp: int, seed: int = 0) -> np.ndarray:
@@ -281,8 +284,7 @@ def run(args: argparse.Namespace) -> dict:
     import os
 
     load = os.getloadavg()
-    header = (f"# SG renderer vs Monte Carlo vs Mitsuba 3\n\nMachine: {m['cpu']}, {m['cores']} cores, torch threads "
-              f"{args.threads}, GPU: {m['gpu'] or 'none'}; load average at the end {load[0]:.1f}. Views {args.size}², "
+    header = (f"# SG renderer vs Monte Carlo vs Mitsuba 3\n\n{machine_line(m, load, threads=args.threads)}. Views {args.size}², "
               f"reference MC {args.ref_spp} spp at pixel centres (its noise is in every error). SG shadows of "
               f"non-convex meshes: ray-traced lobe visibility, once per scene, not in the precompute column. "
               f"Total {time.perf_counter() - start:.0f} s.\n\n")

@@ -22,6 +22,7 @@ import time
 import numpy as np
 import torch
 
+from relight.report import machine_line
 from relight.sphere import sg
 
 STIFF_LAMBDAS = [1e-6, 1e-3, 0.1, 1.0, 10.0, 88.0, 1e3, 1e5, 1e7]
@@ -182,8 +183,7 @@ def run(args: argparse.Namespace) -> dict:
     info = machine()
     markdown = (
         "# SG triple product: stable vs naive\n\n"
-        f"Machine: {info['cpu']}, {info['cores']} cores ({info['torch_threads']} torch threads),"
-        f" GPU: {info['gpu'] or 'none'}; torch {info['torch']}.\n\n"
+        f"{machine_line(info)}.\n\n"
         f"{table}\n\n{__doc__}\n"
     )
     data = {"machine": info, "batch": args.batch, "rows": rows}

@@ -36,12 +36,15 @@ import argparse
 import functools
 import itertools
 import math
-import subprocess
+import os
 import sys
 import time
 from pathlib import Path
 
-MESHES = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "mesh"
+from relight.files import shared_data
+from relight.report import machine_line
+
+MESHES = shared_data("mesh")
 
 
 def _ints(text: str) -> list[int]:
@@ -81,11 +84,8 @@ def _mesh_path(name: str) -> Path:
     return path
 
 
-def _load_average() -> str:
-    try:
-        return subprocess.run(["uptime"], capture_output=True, text=True, check=False).stdout.strip()
-    except OSError:
-        return "unknown"
+def _load_average() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
 
 
 def _timed(fn, *args, **kwargs):
@@ -444,8 +444,7 @@ def _markdown(result: dict) -> str:
         "# Lobe visibility: per-lobe rays, voxel cones and shared rays",
         "",
         (
-            f"Machine: {m['cpu']}, {m['cores']} cores, torch threads {m['torch_threads']}, GPU {m['gpu']}. "
-            f"Load: `{result['load_before']}` before, `{result['load_after']}` after (shared machine: noisy)."
+            machine_line(m, result["load_after"], result["load_before"]) + " (shared machine: noisy)."
         ),
         (
             f"Settings: {result['settings']}. Defaults: {result['defaults']}. MAE over traced pairs "

@@ -25,6 +25,7 @@ import time
 import torch
 
 from relight.errors import UserError
+from relight.report import machine_line
 
 VARIANTS = {
     "naive+sym": ("naive", True, False),
@@ -160,7 +161,7 @@ def run(args: argparse.Namespace) -> dict:
     info = machine()
     markdown = (
         "# Wavelet binding-coefficient tensors\n\n"
-        f"Machine: {info['cpu']}, {info['cores']} cores (shared), GPU: not used; numpy float64.\n\n"
+        f"{machine_line(info)}; numpy float64, no GPU used.\n\n"
         f"{table}\n\n{__doc__}\n{_NOTES}"
     )
     data = {"machine": info, "args": {k: v for k, v in vars(args).items() if not k.startswith("_")}, "rows": rows}

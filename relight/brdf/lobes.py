@@ -40,6 +40,7 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
+from relight.brdf.microfacet import ALPHA_RANGE
 from relight.sphere import sg
 from relight.sphere.directions import normalize
 
@@ -65,9 +66,9 @@ COS_FLOOR = 0.5
 # profile name -> (parameter name, grid of the parameter)
 PROFILES = {
     "phong": ("exponent", np.geomspace(1.0, 1e6, 37)),
-    "ggx": ("alpha", np.geomspace(1e-4, 1.0, 33)),
-    "beckmann": ("alpha", np.geomspace(1e-4, 1.0, 33)),
-    "ward": ("alpha", np.geomspace(1e-4, 1.0, 33)),
+    "ggx": ("alpha", np.geomspace(*ALPHA_RANGE, 33)),
+    "beckmann": ("alpha", np.geomspace(*ALPHA_RANGE, 33)),
+    "ward": ("alpha", np.geomspace(*ALPHA_RANGE, 33)),
 }
 
 

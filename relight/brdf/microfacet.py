@@ -25,6 +25,7 @@ from relight.sphere.directions import frame, normalize
 
 __all__ = [
     "NDFS",
+    "ALPHA_RANGE",
     "PROFILES",
     "dot",
     "sin2",
@@ -44,6 +45,9 @@ __all__ = [
 ]
 
 NDFS = ("ggx", "beckmann")
+# The α every model and the SG tables accept (GGX alpha, not perceptual roughness); Mitsuba
+# clamps α at 1e-4 too.
+ALPHA_RANGE = (1e-4, 1.0)
 PROFILES = ("phong", "ggx", "beckmann", "ward")  # the lobe shapes of `profile`
 
 

@@ -74,7 +74,7 @@ __all__ = [
 Params = dict[str, Tensor]
 SGLobes = tuple[Float[Tensor, "*B L 3"], Float[Tensor, "*B L"], Float[Tensor, "*B L C"]]
 
-ALPHA_RANGE = (1e-4, 1.0)  # Mitsuba clamps α at 1e-4 too; the SG tables cover this range
+ALPHA_RANGE = mf.ALPHA_RANGE  # the SG tables cover this range
 EXPONENT_RANGE = (1.0, 1e6)
 
 

@@ -11,8 +11,9 @@ import torch
 from relight.brdf import MODELS
 from relight.brdf import lobes as sg_lobes
 from relight.brdf._sg_tables import SLICE_TABLES, TABLES
+from relight.files import shared_data
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "hdri"
+DATA = shared_data("hdri")
 
 
 def _fitter():

@@ -6,17 +6,17 @@ matrix applied by hand, OpenGL's camera looking down −z), not only against its
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from relight.errors import UserError
+from relight.files import shared_data
 from relight.geometry import camera_formats as cf
 from relight.geometry.cameras import Camera, read_colmap, write_colmap
 
-DTU = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "capture" / "dtu_scan37"
+DTU = shared_data("capture", "dtu_scan37")
 
 
 def _random_cameras(n=5, seed=0) -> list[Camera]:

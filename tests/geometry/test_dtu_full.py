@@ -9,9 +9,10 @@ from pathlib import Path
 import pytest
 
 from relight.cli import main
+from relight.files import shared_data
 
 ROOT = Path(__file__).resolve().parents[2]
-DTU = ROOT / ".." / "shared" / "data" / "capture" / "dtu_scan37"
+DTU = shared_data("capture", "dtu_scan37")
 
 
 @pytest.mark.slow

@@ -5,18 +5,18 @@ from __future__ import annotations
 
 import json
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from relight.cli import main
+from relight.files import shared_data
 from relight.geometry import camera_formats, capture, sfm
 from relight.geometry.cameras import read_colmap, write_colmap
 from relight.geometry.scene import Scene
 from tests.geometry import scenes
 
-DTU = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "capture" / "dtu_scan37"
+DTU = shared_data("capture", "dtu_scan37")
 
 
 @pytest.fixture(scope="module")
