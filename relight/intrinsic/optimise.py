@@ -17,29 +17,9 @@ energy on stderr. Deterministic: fixed initialisation (a balloon inflated from t
 `_balloon`, times `balloon`; the prior's mean light scaled to the image) and a seeded choice
 of parsimony samples.
 
-Measured (experiments/results/intrinsic.md): the rendered shading alone is still far from
-the ground truth (mean LMSE 0.044 on mit-Laboratory against Retinex's 0.026). Diagnosis
-on mit-Laboratory: a shape and light fitted to the ground-truth shading have lower
-reflectance priors than our optimum but a higher curvature prior (box 1.63 vs 0.82, frog1
-3.35 vs 1.34 at the former weight 1), so the energy preferred the balloon; with the
-curvature weight at 0.1, a quarter-height balloon (objects are flatter than spheres) and 50
-iterations per stage the model alone went from 0.053 to 0.044 (mit-Natural 0.023 → 0.018).
-A non-negative least-squares light initialisation (tried, not kept) did not move it. The
-refinement below, on this better model, brings the score below Retinex's (0.0238 vs 0.0255;
-mit-Natural 0.0110 vs 0.0111, a tie). The working resolution then mattered most: at
-`max_size` 96 instead of 64 the model alone went from 0.0182 to 0.0164 on mit-Natural
-(mit-Laboratory 0.0442 → 0.0443) and the refined result to 0.0103 (0.0240), Retinex 0.0111
-(0.0255), at about twice the time; over max_size 64 / 80 / 96 / 112 / 128 mit-Natural scored
-0.0110 / 0.0100 / 0.0103 / 0.0104 / 0.0107 (mit-Laboratory at 80: 0.0242), a broad minimum.
-Not better (one run of a set each; mit-Natural refined / model alone unless said): 96 with
-five levels (0.0101; mit-Laboratory 0.0243), light weight 0.3 or 0.03 (0.0109 / 0.0181,
-0.0112 / 0.0192), curvature 0.3 (0.0119 / 0.0206), parsimony weight 0.3 or its σ 0.2
-(0.0109 / 0.0172 both; with light 0.3 at 96: 0.0106), 100 iterations per stage (0.0112 at a
-lower energy: the energy, not the optimiser, limits the model), and a multi-start over
-the light's heading (the prior's mean is the same at every heading, so a directional lobe
-added at four headings; the lowest-energy start after all stages: lower energy on 4 of 4
-objects, model alone 0.0353 → 0.0344 on them, at 4× the time; chosen after two stages it
-ended at a higher energy on 3 of the 4).
+Accuracy is measured by `relight bench intrinsic` (LMSE on the MIT intrinsic images,
+experiments/results/intrinsic.md); the defaults were chosen there, and the experiments behind
+them are in experiments/results/intrinsic_notes.md.
 
 Outputs at the input size: the working-resolution normals are upsampled (mask-normalised
 bilinear) and shaded at every input pixel. That rendered shading is smooth at the working

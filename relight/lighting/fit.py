@@ -1,84 +1,54 @@
 """Environment map → SRBF light: peak detection, multi-scale residual SG fit, error metrics.
 
 The light (`Light`, a sum of SGs in float64) and light.json are `relight.lighting.light`.
+Maps are float `[H, W, 3]` linear radiance in the lat-long mapping of DESIGN.md.
 
-Fit (Michiels' multi-scale residual transform on a fixed grid):
+Fit (`fit`, Michiels' multi-scale residual transform on a fixed grid):
 1. Peaks (optional). Connected components (OpenCV, 8-connected, wrapping in u) of the pixels
-   whose luminance exceeds `T = max(1000 · median, max / 100)`. A component is a peak when it
-   is compact — smaller than a quarter of a finest-level HEALPix cell, so the grid cannot
-   resolve it — and, with `peaks="auto"`, holds ≥ 1 % of the map's energy. Each peak becomes one
-   SG that conserves the energy taken out of the map exactly (per channel) and its
-   energy-weighted direction; its sharpness matches the component's angular spread
-   (`λ = 1/(1 − ‖m‖)`, m the energy-weighted mean direction, the von Mises–Fisher moment
-   relation, plus the spread inside the pixels so a one-pixel sun stays finite). The peak's
-   pixels are lowered to the mean luminance of the ring around it, keeping their colour; the
-   energy removed is what the lobe carries.
+   whose luminance exceeds `T = max(PEAK_MEDIAN_FACTOR · median, PEAK_MAX_FRACTION · max)`. A
+   component is a peak when it is compact — smaller than a quarter of a finest-level HEALPix
+   cell, so the grid cannot resolve it — and, with `peaks="auto"`, holds ≥ PEAK_MIN_ENERGY of
+   the map's energy (at most MAX_PEAKS). Each peak becomes one SG that conserves the energy
+   taken out of the map exactly (per channel) and its energy-weighted direction; its sharpness
+   matches the component's angular spread (`λ = 1/(1 − ‖m‖)`, m the energy-weighted mean
+   direction, the von Mises–Fisher moment relation, plus the spread inside the pixels so a
+   one-pixel sun stays finite). The peak's pixels are lowered to the mean luminance of the ring
+   around it, keeping their colour; the energy removed is what the lobe carries.
 2. Levels ℓ = 0 .. levels−1, coarse to fine: lobes on the HEALPix centres of `nside = 2^ℓ`
-   with `λ_ℓ = c / spacing_ℓ²`. Each level is the non-negative least-squares fit of the
-   residual left by the coarser ones: normal equations `A μ = b` with the analytic Gram
-   matrix `A_kl = ∫ G_k G_l` (`sg.inner_product`) and `b_k = Σ_p R(ω_p) G_k(ω_p) ΔΩ_p` over the
-   pixels of the map box-filtered (energy-preserving) to a grid with ≥ 5 rows per spacing of
-   the finest level (256 × 128 for levels 0–3).
+   with `λ_ℓ = c / spacing_ℓ²` (`level_lobes`). Each level is the non-negative least-squares
+   fit of the residual left by the coarser ones: normal equations `A μ = b` with the analytic
+   Gram matrix `A_kl = ∫ G_k G_l` (`sg.inner_product`) and `b_k = Σ_p R(ω_p) G_k(ω_p) ΔΩ_p`
+   over the pixels of the map box-filtered (energy-preserving) to a grid with ≥ 5 rows per
+   spacing of the finest level (256 × 128 for levels 0–3). The map is read once: the
+   residual's right-hand side is `b − A_{ℓ,<ℓ} μ_{<ℓ}`.
 3. Joint refinement (optional, on by default): the same NNLS over all grid lobes at once,
-   warm-started from step 2. It is needed: non-negative finer lobes cannot take back a coarse
-   level's overshoot, and the pure residual scheme measured +60 % energy on a studio map.
+   warm-started from step 2 (non-negative finer lobes cannot take back a coarse level's
+   overshoot).
 4. Energy (optional, on by default): the grid amplitudes are scaled per channel so that the
-   lobes carry exactly the energy of the map less its peaks. Even at the exact optimum the
-   non-negative fit of details finer than the lobes (lamps too large or too dim to be peaks)
-   overshoots their energy — +5.5 % on dancing_hall, +2.6 % on studio_small_05 — and the
-   excess is nearly all of the irradiance error. Over the 20 maps (levels 0–3, peaks auto)
-   the scale took the mean irradiance error from 1.14 % to 0.60 % (at blur 0.5) and the worst map from
-   4.9 % to 1.7 % (GGX α = 0.3 better on 15 maps; it costs up to 0.3 points on the sun maps
-   noon_grass and modern_buildings, where the unscaled grid was 1–2 % above the residual's
-   energy and yet closer in irradiance — not yet explained).
+   lobes carry exactly the energy of the map less its peaks.
 
-The objective is not the plain L2 of the map but `‖K ⊛ (light − map)‖²`, K a unit-mass SG
-blur of sharpness `FIT_BLUR · λ_finest`: a plain L2 fit of a detail narrower than the lobes
-with non-negative lobes overshoots its energy (up to 2× for one lobe on a point), and that
-bias goes straight into irradiance (3.6 % → 0.34 % on brown_photostudio_01 at blur 0.5; the
-default 0.25 is measured at `FIT_BLUR`). Convolving SGs
-uses `1/λ' = 1/λ + 1/λ_K` with the integral kept, so the Gram is still analytic and the
-right-hand side is the map against the twice-blurred lobes. Because the residual's right-hand
-side is `b − A_{ℓ,<ℓ} μ_{<ℓ}`, the map is read once, not once per level.
-
-NNLS is accelerated projected gradient (FISTA with adaptive restart) with a Jacobi scaling
-`D = diag(A)` and the step `1/λ_max(D^-½ A D^-½)` (power iteration). With one unscaled step
-(set by the broad level-0 lobes) the fine levels under-converged. The spectral term below
-makes the normal matrix worse conditioned (the multi-scale dictionary is nearly redundant, and
-the term weights some of its directions heavily): on studio_small_05 (levels 0–3) the joint
-solve needed ~1000 iterations where 300 had sufficed without it, and 300 left GGX α = 0.1 at
-5.3 % instead of the converged 2.4 % (irradiance 1.4 % instead of 0.58 %). The scaling by
-absolute row sums used before converged in ~1500; this one in ~900, so the joint refinement
-runs `NNLS_ITERATIONS` = 1000 (2000 and 4000 changed nothing on that map) and the
-coarse-to-fine pass before it a tenth of that (it is only the start: 50, 100 or 300 gave the
-same light). A warm start (video) lands where a cold fit does. The Gram and
-right-hand sides are float32 (relative precision is what the fit needs); lights are float64. Large sharpness is safe throughout: exponents are formed
-as `λ(ω·ξ − 1) ≤ 0`.
-
-Spectral term (on by default, `spectral_weight`). The blurred objective alone left the
-low-order content of the light 0.3–1 % off on studio maps, and spherical harmonics with 1024
-coefficients beat it on GGX α = 0.3 on 15 of the 20 maps (christmas_photo_studio_07: 0.65 %
-against 0.07 %). Diagnosis (that map, levels 0–3): the NNLS had converged (1000 iterations
-changed the third digit), a finer fit grid and the energy scale were not the cause (without
-the scale 0.69 %); projecting the error on SH showed degrees l = 1–4 carrying most of it
-(their coefficients 0.9 % off the map's DC): a non-negative sum of lobes attenuates degree l by
-about `1 − l(l+1)/2λ` and cannot undo it where the map is black, and the blur makes those
-degrees cheap to get wrong. So the objective adds
+Objective: not the plain L2 of the map but `‖K ⊛ (light − map)‖²`, K a unit-mass SG blur of
+sharpness `FIT_BLUR · λ_finest` (a plain L2 fit of details narrower than the lobes overshoots
+their energy); convolving SGs uses `1/λ' = 1/λ + 1/λ_K` with the integral kept, so the Gram
+stays analytic. Plus the spectral term (`spectral_weight`, default SPECTRAL_WEIGHT):
 `β Σ_{l<B} w_l Σ_m ((S μ)_lm − L_lm)²`, the lobes' SH coefficients `S_k,lm = 4π e^{−λ_k}
 i_l(λ_k) Y_lm(ξ_k)` (Funk–Hecke, `_sg_legendre`) against the map's by pixel quadrature
-(`_map_spectrum`), with `w_l` the mean of the squared Legendre spectra of the kernels that
-shade with the light — clamped cosine and GGX α = 0.1, 0.3 (`_band_weights`) — so that the
-term is the L2 error of the prefiltered maps those kernels see, B = SPECTRAL_BANDS. It is
-quadratic, so the normal equations keep an analytic matrix `A + β Sᵀ diag(w) S` (entries of
-both signs now, which the NNLS's scaling by diag(A) and a power-iteration step allows). Measured on christmas_photo_studio_07
-(β = 0, 1, 10, 100): GGX α = 0.3 0.65, 0.49, 0.24, 0.15 %; irradiance 0.59, 0.46, 0.21,
-0.11 %. It saturates there: at the exact optimum (scipy NNLS) β = 1000 gives 0.147 % and
-β = 1e6 with B = 8 (degrees < 8 then matched to 4e-6) 0.114 %. What is left comes from two
-limits of non-negative lobes on a fixed grid: degrees ≳ 12 cannot be matched at all (a pure
-NNLS on the SH coefficients alone reaches zero residual for B ≤ 12 but 1.1 % for B = 16 at
-c = 8), and the grid's ripple (a sum of c = 8 lobes ripples at its spacing, l ≈ 25–40: the
-light's content there was 3× the map's) reaches the GGX kernel through its horizon clip,
-whose spectrum decays only like ~7e-4 at odd l ≈ 30.
+(`_map_spectrum`), `w_l` the mean squared Legendre spectrum of the kernels that shade with the
+light — clamped cosine and GGX α in SPECTRAL_ALPHAS (`_band_weights`) — and B =
+SPECTRAL_BANDS: the L2 error of the prefiltered maps those kernels see. It is quadratic, so
+the normal matrix stays analytic, `A + β Sᵀ diag(w) S`.
+
+NNLS (`nnls`): accelerated projected gradient (FISTA with adaptive restart) with a Jacobi
+scaling `D = diag(A)` and the step `1/λ_max(D^-½ A D^-½)` (power iteration); the joint
+refinement runs NNLS_ITERATIONS, the coarse-to-fine pass a tenth of that. A warm start (video)
+lands where a cold fit does. The Gram and right-hand sides are float32, lights float64; large
+sharpness is safe throughout (exponents are formed as `λ(ω·ξ − 1) ≤ 0`).
+
+Where it breaks down: degrees l ≳ 12 of the map cannot be matched by non-negative lobes on a
+fixed grid, and the grid's ripple (at its spacing) reaches sharp GGX kernels through their
+horizon clip. The errors over the 20 shared maps are measured by `relight bench light`
+(experiments/results/light.md); why each default is what it is, with the measurements, is in
+experiments/results/light_notes.md.
 
 Errors (`errors`), all by quadrature over the pixels of a metric grid (the map box-filtered to
 at most 512 × 256; the light is rendered there as pixel averages — lobes sharper than a pixel
@@ -88,7 +58,6 @@ map prefiltered with a GGX lobe (`ggx_prefilter`), over 256 Fibonacci directions
 report the mean over directions of `‖ΔE(n)‖ / ‖E(n)‖` (RGB norms; denominators floored at 1e-3
 of their mean so black directions do not divide by zero) and the worst direction.
 """
-
 from __future__ import annotations
 
 import functools
@@ -143,21 +112,14 @@ __all__ = [
     "errors",
 ]
 
-# Peak threshold max(PEAK_MEDIAN_FACTOR · median, PEAK_MAX_FRACTION · max). On
-# blocky_photo_studio (peaks on vs off, GGX α 0.1): 1000 / 0.01 take 17 px, 1.71×; 100 / 0.001
-# take the halo too (38 px), 1.82×; 300 / 0.003 also split off two rim components, 1.07×;
-# 3000 / 0.03 take 7 px, 1.41×. Kept: no setting reaches 2×, the rest of the map's grid error
-# is what is left there.
+# Peak threshold max(PEAK_MEDIAN_FACTOR · median, PEAK_MAX_FRACTION · max) (light_notes.md).
 PEAK_MEDIAN_FACTOR = 1000.0
 PEAK_MAX_FRACTION = 0.01
 PEAK_MIN_ENERGY = 0.01
 MAX_PEAKS = 8
 NNLS_ITERATIONS = 1000
 # The fit minimises ‖K ⊛ (light − map)‖ with K an SG kernel of sharpness FIT_BLUR × the finest
-# level's λ (None: plain L2); see the module notes. Over the 20 maps (levels 0–3, peaks auto),
-# 0.5 → 0.25 took the mean irradiance error 0.60 % → 0.28 % (worst map 1.7 % → 1.1 %) and GGX
-# α = 0.3 0.71 % → 0.37 % (worst 2.0 % → 1.3 %); α = 0.1 improved on 13 maps, mean 1.15 % →
-# 0.83 %. A stronger blur (0.1) helps irradiance further but loses α = 0.1 detail (2–6×).
+# level's λ (None: plain L2); see the module notes.
 FIT_BLUR = 0.25
 # The spectral term (module notes): degrees l < SPECTRAL_BANDS of the light match those of the
 # map, weighted by SPECTRAL_WEIGHT × the squared Legendre spectra of the shading kernels.
