@@ -1,85 +1,54 @@
-"""Environment map → SRBF light: peak detection, multi-scale residual SG fit, light.json.
+"""Environment map → SRBF light: peak detection, multi-scale residual SG fit, error metrics.
 
-A light is a sum of spherical Gaussians `L(ω) = Σ_k μ_k exp(λ_k(ω·ξ_k − 1))` (DESIGN.md) with
-non-negative RGB amplitudes μ_k in the map's radiance units and world axes ξ_k (+Y up).
+The light (`Light`, a sum of SGs in float64) and light.json are `relight.lighting.light`.
+Maps are float `[H, W, 3]` linear radiance in the lat-long mapping of DESIGN.md.
 
-Fit (Michiels' multi-scale residual transform on a fixed grid):
+Fit (`fit`, Michiels' multi-scale residual transform on a fixed grid):
 1. Peaks (optional). Connected components (OpenCV, 8-connected, wrapping in u) of the pixels
-   whose luminance exceeds `T = max(1000 · median, max / 100)`. A component is a peak when it
-   is compact — smaller than a quarter of a finest-level HEALPix cell, so the grid cannot
-   resolve it — and, with `peaks="auto"`, holds ≥ 1 % of the map's energy. Each peak becomes one
-   SG that conserves the energy taken out of the map exactly (per channel) and its
-   energy-weighted direction; its sharpness matches the component's angular spread
-   (`λ = 1/(1 − ‖m‖)`, m the energy-weighted mean direction, the von Mises–Fisher moment
-   relation, plus the spread inside the pixels so a one-pixel sun stays finite). The peak's
-   pixels are lowered to the mean luminance of the ring around it, keeping their colour; the
-   energy removed is what the lobe carries.
+   whose luminance exceeds `T = max(PEAK_MEDIAN_FACTOR · median, PEAK_MAX_FRACTION · max)`. A
+   component is a peak when it is compact — smaller than a quarter of a finest-level HEALPix
+   cell, so the grid cannot resolve it — and, with `peaks="auto"`, holds ≥ PEAK_MIN_ENERGY of
+   the map's energy (at most MAX_PEAKS). Each peak becomes one SG that conserves the energy
+   taken out of the map exactly (per channel) and its energy-weighted direction; its sharpness
+   matches the component's angular spread (`λ = 1/(1 − ‖m‖)`, m the energy-weighted mean
+   direction, the von Mises–Fisher moment relation, plus the spread inside the pixels so a
+   one-pixel sun stays finite). The peak's pixels are lowered to the mean luminance of the ring
+   around it, keeping their colour; the energy removed is what the lobe carries.
 2. Levels ℓ = 0 .. levels−1, coarse to fine: lobes on the HEALPix centres of `nside = 2^ℓ`
-   with `λ_ℓ = c / spacing_ℓ²`. Each level is the non-negative least-squares fit of the
-   residual left by the coarser ones: normal equations `A μ = b` with the analytic Gram
-   matrix `A_kl = ∫ G_k G_l` (`sg.inner_product`) and `b_k = Σ_p R(ω_p) G_k(ω_p) ΔΩ_p` over the
-   pixels of the map box-filtered (energy-preserving) to a grid with ≥ 5 rows per spacing of
-   the finest level (256 × 128 for levels 0–3).
+   with `λ_ℓ = c / spacing_ℓ²` (`level_lobes`). Each level is the non-negative least-squares
+   fit of the residual left by the coarser ones: normal equations `A μ = b` with the analytic
+   Gram matrix `A_kl = ∫ G_k G_l` (`sg.inner_product`) and `b_k = Σ_p R(ω_p) G_k(ω_p) ΔΩ_p`
+   over the pixels of the map box-filtered (energy-preserving) to a grid with ≥ 5 rows per
+   spacing of the finest level (256 × 128 for levels 0–3). The map is read once: the
+   residual's right-hand side is `b − A_{ℓ,<ℓ} μ_{<ℓ}`.
 3. Joint refinement (optional, on by default): the same NNLS over all grid lobes at once,
-   warm-started from step 2. It is needed: non-negative finer lobes cannot take back a coarse
-   level's overshoot, and the pure residual scheme measured +60 % energy on a studio map.
+   warm-started from step 2 (non-negative finer lobes cannot take back a coarse level's
+   overshoot).
 4. Energy (optional, on by default): the grid amplitudes are scaled per channel so that the
-   lobes carry exactly the energy of the map less its peaks. Even at the exact optimum the
-   non-negative fit of details finer than the lobes (lamps too large or too dim to be peaks)
-   overshoots their energy — +5.5 % on dancing_hall, +2.6 % on studio_small_05 — and the
-   excess is nearly all of the irradiance error. Over the 20 maps (levels 0–3, peaks auto)
-   the scale took the mean irradiance error from 1.14 % to 0.60 % (at blur 0.5) and the worst map from
-   4.9 % to 1.7 % (GGX α = 0.3 better on 15 maps; it costs up to 0.3 points on the sun maps
-   noon_grass and modern_buildings, where the unscaled grid was 1–2 % above the residual's
-   energy and yet closer in irradiance — not yet explained).
+   lobes carry exactly the energy of the map less its peaks.
 
-The objective is not the plain L2 of the map but `‖K ⊛ (light − map)‖²`, K a unit-mass SG
-blur of sharpness `FIT_BLUR · λ_finest`: a plain L2 fit of a detail narrower than the lobes
-with non-negative lobes overshoots its energy (up to 2× for one lobe on a point), and that
-bias goes straight into irradiance (3.6 % → 0.34 % on brown_photostudio_01 at blur 0.5; the
-default 0.25 is measured at `FIT_BLUR`). Convolving SGs
-uses `1/λ' = 1/λ + 1/λ_K` with the integral kept, so the Gram is still analytic and the
-right-hand side is the map against the twice-blurred lobes. Because the residual's right-hand
-side is `b − A_{ℓ,<ℓ} μ_{<ℓ}`, the map is read once, not once per level.
-
-NNLS is accelerated projected gradient (FISTA with adaptive restart) with a Jacobi scaling
-`D = diag(A)` and the step `1/λ_max(D^-½ A D^-½)` (power iteration). With one unscaled step
-(set by the broad level-0 lobes) the fine levels under-converged. The spectral term below
-makes the normal matrix worse conditioned (the multi-scale dictionary is nearly redundant, and
-the term weights some of its directions heavily): on studio_small_05 (levels 0–3) the joint
-solve needed ~1000 iterations where 300 had sufficed without it, and 300 left GGX α = 0.1 at
-5.3 % instead of the converged 2.4 % (irradiance 1.4 % instead of 0.58 %). The scaling by
-absolute row sums used before converged in ~1500; this one in ~900, so the joint refinement
-runs `NNLS_ITERATIONS` = 1000 (2000 and 4000 changed nothing on that map) and the
-coarse-to-fine pass before it a tenth of that (it is only the start: 50, 100 or 300 gave the
-same light). A warm start (video) lands where a cold fit does. The Gram and
-right-hand sides are float32 (relative precision is what the fit needs); lights are float64. Large sharpness is safe throughout: exponents are formed
-as `λ(ω·ξ − 1) ≤ 0`.
-
-Spectral term (on by default, `spectral_weight`). The blurred objective alone left the
-low-order content of the light 0.3–1 % off on studio maps, and spherical harmonics with 1024
-coefficients beat it on GGX α = 0.3 on 15 of the 20 maps (christmas_photo_studio_07: 0.65 %
-against 0.07 %). Diagnosis (that map, levels 0–3): the NNLS had converged (1000 iterations
-changed the third digit), a finer fit grid and the energy scale were not the cause (without
-the scale 0.69 %); projecting the error on SH showed degrees l = 1–4 carrying most of it
-(their coefficients 0.9 % off the map's DC): a non-negative sum of lobes attenuates degree l by
-about `1 − l(l+1)/2λ` and cannot undo it where the map is black, and the blur makes those
-degrees cheap to get wrong. So the objective adds
+Objective: not the plain L2 of the map but `‖K ⊛ (light − map)‖²`, K a unit-mass SG blur of
+sharpness `FIT_BLUR · λ_finest` (a plain L2 fit of details narrower than the lobes overshoots
+their energy); convolving SGs uses `1/λ' = 1/λ + 1/λ_K` with the integral kept, so the Gram
+stays analytic. Plus the spectral term (`spectral_weight`, default SPECTRAL_WEIGHT):
 `β Σ_{l<B} w_l Σ_m ((S μ)_lm − L_lm)²`, the lobes' SH coefficients `S_k,lm = 4π e^{−λ_k}
 i_l(λ_k) Y_lm(ξ_k)` (Funk–Hecke, `_sg_legendre`) against the map's by pixel quadrature
-(`_map_spectrum`), with `w_l` the mean of the squared Legendre spectra of the kernels that
-shade with the light — clamped cosine and GGX α = 0.1, 0.3 (`_band_weights`) — so that the
-term is the L2 error of the prefiltered maps those kernels see, B = SPECTRAL_BANDS. It is
-quadratic, so the normal equations keep an analytic matrix `A + β Sᵀ diag(w) S` (entries of
-both signs now, which the NNLS's scaling by diag(A) and a power-iteration step allows). Measured on christmas_photo_studio_07
-(β = 0, 1, 10, 100): GGX α = 0.3 0.65, 0.49, 0.24, 0.15 %; irradiance 0.59, 0.46, 0.21,
-0.11 %. It saturates there: at the exact optimum (scipy NNLS) β = 1000 gives 0.147 % and
-β = 1e6 with B = 8 (degrees < 8 then matched to 4e-6) 0.114 %. What is left comes from two
-limits of non-negative lobes on a fixed grid: degrees ≳ 12 cannot be matched at all (a pure
-NNLS on the SH coefficients alone reaches zero residual for B ≤ 12 but 1.1 % for B = 16 at
-c = 8), and the grid's ripple (a sum of c = 8 lobes ripples at its spacing, l ≈ 25–40: the
-light's content there was 3× the map's) reaches the GGX kernel through its horizon clip,
-whose spectrum decays only like ~7e-4 at odd l ≈ 30.
+(`_map_spectrum`), `w_l` the mean squared Legendre spectrum of the kernels that shade with the
+light — clamped cosine and GGX α in SPECTRAL_ALPHAS (`_band_weights`) — and B =
+SPECTRAL_BANDS: the L2 error of the prefiltered maps those kernels see. It is quadratic, so
+the normal matrix stays analytic, `A + β Sᵀ diag(w) S`.
+
+NNLS (`nnls`): accelerated projected gradient (FISTA with adaptive restart) with a Jacobi
+scaling `D = diag(A)` and the step `1/λ_max(D^-½ A D^-½)` (power iteration); the joint
+refinement runs NNLS_ITERATIONS, the coarse-to-fine pass a tenth of that. A warm start (video)
+lands where a cold fit does. The Gram and right-hand sides are float32, lights float64; large
+sharpness is safe throughout (exponents are formed as `λ(ω·ξ − 1) ≤ 0`).
+
+Where it breaks down: degrees l ≳ 12 of the map cannot be matched by non-negative lobes on a
+fixed grid, and the grid's ripple (at its spacing) reaches sharp GGX kernels through their
+horizon clip. The errors over the 20 shared maps are measured by `relight bench light`
+(experiments/results/light.md); why each default is what it is, with the measurements, is in
+experiments/results/light_notes.md.
 
 Errors (`errors`), all by quadrature over the pixels of a metric grid (the map box-filtered to
 at most 512 × 256; the light is rendered there as pixel averages — lobes sharper than a pixel
@@ -89,29 +58,41 @@ map prefiltered with a GGX lobe (`ggx_prefilter`), over 256 Fibonacci directions
 report the mean over directions of `‖ΔE(n)‖ / ‖E(n)‖` (RGB norms; denominators floored at 1e-3
 of their mean so black directions do not divide by zero) and the worst direction.
 """
-
 from __future__ import annotations
 
 import functools
-import json
 import math
-import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from jaxtyping import Float
 from torch import Tensor
 
-from relight.errors import UserError
-from relight.files import read_json
+from relight.colour import LUMINANCE
 from relight.lighting import envmap
+
+# The light type, its lobe grid, evaluation and light.json live in relight.lighting.light;
+# re-exported here for the callers that import them from the fitter.
+from relight.lighting.light import (  # noqa: F401
+    SHARPNESS_C,
+    Light,
+    from_dict,
+    level_lobes,
+    load,
+    radiance,
+    render,
+    rotate,
+    save,
+    to_dict,
+)
 from relight.sphere import healpix, quadrature, sg
 from relight.sphere.directions import normalize
 from relight.sphere.numerics import exp_neg
 
 __all__ = [
+    "LUMINANCE",
     "SHARPNESS_C",
     "Light",
     "Peak",
@@ -131,32 +112,14 @@ __all__ = [
     "errors",
 ]
 
-# λ_ℓ = SHARPNESS_C / spacing_ℓ²: each lobe's 1/e half-width is sqrt(2/c) = 0.5 spacings.
-# Measured on brown_photostudio_01 (levels 0–3, mean irradiance error): plain L2 with
-# c = 1, 2, 4: 4.6 %, 3.6 %, 2.9 %; blur 1 with c = 2, 4, 8: 0.78 %, 0.59 %, 0.52 %;
-# c = 8 with blur 0.5: 0.34 % (and 0.31 % on noon_grass); c = 8 is the default (blur: FIT_BLUR).
-# With the spectral term, c = 16 (bench light, 20 maps, L = 4): mean GGX α 0.1 0.61 → 0.46 %,
-# irradiance 0.10 → 0.09 % (worst map 0.58 → 0.47 %), GGX α 0.3 the same (0.17 %), but the
-# map's relative L2 0.52 → 0.63; SH32 still wins 11 of the 13 smooth maps at α 0.1 and all 13
-# at α 0.3. Not adopted: it meets no target c = 8 misses, and c is shared by the intrinsic
-# light prior and visibility's culling.
-SHARPNESS_C = 8.0
-LUMINANCE = (0.2126, 0.7152, 0.0722)  # Rec. 709 / sRGB primaries, as the maps
-# Peak threshold max(PEAK_MEDIAN_FACTOR · median, PEAK_MAX_FRACTION · max). On
-# blocky_photo_studio (peaks on vs off, GGX α 0.1): 1000 / 0.01 take 17 px, 1.71×; 100 / 0.001
-# take the halo too (38 px), 1.82×; 300 / 0.003 also split off two rim components, 1.07×;
-# 3000 / 0.03 take 7 px, 1.41×. Kept: no setting reaches 2×, the rest of the map's grid error
-# is what is left there.
+# Peak threshold max(PEAK_MEDIAN_FACTOR · median, PEAK_MAX_FRACTION · max) (light_notes.md).
 PEAK_MEDIAN_FACTOR = 1000.0
 PEAK_MAX_FRACTION = 0.01
 PEAK_MIN_ENERGY = 0.01
 MAX_PEAKS = 8
 NNLS_ITERATIONS = 1000
 # The fit minimises ‖K ⊛ (light − map)‖ with K an SG kernel of sharpness FIT_BLUR × the finest
-# level's λ (None: plain L2); see the module notes. Over the 20 maps (levels 0–3, peaks auto),
-# 0.5 → 0.25 took the mean irradiance error 0.60 % → 0.28 % (worst map 1.7 % → 1.1 %) and GGX
-# α = 0.3 0.71 % → 0.37 % (worst 2.0 % → 1.3 %); α = 0.1 improved on 13 maps, mean 1.15 % →
-# 0.83 %. A stronger blur (0.1) helps irradiance further but loses α = 0.1 detail (2–6×).
+# level's λ (None: plain L2); see the module notes.
 FIT_BLUR = 0.25
 # The spectral term (module notes): degrees l < SPECTRAL_BANDS of the light match those of the
 # map, weighted by SPECTRAL_WEIGHT × the squared Legendre spectra of the shading kernels.
@@ -164,27 +127,6 @@ SPECTRAL_BANDS = 32
 SPECTRAL_WEIGHT = 100.0
 SPECTRAL_ALPHAS = (0.1, 0.3)
 SPECTRAL_GRID_ROWS = 128
-
-
-@dataclass
-class Light:
-    """SG lobes: `axes [K, 3]`, `sharpness [K]`, `amplitudes [K, 3]` (float64), and metadata."""
-
-    axes: Float[Tensor, "K 3"]
-    sharpness: Float[Tensor, "K"]
-    amplitudes: Float[Tensor, "K 3"]
-    meta: dict = field(default_factory=dict)
-
-    def __len__(self) -> int:
-        return self.axes.shape[0]
-
-    def cat(self, other: "Light") -> "Light":
-        return Light(
-            torch.cat([self.axes, other.axes]),
-            torch.cat([self.sharpness, other.sharpness]),
-            torch.cat([self.amplitudes, other.amplitudes]),
-            {**self.meta, **other.meta},
-        )
 
 
 @dataclass
@@ -197,14 +139,6 @@ class Peak:
     energy: Float[Tensor, "3"]
     pixels: int
     solid_angle: float
-
-
-def level_lobes(level: int, c: float = SHARPNESS_C) -> tuple[Tensor, Tensor]:
-    """Axes `[12·4^ℓ, 3]` (HEALPix RING order) and sharpness `[12·4^ℓ]` of level ℓ, float64."""
-    nside = healpix.nside_for_level(level)
-    axes = healpix.centers(nside)
-    lam = c / healpix.angular_spacing(nside) ** 2
-    return axes, torch.full((axes.shape[0],), lam, dtype=torch.float64)
 
 
 # --- peaks ------------------------------------------------------------------------------------
@@ -647,95 +581,6 @@ def fit(
         "time_s": time.perf_counter() - start,
     }
     return light
-
-
-# --- evaluation -------------------------------------------------------------------------------
-
-
-def radiance(light: Light, dirs: Float[Tensor, "*B 3"], chunk: int = 1 << 16) -> Float[Tensor, "*B 3"]:
-    """Σ_k G_k(ω) at unit directions, float64, chunked over directions."""
-    flat = dirs.reshape(-1, 3).to(torch.float64)
-    out = torch.empty(flat.shape[0], 3, dtype=torch.float64)
-    axes = normalize(light.axes)
-    for s in range(0, flat.shape[0], chunk):
-        d = flat[s : s + chunk]
-        # In float64 the rounding of ω·ξ costs λ·1e-16 in the exponent: nothing up to λ ~ 1e10.
-        exponent = light.sharpness * ((d @ axes.T).clamp(max=1.0) - 1.0)
-        out[s : s + chunk] = torch.exp(exponent) @ light.amplitudes
-    return out.reshape(*dirs.shape[:-1], 3)
-
-
-def render(light: Light, h: int, w: int) -> Float[Tensor, "H W 3"]:
-    """The light as an `h × w` map of pixel averages (float64).
-
-    Lobes wider than a pixel are sampled at the pixel centres. Sharper ones (whose samples
-    would miss or overshoot the lobe) are sampled too but rescaled so that their pixels hold
-    exactly the lobe's integral; a lobe that falls between all pixel centres goes into the
-    pixel of its axis.
-    """
-    omega = envmap.solid_angles(h, w)
-    dirs = envmap.directions(h, w)
-    sharp = light.sharpness * omega[h // 2, 0] > 0.5
-    image = radiance(Light(light.axes[~sharp], light.sharpness[~sharp], light.amplitudes[~sharp]), dirs)
-    flat = image.reshape(-1, 3)
-    for k in torch.nonzero(sharp).flatten().tolist():
-        lobe = Light(light.axes[k : k + 1], light.sharpness[k : k + 1], torch.ones(1, 3, dtype=torch.float64))
-        shape = radiance(lobe, dirs)[..., 0].reshape(-1)
-        energy = sg.integral(light.sharpness[k], light.amplitudes[k])
-        mass = float((shape * omega.reshape(-1)).sum())
-        if mass > 0.0:
-            flat += (shape / mass)[:, None] * energy
-        else:
-            uv = envmap.to_uv(light.axes[k])
-            i = min(int(uv[1] * h), h - 1)
-            j = min(int(uv[0] * w), w - 1)
-            flat[i * w + j] += energy / omega[i, j]
-    return image
-
-
-def rotate(light: Light, R: Float[Tensor, "3 3"]) -> Light:
-    """The light rotated by R (exact: axes rotate, sharpness and amplitudes do not change)."""
-    return Light(sg.rotate(light.axes, R.to(light.axes.dtype)), light.sharpness, light.amplitudes, dict(light.meta))
-
-
-# --- light.json -------------------------------------------------------------------------------
-
-
-def to_dict(light: Light) -> dict:
-    """The light.json structure `{"lobes": [{"axis", "sharpness", "amplitude"}], "meta"}`."""
-    lobes = [
-        {"axis": a.tolist(), "sharpness": float(s), "amplitude": m.tolist()}
-        for a, s, m in zip(light.axes, light.sharpness, light.amplitudes)
-    ]
-    return {"lobes": lobes, "meta": light.meta}
-
-
-def save(path: str | os.PathLike, light: Light) -> None:
-    """Write light.json (`to_dict`), atomically."""
-    from relight.files import atomic_write_text
-
-    atomic_write_text(path, json.dumps(to_dict(light), allow_nan=False) + "\n")
-
-
-def from_dict(data: dict, name: str = "light") -> Light:
-    """A light from the light.json structure; `UserError` naming `name` and the bad key."""
-    try:
-        lobes = data["lobes"]
-        axes = torch.tensor([lobe["axis"] for lobe in lobes], dtype=torch.float64).reshape(-1, 3)
-        lam = torch.tensor([lobe["sharpness"] for lobe in lobes], dtype=torch.float64)
-        amp = torch.tensor([lobe["amplitude"] for lobe in lobes], dtype=torch.float64).reshape(-1, 3)
-    except (KeyError, TypeError, ValueError, RuntimeError) as error:
-        raise UserError(f"{name}: not a light (lobes[*].axis/sharpness/amplitude: {error})") from None
-    if not (torch.isfinite(axes).all() and torch.isfinite(lam).all() and torch.isfinite(amp).all()):
-        raise UserError(f"{name}: lobes contain NaN/Inf")
-    if bool((lam < 0).any()) or bool((amp < 0).any()):
-        raise UserError(f"{name}: lobes need sharpness ≥ 0 and amplitudes ≥ 0")
-    return Light(normalize(axes), lam, amp, dict(data.get("meta", {})))
-
-
-def load(path: str | os.PathLike) -> Light:
-    """Read light.json (see `save`)."""
-    return from_dict(read_json(path, "light.json"), str(path))
 
 
 # --- errors -----------------------------------------------------------------------------------
