@@ -39,15 +39,7 @@ CLI = 6
 # Edges that break the rules today, in files whose owners are reshaping them; each is
 # (importing file, imported file). Empty this list as they are fixed; a new violation fails,
 # and so does an entry that no longer occurs.
-ALLOWED: set[tuple[str, str]] = {
-    # the run report's plots: import relight.report instead (bench/report.py is an alias)
-    ("relight/inverse/report.py", "relight/bench/report.py"),
-    # load_scene reconstructs through the command line: call relight.geometry.reconstruct
-    ("relight/inverse/train.py", "relight/cli.py"),
-    # train uses the render command's helpers (load_light, visibility modes): library code
-    # that moves out of render/cli.py with the renderer's reshape
-    ("relight/inverse/train.py", "relight/render/cli.py"),
-}
+ALLOWED: set[tuple[str, str]] = set()
 # Cycles known today, each as the sorted files of one strongly connected component.
 ALLOWED_CYCLES: set[tuple[str, ...]] = set()
 

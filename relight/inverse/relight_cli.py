@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> dict:
     from relight.inverse.relighting import AOVS, render_run
     from relight.inverse.rundir import Run
     from relight.lighting import envmap
-    from relight.render.cli import load_light
+    from relight.render.lights import load_light
 
     start = time.perf_counter()
     aovs = [a for a in args.aov.split(",") if a]

@@ -35,7 +35,7 @@ def white_point(image: np.ndarray, mask: np.ndarray | None = None) -> float:
 
 
 def write(run: Path, summary: dict, views, obs, transfer, state, config, max_views: int = 3) -> None:
-    from relight.bench.report import plot_panels
+    from relight.report import plot_panels
     from relight.lighting import envmap
 
     run = Path(run)

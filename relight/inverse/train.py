@@ -234,16 +234,13 @@ def load_scene(capture: Path, scene_dir: Path | None, run: Path, config: DataCon
             return am, cameras, f"{meshes[0].name} with its UVs and sparse/"
         am, _ = atlas.parametrize(mesh, config.texture_resolution)
         return am, cameras, f"{meshes[0].name} (xatlas atlas made here) and sparse/"
-    # the reconstruction stages, through the reconstruct command's own parser and pipeline
-    from relight.cli import parse_entry
+    # the reconstruction stages (the library behind `relight reconstruct`)
+    from relight.geometry.reconstruct import ReconstructOptions, reconstruct
 
     out = run / "scene"
     if not (out / "scene.json").is_file():
         log.info("train: no mesh + sparse/ in the capture: running relight reconstruct into %s", out)
-        module, args = parse_entry({"reconstruct": ("relight.geometry.cli", "")}, "reconstruct", "relight",
-                                   [str(capture), "--out", str(out), "--force",
-                                    "--texture", str(config.texture_resolution), "--gbuffer-scale", "0"])
-        module.run(args)
+        reconstruct(capture, out, ReconstructOptions(texture=config.texture_resolution, gbuffer_scale=0.0), force=True)
     scene = Scene.load(out)
     return scene.mesh, scene.cameras, "relight reconstruct (run by train)"
 
@@ -712,7 +709,7 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
     t0 = time.perf_counter()
     fixed = None
     if config.light.fixed:
-        from relight.render.cli import load_light
+        from relight.render.lights import load_light
 
         fixed = load_light(config.light.fixed)[0]
         xi, lam = fixed.axes, fixed.sharpness
