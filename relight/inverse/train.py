@@ -573,14 +573,17 @@ class Trainer:
             generator = torch.Generator().manual_seed(c.seed * 100003 + it)
             if self.light_fixed:
                 self.materials(s)
-            elif c.light.solver == "reduced" and it > 0:
-                self.reduced_step(s, it, generator)
             else:
-                s.mu, self.ridge_level = solve.light_step(
+                mu, level = solve.light_step(
                     self.transfer, self.obs.rgb, self.weight, self.obs.texel, s.albedo, s.weights, self.mu0,
                     c.light.ridge, c.light.chroma, c.light.rows, generator, s.mu, c.light.nnls_iterations,
                     self.active(it))
+                s.mu = mu
+                if it == 0 or c.light.solver == "alternate":
+                    self.ridge_level = level  # the reduced steps keep round 0's, so their objective stays fixed
                 self.materials(s)
+                if c.light.solver == "reduced" and it > 0:
+                    self.reduced_step(s, it, generator)
             s.step = it + 1
             record = self.log(s, "alternation", start)
             progress(s.step, record)
