@@ -31,3 +31,11 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(VENV) build *.egg-info
+
+# onnxruntime-web for `relight export --web` (the viewer copies its WebAssembly build from
+# web/node_modules; the version is pinned by web/package-lock.json). Needs node/npm.
+.PHONY: web
+web: web/node_modules/.package-lock.json
+
+web/node_modules/.package-lock.json: web/package.json web/package-lock.json
+	cd web && npm ci --no-audit --no-fund

@@ -9,6 +9,8 @@ fit-light's NNLS fit, the rank/fp16 compression).
 
 Example: relight export runs/pebble --cameras runs/pebble/scene/sparse --out apps/pebble \\
              --env-size 64x128 --rank 32 --json
+         relight export runs/pebble --cameras runs/pebble/scene/sparse --out apps/pebble --web
+         python3 -m http.server -d apps/pebble -b 127.0.0.1 8000   # then open http://127.0.0.1:8000/
 """
 
 from __future__ import annotations
@@ -32,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="renderer tolerances of the precompute (default: %(default)s)")
     parser.add_argument("--probe", action="append", default=None,
                         help="HDR map to measure the errors on (repeat; default: the procedural demo sky)")
+    parser.add_argument("--web", action="store_true",
+                        help="also write a static viewer (index.html, onnxruntime-web's WebAssembly build, the probe "
+                             "and a few procedural maps); needs `make web` once")
     parser.add_argument("--no-nnls-check", action="store_true", help="skip the projection-vs-NNLS measurement")
     add_json_flag(parser)
 
@@ -46,7 +51,8 @@ def run(args: argparse.Namespace) -> dict:
     if not Path(args.run_dir).is_dir():
         raise UserError(f"{args.run_dir}: no such run directory")
     return onnx_export.export(args.run_dir, args.cameras, args.out, size, args.rank, args.fp16, args.levels,
-                              args.visibility, args.quality, args.probe, nnls_check=not args.no_nnls_check)
+                              args.visibility, args.quality, args.probe, nnls_check=not args.no_nnls_check,
+                              web=args.web)
 
 
 def summarize(result: dict) -> str:
@@ -54,4 +60,5 @@ def summarize(result: dict) -> str:
     what = f"rank {comp['rank']}" if comp["rank"] else "uncompressed"
     return (f"{result['model']}: {len(result['cameras'])} views, {result['basis']['lobes']} lobes, {what}"
             f"{' fp16' if comp['fp16'] else ''}, {result['bytes'] / 1e6:.1f} MB; parity with the torch relight "
-            f"{result['parity_rel_rmse_max']:.2e} (relative RMSE)")
+            f"{result['parity_rel_rmse_max']:.2e} (relative RMSE)"
+            + (f"; web viewer: index.html ({len(result['web']['maps'])} maps)" if result.get("web") else ""))

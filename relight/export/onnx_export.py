@@ -112,9 +112,10 @@ def build_views(run, cameras, basis, visibility: str = "off", quality: str = "de
 def export(run_root: str, sparse: str, out: str, env_size: tuple[int, int] = (64, 128), rank: int | None = None,
            fp16: bool = False, levels: int | None = None, visibility: str = "auto", quality: str = "default",
            probes: list[str] | None = None, regularization: float = transfer.REGULARIZATION,
-           nnls_check: bool = True) -> dict:
+           nnls_check: bool = True, web: bool = False) -> dict:
     """Export the run at `run_root` for the cameras of the COLMAP model `sparse` into `out`
-    (module notes). Returns relighter.json's content."""
+    (module notes); `web`: write the static viewer beside it (`relight.export.web`: the
+    probe maps and the procedural ones bundled). Returns relighter.json's content."""
     import onnxruntime as ort
 
     from relight.files import atomic_write_text
@@ -125,6 +126,11 @@ def export(run_root: str, sparse: str, out: str, env_size: tuple[int, int] = (64
     he, we = env_size
     if rank is not None and rank < 1:
         raise UserError(f"--rank: must be ≥ 1, got {rank}")
+    ort_web = None
+    if web:
+        from relight.export import web as web_viewer
+
+        ort_web = web_viewer.ort_dist()  # fails before the long precompute when not installed
     run = Run.load(run_root)
     cameras = read_colmap(sparse)
     sizes = {(c.width, c.height) for c in cameras}
@@ -176,6 +182,9 @@ def export(run_root: str, sparse: str, out: str, env_size: tuple[int, int] = (64
     t = time.perf_counter()
     saved = graph.save(graph.build(spec), model_path)
     build_s = time.perf_counter() - t
+    if web and saved["external_data"]:
+        raise UserError(f"--web: {model_path} is {saved['bytes'] / 1e9:.1f} GB with its weights in a sidecar file, "
+                        "which the browser viewer cannot load; export with --rank or --fp16")
 
     # parity: onnxruntime against the renderer's own relight of the same run
     options = ort.SessionOptions()
@@ -195,6 +204,9 @@ def export(run_root: str, sparse: str, out: str, env_size: tuple[int, int] = (64
         compression["note"] = "fp16: left factors stored as float16, float32 arithmetic"
 
     projection = projection_errors(P, basis, maps, packed) if nnls_check else None
+    viewer = None
+    if web:
+        viewer = web_viewer.write_viewer(out, maps + web_viewer.procedural_maps(he, we), ort_web)
     info = {
         "format": "relight ONNX relighter",
         "model": model_path.name,
@@ -228,6 +240,7 @@ def export(run_root: str, sparse: str, out: str, env_size: tuple[int, int] = (64
         "parity_rel_rmse_max": max(p["rel_rmse"] for p in parity),
         "onnxruntime": {"version": ort.__version__, "frame_s_first_calls": frame_times,
                         "graph_optimization": "ORT_ENABLE_ALL"},
+        "web": viewer,
         "left_out": left_out,
         "time_s": {"precompute": precompute_s, "build": build_s, "total": time.perf_counter() - start},
         "run": str(run_root),
