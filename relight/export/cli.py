@@ -26,6 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--env-size", default="64x128", help="env input HEIGHTxWIDTH, 2:1 (default: %(default)s)")
     parser.add_argument("--rank", type=int, default=None, help="low-rank compression of each view's transfer")
+    parser.add_argument("--clusters", type=int, default=None,
+                        help="clustered PCA (Sloan et al. 2003): K pixel clusters per view, each with its own basis "
+                             "of --rank vectors")
     parser.add_argument("--fp16", action="store_true", help="store the large weights as float16")
     parser.add_argument("--levels", type=int, default=None,
                         help="HEALPix lobe levels of the basis (default: the run light's)")
@@ -52,12 +55,14 @@ def run(args: argparse.Namespace) -> dict:
         raise UserError(f"{args.run_dir}: no such run directory")
     return onnx_export.export(args.run_dir, args.cameras, args.out, size, args.rank, args.fp16, args.levels,
                               args.visibility, args.quality, args.probe, nnls_check=not args.no_nnls_check,
-                              web=args.web)
+                              web=args.web, clusters=args.clusters)
 
 
 def summarize(result: dict) -> str:
     comp = result["compression"]
     what = f"rank {comp['rank']}" if comp["rank"] else "uncompressed"
+    if comp.get("clusters"):
+        what = f"{comp['clusters']} clusters of rank {comp['rank']}"
     return (f"{result['model']}: {len(result['cameras'])} views, {result['basis']['lobes']} lobes, {what}"
             f"{' fp16' if comp['fp16'] else ''}, {result['bytes'] / 1e6:.1f} MB; parity with the torch relight "
             f"{result['parity_rel_rmse_max']:.2e} (relative RMSE)"

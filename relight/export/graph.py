@@ -12,12 +12,14 @@
    non-linear in the lobe axes; resampling keeps every later step one fixed matrix.
 2. Lobe amplitudes μ = P · map (`transfer.projection_operator`), `[J, 3]`.
 3. Per view: rgb = T_c μ_c with the packed transfer `[3, N_v, J]`, or, compressed to rank R,
-   U_v (W_v · map) with `U_v [3, N_v, R]` and `W_v = V_vᵀ P` `[R, He·We]` folded at export.
+   U_v (W_v · map) with `U_v [3, N_v, R]` and `W_v = V_vᵀ P` `[R, He·We]` folded at export,
+   or, clustered (CPCA), per cluster k of pixels U_k (V_kᵀ μ) with `U_k [3, n_k, r]` and
+   `V_k [J, r]` (the pixels of a view stored cluster by cluster; placement as below).
 4. The covered pixels are placed by a Gather from [0; rgb] (index 0 = background), and the
    coverage alpha is a constant: Gather rather than ScatterND, which onnxruntime-web's WebGPU
    backend lacks.
 
-Only Gather, MatMul, Transpose, Unsqueeze, Reshape, Concat, Cast, Where, Atan, Sqrt, Floor,
+Only Gather, MatMul, Transpose, Unsqueeze, Reshape, Concat, Slice, Cast, Where, Atan, Sqrt, Floor,
 Clip, Min, Mul, Add, Sub, Div, Less, Greater, GreaterOrEqual, Neg: no exp/log/erf, so the
 export-lowering issues of DESIGN.md's numerics notes do not arise. float16 weights (`fp16`)
 are stored as float16 and cast to float32 in the graph; arithmetic is float32 throughout.
@@ -37,12 +39,15 @@ INPUT_ENV, INPUT_ROTATION, OUTPUT = "env", "rotation", "rgba"
 @dataclass
 class ViewWeights:
     """One view's arrays: `pixels [N]` (row-major into H × W), and either the packed transfer
-    `transfer [3, N, J]` or the factors `left [3, N, R]`, `right [R, He·We]`."""
+    `transfer [3, N, J]`, the factors `left [3, N, R]`, `right [R, He·We]`, or clustered
+    factors `clusters`: per cluster (`left [3, n_k, r]`, `basis_t [r, J]`) for consecutive
+    runs of `pixels` (Σ n_k = N; needs the spec's projection)."""
 
     pixels: np.ndarray
     transfer: np.ndarray | None = None
     left: np.ndarray | None = None
     right: np.ndarray | None = None
+    clusters: list[tuple[np.ndarray, np.ndarray]] | None = None
 
 
 @dataclass
@@ -157,6 +162,19 @@ def build(spec: GraphSpec):
         if view.transfer is not None:
             t = g.const(view.transfer.astype(np.float32), f"transfer_{k}", spec.fp16)
             parts.append(g.op("MatMul", t, mu_t))  # [3, N, 1]
+        elif view.clusters is not None:
+            # one basis per cluster: y = V_kᵀ μ for all clusters in one MatMul, then per cluster
+            # [3, n_k, r] @ [3, r, 1]
+            ranks = [b.shape[0] for _, b in view.clusters]
+            stacked = np.concatenate([b for _, b in view.clusters]).astype(np.float32)  # [Σr, J]
+            y_all = g.op("Transpose", g.op("MatMul", g.const(stacked, f"cluster_bases_{k}"), mu), perm=[1, 0])
+            start = 0
+            for c, ((left, _), r) in enumerate(zip(view.clusters, ranks, strict=True)):
+                y = g.op("Slice", y_all, g.const(np.array([start], np.int64)), g.const(np.array([start + r], np.int64)),
+                         g.const(np.array([1], np.int64)))  # [3, r]
+                start += r
+                lc = g.const(left.astype(np.float32), f"left_{k}_{c}", spec.fp16)
+                parts.append(g.op("MatMul", lc, g.op("Unsqueeze", y, axis2)))  # [3, n_k, 1]
         else:
             right = g.const(view.right.astype(np.float32), f"right_{k}")  # [R, He·We]
             y_t = g.op("Unsqueeze", g.op("Transpose", g.op("MatMul", right, env_rot), perm=[1, 0]), axis2)

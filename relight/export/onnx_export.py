@@ -3,17 +3,23 @@ relighter contract). The graph is `relight.export.graph`; what it computes is
 `relight.export.transfer`.
 
 Compression, each measured at export on the probe maps (relative RMSE over the covered
-pixels, all channels, against the uncompressed float64 product T μ):
+pixels' RGB against the uncompressed float64 product T μ, the worst view):
 - `rank`: per view, the best rank-R approximation of the stacked channels `[3N, J]` of the
   packed transfer (truncated SVD through the eigenvectors of its J × J Gram, in float64), one
   right basis V_R `[J, R]` per view shared by the channels: T_c ≈ (T_c V_R) V_Rᵀ, and
   V_Rᵀ P is folded into one `[R, He·We]` matrix (the PRT compression of Sloan et al. 2003
   without the clustering). Cost per frame N·R·3 + R·He·We·3 instead of N·J·3 + J·He·We·3.
-- `fp16`: the large weights (transfer or its left factor) stored as float16, cast to
+- `clusters` (with `rank` r): clustered PCA (Sloan et al. 2003) — the pixels of a view are
+  clustered by k-means on their transfer rows (`cluster_pixels`) and each cluster k gets its
+  own best rank-r basis V_k: T_c(p) ≈ (T_c(p) V_k) V_kᵀ for p in cluster k. Cost per frame
+  3·N·r + Σ_k r·J·3 + J·He·We·3; at a given error r is far below the global rank (the
+  pixels of one cluster see the light through similar lobes).
+- `fp16`: the large weights (transfer or its left factors) stored as float16, cast to
   float32 in the graph.
 
-Parity: the exported graph is run with onnxruntime (graph optimisations on) and compared with
-the renderer's own relight (`transfer.relight_reference`) of the same run under each probe
+Errors are relative RMSE over the RGB of the covered pixels (`rel_rmse`; the coverage alpha
+is not part of it). Parity: the exported graph is run with onnxruntime (graph optimisations
+on) and compared with the renderer's own relight (`transfer.relight_reference`) of the same run under each probe
 map, rotated by a non-identity rotation too. All of it lands in `relighter.json`.
 """
 
@@ -46,9 +52,12 @@ def parse_env_size(text: str) -> tuple[int, int]:
     return he, we
 
 
-def rel_rmse(estimate, reference) -> float:
-    """‖estimate − reference‖ / ‖reference‖ (0 when both are 0)."""
+def rel_rmse(estimate, reference, rgba: bool | None = None) -> float:
+    """‖estimate − reference‖ / ‖reference‖ (0 when both are 0). Images `[..., 4]` (RGBA, and
+    `rgba` not False) are compared on RGB alone: the coverage alpha would inflate ‖reference‖."""
     a, b = np.asarray(estimate, np.float64), np.asarray(reference, np.float64)
+    if rgba or (rgba is None and a.shape[-1:] == (4,)):
+        a, b = a[..., :3], b[..., :3]
     den = float(np.sqrt((b**2).sum()))
     num = float(np.sqrt(((a - b) ** 2).sum()))
     return num / den if den > 0 else num
@@ -100,6 +109,60 @@ def compress(T: torch.Tensor, rank: int) -> tuple[torch.Tensor, torch.Tensor, di
     return T64 @ basis, basis, {"rank": rank, "energy_captured": captured}
 
 
+def cluster_pixels(T: torch.Tensor, clusters: int, seed: int = 0, sample: int = 40_000,
+                   features: int = 32) -> np.ndarray:
+    """Cluster labels `[N]` of one view's pixels for clustered PCA: k-means on the pixels'
+    transfer rows, represented by the three channel rows' coefficients in the view's top
+    `features` right singular vectors and normalised to unit length (a cluster gathers pixels
+    whose rows point the same way, which is what a shared low-rank basis needs); k-means++ on
+    at most `sample` pixels drawn with `seed`, then every pixel to its nearest centre."""
+    from scipy.cluster.vq import kmeans2
+
+    n, j = T.shape[1], T.shape[2]
+    if clusters < 1:
+        raise UserError(f"--clusters: must be ≥ 1, got {clusters}")
+    _, global_basis, _ = compress(T, min(features, j))
+    feats = torch.einsum("cnj,jr->ncr", T.double(), global_basis).reshape(n, -1).numpy()
+    feats /= np.maximum(np.linalg.norm(feats, axis=1, keepdims=True), 1e-300)
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(n, size=sample, replace=False) if n > sample else np.arange(n)
+    centres, _ = kmeans2(feats[pick], min(clusters, len(pick)), iter=20, minit="++", seed=seed)
+    label = np.empty(n, np.int64)
+    c2 = (centres**2).sum(1)
+    for start in range(0, n, 65536):
+        block = feats[start : start + 65536]
+        label[start : start + 65536] = np.argmin(c2[None] - 2.0 * block @ centres.T, axis=1)
+    return label
+
+
+def compress_clustered(T: torch.Tensor, clusters: int, rank: int, labels: np.ndarray | None = None,
+                       seed: int = 0) -> tuple[np.ndarray, list[torch.Tensor], list[torch.Tensor], dict]:
+    """Clustered PCA (Sloan et al. 2003) of one view's `T [3, N, J]`: the pixels clustered by
+    `cluster_pixels` (or the given `labels [N]`), each cluster with its own best
+    rank-`rank` right basis (`compress` of the cluster's rows, uncentred). Returns
+    (`order [N]`: the pixels grouped by cluster, `lefts` `[3, n_k, r]`, `bases` `[J, r]`
+    float64 per non-empty cluster in that order, info)."""
+    j = T.shape[2]
+    label = cluster_pixels(T, clusters, seed) if labels is None else labels
+    order, lefts, bases, sizes = [], [], [], []
+    energy = total = 0.0
+    for c in np.unique(label):
+        idx = np.flatnonzero(label == c)
+        X = T[:, torch.from_numpy(idx)]
+        left, basis, info = compress(X, rank)
+        order.append(idx)
+        lefts.append(left)
+        bases.append(basis)
+        sizes.append(len(idx))
+        e = float((X.double() ** 2).sum())
+        total += e
+        energy += info["energy_captured"] * e
+    return np.concatenate(order), lefts, bases, {
+        "clusters": len(sizes), "rank": int(min(rank, j)), "cluster_size_max": int(max(sizes)),
+        "cluster_size_min": int(min(sizes)), "energy_captured": energy / total if total > 0 else 1.0,
+        "clustering": "k-means++ of the unit-normalised channel rows in the view's top 32 singular vectors"}
+
+
 def build_views(run, cameras, basis, visibility: str = "off", quality: str = "default") -> list:
     """`transfer.ViewTransfer` of each camera of a loaded run (G-buffers cast now or stored)."""
     views = []
@@ -112,9 +175,10 @@ def build_views(run, cameras, basis, visibility: str = "off", quality: str = "de
 def export(run_root: str, sparse: str, out: str, env_size: tuple[int, int] = (64, 128), rank: int | None = None,
            fp16: bool = False, levels: int | None = None, visibility: str = "auto", quality: str = "default",
            probes: list[str] | None = None, regularization: float = transfer.REGULARIZATION,
-           nnls_check: bool = True, web: bool = False) -> dict:
+           nnls_check: bool = True, web: bool = False, clusters: int | None = None) -> dict:
     """Export the run at `run_root` for the cameras of the COLMAP model `sparse` into `out`
-    (module notes); `web`: write the static viewer beside it (`relight.export.web`: the
+    (module notes); `clusters` (with `rank`): clustered PCA, `rank` per cluster
+    (`compress_clustered`); `web`: write the static viewer beside it (`relight.export.web`: the
     probe maps and the procedural ones bundled). Returns relighter.json's content."""
     import onnxruntime as ort
 
@@ -126,6 +190,8 @@ def export(run_root: str, sparse: str, out: str, env_size: tuple[int, int] = (64
     he, we = env_size
     if rank is not None and rank < 1:
         raise UserError(f"--rank: must be ≥ 1, got {rank}")
+    if clusters is not None and (rank is None or clusters < 1):
+        raise UserError(f"--clusters: needs --rank (the rank per cluster) and must be ≥ 1, got {clusters}")
     ort_web = None
     if web:
         from relight.export import web as web_viewer
@@ -162,6 +228,16 @@ def export(run_root: str, sparse: str, out: str, env_size: tuple[int, int] = (64
         if rank is None:
             weights.append(graph.ViewWeights(view.pixels, transfer=T.numpy()))
             continue
+        if clusters is not None:
+            order, lefts, bases, info = compress_clustered(T, clusters, rank)
+            full = [T[:, torch.from_numpy(order)].double() @ mu.T[..., None] for mu in mus]
+            approx = [torch.cat([lc @ (b.T @ mu).T[..., None] for lc, b in zip(lefts, bases, strict=True)], 1)
+                      for mu in mus]
+            info["rel_rmse"] = max(rel_rmse(a, f) for a, f in zip(approx, full, strict=True))
+            compression["views"].append(info)
+            weights.append(graph.ViewWeights(view.pixels[order], clusters=[
+                (lc.float().numpy(), b.T.float().numpy()) for lc, b in zip(lefts, bases, strict=True)]))
+            continue
         left, right, info = compress(T, rank)
         full = [T.double() @ mu.T[..., None] for mu in mus]
         approx = [left @ (right.T @ mu).T[..., None] for mu in mus]
@@ -170,10 +246,11 @@ def export(run_root: str, sparse: str, out: str, env_size: tuple[int, int] = (64
         weights.append(graph.ViewWeights(view.pixels, left=left.float().numpy(), right=(right.T @ P).float().numpy()))
     if rank is not None:
         compression["rank"] = rank
+        compression["clusters"] = clusters
         compression["rank_rel_rmse_max"] = max(v["rel_rmse"] for v in compression["views"])
 
     meta = {"relight_version": __import__("relight").__version__, "opset": graph.OPSET}
-    spec = graph.GraphSpec(he, we, height, width, P.float().numpy() if rank is None else None, weights, fp16,
+    spec = graph.GraphSpec(he, we, height, width, P.float().numpy() if rank is None or clusters else None, weights, fp16,
                            doc="relight relighter: env [He,We,3] linear lat-long, rotation [3,3] -> rgba [V,H,W,4]",
                            metadata=meta)
     out = Path(out)

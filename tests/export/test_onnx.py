@@ -146,3 +146,43 @@ def test_rank_and_fp16_errors_are_measured_and_hold(small_run, views, tmp_path):
     full = onnx_export.export(str(small_run), str(small_run / "scene/sparse"), str(tmp_path / "r60"), ENV,
                               rank=60, nnls_check=False)
     assert full["compression"]["rank_rel_rmse_max"] < 1e-6 and full["parity_rel_rmse_max"] <= 1e-4
+
+
+def test_clustered_pca_graph_is_what_was_measured_and_beats_the_global_rank(small_run, views, tmp_path):
+    """CPCA (Sloan et al. 2003): the graph (pixels stored cluster by cluster, one basis each)
+    reproduces the compression error the exporter measured, clusters beat one global basis of
+    the same rank, and full rank per cluster is exact."""
+    import pytest
+
+    from relight.errors import UserError
+
+    sparse = str(small_run / "scene/sparse")
+    cpca = onnx_export.export(str(small_run), sparse, str(tmp_path / "c"), ENV, rank=4, clusters=6, nnls_check=False)
+    comp = cpca["compression"]
+    assert comp["clusters"] == 6 and all(1 < v["clusters"] <= 6 for v in comp["views"])
+    reported = comp["rank_rel_rmse_max"]
+    assert 1e-3 < reported < 1.0
+    # the graph per view on the exporter's probe cases against the uncompressed torch relight:
+    # the worst view's error is the one reported
+    run, basis, vts = views
+    session = _session(tmp_path / "c/relighter.onnx")
+    P = transfer.projection_operator(basis, *ENV)
+    rotation = transfer.rotation_y(onnx_export.PROBE_ROTATION_DEG) @ np.array(
+        [[1.0, 0.0, 0.0], [0.0, np.cos(0.3), -np.sin(0.3)], [0.0, np.sin(0.3), np.cos(0.3)]])
+    worst = 0.0
+    for _, env in onnx_export.probe_maps(None, *ENV):
+        for R in (np.eye(3), rotation):
+            got = session.run(None, {"env": env, "rotation": R.astype(np.float32)})[0]
+            mu = P @ transfer.rotate_map(torch.from_numpy(env), torch.from_numpy(R)).reshape(-1, 3)
+            want = transfer.images(vts, [transfer.relight_reference(v, mu) for v in vts])
+            worst = max(worst, *(onnx_export.rel_rmse(got[k], want[k]) for k in range(len(vts))))
+    assert abs(worst - reported) <= 1e-4 + 1e-3 * reported, (worst, reported)
+    assert cpca["parity_rel_rmse_max"] <= reported + 1e-4
+    ops = {n.op_type for n in onnx.load(str(tmp_path / "c/relighter.onnx")).graph.node}
+    assert not ops & {"Exp", "Log", "Erf", "ScatterND", "ScatterElements"}, ops
+    plain = onnx_export.export(str(small_run), sparse, str(tmp_path / "r"), ENV, rank=4, nnls_check=False)
+    assert reported < 0.8 * plain["compression"]["rank_rel_rmse_max"]
+    full = onnx_export.export(str(small_run), sparse, str(tmp_path / "f"), ENV, rank=60, clusters=3, nnls_check=False)
+    assert full["compression"]["rank_rel_rmse_max"] < 1e-6 and full["parity_rel_rmse_max"] <= 1e-4
+    with pytest.raises(UserError, match="--clusters"):
+        onnx_export.export(str(small_run), sparse, str(tmp_path / "x"), ENV, clusters=4)
