@@ -216,7 +216,9 @@
     drawEnvmap();
     await renderFrame();
     $("status").textContent = `${state.meta.model}: ${state.meta.basis.lobes} lobes, env ${he}×${we}` +
-      (state.meta.compression && state.meta.compression.rank ? `, rank ${state.meta.compression.rank}` : "");
+      (state.meta.compression && state.meta.compression.rank ?
+        (state.meta.compression.clusters ? `, ${state.meta.compression.clusters} clusters of rank ` : ", rank ") +
+        state.meta.compression.rank : "");
   }
 
   function b64(typed) {  // bytes of a typed array as base64
