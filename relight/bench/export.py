@@ -211,7 +211,7 @@ def run(args: argparse.Namespace) -> dict:
                "compress_build_s": build_s}
         del session, outputs
         if web_ok and rank is not None and saved["bytes"] <= args.web_max_mb * 1e6:
-            row.update(web_row(model_path, web_dir, maps, cases, he, we, args))
+            row.update(web_row(model_path, web_dir, maps, cases, he, we, args, len(basis)))
         rows.append(row)
         log.info("%s: %.2f ms, error %.2e, %.1f MB%s", label, 1e3 * frame_s, max(errs), saved["bytes"] / 1e6,
                  f", browser {row['web_frame_s'] * 1e3:.1f} ms" if "web_frame_s" in row else "")
@@ -368,7 +368,7 @@ def _browser_ready() -> bool:
     return True
 
 
-def web_row(model_path: Path, folder: Path, maps, cases, he: int, we: int, args) -> dict:
+def web_row(model_path: Path, folder: Path, maps, cases, he: int, we: int, args, lobes: int) -> dict:
     """The model in the web viewer (headless Chromium, onnxruntime-web WebAssembly, 1 thread):
     the median frame time over `args.frames` after `args.warmup` (the light turning), and the
     page's linear output against onnxruntime in Python at one rotated pose."""
@@ -386,7 +386,7 @@ def web_row(model_path: Path, folder: Path, maps, cases, he: int, we: int, args)
     shape = [int(d) for d in session.get_outputs()[0].shape]
     (folder / "relighter.json").write_text(json.dumps({
         "model": "relighter.onnx", "env_size": [he, we], "outputs": [{"shape": shape}],
-        "cameras": [{"name": "view"}], "basis": {"lobes": None}, "compression": {}}))
+        "cameras": [{"name": "view"}], "basis": {"lobes": lobes}, "compression": {}}))
     web.write_viewer(folder, [(name, env) for name, env in maps])
     t = time.perf_counter()
     with web.HeadlessViewer(folder, timeout_s=600) as viewer:
