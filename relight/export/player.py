@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from relight.colour import LUMINANCE
 from relight.errors import UserError
 from relight.export import envio
 
@@ -193,7 +194,7 @@ def play(model: str, out: str, env: str | None = None, env_video: str | None = N
             frame = tile(rgba)
             if scale is None:
                 covered = frame[..., 3] > 0
-                lum = frame[..., :3] @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+                lum = frame[..., :3] @ np.array(LUMINANCE, np.float32)
                 p99 = float(np.percentile(lum[covered], 99)) if covered.any() else 0.0
                 scale = 0.9 / p99 if p99 > 0 else 1.0
             if video:

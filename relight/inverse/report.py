@@ -30,7 +30,9 @@ def write_png(path: Path, rgb: np.ndarray) -> None:
 
 def white_point(image: np.ndarray, mask: np.ndarray | None = None) -> float:
     values = image[mask] if mask is not None and mask.any() else image.reshape(-1, 3)
-    lum = values @ np.array([0.2126, 0.7152, 0.0722])
+    from relight.colour import LUMINANCE
+
+    lum = values @ np.array(LUMINANCE)
     return float(np.percentile(lum, 99.5)) if len(lum) else 1.0
 
 

@@ -29,6 +29,7 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
+from relight import colour
 from relight.brdf import DEFAULT
 from relight.lighting import envmap
 
@@ -38,7 +39,7 @@ log = logging.getLogger(__name__)
 
 # Samples per batch of the renderer (bounds memory: ~2 KB of temporaries per sample).
 BATCH_SAMPLES = 1 << 17
-LUMINANCE = torch.tensor([0.2126, 0.7152, 0.0722], dtype=torch.float64)
+LUMINANCE = torch.tensor(colour.LUMINANCE, dtype=torch.float64)
 
 
 class EnvironmentSampler:

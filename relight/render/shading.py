@@ -80,6 +80,7 @@ from jaxtyping import Float, Int
 from torch import Tensor
 
 from relight.brdf import DEFAULT
+from relight.colour import LUMINANCE
 from relight.brdf import microfacet as mf
 from relight.errors import UserError
 from relight.render.packed import pack_blocks
@@ -210,7 +211,7 @@ def lobe_union(
     dropped = dropped_energy = 0.0
     for xi, lam, mu in lights:
         xi, lam, mu = normalize(xi.double()), lam.double(), mu.double()
-        lum = sg.integral(lam, mu @ torch.tensor([0.2126, 0.7152, 0.0722], dtype=torch.float64))
+        lum = sg.integral(lam, mu @ torch.tensor(LUMINANCE, dtype=torch.float64))
         total = float(lum.sum())
         keep = lum >= energy_tol * total if total > 0 else torch.ones_like(lum, dtype=torch.bool)
         dropped += int((~keep).sum())

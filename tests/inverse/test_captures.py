@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-mi = pytest.importorskip("mitsuba")
+import mitsuba as mi  # noqa: E402  (a dev dependency: a missing one must fail, not skip)
 
 from relight.errors import UserError  # noqa: E402
 from relight.geometry.atlas import parametrize  # noqa: E402

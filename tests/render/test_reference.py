@@ -123,7 +123,7 @@ def test_shadowed_path_with_relight_visibility_matches_the_reference(shadowed_gl
 
 
 def test_reference_agrees_with_mitsuba():
-    pytest.importorskip("mitsuba")
+    import mitsuba  # noqa: F401  (a dev dependency: a missing one must fail, not skip)
     from relight.bench.render import mitsuba_render
 
     scene = sc.ShadedMesh(sc.demo_mesh(3), sc.Material((0.4, 0.3, 0.2), 0.5, 0.3))
@@ -141,7 +141,7 @@ def test_reference_agrees_with_mitsuba_under_a_tiny_sun_near_the_zenith():
     """A sun of a few pixels 8° from the zenith (as in noon_grass): Mitsuba's bilinear
     reconstruction with rows at v = i/(H − 1) gave it 5 % less energy than our pixel cells
     before `mitsuba_render` repeated the map; now the two agree within 1.5 %."""
-    pytest.importorskip("mitsuba")
+    import mitsuba  # noqa: F401  (a dev dependency: a missing one must fail, not skip)
     from relight.bench.render import mitsuba_render
 
     scene = sc.ShadedMesh(sc.demo_mesh(3), sc.Material((0.5, 0.5, 0.5), 0.0, 0.3))
