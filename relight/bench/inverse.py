@@ -29,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-scale", type=float, default=0.5, help="training and scoring scale (default: %(default)s)")
     parser.add_argument("--set", dest="overrides", nargs="*", default=[], help="train config overrides for our rows")
     parser.add_argument("--test-views", type=int, default=3, help="held-out views scored (default: %(default)s)")
-    parser.add_argument("--maps", default="../shared/data/hdri", help="folder of the captures' HDR maps (%(default)s)")
+    parser.add_argument("--maps", default=None, help="folder of the captures' HDR maps (default: the shared data's hdri/)")
 
 
 def _truth_views(capture: Path, maps: list[str], scale: float, count: int):
@@ -85,7 +85,8 @@ def run(args: argparse.Namespace) -> dict:
     import torch
 
     from relight import config as cfg
-    from relight.bench.report import machine, plot_panels, write_results
+    from relight.files import shared_data
+    from relight.report import machine, machine_line, plot_panels, write_results
     from relight.errors import UserError
     from relight.geometry import atlas
     from relight.geometry.cameras import read_colmap
@@ -102,7 +103,7 @@ def run(args: argparse.Namespace) -> dict:
         if not info_path.is_file():
             raise UserError(f"{capture}: not a synthetic capture (truth/truth.json is missing)")
         info = json.loads(info_path.read_text())
-        hdri = Path(args.maps)
+        hdri = Path(args.maps) if args.maps else shared_data("hdri")
         maps = {m: fit.fit(torch.from_numpy(envmap.read(hdri / f"{m}.hdr")), levels=4) for m in info["test_maps"]}
         truth = _truth_views(capture, list(maps), args.image_scale, args.test_views)
         name = capture.name
@@ -142,7 +143,7 @@ def run(args: argparse.Namespace) -> dict:
     load = [round(x, 2) for x in os.getloadavg()]
     markdown = "\n".join([
         "# bench inverse", "",
-        f"Machine: {m['cpu']}, {m['cores']} cores, torch threads {m['torch_threads']}, load average {load}.",
+        machine_line(m, load) + ".",
         f"Captures: Mitsuba 3 renders (tools/make_capture.py); trained and scored at {args.image_scale} × their size, "
         f"{args.test_views} held-out views × the capture's test maps. Scores per Stanford-ORB (relight.inverse.metrics).",
         "", *table, "",
