@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "relight": ("relight.inverse.relight_cli", "render a trained run under new HDR lights for COLMAP cameras"),
     "export": ("relight.export.cli", "export a run as an ONNX relighter (relighter.onnx + relighter.json)"),
     "play": ("relight.export.play_cli", "play an ONNX relighter with onnxruntime only: HDR map/video -> MP4 or frames"),
+    "footage": ("relight.footage.cli", "relight captured footage (video or frames) of a trained run under a new light"),
 }
 
 

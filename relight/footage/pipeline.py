@@ -1,0 +1,542 @@
+"""`relight footage`'s job: register, relight every frame, write the result; resumable.
+
+Stages (each frame's result is kept in a work folder beside the output, `.<OUT name>.work/`):
+1. Poses: from `--cameras` (a COLMAP model whose image stems are the frame names), or
+   registered with pycolmap (`register`): the references once (`references.npz`), then one
+   line per frame in `poses.jsonl` (flushed per frame; a line cut short by a kill is dropped),
+   smoothed over time when all are in.
+2. Relight: every frame without `frames/NNNNN.npz` is relit (`shade`), in this process, in
+   `workers` local processes, or as Ray tasks over chunks of frames (`ray`: "auto" starts a
+   local cluster, anything else is an address to join); the run and the lights go into Ray's
+   object store once. Workers return results and this process writes each atomically, so
+   the work folder never holds half a frame; a frame that has no pose is passed through
+   unchanged (and reported).
+3. Output: the per-frame results in order → H.264 MP4 (the input's frame rate, its audio
+   copied) or PNG (LDR input) / EXR (EXR input) frames, under a temporary name, then renamed.
+   The work folder is removed afterwards (`keep_work` keeps it).
+
+The work folder belongs to one job (`job.json`: the run, the input, the light, the options);
+started with anything else, it is cleared first. Every frame is computed independently of
+how many workers there are and of what was done before an interruption, so a resumed or
+parallel run writes the same output as an uninterrupted single-process one.
+
+Flicker (reported, over pairs of consecutive relit frames, inside both frames' coverage, in
+the output's encoding: sRGB values in [0, 1] for LDR, linear for EXR): `flicker_input` =
+mean |I_t − I_{t−1}|, `flicker_output` = mean |O_t − O_{t−1}|, and `flicker_relight` =
+mean |(O_t − I_t) − (O_{t−1} − I_{t−1})|, the frame-to-frame change of what relighting did.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from relight.errors import UserError
+from relight.footage import frames as fio
+from relight.footage.register import Pose
+from relight.footage.shade import Options
+
+log = logging.getLogger(__name__)
+
+MODES = ("ratio", "replace")
+BACKGROUNDS = ("keep", "env")
+FIT_LEVELS = 4  # an HDR --light is fitted with fit-light's defaults
+CHUNK = 4  # frames per Ray task
+
+
+@dataclass
+class Job:
+    run: str
+    input: str
+    light: str
+    out: str
+    cameras: str | None = None
+    options: Options = field(default_factory=Options)
+    workers: int = 1
+    ray: str | None = None
+    smooth_sigma: float = 1.0
+    min_inliers: int = 15
+    reference_size: int = 640
+    keep_work: bool = False
+    progress: bool = True
+
+
+class _Progress:
+    def __init__(self, stage: str, total: int, enabled: bool):
+        self.stage, self.total, self.enabled = stage, total, enabled
+        self.start, self.done = time.perf_counter(), 0
+
+    def step(self, n: int = 1) -> None:
+        self.done += n
+        if self.enabled:
+            rate = self.done / max(time.perf_counter() - self.start, 1e-9)
+            filled = int(30 * self.done / max(self.total, 1))
+            sys.stderr.write(f"\rfootage {self.stage} [{'#' * filled}{'.' * (30 - filled)}] "
+                             f"{self.done}/{self.total} {rate:.2f} frames/s")
+            sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def _file_id(path: Path) -> dict:
+    stat = path.stat()
+    return {"path": str(path.resolve()), "size": stat.st_size, "mtime_ns": stat.st_mtime_ns}
+
+
+def _job_key(job: Job, run_root: Path, source: fio.Source) -> dict:
+    inputs = source.files if source.files else [source.path]
+    digest = hashlib.sha256(json.dumps([_file_id(p) for p in inputs]).encode()).hexdigest()
+    return {
+        "run": _file_id(run_root / "materials" / "materials.safetensors"),
+        "input": digest, "light": _file_id(Path(job.light)),
+        "cameras": None if job.cameras is None else str(Path(job.cameras).resolve()),
+        "options": asdict(job.options), "smooth_sigma": job.smooth_sigma, "min_inliers": job.min_inliers,
+        "reference_size": job.reference_size,
+    }
+
+
+def load_light(path: str):
+    """(light, lat-long map [He, We, 3]): a light.json (its map rendered) or an HDR map (fitted)."""
+    import torch
+
+    from relight.lighting import envmap, fit
+    from relight.inverse.rundir import ENV_SIZE
+
+    if Path(path).suffix.lower() == ".json":
+        light = fit.load(path)
+        return light, fit.render(light, *ENV_SIZE).numpy().astype(np.float32)
+    image = envmap.read(path)
+    return fit.fit(torch.from_numpy(image), levels=FIT_LEVELS), image
+
+
+def check(job: Job) -> None:
+    o = job.options
+    if o.mode not in MODES:
+        raise UserError(f"--mode: expected one of {', '.join(MODES)}, got {o.mode!r}")
+    if o.background not in BACKGROUNDS:
+        raise UserError(f"--background: expected one of {', '.join(BACKGROUNDS)}, got {o.background!r}")
+    if job.workers < 1:
+        raise UserError(f"--workers: must be ≥ 1, got {job.workers}")
+    if not (o.floor > 0 and math.isfinite(o.floor)):
+        raise UserError(f"--floor: must be a positive number, got {o.floor}")
+    if not (o.max_ratio > 1 and math.isfinite(o.max_ratio)):
+        raise UserError(f"--max-ratio: must be a number > 1, got {o.max_ratio}")
+    if o.edge is not None and not (o.edge > 0 and math.isfinite(o.edge)):
+        raise UserError(f"--edge: must be a positive number of pixels, got {o.edge}")
+    if not (job.smooth_sigma >= 0 and math.isfinite(job.smooth_sigma)):
+        raise UserError(f"--smooth: must be ≥ 0 frames, got {job.smooth_sigma}")
+    out = Path(job.out)
+    if out.suffix.lower() in fio.VIDEO_SUFFIXES and out.suffix.lower() != ".mp4":
+        raise UserError(f"{out}: expected an .mp4 file or a folder for frames")
+    if out.suffix.lower() != ".mp4" and out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise UserError(f"{out}: exists and is not an empty folder (remove it first)")
+    if not Path(job.light).is_file():
+        raise UserError(f"{job.light}: no such light file")
+
+
+# --- poses ------------------------------------------------------------------------------------
+
+
+def _intrinsics(run, size: tuple[int, int]) -> np.ndarray:
+    """The training camera's K scaled to the frame size (same aspect needed)."""
+    camera = run.scene.cameras[0]
+    h, w = size
+    if abs(w / h - camera.width / camera.height) > 0.01 * camera.width / camera.height:
+        raise UserError(f"frames are {w}×{h}, the run's cameras {camera.width}×{camera.height}: a different aspect "
+                        "ratio needs the frames' intrinsics (give --cameras)")
+    return np.diag([w / camera.width, h / camera.height, 1.0]) @ camera.K
+
+
+def poses_from_model(path: str, source: fio.Source) -> tuple[list[Pose], list[np.ndarray]]:
+    from relight.geometry.cameras import read_colmap
+
+    by_stem = {Path(c.name).stem: c for c in read_colmap(path)}
+    poses, Ks = [], []
+    h, w = source.size
+    for name in source.names:
+        c = by_stem.get(name)
+        if c is None:
+            poses.append(Pose(None, None, 0, 0, f"no image {name} in {path}"))
+            Ks.append(None)
+            continue
+        poses.append(Pose(c.R, c.t, 0, 0))
+        Ks.append(np.diag([w / c.width, h / c.height, 1.0]) @ c.K)
+    if not any(p.ok for p in poses):
+        raise UserError(f"{path}: no image of the model is named like a frame ({source.names[0]}, …)")
+    return poses, Ks
+
+
+def _read_lines(path: Path) -> list[dict]:
+    lines = []
+    if not path.exists():
+        return lines
+    for text in path.read_text().splitlines():
+        try:
+            line = json.loads(text)
+            Pose.from_dict(line)
+        except (ValueError, KeyError, TypeError):
+            break  # cut short by an interruption
+        if line.get("frame") != len(lines):
+            break
+        lines.append(line)
+    return lines
+
+
+def register_all(run, source: fio.Source, work: Path, job: Job) -> list[Pose]:
+    """Raw (unsmoothed) poses of every frame, resumed from `work/poses.jsonl`."""
+    from relight.files import atomic_savez, atomic_write_text
+    from relight.footage import register
+
+    refs_path = work / "references.npz"
+    if refs_path.is_file():
+        with np.load(refs_path) as data:
+            refs = register.References(**{k: data[k] for k in ("centres", "descriptors", "points", "owner")})
+    else:
+        bar = _Progress("references", min(len(run.scene.cameras), register.MAX_REFERENCES), job.progress)
+        refs = register.build_references(run, job.reference_size, progress=lambda i, n: bar.step())
+        bar.close()
+        atomic_savez(refs_path, **refs.to_arrays())
+    K = _intrinsics(run, source.size)
+    path = work / "poses.jsonl"
+    lines = _read_lines(path)
+    atomic_write_text(path, "".join(json.dumps(line) + "\n" for line in lines))
+    poses = [Pose.from_dict(line) for line in lines]
+    if len(poses) == len(source.names):
+        return poses
+    bar = _Progress("registration", len(source.names), job.progress)
+    bar.step(len(poses))
+    with open(path, "a") as f:
+        for k, image in source.frames():
+            if k < len(poses):
+                continue
+            pose = register.register_frame(image, K, refs, poses[-1] if poses else None, min_inliers=job.min_inliers)
+            poses.append(pose)
+            f.write(json.dumps({"frame": k, **pose.to_dict()}) + "\n")
+            f.flush()
+            bar.step()
+    bar.close()
+    return poses
+
+
+# --- relighting ---------------------------------------------------------------------------------
+
+
+@dataclass
+class Context:
+    """What every worker needs: the run, the new light and its map, the options, LDR or not."""
+
+    run: object
+    light: object
+    env: np.ndarray
+    options: Options
+    ldr: bool
+
+
+def relight_frame(ctx: Context, k: int, image: np.ndarray, camera) -> dict:
+    """One frame's stored result: `out` (uint8 sRGB for LDR, float32 linear otherwise),
+    `coverage` uint8 [H, W], `exposure`."""
+    import torch
+
+    from relight.footage import shade
+    from relight.inverse.relighting import render_run
+
+    torch.set_num_threads(1)
+    rendered = render_run(ctx.run, [camera], [ctx.run.light, ctx.light], quality=ctx.options.quality)[0]
+    old, new = rendered.images
+    env_view = shade.background_env(ctx.env, camera) if ctx.options.background == "env" else None
+    r = shade.combine(image, old, new, rendered.alpha > 0, ctx.ldr, ctx.options, env_view)
+    out = fio.srgb_encode(r.image) if ctx.ldr else r.image
+    return {"frame": k, "out": out, "coverage": r.coverage.astype(np.uint8), "exposure": np.float64(r.k)}
+
+
+def _passthrough(image: np.ndarray, ldr: bool, k: int) -> dict:
+    return {"frame": k, "out": fio.srgb_encode(image) if ldr else image.astype(np.float32),
+            "coverage": np.zeros(image.shape[:2], np.uint8), "exposure": np.float64("nan")}
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(ctx: Context) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    _WORKER["ctx"] = ctx
+
+
+def _work(args) -> dict:
+    return relight_frame(_WORKER["ctx"], *args)
+
+
+def _chunk_task(ctx: Context, items: list) -> list[dict]:
+    return [relight_frame(ctx, *item) for item in items]
+
+
+class _Local:
+    """Frames relit here, or in `workers` spawned processes (bounded in flight)."""
+
+    def __init__(self, ctx: Context, workers: int):
+        self.ctx, self.pool = ctx, None
+        if workers > 1:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            self.pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                            initializer=_init_worker, initargs=(ctx,))
+        self.limit = 2 * workers
+
+    def map(self, items):
+        if self.pool is None:
+            for item in items:
+                yield relight_frame(self.ctx, *item)
+            return
+        from concurrent.futures import FIRST_COMPLETED, wait
+
+        pending = set()
+        for item in items:
+            pending.add(self.pool.submit(_work, item))
+            if len(pending) >= self.limit:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for f in done:
+                    yield f.result()
+        for f in pending:
+            yield f.result()
+
+    def close(self):
+        if self.pool is not None:
+            self.pool.shutdown(cancel_futures=True)
+
+
+class _Ray:
+    """Frames relit as Ray tasks over chunks of `CHUNK` frames; the context put once."""
+
+    def __init__(self, ctx: Context, address: str, workers: int):
+        try:
+            import ray
+        except ImportError:
+            raise UserError("--ray needs Ray: pip install 'relight[ray]'") from None
+        self.ray = ray
+        self.started = not ray.is_initialized()
+        if self.started:
+            try:
+                if address == "auto":
+                    ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+                else:
+                    ray.init(address=address, log_to_driver=False)
+            except Exception as error:  # Ray raises ConnectionError, RuntimeError, ValueError…
+                raise UserError(f"--ray {address}: cannot start or join a Ray cluster ({error})") from None
+        self.ctx_ref = ray.put(ctx)
+        self.task = ray.remote(num_cpus=1)(_chunk_task)
+        self.limit = 2 * workers
+
+    def map(self, items):
+        ray = self.ray
+        pending = []
+        chunk = []
+
+        def drain(wait_all: bool):
+            nonlocal pending
+            while pending and (wait_all or len(pending) >= self.limit):
+                done, pending = ray.wait(pending, num_returns=1)
+                yield from ray.get(done[0])
+
+        for item in items:
+            chunk.append(item)
+            if len(chunk) == CHUNK:
+                pending.append(self.task.remote(self.ctx_ref, chunk))
+                chunk = []
+                yield from drain(False)
+        if chunk:
+            pending.append(self.task.remote(self.ctx_ref, chunk))
+        yield from drain(True)
+
+    def close(self):
+        if self.started:
+            self.ray.shutdown()
+
+
+# --- the job ------------------------------------------------------------------------------------
+
+
+def _store(path: Path, result: dict) -> None:
+    from relight.files import atomic_savez
+
+    atomic_savez(path, out=result["out"], coverage=result["coverage"], exposure=np.asarray(result["exposure"]),
+                 passed=np.asarray(bool(result.get("passed", False))))
+
+
+def _encoded(image: np.ndarray, ldr: bool) -> np.ndarray:
+    return image.astype(np.float32) / 255.0 if ldr else image.astype(np.float32)
+
+
+def footage(job: Job) -> dict:
+    """Run the job (module notes); returns the summary `--json` prints."""
+    import torch
+
+    from relight.geometry.cameras import Camera
+    from relight.inverse.rundir import Run
+    from relight.footage import register
+
+    check(job)
+    torch.set_num_threads(1)
+    wall = time.perf_counter()
+    run = Run.load(job.run)
+    source = fio.open_source(job.input)
+    out = Path(job.out)
+    work = out.with_name(f".{out.name}.work")
+    key = _job_key(job, run.root, source)
+    if work.is_dir():
+        held = json.loads((work / "job.json").read_text()) if (work / "job.json").is_file() else None
+        if held != key:
+            log.info("footage: %s holds another job's frames; starting again", work)
+            shutil.rmtree(work)
+    (work / "frames").mkdir(parents=True, exist_ok=True)
+    from relight.files import atomic_write_text
+
+    atomic_write_text(work / "job.json", json.dumps(key, indent=1))
+    light, env = load_light(job.light)
+    times = {}
+
+    t0 = time.perf_counter()
+    if job.cameras is not None:
+        poses, Ks = poses_from_model(job.cameras, source)
+        raw = poses
+        how = "cameras"
+    else:
+        raw = register_all(run, source, work, job)
+        poses = register.smooth(raw, job.smooth_sigma)
+        Ks = [_intrinsics(run, source.size)] * len(poses)
+        how = "pycolmap"
+    times["poses_s"] = time.perf_counter() - t0
+    h, w = source.size
+    cameras = [Camera(name, w, h, K, p.R, p.t) if p.ok else None for name, p, K in zip(source.names, poses, Ks)]
+
+    t0 = time.perf_counter()
+    ctx = Context(run, light, env, job.options, source.ldr)
+    done = {int(p.stem) for p in (work / "frames").glob("*.npz")}
+    todo = [k for k in range(len(source.names)) if k not in done]
+    bar = _Progress("relight", len(source.names), job.progress)
+    bar.step(len(done))
+    relit_now = 0
+
+    def items():
+        for k, image in source.frames():
+            if k in done:
+                continue
+            if cameras[k] is None:
+                _store(work / "frames" / f"{k:05d}.npz", {**_passthrough(image, source.ldr, k), "passed": True})
+                bar.step()
+                continue
+            yield k, image, cameras[k]
+
+    engine = _Ray(ctx, job.ray, job.workers) if job.ray else _Local(ctx, job.workers)
+    try:
+        for result in engine.map(items()):
+            _store(work / "frames" / f"{result['frame']:05d}.npz", result)
+            relit_now += 1
+            bar.step()
+    finally:
+        engine.close()
+        bar.close()
+    times["relight_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    summary = _write_output(source, work, out)
+    times["output_s"] = time.perf_counter() - t0
+    passed = [{"frame": k, "name": source.names[k], "reason": poses[k].reason} for k in range(len(poses)) if not poses[k].ok]
+    if not job.keep_work:
+        shutil.rmtree(work, ignore_errors=True)
+    total = time.perf_counter() - wall
+    result = {
+        "out": str(out),
+        "frames": len(source.names),
+        "frames_relit": len(source.names) - len(passed),
+        "frames_passed_through": len(passed),
+        "passed_through": passed,
+        "relit_this_run": relit_now,
+        "resumed_frames": len(done),
+        "poses": how,
+        "registered": sum(p.ok for p in raw),
+        "size": [h, w],
+        "fps_input": float(source.fps),
+        "ldr": source.ldr,
+        "mode": job.options.mode,
+        "background": job.options.background,
+        "workers": job.workers,
+        "ray": job.ray,
+        "time_s": total,
+        **{k: round(v, 3) for k, v in times.items()},
+        "frames_per_s": len(source.names) / total if total > 0 else None,
+        "relight_frames_per_s": relit_now / times["relight_s"] if relit_now and times["relight_s"] > 0 else None,
+        **summary,
+    }
+    if how == "pycolmap":
+        result["inliers_median"] = float(np.median([p.inliers for p in raw if p.ok])) if any(p.ok for p in raw) else 0.0
+        result["poses_detail"] = [{"frame": k, "R": p.R.tolist(), "t": p.t.tolist()} if p.ok else {"frame": k}
+                                  for k, p in enumerate(poses)]
+    return result
+
+
+def _write_output(source: fio.Source, work: Path, out: Path) -> dict:
+    """The final output from the per-frame results, and the flicker figures (module notes)."""
+    video = out.suffix.lower() == ".mp4"
+    writer = None
+    tmp_dir = None
+    if video:
+        writer = fio.VideoWriter(out, source.fps, source.size, source.path if source.audio else None)
+    else:
+        tmp_dir = out.with_name(f".{out.name}.partial")
+        shutil.rmtree(tmp_dir, ignore_errors=True)
+        tmp_dir.mkdir(parents=True)
+    sums = {"flicker_input": [], "flicker_output": [], "flicker_relight": []}
+    exposures = []
+    previous = None
+    try:
+        for k, image in source.frames():
+            with np.load(work / "frames" / f"{k:05d}.npz") as data:
+                result, coverage, exposure = data["out"], data["coverage"].astype(bool), float(data["exposure"])
+            if math.isfinite(exposure):
+                exposures.append(exposure)
+            I = _encoded(fio.srgb_encode(image), True) if source.ldr else image
+            O = _encoded(result, source.ldr)
+            if previous is not None and coverage.any() and previous[2].any():
+                m = coverage & previous[2]
+                if m.any():
+                    sums["flicker_input"].append(float(np.abs(I - previous[0])[m].mean()))
+                    sums["flicker_output"].append(float(np.abs(O - previous[1])[m].mean()))
+                    sums["flicker_relight"].append(float(np.abs((O - I) - (previous[1] - previous[0]))[m].mean()))
+            previous = (I, O, coverage)
+            if video:
+                writer.write(result if source.ldr else fio.srgb_encode(result))
+            else:
+                fio.write_frame(tmp_dir / f"{source.names[k]}{'.png' if source.ldr else '.exr'}", result)
+        if video:
+            writer.close()
+            writer = None
+        else:
+            if out.exists():
+                out.rmdir()  # checked empty before the job started
+            os.replace(tmp_dir, out)
+            tmp_dir = None
+    finally:
+        if writer is not None:
+            writer.abort()
+        if tmp_dir is not None:
+            shutil.rmtree(tmp_dir, ignore_errors=True)
+    flicker = {k: float(np.mean(v)) if v else None for k, v in sums.items()}
+    return {**flicker, "flicker_pairs": len(sums["flicker_input"]),
+            "exposure_median": float(np.median(exposures)) if exposures else None,
+            "format": "mp4 (H.264, sRGB)" if video else ("png frames (sRGB)" if source.ldr else "exr frames (linear)")}

@@ -1,0 +1,163 @@
+"""`relight footage` end to end on SG-rendered footage with known poses, and its pieces."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from relight.footage import frames as fio
+from relight.footage import shade
+
+
+def _cli(*args):
+    from relight.cli import main
+
+    return main(["footage", *map(str, args)])
+
+
+def _read_png(path):
+    import cv2
+
+    return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)[..., ::-1]
+
+
+def test_combine_against_float64():
+    rng = np.random.default_rng(0)
+    h, w = 40, 50
+    coverage = np.zeros((h, w), bool)
+    coverage[5:35, 8:45] = True
+    frame = rng.uniform(0, 1, (h, w, 3)).astype(np.float32)
+    old = rng.uniform(0, 2, (h, w, 3)).astype(np.float32) * coverage[..., None]
+    new = rng.uniform(0, 2, (h, w, 3)).astype(np.float32) * coverage[..., None]
+    old[10, 10] = 0.0  # the recovered light leaves this pixel black: the floor keeps the ratio finite
+    new[10, 11] = 1e6  # a model error: the clamp bounds the gain
+    o = shade.Options(edge=2.0)
+    r = shade.combine(frame, old, new, coverage, ldr=False, options=o)
+    eps = o.floor * old[coverage].astype(np.float64).mean(0)
+    ratio = np.clip((new.astype(np.float64) + eps) / (old + eps), 0, o.max_ratio)
+    m = shade.soft_mask(coverage, 2.0)[..., None].astype(np.float64)
+    expected = (1 - m) * frame + m * frame * ratio
+    np.testing.assert_allclose(r.image, expected, rtol=1e-5, atol=1e-6)
+    assert np.isfinite(r.image).all()
+    assert (r.mask[~coverage] == 0).all() and r.mask[20, 25] == pytest.approx(1.0, abs=1e-6)
+    assert r.image[10, 11].max() <= o.max_ratio * frame[10, 11].max() + 1e-6
+    # off the object the frame is untouched, bit for bit
+    assert np.array_equal(r.image[~coverage], frame[~coverage])
+
+
+def test_exposure_least_squares_ignores_clipped():
+    rng = np.random.default_rng(1)
+    coverage = np.ones((30, 30), bool)
+    old = rng.uniform(0.1, 2.0, (30, 30, 3)).astype(np.float32)
+    frame = np.minimum(0.45 * old, 1.0)
+    frame[:5] = 1.0  # clipped rows would bias a plain fit
+    assert shade.exposure(frame, old, coverage, ldr=True) == pytest.approx(0.45, rel=1e-5)
+
+
+def test_srgb_round_trip_is_exact():
+    pixels = np.arange(256, dtype=np.uint8)
+    assert np.array_equal(fio.srgb_encode(fio.srgb_decode(pixels)), pixels)
+
+
+@pytest.mark.parametrize("mode", ["ratio", "replace"])
+def test_relit_frames_match_truth(tiny_footage, tmp_path, capsys, mode):
+    from relight.inverse.metrics import relit_scores
+
+    f = tiny_footage
+    out = tmp_path / "relit"
+    assert _cli(f.run, "--input", f.frames, "--light", f.new_light, "--out", out, "--cameras", f.cameras,
+                "--mode", mode, "--json") == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["frames_relit"] == 6 and summary["frames_passed_through"] == 0
+    assert summary["exposure_median"] == pytest.approx(0.7, rel=0.02)
+    for k, (truth, mask) in enumerate(zip(f.truth, f.masks)):
+        got = fio.srgb_decode(_read_png(out / f"{k:05d}.png"))
+        scores = relit_scores(np.minimum(truth, 1.0), got, mask)
+        assert scores["psnr_h_masked"] > 38, (k, scores)
+    assert not (tmp_path / ".relit.work").exists()
+
+
+def test_exr_frames_stay_linear(tiny_footage, tmp_path):
+    from relight.lighting import envmap
+
+    f = tiny_footage
+    # the model is exact here: ratio × frame = new × exposure but for the floor ε, which biases
+    # a pixel by ε·(old − new)/(old + ε); with a tiny floor the result is the truth (to the
+    # renderer's own 1e-3 between plans made for other light unions)
+    for floor, rtol in ((1e-5, 1e-3), (0.05, 0.08)):
+        out = tmp_path / f"relit_exr_{floor}"
+        assert _cli(f.run, "--input", f.exr_frames, "--light", f.new_light, "--out", out, "--cameras", f.cameras,
+                    "--floor", floor) == 0
+        for k, (truth, mask) in enumerate(zip(f.truth, f.masks)):
+            got = envmap.read_image(out / f"{k:05d}.exr")
+            inner = shade.soft_mask(mask, 1.0) > 0.999
+            np.testing.assert_allclose(got[inner], truth[inner], rtol=rtol, atol=1e-5)
+    assert max(t.max() for t in f.truth) > 1.0  # HDR values, kept unclipped above
+
+
+def test_unposed_frame_passes_through_unchanged(tiny_footage, tmp_path, capsys):
+    import shutil
+
+    from relight.geometry.cameras import read_colmap, write_colmap
+
+    f = tiny_footage
+    cams = [c for c in read_colmap(f.cameras) if c.name != "00002.png"]
+    write_colmap(cams, tmp_path / "cams")
+    out = tmp_path / "out"
+    assert _cli(f.run, "--input", f.frames, "--light", f.new_light, "--out", out, "--cameras", tmp_path / "cams",
+                "--json") == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["frames_passed_through"] == 1 and summary["passed_through"][0]["frame"] == 2
+    assert np.array_equal(_read_png(out / "00002.png"), _read_png(f.frames / "00002.png"))
+    assert not np.array_equal(_read_png(out / "00001.png"), _read_png(f.frames / "00001.png"))
+    shutil.rmtree(out)
+
+
+def test_mp4_keeps_frame_rate(tiny_footage, tmp_path, capsys):
+    import av
+
+    f = tiny_footage
+    clip = tmp_path / "clip.mp4"
+    writer = fio.VideoWriter(clip, fio.fractions.Fraction(24), (48, 48))
+    for k in range(6):
+        writer.write(_read_png(f.frames / f"{k:05d}.png"))
+    writer.close()
+    out = tmp_path / "relit.mp4"
+    assert _cli(f.run, "--input", clip, "--light", f.new_light, "--out", out, "--cameras", f.cameras, "--json") == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["frames_relit"] == 6 and summary["fps_input"] == 24
+    with av.open(str(out)) as c:
+        stream = c.streams.video[0]
+        assert stream.average_rate == 24 and stream.codec_context.name == "h264"
+        assert sum(1 for _ in c.decode(video=0)) == 6
+    assert summary["flicker_output"] is not None and summary["flicker_input"] is not None
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--mode", "bogus"], "--mode"),
+    (["--background", "sky"], "--background"),
+    (["--out", "x.avi"], "x.avi"),
+    (["--light", "missing.hdr"], "missing.hdr"),
+])
+def test_bad_input_is_one_line(tiny_footage, tmp_path, capsys, args, needle):
+    f = tiny_footage
+    base = {"--input": f.frames, "--light": f.new_light, "--out": tmp_path / "o", "--cameras": f.cameras}
+    for k, v in zip(args[::2], args[1::2]):
+        base[k] = tmp_path / v if k in ("--out", "--light") else v
+    flat = [x for kv in base.items() for x in kv]
+    assert _cli(f.run, *flat) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0]
+    assert not (tmp_path / "o").exists()
+
+
+def test_missing_run_and_input(tiny_footage, tmp_path, capsys):
+    f = tiny_footage
+    assert _cli(tmp_path / "norun", "--input", f.frames, "--light", f.new_light, "--out", tmp_path / "o") == 2
+    assert "norun" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert _cli(f.run, "--input", empty, "--light", f.new_light, "--out", tmp_path / "o") == 2
+    assert "no frames" in capsys.readouterr().err
