@@ -67,6 +67,7 @@ class Job:
     smooth_sigma: float = 1.0
     min_inliers: int = 15
     reference_size: int = 640
+    refine_rounds: int = 1
     keep_work: bool = False
     progress: bool = True
 
@@ -104,7 +105,7 @@ def _job_key(job: Job, run_root: Path, source: fio.Source) -> dict:
         "input": digest, "light": _file_id(Path(job.light)),
         "cameras": None if job.cameras is None else str(Path(job.cameras).resolve()),
         "options": asdict(job.options), "smooth_sigma": job.smooth_sigma, "min_inliers": job.min_inliers,
-        "reference_size": job.reference_size,
+        "reference_size": job.reference_size, "refine_rounds": job.refine_rounds,
     }
 
 
@@ -206,7 +207,8 @@ def register_all(run, source: fio.Source, work: Path, job: Job) -> list[Pose]:
             refs = register.References(**{k: data[k] for k in ("centres", "descriptors", "points", "owner")})
     else:
         bar = _Progress("references", min(len(run.scene.cameras), register.MAX_REFERENCES), job.progress)
-        refs = register.build_references(run, job.reference_size, progress=lambda i, n: bar.step())
+        size = min(job.reference_size, max(source.size))
+        refs = register.build_references(run, size, progress=lambda i, n: bar.step())
         bar.close()
         atomic_savez(refs_path, **refs.to_arrays())
     K = _intrinsics(run, source.size)
@@ -216,13 +218,22 @@ def register_all(run, source: fio.Source, work: Path, job: Job) -> list[Pose]:
     poses = [Pose.from_dict(line) for line in lines]
     if len(poses) == len(source.names):
         return poses
+    from relight.geometry.rays import RayCaster
+    from relight.inverse.relighting import render_run
+
+    caster = RayCaster(run.scene.mesh.vertices, run.scene.mesh.faces)
+
+    def render(camera):
+        return render_run(run, [camera], [run.light], quality="draft")[0].images[0]
+
     bar = _Progress("registration", len(source.names), job.progress)
     bar.step(len(poses))
     with open(path, "a") as f:
         for k, image in source.frames():
             if k < len(poses):
                 continue
-            pose = register.register_frame(image, K, refs, poses[-1] if poses else None, min_inliers=job.min_inliers)
+            pose = register.register_frame(image, K, refs, poses[-1] if poses else None, min_inliers=job.min_inliers,
+                                           render=render, caster=caster, rounds=job.refine_rounds)
             poses.append(pose)
             f.write(json.dumps({"frame": k, **pose.to_dict()}) + "\n")
             f.flush()

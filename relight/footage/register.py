@@ -3,8 +3,8 @@
 The run directory keeps no training photos and, for runs made from known materials, no
 feature tracks (its `scene/sparse/points3D.txt` may be empty), so the 2-D–3-D
 correspondences come from the run itself: **references** are the run's training cameras
-(at most `MAX_REFERENCES`, spread by farthest-point sampling of their centres, scaled to at
-most `reference_size` pixels) rendered under the recovered light with the recovered
+(at most `MAX_REFERENCES`, spread by farthest-point sampling of their centres, scaled to the
+frames' larger side, at most `reference_size` pixels) rendered under the recovered light with the recovered
 materials (`relighting.render_run`); their SIFT keypoints (pycolmap's extractor) are lifted
 to 3-D by casting the keypoint's ray onto the run's mesh (sub-pixel exact, no track
 needed). A frame's SIFT descriptors are matched (mutual nearest neighbours and Lowe's ratio
@@ -13,10 +13,11 @@ the first frame and after a failure), and `pycolmap.estimate_and_refine_absolute
 (LO-RANSAC, then non-linear refinement, intrinsics fixed) gives its pose. A frame with fewer
 than `min_inliers` inliers is not registered.
 
-Smoothing (`smooth`): registered poses whose rotation or centre jumps away from both temporal
-neighbours (an outlier RANSAC accepted) are dropped; the rest are filtered by a Gaussian
-over frame index (σ = `sigma` frames; centres averaged, rotations as sign-aligned quaternion
-averages), using registered neighbours only, so a failure never drags its neighbours.
+Smoothing (`smooth`): registered poses that disagree with the interpolation of their two
+temporal neighbours (an outlier RANSAC accepted) are dropped; the rest are filtered by a Gaussian
+over frame index (σ = `sigma` frames, a local linear fit of the centres and of the rotations'
+tangent vectors, so steady camera motion is not biased), using registered neighbours only,
+so a failure never drags its neighbours.
 """
 
 from __future__ import annotations
@@ -102,12 +103,13 @@ def pick_views(cameras, count: int) -> list[int]:
 
 
 def build_references(run, reference_size: int = 640, quality: str = "draft", progress=None) -> References:
-    """References of `run` (module notes)."""
+    """References of `run` (module notes), rendered with their larger side at `reference_size`
+    pixels (the frames' size is a good choice: SIFT then sees the texture at the same scale)."""
     from relight.geometry.rays import RayCaster
     from relight.inverse.relighting import render_run
 
     cameras = [run.scene.cameras[i] for i in pick_views(run.scene.cameras, MAX_REFERENCES)]
-    cameras = [c.scaled(min(1.0, reference_size / max(c.width, c.height))) for c in cameras]
+    cameras = [c.scaled(reference_size / max(c.width, c.height)) for c in cameras]
     caster = RayCaster(run.scene.mesh.vertices, run.scene.mesh.faces)
     descriptors, points, owner = [], [], []
     for v, camera in enumerate(cameras):
@@ -165,26 +167,10 @@ class Pose:
         return self.R is not None
 
 
-def register_frame(image: np.ndarray, K: np.ndarray, refs: References, previous: Pose | None = None,
-                   nearest: int = 4, min_inliers: int = 15, max_error: float | None = None) -> Pose:
-    """The pose of one frame (linear [H, W, 3]) with intrinsics `K` (module notes).
-    `max_error`: RANSAC's reprojection threshold (px; default 0.4 % of the image diagonal, ≥ 1.5)."""
+def _solve(p2, p3, K, size, min_inliers, max_error) -> Pose:
     import pycolmap
 
-    h, w = image.shape[:2]
-    xy, d = features(image)
-    views = np.arange(len(refs.centres))
-    if previous is not None and previous.ok and len(views) > nearest:
-        centre = -previous.R.T @ previous.t
-        cos = (refs.centres @ centre) / (np.linalg.norm(refs.centres, axis=1) * np.linalg.norm(centre) + 1e-30)
-        views = np.sort(np.argsort(-cos)[:nearest])
-    p2, p3 = [], []
-    for v in views:
-        rows = np.flatnonzero(refs.owner == v)
-        a, b = match(d, refs.descriptors[rows])
-        p2.append(xy[a])
-        p3.append(refs.points[rows[b]])
-    p2, p3 = np.concatenate(p2), np.concatenate(p3)
+    h, w = size
     if len(p2) < min_inliers:
         return Pose(None, None, 0, len(p2), f"{len(p2)} matches (< {min_inliers})")
     camera = pycolmap.Camera(model="PINHOLE", width=w, height=h, params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
@@ -200,16 +186,50 @@ def register_frame(image: np.ndarray, K: np.ndarray, refs: References, previous:
     return Pose(M[:, :3].copy(), M[:, 3].copy(), inliers, len(p2))
 
 
-def _quat(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
+def register_frame(image: np.ndarray, K: np.ndarray, refs: References, previous: Pose | None = None,
+                   nearest: int = 4, min_inliers: int = 15, max_error: float | None = None,
+                   render=None, caster=None, rounds: int = 1) -> Pose:
+    """The pose of one frame (linear [H, W, 3]) with intrinsics `K` (module notes).
 
-    return Rotation.from_matrix(R).as_quat()
+    `max_error`: RANSAC's reprojection threshold (px; default 0.4 % of the image diagonal,
+    ≥ 1.5). With `render(camera) -> [H, W, 3]` (the run under its recovered light) and the
+    mesh's `caster`, the pose is refined `rounds` times by render-and-compare: the frame is
+    matched against the run rendered from the current pose (nearly the same view, so many
+    more and more exact matches than against the training views), those keypoints lifted to
+    the mesh through that pose, and the pose solved again; a round that finds fewer inliers
+    than the pose it started from is discarded. When the training views give no pose, the
+    refinement starts from `previous` (tracking), and the frame registers if it succeeds."""
+    from relight.geometry.cameras import Camera
 
-
-def _rot(q: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_quat(q / np.linalg.norm(q)).as_matrix()
+    h, w = image.shape[:2]
+    xy, d = features(image)
+    views = np.arange(len(refs.centres))
+    if previous is not None and previous.ok and len(views) > nearest:
+        centre = -previous.R.T @ previous.t
+        cos = (refs.centres @ centre) / (np.linalg.norm(refs.centres, axis=1) * np.linalg.norm(centre) + 1e-30)
+        views = np.sort(np.argsort(-cos)[:nearest])
+    p2, p3 = [], []
+    for v in views:
+        rows = np.flatnonzero(refs.owner == v)
+        a, b = match(d, refs.descriptors[rows])
+        p2.append(xy[a])
+        p3.append(refs.points[rows[b]])
+    pose = _solve(np.concatenate(p2), np.concatenate(p3), K, (h, w), min_inliers, max_error)
+    start = pose
+    if not pose.ok and previous is not None and previous.ok:
+        start = Pose(previous.R, previous.t, 0, 0)  # tracking: render-and-compare from the last pose
+    for _ in range(rounds if render is not None and caster is not None else 0):
+        if not start.ok:
+            break
+        camera = Camera("render", w, h, K, start.R, start.t)
+        rxy, rd = features(render(camera))
+        X, hit = lift(caster, camera, rxy)
+        a, b = match(d, rd[hit])
+        refined = _solve(xy[a], X[hit][b], K, (h, w), min_inliers, max_error)
+        if not refined.ok:
+            break
+        pose = start = refined
+    return pose
 
 
 def rotation_error_deg(A: np.ndarray, B: np.ndarray) -> float:
@@ -218,40 +238,62 @@ def rotation_error_deg(A: np.ndarray, B: np.ndarray) -> float:
     return math.degrees(math.acos(min(1.0, max(-1.0, c))))
 
 
-def smooth(poses: list[Pose], sigma: float = 1.0, max_jump_deg: float = 5.0, max_jump_rel: float = 0.1) -> list[Pose]:
+def _slerp(A: np.ndarray, B: np.ndarray, f: float) -> np.ndarray:
+    from scipy.spatial.transform import Rotation, Slerp
+
+    return Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([A, B])))([f]).as_matrix()[0]
+
+
+def smooth(poses: list[Pose], sigma: float = 1.0, max_jump_deg: float = 3.0, max_jump_rel: float = 0.05) -> list[Pose]:
     """Poses with outliers dropped and the rest Gaussian-filtered over time (module notes).
-    A pose is an outlier when it differs from every registered neighbour within 2 frames by
-    more than `max_jump_deg` or a centre distance of `max_jump_rel` × its distance to the origin;
-    σ = 0 keeps the poses as they are (outliers still dropped)."""
+
+    A pose between two registered neighbours (the nearest on each side, at most 3 frames away)
+    is an outlier when its rotation is more than `max_jump_deg` from their slerp at its time,
+    or its centre farther from their linear interpolation than half their distance plus
+    `max_jump_rel` × its distance from the origin (the chord of an orbit, with room). A pose
+    with a neighbour on one side only is kept. σ = 0 keeps the poses (outliers still dropped)."""
     ok = [k for k, p in enumerate(poses) if p.ok]
     centres = {k: -poses[k].R.T @ poses[k].t for k in ok}
     out = list(poses)
-    keep = []
-    for k in ok:
-        near = [j for j in ok if j != k and abs(j - k) <= 2]
-        scale = max(np.linalg.norm(centres[k]), 1e-9)
 
-        def close(j, k=k, scale=scale):
-            return (rotation_error_deg(poses[j].R, poses[k].R) <= max_jump_deg * abs(j - k)
-                    and np.linalg.norm(centres[j] - centres[k]) <= max_jump_rel * scale * abs(j - k))
+    def badness(i: int, keep: list[int]) -> float:
+        """How far pose keep[i] is outside the tolerance of its neighbours' interpolation (> 1: out)."""
+        k = keep[i]
+        a = keep[i - 1] if i > 0 and k - keep[i - 1] <= 3 else None
+        b = keep[i + 1] if i + 1 < len(keep) and keep[i + 1] - k <= 3 else None
+        if a is None or b is None:
+            return 0.0
+        f = (k - a) / (b - a)
+        R = _slerp(poses[a].R, poses[b].R, f)
+        c = (1 - f) * centres[a] + f * centres[b]
+        room = 0.5 * np.linalg.norm(centres[b] - centres[a]) + max_jump_rel * np.linalg.norm(centres[k])
+        return max(rotation_error_deg(poses[k].R, R) / max_jump_deg, np.linalg.norm(centres[k] - c) / room)
 
-        if near and not any(close(j) for j in near):
-            out[k] = Pose(None, None, poses[k].inliers, poses[k].matches, "pose jumps away from its neighbours")
-        else:
-            keep.append(k)
+    # drop the worst offender first and look again: an outlier makes its neighbours look bad too
+    keep = list(ok)
+    while keep:
+        scores = [badness(i, keep) for i in range(len(keep))]
+        worst = int(np.argmax(scores))
+        if scores[worst] <= 1.0:
+            break
+        k = keep.pop(worst)
+        out[k] = Pose(None, None, poses[k].inliers, poses[k].matches, "pose disagrees with its neighbours'")
     if sigma <= 0:
         return out
+    from scipy.spatial.transform import Rotation
+
     radius = max(1, int(math.ceil(3 * sigma)))
     for k in keep:
-        near = [j for j in keep if abs(j - k) <= radius]
-        weights = np.array([math.exp(-0.5 * ((j - k) / sigma) ** 2) for j in near])
-        weights /= weights.sum()
-        centre = sum(wj * centres[j] for wj, j in zip(weights, near))
-        q0 = _quat(poses[k].R)
-        qs = []
-        for j in near:
-            q = _quat(poses[j].R)
-            qs.append(q if q @ q0 >= 0 else -q)
-        R = _rot(sum(wj * q for wj, q in zip(weights, qs)))
-        out[k] = Pose(R, -R @ centre, poses[k].inliers, poses[k].matches)
+        near = np.array([j for j in keep if abs(j - k) <= radius])
+        weights = np.exp(-0.5 * ((near - k) / sigma) ** 2)
+        # a local linear fit (Gaussian-weighted): constant camera motion passes unbiased, at the
+        # ends of the clip too, where a plain average would pull the pose towards the middle
+        A = np.stack([np.ones(len(near)), near - k], 1) * np.sqrt(weights)[:, None]
+        if len(near) < 3:
+            A = A[:, :1]
+        rotvec = np.stack([Rotation.from_matrix(poses[j].R @ poses[k].R.T).as_rotvec() for j in near])
+        values = np.concatenate([rotvec, np.stack([centres[j] for j in near])], 1) * np.sqrt(weights)[:, None]
+        fitted = np.linalg.lstsq(A, values, rcond=None)[0][0]
+        R = Rotation.from_rotvec(fitted[:3]).as_matrix() @ poses[k].R
+        out[k] = Pose(R, -R @ fitted[3:], poses[k].inliers, poses[k].matches)
     return out
