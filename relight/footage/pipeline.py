@@ -334,7 +334,7 @@ class _Local:
 class _Ray:
     """Frames relit as Ray tasks over chunks of `CHUNK` frames; the context put once."""
 
-    def __init__(self, ctx: Context, address: str, workers: int):
+    def __init__(self, ctx: Context, address: str, workers: int, total: int):
         try:
             import ray
         except ImportError:
@@ -352,6 +352,8 @@ class _Ray:
         self.ctx_ref = ray.put(ctx)
         self.task = ray.remote(num_cpus=1)(_chunk_task)
         self.limit = 2 * workers
+        # chunks of up to CHUNK frames, but at least two per worker so that none idles
+        self.chunk = max(1, min(CHUNK, math.ceil(total / (2 * workers))))
 
     def map(self, items):
         ray = self.ray
@@ -366,7 +368,7 @@ class _Ray:
 
         for item in items:
             chunk.append(item)
-            if len(chunk) == CHUNK:
+            if len(chunk) == self.chunk:
                 pending.append(self.task.remote(self.ctx_ref, chunk))
                 chunk = []
                 yield from drain(False)
@@ -437,7 +439,8 @@ def footage(job: Job) -> dict:
 
     t0 = time.perf_counter()
     ctx = Context(run, light, env, job.options, source.ldr)
-    done = {int(p.stem) for p in (work / "frames").glob("*.npz")}
+    # finished frames only: NNNNN.npz (a kill may leave an atomic write's hidden temporary)
+    done = {int(p.stem) for p in (work / "frames").glob("*.npz") if p.stem.isdigit()}
     todo = [k for k in range(len(source.names)) if k not in done]
     bar = _Progress("relight", len(source.names), job.progress)
     bar.step(len(done))
@@ -453,7 +456,7 @@ def footage(job: Job) -> dict:
                 continue
             yield k, image, cameras[k]
 
-    engine = _Ray(ctx, job.ray, job.workers) if job.ray else _Local(ctx, job.workers)
+    engine = _Ray(ctx, job.ray, job.workers, len(todo)) if job.ray else _Local(ctx, job.workers)
     try:
         for result in engine.map(items()):
             _store(work / "frames" / f"{result['frame']:05d}.npz", result)
@@ -501,6 +504,17 @@ def footage(job: Job) -> dict:
     return result
 
 
+def flicker_terms(previous: tuple, current: tuple) -> tuple[float, float, float] | None:
+    """(input, output, relight) flicker of one pair of frames, each (I, O, coverage) with I, O
+    [H, W, 3] in the output's encoding (module notes); None when the coverages do not meet."""
+    (I0, O0, m0), (I1, O1, m1) = previous, current
+    m = m0 & m1
+    if not m.any():
+        return None
+    return (float(np.abs(I1 - I0)[m].mean()), float(np.abs(O1 - O0)[m].mean()),
+            float(np.abs((O1 - I1) - (O0 - I0))[m].mean()))
+
+
 def _write_output(source: fio.Source, work: Path, out: Path) -> dict:
     """The final output from the per-frame results, and the flicker figures (module notes)."""
     video = out.suffix.lower() == ".mp4"
@@ -523,12 +537,10 @@ def _write_output(source: fio.Source, work: Path, out: Path) -> dict:
                 exposures.append(exposure)
             I = _encoded(fio.srgb_encode(image), True) if source.ldr else image
             O = _encoded(result, source.ldr)
-            if previous is not None and coverage.any() and previous[2].any():
-                m = coverage & previous[2]
-                if m.any():
-                    sums["flicker_input"].append(float(np.abs(I - previous[0])[m].mean()))
-                    sums["flicker_output"].append(float(np.abs(O - previous[1])[m].mean()))
-                    sums["flicker_relight"].append(float(np.abs((O - I) - (previous[1] - previous[0]))[m].mean()))
+            terms = flicker_terms(previous, (I, O, coverage)) if previous is not None else None
+            if terms is not None:
+                for name, value in zip(sums, terms):
+                    sums[name].append(value)
             previous = (I, O, coverage)
             if video:
                 writer.write(result if source.ldr else fio.srgb_encode(result))

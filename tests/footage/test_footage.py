@@ -161,3 +161,38 @@ def test_missing_run_and_input(tiny_footage, tmp_path, capsys):
     empty.mkdir()
     assert _cli(f.run, "--input", empty, "--light", f.new_light, "--out", tmp_path / "o") == 2
     assert "no frames" in capsys.readouterr().err
+
+
+def test_mp4_audio_is_copied(tiny_footage, tmp_path):
+    """A clip's audio track comes out in the relit MP4, remuxed packet for packet."""
+    import av
+
+    f = tiny_footage
+    clip = tmp_path / "clip.mp4"
+    with av.open(str(clip), mode="w") as c:
+        video = c.add_stream("libx264", rate=24)
+        video.pix_fmt, video.height, video.width = "yuv420p", 48, 48
+        audio = c.add_stream("aac", rate=48000)
+        audio.layout = "mono"
+        for k in range(6):
+            for packet in video.encode(av.VideoFrame.from_ndarray(_read_png(f.frames / f"{k:05d}.png"), format="rgb24")):
+                c.mux(packet)
+        tone = (0.2 * np.sin(np.arange(12000) * 2 * np.pi * 440 / 48000)).astype(np.float32)[None]
+        for start in range(0, tone.shape[1], 1024):
+            frame = av.AudioFrame.from_ndarray(np.ascontiguousarray(tone[:, start:start + 1024]), format="fltp",
+                                               layout="mono")
+            frame.sample_rate = 48000
+            frame.pts = start
+            for packet in audio.encode(frame):
+                c.mux(packet)
+        for stream in (video, audio):
+            for packet in stream.encode():
+                c.mux(packet)
+    out = tmp_path / "relit.mp4"
+    assert _cli(f.run, "--input", clip, "--light", f.new_light, "--out", out, "--cameras", f.cameras) == 0
+
+    def audio_packets(path):
+        with av.open(str(path)) as c:
+            return [bytes(p) for p in c.demux(c.streams.audio[0]) if p.size]
+
+    assert audio_packets(out) == audio_packets(clip) and len(audio_packets(clip)) > 5

@@ -59,8 +59,9 @@ def test_kill_and_resume(tiny_footage, reference, tmp_path):
     assert process.poll() is None, "the job ended before it could be killed"
     os.kill(process.pid, signal.SIGKILL)
     process.wait()
-    done_before = len(list(work.glob("*.npz")))
+    done_before = len([p for p in work.glob("*.npz") if p.stem.isdigit()])
     assert 2 <= done_before < 6 and not out.exists()
+    (work / ".00005.k1ll3d.npz").write_bytes(b"half a frame")  # what a kill inside a write leaves
     resumed = subprocess.run(_command(tiny_footage, out), env=_env(), capture_output=True, text=True)
     assert resumed.returncode == 0, resumed.stderr
     summary = json.loads(resumed.stdout)
