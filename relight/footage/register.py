@@ -75,6 +75,8 @@ def features(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """SIFT keypoints [N, 2] (COLMAP pixels, float64) and unit descriptors [N, 128] float32."""
     keypoints, descriptors = _extractor().extract_from_float32_array(grey(image))
     xy = np.array([[p.x, p.y] for p in keypoints], np.float64).reshape(-1, 2)
+    if len(xy) == 0:  # nothing to match: a blank frame, or a render that misses the object
+        return xy, np.zeros((0, 128), np.float32)
     d = np.asarray(descriptors.data, np.float32).reshape(len(xy), -1)
     d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
     return xy, d
@@ -198,7 +200,9 @@ def register_frame(image: np.ndarray, K: np.ndarray, refs: References, previous:
     more and more exact matches than against the training views), those keypoints lifted to
     the mesh through that pose, and the pose solved again; a round that finds fewer inliers
     than the pose it started from is discarded. When the training views give no pose, the
-    refinement starts from `previous` (tracking), and the frame registers if it succeeds."""
+    refinement starts from `previous` (tracking), and the frame registers if it succeeds.
+    With the refinement, a pose from the training views needs only `min_inliers` / 2 (≥ 6)
+    inliers: it is a hypothesis that the refinement must confirm with `min_inliers`."""
     from relight.geometry.cameras import Camera
 
     h, w = image.shape[:2]
@@ -214,11 +218,17 @@ def register_frame(image: np.ndarray, K: np.ndarray, refs: References, previous:
         a, b = match(d, refs.descriptors[rows])
         p2.append(xy[a])
         p3.append(refs.points[rows[b]])
-    pose = _solve(np.concatenate(p2), np.concatenate(p3), K, (h, w), min_inliers, max_error)
+    refining = render is not None and caster is not None and rounds > 0
+    # with a refinement to verify it, a coarse pose needs fewer inliers: it is only a hypothesis
+    coarse_min = max(6, min_inliers // 2) if refining else min_inliers
+    pose = _solve(np.concatenate(p2), np.concatenate(p3), K, (h, w), coarse_min, max_error)
+    if not refining:
+        return pose
     start = pose
     if not pose.ok and previous is not None and previous.ok:
         start = Pose(previous.R, previous.t, 0, 0)  # tracking: render-and-compare from the last pose
-    for _ in range(rounds if render is not None and caster is not None else 0):
+    verified = None
+    for _ in range(rounds):
         if not start.ok:
             break
         camera = Camera("render", w, h, K, start.R, start.t)
@@ -228,8 +238,14 @@ def register_frame(image: np.ndarray, K: np.ndarray, refs: References, previous:
         refined = _solve(xy[a], X[hit][b], K, (h, w), min_inliers, max_error)
         if not refined.ok:
             break
-        pose = start = refined
-    return pose
+        verified = start = refined
+    if verified is not None:
+        return verified
+    if pose.ok and pose.inliers >= min_inliers:
+        return pose
+    reason = pose.reason or (f"{pose.inliers} inliers against the training views and the render-and-compare "
+                             "check failed")
+    return Pose(None, None, pose.inliers, pose.matches, reason)
 
 
 def rotation_error_deg(A: np.ndarray, B: np.ndarray) -> float:
