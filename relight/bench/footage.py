@@ -309,7 +309,8 @@ def run(args: argparse.Namespace) -> dict:
               f"| relight of {args.speed_frames} frames (known poses) | time (s) | frames/s |", "|---|---|---|"]
     for label, s in speed.items():
         lines.append(f"| {label} | {_f(s['relight_s'], '.1f')} | {_f(s['frames_per_s'], '.3f')} |")
-    lines.append("")
+    lines += ["", "The Ray rows include starting the local cluster and its workers' imports (seconds), which "
+              "a few frames cannot amortise; the per-frame cost is the render plan either way.", ""]
     written = write_results(args.out, "footage", result, "\n".join(lines) + "\n")
     tmp.cleanup()
     result["files"] = written
