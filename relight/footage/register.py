@@ -1,0 +1,315 @@
+"""Locate footage frames against a run's reconstruction with pycolmap, and smooth the poses.
+
+The run directory keeps no training photos and, for runs made from known materials, no
+feature tracks (its `scene/sparse/points3D.txt` may be empty), so the 2-D–3-D
+correspondences come from the run itself: **references** are the run's training cameras
+(at most `MAX_REFERENCES`, spread by farthest-point sampling of their centres, scaled to the
+frames' larger side, at most `reference_size` pixels) rendered under the recovered light with the recovered
+materials (`relighting.render_run`); their SIFT keypoints (pycolmap's extractor) are lifted
+to 3-D by casting the keypoint's ray onto the run's mesh (sub-pixel exact, no track
+needed). A frame's SIFT descriptors are matched (mutual nearest neighbours and Lowe's ratio
+test) against the `nearest` references closest to its predecessor's pose (all of them for
+the first frame and after a failure), and `pycolmap.estimate_and_refine_absolute_pose`
+(LO-RANSAC, then non-linear refinement, intrinsics fixed) gives its pose. A frame with fewer
+than `min_inliers` inliers is not registered.
+
+Smoothing (`smooth`): registered poses that disagree with the interpolation of their two
+temporal neighbours (an outlier RANSAC accepted) are dropped; the rest are filtered by a Gaussian
+over frame index (σ = `sigma` frames, a local linear fit of the centres and of the rotations'
+tangent vectors, so steady camera motion is not biased), using registered neighbours only,
+so a failure never drags its neighbours.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+MAX_REFERENCES = 24
+RATIO = 0.8
+
+
+@dataclass
+class References:
+    """Per reference view: `centres [V, 3]`, and for its lifted keypoints the descriptors
+    (unit rows, float32) and world points, concatenated, with `owner [N]` the view index."""
+
+    centres: np.ndarray
+    descriptors: np.ndarray
+    points: np.ndarray
+    owner: np.ndarray
+
+    def to_arrays(self) -> dict:
+        return {"centres": self.centres, "descriptors": self.descriptors, "points": self.points, "owner": self.owner}
+
+
+_EXTRACTOR: dict = {}
+
+
+def _extractor():
+    import pycolmap
+
+    if "sift" not in _EXTRACTOR:
+        pycolmap.logging.minloglevel = 2
+        options = pycolmap.FeatureExtractionOptions()
+        options.num_threads = 1
+        options.sift.max_num_features = 4096
+        # lower than COLMAP's default (0.0067): the low-contrast features of a smooth albedo count
+        options.sift.peak_threshold = 0.002
+        _EXTRACTOR["sift"] = pycolmap.FeatureExtractor.create(options, pycolmap.Device.cpu)
+    return _EXTRACTOR["sift"]
+
+
+def grey(image: np.ndarray) -> np.ndarray:
+    """Linear [H, W, 3] → float32 [H, W] in [0, 1] for SIFT: sRGB-encoded luma after scaling the
+    99th percentile to 0.9 (renders and footage differ in exposure)."""
+    luma = image.astype(np.float64) @ np.array([0.2126, 0.7152, 0.0722])
+    p = float(np.percentile(luma, 99)) if luma.size else 0.0
+    x = np.clip(luma * (0.9 / p if p > 0 else 1.0), 0.0, 1.0)
+    return np.ascontiguousarray(np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055), np.float32)
+
+
+def features(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """SIFT keypoints [N, 2] (COLMAP pixels, float64) and unit descriptors [N, 128] float32."""
+    keypoints, descriptors = _extractor().extract_from_float32_array(grey(image))
+    xy = np.array([[p.x, p.y] for p in keypoints], np.float64).reshape(-1, 2)
+    if len(xy) == 0:  # nothing to match: a blank frame, or a render that misses the object
+        return xy, np.zeros((0, 128), np.float32)
+    d = np.asarray(descriptors.data, np.float32).reshape(len(xy), -1)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    return xy, d
+
+
+def lift(caster, camera, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points [N, 3] where the rays through pixels `xy` [N, 2] meet the mesh, and hit [N]."""
+    d = np.c_[xy, np.ones(len(xy))] @ np.linalg.inv(camera.K).T @ camera.R
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    origins = np.broadcast_to(camera.center, d.shape).copy()
+    hits = caster.intersect(origins, d)
+    t = np.where(hits.hit, hits.t, 0.0)
+    return origins + t[:, None] * d, hits.hit
+
+
+def pick_views(cameras, count: int) -> list[int]:
+    """Indices of at most `count` cameras spread by farthest-point sampling of their centres."""
+    centres = np.stack([c.center for c in cameras])
+    chosen = [0]
+    dist = np.linalg.norm(centres - centres[0], axis=1)
+    while len(chosen) < min(count, len(cameras)):
+        nxt = int(np.argmax(dist))
+        chosen.append(nxt)
+        dist = np.minimum(dist, np.linalg.norm(centres - centres[nxt], axis=1))
+    return sorted(chosen)
+
+
+def build_references(run, reference_size: int = 640, quality: str = "draft", progress=None) -> References:
+    """References of `run` (module notes), rendered with their larger side at `reference_size`
+    pixels (the frames' size is a good choice: SIFT then sees the texture at the same scale)."""
+    from relight.geometry.rays import RayCaster
+    from relight.inverse.relighting import render_run
+
+    cameras = [run.scene.cameras[i] for i in pick_views(run.scene.cameras, MAX_REFERENCES)]
+    cameras = [c.scaled(reference_size / max(c.width, c.height)) for c in cameras]
+    caster = RayCaster(run.scene.mesh.vertices, run.scene.mesh.faces)
+    descriptors, points, owner = [], [], []
+    for v, camera in enumerate(cameras):
+        rendered = render_run(run, [camera], [run.light], quality=quality)[0]
+        xy, d = features(rendered.images[0])
+        X, hit = lift(caster, camera, xy)
+        descriptors.append(d[hit])
+        points.append(X[hit])
+        owner.append(np.full(int(hit.sum()), v, np.int64))
+        if progress is not None:
+            progress(v + 1, len(cameras))
+    return References(np.stack([c.center for c in cameras]), np.concatenate(descriptors),
+                      np.concatenate(points), np.concatenate(owner))
+
+
+def match(query: np.ndarray, reference: np.ndarray, ratio: float = RATIO) -> tuple[np.ndarray, np.ndarray]:
+    """Mutual nearest neighbours passing the ratio test: index pairs (into query, into reference)."""
+    if len(query) == 0 or len(reference) < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    sim = query @ reference.T
+    top = np.argpartition(-sim, 1, axis=1)[:, :2]
+    s = np.take_along_axis(sim, top, 1)
+    order = np.argsort(-s, axis=1)
+    top, s = np.take_along_axis(top, order, 1), np.take_along_axis(s, order, 1)
+    dist = np.sqrt(np.maximum(2.0 - 2.0 * s, 0.0))
+    good = dist[:, 0] < ratio * dist[:, 1]
+    back = np.argmax(sim, axis=0)
+    good &= back[top[:, 0]] == np.arange(len(query))
+    return np.flatnonzero(good), top[good, 0]
+
+
+@dataclass
+class Pose:
+    """A frame's registration: world→camera `R [3, 3]`, `t [3]` (None when not registered),
+    RANSAC inliers, correspondences tried, and why it failed."""
+
+    R: np.ndarray | None
+    t: np.ndarray | None
+    inliers: int
+    matches: int
+    reason: str = ""
+
+    def to_dict(self) -> dict:
+        return {"R": None if self.R is None else self.R.tolist(), "t": None if self.t is None else self.t.tolist(),
+                "inliers": self.inliers, "matches": self.matches, "reason": self.reason}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Pose:
+        R = None if d["R"] is None else np.asarray(d["R"], np.float64)
+        t = None if d["t"] is None else np.asarray(d["t"], np.float64)
+        return cls(R, t, int(d["inliers"]), int(d["matches"]), d.get("reason", ""))
+
+    @property
+    def ok(self) -> bool:
+        return self.R is not None
+
+
+def _solve(p2, p3, K, size, min_inliers, max_error) -> Pose:
+    import pycolmap
+
+    h, w = size
+    if len(p2) < min_inliers:
+        return Pose(None, None, 0, len(p2), f"{len(p2)} matches (< {min_inliers})")
+    camera = pycolmap.Camera(model="PINHOLE", width=w, height=h, params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+    estimation = pycolmap.AbsolutePoseEstimationOptions()
+    estimation.ransac.max_error = max_error or max(1.5, 0.004 * math.hypot(h, w))
+    result = pycolmap.estimate_and_refine_absolute_pose(p2, p3, camera, estimation)
+    if result is None:
+        return Pose(None, None, 0, len(p2), "RANSAC found no pose")
+    inliers = int(result["num_inliers"])
+    if inliers < min_inliers:
+        return Pose(None, None, inliers, len(p2), f"{inliers} inliers (< {min_inliers})")
+    M = np.asarray(result["cam_from_world"].matrix(), np.float64)
+    return Pose(M[:, :3].copy(), M[:, 3].copy(), inliers, len(p2))
+
+
+def register_frame(image: np.ndarray, K: np.ndarray, refs: References, previous: Pose | None = None,
+                   nearest: int = 4, min_inliers: int = 15, max_error: float | None = None,
+                   render=None, caster=None, rounds: int = 1) -> Pose:
+    """The pose of one frame (linear [H, W, 3]) with intrinsics `K` (module notes).
+
+    `max_error`: RANSAC's reprojection threshold (px; default 0.4 % of the image diagonal,
+    ≥ 1.5). With `render(camera) -> [H, W, 3]` (the run under its recovered light) and the
+    mesh's `caster`, the pose is refined `rounds` times by render-and-compare: the frame is
+    matched against the run rendered from the current pose (nearly the same view, so many
+    more and more exact matches than against the training views), those keypoints lifted to
+    the mesh through that pose, and the pose solved again; a round that finds fewer inliers
+    than the pose it started from is discarded. When the training views give no pose, the
+    refinement starts from `previous` (tracking), and the frame registers if it succeeds.
+    With the refinement, a pose from the training views needs only `min_inliers` / 2 (≥ 6)
+    inliers: it is a hypothesis that the refinement must confirm with `min_inliers`."""
+    from relight.geometry.cameras import Camera
+
+    h, w = image.shape[:2]
+    xy, d = features(image)
+    views = np.arange(len(refs.centres))
+    if previous is not None and previous.ok and len(views) > nearest:
+        centre = -previous.R.T @ previous.t
+        cos = (refs.centres @ centre) / (np.linalg.norm(refs.centres, axis=1) * np.linalg.norm(centre) + 1e-30)
+        views = np.sort(np.argsort(-cos)[:nearest])
+    p2, p3 = [], []
+    for v in views:
+        rows = np.flatnonzero(refs.owner == v)
+        a, b = match(d, refs.descriptors[rows])
+        p2.append(xy[a])
+        p3.append(refs.points[rows[b]])
+    refining = render is not None and caster is not None and rounds > 0
+    # with a refinement to verify it, a coarse pose needs fewer inliers: it is only a hypothesis
+    coarse_min = max(6, min_inliers // 2) if refining else min_inliers
+    pose = _solve(np.concatenate(p2), np.concatenate(p3), K, (h, w), coarse_min, max_error)
+    if not refining:
+        return pose
+    start = pose
+    if not pose.ok and previous is not None and previous.ok:
+        start = Pose(previous.R, previous.t, 0, 0)  # tracking: render-and-compare from the last pose
+    verified = None
+    for _ in range(rounds):
+        if not start.ok:
+            break
+        camera = Camera("render", w, h, K, start.R, start.t)
+        rxy, rd = features(render(camera))
+        X, hit = lift(caster, camera, rxy)
+        a, b = match(d, rd[hit])
+        refined = _solve(xy[a], X[hit][b], K, (h, w), min_inliers, max_error)
+        if not refined.ok:
+            break
+        verified = start = refined
+    if verified is not None:
+        return verified
+    if pose.ok and pose.inliers >= min_inliers:
+        return pose
+    reason = pose.reason or (f"{pose.inliers} inliers against the training views and the render-and-compare "
+                             "check failed")
+    return Pose(None, None, pose.inliers, pose.matches, reason)
+
+
+def rotation_error_deg(A: np.ndarray, B: np.ndarray) -> float:
+    """Angle (degrees) of the rotation A·Bᵀ."""
+    c = (np.trace(A @ B.T) - 1.0) / 2.0
+    return math.degrees(math.acos(min(1.0, max(-1.0, c))))
+
+
+def _slerp(A: np.ndarray, B: np.ndarray, f: float) -> np.ndarray:
+    from scipy.spatial.transform import Rotation, Slerp
+
+    return Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([A, B])))([f]).as_matrix()[0]
+
+
+def smooth(poses: list[Pose], sigma: float = 1.0, max_jump_deg: float = 3.0, max_jump_rel: float = 0.05) -> list[Pose]:
+    """Poses with outliers dropped and the rest Gaussian-filtered over time (module notes).
+
+    A pose between two registered neighbours (the nearest on each side, at most 3 frames away)
+    is an outlier when its rotation is more than `max_jump_deg` from their slerp at its time,
+    or its centre farther from their linear interpolation than half their distance plus
+    `max_jump_rel` × its distance from the origin (the chord of an orbit, with room). A pose
+    with a neighbour on one side only is kept. σ = 0 keeps the poses (outliers still dropped)."""
+    ok = [k for k, p in enumerate(poses) if p.ok]
+    centres = {k: -poses[k].R.T @ poses[k].t for k in ok}
+    out = list(poses)
+
+    def badness(i: int, keep: list[int]) -> float:
+        """How far pose keep[i] is outside the tolerance of its neighbours' interpolation (> 1: out)."""
+        k = keep[i]
+        a = keep[i - 1] if i > 0 and k - keep[i - 1] <= 3 else None
+        b = keep[i + 1] if i + 1 < len(keep) and keep[i + 1] - k <= 3 else None
+        if a is None or b is None:
+            return 0.0
+        f = (k - a) / (b - a)
+        R = _slerp(poses[a].R, poses[b].R, f)
+        c = (1 - f) * centres[a] + f * centres[b]
+        room = 0.5 * np.linalg.norm(centres[b] - centres[a]) + max_jump_rel * np.linalg.norm(centres[k])
+        return max(rotation_error_deg(poses[k].R, R) / max_jump_deg, np.linalg.norm(centres[k] - c) / room)
+
+    # drop the worst offender first and look again: an outlier makes its neighbours look bad too
+    keep = list(ok)
+    while keep:
+        scores = [badness(i, keep) for i in range(len(keep))]
+        worst = int(np.argmax(scores))
+        if scores[worst] <= 1.0:
+            break
+        k = keep.pop(worst)
+        out[k] = Pose(None, None, poses[k].inliers, poses[k].matches, "pose disagrees with its neighbours'")
+    if sigma <= 0:
+        return out
+    from scipy.spatial.transform import Rotation
+
+    radius = max(1, int(math.ceil(3 * sigma)))
+    for k in keep:
+        near = np.array([j for j in keep if abs(j - k) <= radius])
+        weights = np.exp(-0.5 * ((near - k) / sigma) ** 2)
+        # a local linear fit (Gaussian-weighted): constant camera motion passes unbiased, at the
+        # ends of the clip too, where a plain average would pull the pose towards the middle
+        A = np.stack([np.ones(len(near)), near - k], 1) * np.sqrt(weights)[:, None]
+        if len(near) < 3:
+            A = A[:, :1]
+        rotvec = np.stack([Rotation.from_matrix(poses[j].R @ poses[k].R.T).as_rotvec() for j in near])
+        values = np.concatenate([rotvec, np.stack([centres[j] for j in near])], 1) * np.sqrt(weights)[:, None]
+        fitted = np.linalg.lstsq(A, values, rcond=None)[0][0]
+        R = Rotation.from_rotvec(fitted[:3]).as_matrix() @ poses[k].R
+        out[k] = Pose(R, -R @ fitted[3:], poses[k].inliers, poses[k].matches)
+    return out
