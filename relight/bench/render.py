@@ -228,7 +228,6 @@ def _relight_op(mesh, camera, material: dict, lights: list[str]) -> dict:
     """The relight operation alone on the view `relight render` shades (the further lights'
     basis, shared visibility): packed `shading.relight`, best of `RELIGHT_REPEATS` per light,
     and the loop over blocks it replaces (one product per block), best of 3."""
-    import torch
 
     from relight.lighting import fit
     from relight.render import scene as sc

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import onnxruntime as ort
 import onnxscript  # noqa: F401  (torch's ONNX exporter needs it)
-import pytest
 import torch
 
 from relight.bench.sphere import stiff_grid
