@@ -197,3 +197,14 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
 def from_args(cls: type[T], args: argparse.Namespace) -> T:
     """`load(cls, args.config, args.overrides)`."""
     return load(cls, args.config, args.overrides)
+
+
+def parse_size(text: str, key: str) -> tuple[int, int]:
+    """`WIDTHxHEIGHT` (e.g. `960x540`) → (width, height), both ≥ 1; a clear error naming `key`."""
+    try:
+        width, height = (int(v) for v in str(text).lower().split("x"))
+    except ValueError:
+        raise UserError(f"{key}: expected WIDTHxHEIGHT, got {text!r}") from None
+    if width < 1 or height < 1:
+        raise UserError(f"{key}: expected positive WIDTHxHEIGHT, got {text!r}")
+    return width, height

@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> dict:
     import torch
 
     from relight.bench.report import machine, plot_panels, write_results
-    from relight.errors import UserError
+    from relight.config import parse_size
     from relight.export import graph, onnx_export, transfer
     from relight.geometry.atlas import parametrize
     from relight.geometry.cameras import Camera
@@ -86,10 +86,7 @@ def run(args: argparse.Namespace) -> dict:
 
     torch.set_num_threads(1)
     load_start = os.getloadavg()
-    try:
-        width, height = (int(v) for v in args.size.lower().split("x"))
-    except ValueError:
-        raise UserError(f"--size: expected WIDTHxHEIGHT, got {args.size!r}") from None
+    width, height = parse_size(args.size, "--size")
     he, we = onnx_export.parse_env_size(args.env_size)
     ranks = [int(r) for r in args.ranks.split(",") if r]
     out = Path(args.out)

@@ -100,6 +100,7 @@ def run(args: argparse.Namespace) -> dict:
     import torch
 
     from relight.bench.report import machine, write_results
+    from relight.config import parse_size
     from relight.errors import UserError
     from relight.footage import frames as fio
     from relight.footage import shade
@@ -116,10 +117,7 @@ def run(args: argparse.Namespace) -> dict:
 
     torch.set_num_threads(1)
     load_start = os.getloadavg()
-    try:
-        width, height = (int(v) for v in args.size.lower().split("x"))
-    except ValueError:
-        raise UserError(f"--size: expected WIDTHxHEIGHT, got {args.size!r}") from None
+    width, height = parse_size(args.size, "--size")
     if args.frames < 3 or args.speed_frames < 1:
         raise UserError("--frames must be ≥ 3 and --speed-frames ≥ 1")
     wall = time.perf_counter()
