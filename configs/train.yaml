@@ -18,10 +18,12 @@ light:
   # Initial light (level 0 only): the intrinsic light prior's mean shape, or constant; its level
   # is set from the images' brightness at albedo 0.5. It is also the ridge's target.
   init: prior
-  # Ridge towards the initial light, relative to a lobe's data curvature (fixes the scale gauge).
-  ridge: 0.01
-  # White-balance prior: each lobe's colour towards grey, relative to the data.
-  chroma: 0.1
+  # Ridge towards the initial light, relative to the data's mean curvature. 0 by default: with
+  # the reduced solver the scale gauge is held by the damping and albedo_max, and a ridge
+  # measured at 0.01 kept the light far from the truth (experiments/results/inverse.md).
+  ridge: 0.0
+  # White-balance prior: each lobe's colour towards grey, relative to the data (0: off).
+  chroma: 0.0
   # Round i of the alternation recovers levels 0..i only.
   coarse_to_fine: true
   # Training pixels subsampled for each light step's normal equations.
@@ -32,10 +34,11 @@ light:
   fixed: null
   # Compact sources to look for after round 2: level-5 lobes around the brightest lobe.
   peaks: 1
-  # The light step from round 1 on: "alternate" — the light with the materials held fixed;
-  # "reduced" — Gauss–Newton on the light with the materials' response eliminated per texel
-  # (moves light and albedo together), damped Levenberg–Marquardt style.
-  solver: alternate
+  # From round 1 on: "reduced" — after the alternation's light and material steps, one
+  # Gauss–Newton step of the light with the materials' response eliminated per texel (moves
+  # light and albedo together along their ambiguity; Levenberg–Marquardt damped), then the
+  # materials again; "alternate" — the alternation alone (stalls far from the truth).
+  solver: reduced
 material:
   # GGX alpha of the basis specular lobes; each texel has a non-negative weight per lobe.
   alphas: [0.08, 0.2, 0.5]

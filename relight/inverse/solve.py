@@ -19,18 +19,20 @@ weighs a prior like one typical texel's (or lobe's) data. Groups are 3-D cells t
 surface (`texel_groups`), so atlas seams and chart borders do not matter.
 
 Gauge. Albedo × light is ambiguous up to a scale (and weakly, up to a colour the white
-specular pins down). The ridge towards μ₀ — the initial light, whose level is set from the
-images' brightness at albedo 0.5 — fixes the scale, and the upper bound `albedo_max` keeps it
-from drifting. Scores are scale-aligned anyway.
+specular pins down). The initial light μ₀'s level is set from the images' brightness at
+albedo 0.5; the optional ridge towards it (off by default), the reduced step's damping and
+the upper bound `albedo_max` keep the scale from drifting. Scores are scale-aligned anyway.
 
 Alternation (`light_step`, `material_step`): the light given the materials is one
 non-negative least-squares problem in J × 3 unknowns (normal equations from a random subsample
 of pixels, `relight.lighting.fit.nnls`); the materials given the light are T box-constrained
 problems in 3 + M unknowns, solved exactly (`box_qp`), coarse to fine over the groups.
+Alternation alone stalls far from the optimum along the albedo × light valley (each step holds
+one factor fixed); `light_reduced_step` is the Gauss–Newton step of the reduced problem
+min_μ min_x E that moves both (variable projection, as Wiberg's algorithm for factorisations).
 Where it breaks down: a texel seen by one or two pixels is under-determined in albedo versus
-specular, and with an unknown light a small light error moves the albedo a lot (measured in
-`experiments/results/inverse.md` and the trainer's tests: the known-light oracle recovers the
-albedo, the joint problem much less well).
+specular; a light prior that pulls against the data moves the albedo a lot (measured in
+`experiments/results/inverse.md`).
 """
 
 from __future__ import annotations
@@ -164,7 +166,6 @@ def light_reduced_step(
     generator: torch.Generator,
     damping: float,
     level: float,
-    iterations: int = 300,
     active: Tensor | None = None,
 ) -> Float[Tensor, "J 3"]:
     """One Gauss–Newton step of the reduced problem min_μ min_x E(μ, x) (variable projection):

@@ -13,7 +13,8 @@ Stages, each reported on stderr and in `report.md`:
    out when the mesh cannot occlude itself (`Occluder.is_unoccluded`, said in the report).
 4. Packed transfer (`transfer.pack`): the diffuse and one specular matrix per basis α, cached
    in `RUN/cache/` so a resumed run does not recompute it.
-5. Alternation (`solve.light_step` / `solve.material_step`), then the joint refinement (Adam on
+5. Rounds of the alternation (`solve.light_step` / `solve.material_step`), each followed by a
+   reduced Gauss–Newton step of the light (`solve.light_reduced_step`, `light.solver`), then the joint refinement (Adam on
    μ in log space, projected Adam on the materials) of the same objective (`solve.objective`).
 6. Outputs: unobserved texels filled from the nearest observed one in 3-D, `rundir.write_run`,
    `metrics.jsonl`, `report.md` with plots.
@@ -67,14 +68,14 @@ class DataConfig:
 class LightConfig:
     levels: int = 4  # HEALPix levels 0..levels-1 of the SRBF basis (4: 1020 lobes)
     init: Literal["prior", "constant"] = "prior"  # level 0 from the intrinsic light prior's mean, or constant
-    ridge: float = 1e-2  # ρ_L towards the initial light, relative to the data (solve module notes)
-    chroma: float = 1e-1  # ρ_c: lobes' colours towards grey (white-balance prior)
+    ridge: float = 0.0  # ρ_L towards the initial light, relative to the data (solve module notes)
+    chroma: float = 0.0  # ρ_c: lobes' colours towards grey (white-balance prior)
     coarse_to_fine: bool = True  # alternation round i recovers levels 0..i only
     rows: int = 65536  # pixels subsampled for each light step's normal equations
     nnls_iterations: int = 300
     fixed: str | None = None  # a light.json or HDR map to keep fixed (known light; the oracle)
     peaks: int = 1  # compact sources to look for (sharp lobes added where the light concentrates)
-    solver: Literal["alternate", "reduced"] = "alternate"  # light step: the plain alternation, or reduced Gauss–Newton
+    solver: Literal["reduced", "alternate"] = "reduced"  # + a reduced Gauss–Newton step per round, or the plain alternation
 
 
 @dataclass
@@ -554,7 +555,7 @@ class Trainer:
             mu = solve.light_reduced_step(
                 self.transfer, self.obs.rgb, self.weight, self.obs.texel, self.texels, s.albedo, s.weights, s.mu,
                 self.mu0, c.light.ridge, c.light.chroma, self.rho * s.gbar, self.upper, c.light.rows, generator,
-                s.damping, self.ridge_level, c.light.nnls_iterations, self.active(it))
+                s.damping, self.ridge_level, self.active(it))
             trial = State(s.step, mu, s.albedo, s.weights, s.gbar, s.peaks, s.adam, s.elapsed, s.damping)
             self.materials(trial)
             after = self.terms(trial)["loss"]

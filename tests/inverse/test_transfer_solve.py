@@ -169,7 +169,7 @@ def test_reduced_light_step_is_the_joint_gauss_newton_step():
     upper = torch.tensor([10.0] * (3 + M))
     mu0 = torch.full_like(mu, 0.5)
     new = solve.light_reduced_step(transfer, rgb, weight, texel, T, a_c, w_c, mu_c, mu0, ridge, 0.0, mat_ridge,
-                                   upper, 10**6, torch.Generator().manual_seed(0), 0.0, 1.0, 20000)
+                                   upper, 10**6, torch.Generator().manual_seed(0), 0.0, 1.0)
 
     def f(a, w, m):
         return transfer.radiance(m, a[texel], w[texel])
