@@ -362,9 +362,9 @@ def transfer(g, caster, dirs: torch.Tensor, alphas: tuple[float, ...]) -> tuple[
     and `f"ggx{α:g}"` = GGX(α) f (n·ω)⁺ (specular 1), zero below the horizon. A material is
     `albedo · d + specular · ggx`; the shaded transfer is V times that.
     """
-    from relight.brdf import DEFAULT
+    from relight.brdf import DEFAULT_DIFFUSE, DEFAULT_SPECULAR
 
-    lambert, ggx = DEFAULT.models
+    lambert, ggx = DEFAULT_DIFFUSE, DEFAULT_SPECULAR
     P, N = len(g.position), len(dirs)
     V = torch.zeros(P, N, dtype=torch.bool)
     slices = {k: torch.zeros(P, N) for k in ["d"] + [f"ggx{a:g}" for a in alphas]}

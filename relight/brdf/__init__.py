@@ -6,6 +6,8 @@ microfacet pieces and lobe profiles in `relight.brdf.microfacet`."""
 from relight.brdf.models import (
     BRDF,
     DEFAULT,
+    DEFAULT_DIFFUSE,
+    DEFAULT_SPECULAR,
     MODELS,
     BlinnPhong,
     CookTorrance,
@@ -20,6 +22,8 @@ from relight.brdf.models import (
 __all__ = [
     "BRDF",
     "DEFAULT",
+    "DEFAULT_DIFFUSE",
+    "DEFAULT_SPECULAR",
     "MODELS",
     "BlinnPhong",
     "CookTorrance",

@@ -515,7 +515,9 @@ class Sum(BRDF):
         return cat[0], cat[1], mu
 
 
-DEFAULT = Sum(Lambert(), CookTorrance("ggx"))
+DEFAULT_DIFFUSE = Lambert()
+DEFAULT_SPECULAR = CookTorrance("ggx")
+DEFAULT = Sum(DEFAULT_DIFFUSE, DEFAULT_SPECULAR)  # DESIGN.md's BRDF: albedo/π + specular · GGX
 
 MODELS: dict[str, BRDF] = {
     m.name: m

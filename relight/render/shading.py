@@ -79,7 +79,7 @@ import torch
 from jaxtyping import Float, Int
 from torch import Tensor
 
-from relight.brdf import DEFAULT
+from relight.brdf import DEFAULT_SPECULAR
 from relight.colour import LUMINANCE
 from relight.brdf import microfacet as mf
 from relight.errors import UserError
@@ -103,7 +103,7 @@ __all__ = [
     "shade",
 ]
 
-GGX = DEFAULT.models[1]
+GGX = DEFAULT_SPECULAR
 # A block evaluates at most this many point × lobe products at once (per BRDF lobe; float64
 # intermediates inside `sg`: ~100 bytes each), so memory stays bounded for 1M+ points.
 BLOCK_PAIRS = 1 << 21
