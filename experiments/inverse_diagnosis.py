@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import shutil
 import sys
 import time
@@ -32,7 +31,7 @@ from relight import config as cfg  # noqa: E402
 from relight.files import shared_data  # noqa: E402
 from relight.geometry import atlas  # noqa: E402
 from relight.geometry.mesh import load_mesh, unit_ball  # noqa: E402
-from relight.inverse import rundir, synthetic  # noqa: E402
+from relight.inverse import metrics, rundir, synthetic  # noqa: E402
 from relight.inverse.train import TrainConfig, train  # noqa: E402
 from relight.lighting import envmap, fit  # noqa: E402
 
@@ -42,9 +41,10 @@ BASE = [f"data.texture_resolution={RES}", "material.alphas=[0.12, 0.35]", "light
 
 
 def psnr_scaled(p: np.ndarray, t: np.ndarray) -> float:
-    p, t = p.astype(np.float64), t.astype(np.float64)
-    s = (p * t).sum(0) / np.maximum((p * p).sum(0), 1e-30)
-    return 10 * math.log10(1.0 / max(float(((p * s - t) ** 2).mean()), 1e-20))
+    """PSNR (peak 1) of values `[N, 3]` after Stanford-ORB's per-channel scale (`metrics`)."""
+    p, t = p[:, None].astype(np.float64), t[:, None].astype(np.float64)
+    scale = metrics.channel_scale(t, p, np.ones(p.shape[:2], bool))
+    return metrics.psnr(p * scale, t, 1.0)
 
 
 def main() -> None:

@@ -63,6 +63,24 @@ def pixel_weights(rgb: Float[Tensor, "P 3"], eps_fraction: float = 0.05) -> Floa
 # --- the light given the materials ---------------------------------------------------------------
 
 
+def _light_rows(d: Float[Tensor, "N n"], spec: list[Tensor], albedo: Float[Tensor, "N 3"],
+                weights: Float[Tensor, "N M"], c: int) -> Float[Tensor, "N n"]:
+    """The light's design rows for channel c at N pixels: a_c D + Σ_m w_m S_m (the pixels'
+    texels' materials `albedo`, `weights`)."""
+    rows = albedo[:, c : c + 1] * d
+    for m, s in enumerate(spec):
+        rows = rows + weights[:, m : m + 1] * s
+    return rows
+
+
+def _light_priors(n: int, ridge: float, chroma: float) -> Float[Tensor, "3n 3n"]:
+    """The Gram of the light priors on μ flattened channel-major ([μ_R; μ_G; μ_B], n lobes
+    each): ridge · I + chroma · (I₃ − 11ᵀ/3) ⊗ I_n (each lobe's colour towards its grey)."""
+    eye = torch.eye(n, dtype=torch.float64)
+    centre = torch.eye(3, dtype=torch.float64) - 1.0 / 3.0
+    return ridge * torch.eye(3 * n, dtype=torch.float64) + chroma * torch.kron(centre, eye)
+
+
 def light_step(
     transfer: PackedTransfer,
     rgb: Float[Tensor, "P 3"],
@@ -96,23 +114,14 @@ def light_step(
     root = weight[index].sqrt()[:, None]
     grams, rhss = [], []
     for c in range(3):
-        A = albedo[t, c : c + 1] * d
-        for m, s in enumerate(spec):
-            A = A + weights[t, m : m + 1] * s
-        A = A * root
+        A = _light_rows(d, spec, albedo[t], weights[t], c) * root
         grams.append((A.T @ A).double() / len(index))
         rhss.append((A.T @ (rgb[index, c] * root[:, 0])).double() / len(index))
     level = float(sum(g.diagonal().mean() for g in grams) / 3)
     level = max(level, 1e-30)
     r, q = ridge * level, chroma * level
-    eye = torch.eye(n, dtype=torch.float64)
-    gram = torch.zeros(3 * n, 3 * n, dtype=torch.float64)
-    rhs = torch.zeros(3 * n, dtype=torch.float64)
-    for c in range(3):
-        for e in range(3):
-            block = (grams[c] + (r + q * 2.0 / 3.0) * eye) if c == e else (-q / 3.0) * eye
-            gram[c * n : (c + 1) * n, e * n : (e + 1) * n] = block
-        rhs[c * n : (c + 1) * n] = rhss[c] + r * mu0[cols, c].double()
+    gram = torch.block_diag(*grams) + _light_priors(n, r, q)
+    rhs = torch.cat(rhss) + r * mu0[cols].double().T.reshape(-1)
     start = None if mu_start is None else mu_start[cols].T.reshape(-1, 1)
     # the chroma prior's null space holds the all-ones vector: seed the power iteration elsewhere
     seed = torch.rand(3 * n, generator=torch.Generator().manual_seed(3 * n), dtype=torch.float64) + 0.5
@@ -176,7 +185,7 @@ def light_reduced_step(
     Δx gives (G − Σ_t C_tᵀ H_t⁻¹ C_t) Δμ = g_μ − Σ_t C_tᵀ H_t⁻¹ g_{x,t}, the Schur complement
     (as bundle adjustment eliminates points). Unlike the alternation's light step (`light_step`,
     which holds x fixed and so cannot move along the albedo × light valley), this step moves
-    the light and, implicitly, the materials together. Solved with μ + Δμ ≥ 0 (NNLS), with the
+    the light and, implicitly, the materials together. Solved with μ + Δμ ≥ 0, with the
     ridge and chroma priors of `light_step` and a Levenberg–Marquardt term `damping` × the
     data Gram's mean diagonal on Δμ. Materials at a bound (0, `upper`) are held there.
 
@@ -184,8 +193,9 @@ def light_reduced_step(
     pixels). `material_ridge [K]` (ρ_k ḡ_k of `material_step`) keeps each H_t positive
     definite. The reduced Gram is ill-conditioned along the very directions this step is for
     (a first-order NNLS barely moves along them), so it is solved directly, with the bound by
-    a few rounds of projected Newton (`_projected_newton`). `level` is the d̄ the priors are relative to (`light_step`'s, kept fixed so that
-    the objective does not change between steps). Returns μ_new [J, 3] (inactive lobes 0)."""
+    a few rounds of projected Newton (`_projected_newton`). `level` is the d̄ the priors are
+    relative to (`light_step`'s, kept fixed so that the objective does not change between
+    steps). Returns μ_new [J, 3] (inactive lobes 0)."""
     P, J = transfer.points, transfer.lobes
     M = weights.shape[1]
     K = 3 + M
@@ -216,23 +226,20 @@ def light_reduced_step(
     x = torch.cat([a, w], 1)
     hi = upper.double()[None]
     free = ((x > 1e-6 * hi) & (x < hi * (1 - 1e-6))).double()  # [T, K]
+    # per texel the x-block H_t and gradient g_x (the material step's normal equations, of the residual)
+    s_x = torch.stack(sm) if M else dm.new_zeros(0, N, 3)
+    H, g_x = texel_normal_equations(dm, s_x, r, weight[index].double(), t, T)
     G = torch.zeros(3 * n, 3 * n, dtype=torch.float64)
     g_mu = torch.zeros(3 * n, dtype=torch.float64)
-    H = torch.zeros(T, K, K, dtype=torch.float64)
     C = torch.zeros(T, K, 3 * n, dtype=torch.float64)
-    g_x = torch.zeros(T, K, dtype=torch.float64)
     for c in range(3):
-        R = a[t, c : c + 1] * d + sum((w[t, m : m + 1] * spec[m] for m in range(M)), torch.zeros_like(d))  # [N, n]
+        R = _light_rows(d, spec, a[t], w[t], c)  # [N, n]
         Rw = R * om[:, None]
         G[c * n : (c + 1) * n, c * n : (c + 1) * n] = R.T @ Rw
         g_mu[c * n : (c + 1) * n] = Rw.T @ r[:, c]
-        jx = [dm[:, c]] + [sm[m][:, c] for m in range(M)]  # the pixel's x-Jacobian entries for channel c
-        ks = [c] + [3 + m for m in range(M)]
-        for i, ki in zip(jx, ks, strict=True):
-            C[:, ki, c * n : (c + 1) * n].index_add_(0, t, Rw * i[:, None])
-            g_x[:, ki].index_add_(0, t, om * i * r[:, c])
-            for j2, kj in zip(jx, ks, strict=True):
-                H[:, ki, kj].index_add_(0, t, om * i * j2)
+        # the pixel's x-Jacobian entries for channel c: albedo c, then every weight
+        for k, jx in zip([c] + [3 + m for m in range(M)], [dm[:, c]] + [s[:, c] for s in sm], strict=True):
+            C[:, k, c * n : (c + 1) * n].index_add_(0, t, Rw * jx[:, None])
     # held variables: identity rows in H, no coupling, no gradient
     f2 = free[:, :, None] * free[:, None, :]
     eye_k = torch.eye(K, dtype=torch.float64)
@@ -248,11 +255,7 @@ def light_reduced_step(
     # priors (as light_step) and the LM term, in μ_new = μ + Δμ
     rr, q = ridge * level, chroma * level
     lm = damping * max(float(G.diagonal().mean()), 1e-30)
-    eye = torch.eye(n, dtype=torch.float64)
-    gram = S + (rr + lm) * torch.eye(3 * n, dtype=torch.float64)
-    for c in range(3):
-        for e in range(3):
-            gram[c * n : (c + 1) * n, e * n : (e + 1) * n] += ((2.0 / 3.0) if c == e else (-1.0 / 3.0)) * q * eye
+    gram = S + _light_priors(n, rr + lm, q)
     flat_mu = mu_c.T.reshape(-1)
     rhs = S @ flat_mu + b + rr * mu0[cols].double().T.reshape(-1) + lm * flat_mu
     new = _projected_newton(gram, rhs, flat_mu).reshape(3, n).T

@@ -13,9 +13,10 @@ Stages, each reported on stderr and in `report.md`:
    out when the mesh cannot occlude itself (`Occluder.is_unoccluded`, said in the report).
 4. Packed transfer (`transfer.pack`): the diffuse and one specular matrix per basis α, cached
    in `RUN/cache/` so a resumed run does not recompute it.
-5. Rounds of the alternation (`solve.light_step` / `solve.material_step`), each followed by a
-   reduced Gauss–Newton step of the light (`solve.light_reduced_step`, `light.solver`), then the joint refinement (Adam on
-   μ in log space, projected Adam on the materials) of the same objective (`solve.objective`).
+5. Rounds of the alternation (`solve.light_step` / `solve.material_step`), each from round 1
+   on followed by a reduced Gauss–Newton step of the light (`solve.light_reduced_step`,
+   `light.solver`), then the joint refinement (Adam on μ in log space, projected Adam on the
+   materials) of the same objective (`solve.objective`).
 6. Outputs: unobserved texels filled from the nearest observed one in 3-D, `rundir.write_run`,
    `metrics.jsonl`, `report.md` with plots.
 
@@ -314,8 +315,8 @@ PEAK_LEVEL = 5  # candidates for compact sources: HEALPix level-5 centres (1.8°
 PEAK_ROUND = 2  # the round after which they are looked for (levels 0–1 solved)
 
 
-PEAK_CANDIDATES = 48
-LM_TRIES = 4  # at most this many candidates per peak
+PEAK_CANDIDATES = 48  # at most this many candidates per peak
+LM_TRIES = 4  # reduced light steps tried per round, the damping ×4 after each rejected one
 
 
 def peak_candidates(xi: Tensor, lam: Tensor, mu: Tensor, count: int) -> tuple[Tensor, Tensor]:
@@ -484,14 +485,16 @@ class Trainer:
         self.metrics_path = run / "metrics.jsonl"
         self.light_fixed = bool(config.light.fixed)
 
-    def terms(self, s: State) -> dict[str, float]:
+    def terms(self, s: State, psnr: bool = True) -> dict[str, float]:
+        """Each term of the objective at `s` (and the training PSNR unless `psnr` is False)."""
         c = self.config
         with torch.no_grad():
             pred = self.transfer.radiance(s.mu, s.albedo[self.obs.texel], s.weights[self.obs.texel])
             t = solve.objective(pred, s.mu, s.albedo, s.weights, self.obs.rgb, self.weight, self.groups[-1],
                                 self.rho * s.gbar, self.mu0, c.light.ridge, c.light.chroma, self.ridge_level)
         out = {k: float(v) for k, v in t.items()}
-        out["train_psnr"] = _psnr(pred, self.obs.rgb)
+        if psnr:
+            out["train_psnr"] = _psnr(pred, self.obs.rgb)
         return out
 
     def log(self, s: State, stage: str, start: float) -> dict:
@@ -550,7 +553,7 @@ class Trainer:
         with 4× the damping (at most `LM_TRIES` times, else the state is kept), an accepted
         one divides it by 3."""
         c = self.config
-        before = self.terms(s)["loss"]
+        before = self.terms(s, psnr=False)["loss"]
         for _ in range(LM_TRIES):
             mu = solve.light_reduced_step(
                 self.transfer, self.obs.rgb, self.weight, self.obs.texel, self.texels, s.albedo, s.weights, s.mu,
@@ -558,7 +561,7 @@ class Trainer:
                 s.damping, self.ridge_level, self.active(it))
             trial = State(s.step, mu, s.albedo, s.weights, s.gbar, s.peaks, s.adam, s.elapsed, s.damping)
             self.materials(trial)
-            after = self.terms(trial)["loss"]
+            after = self.terms(trial, psnr=False)["loss"]
             log.debug("reduced step: damping %.3g loss %.6g -> %.6g", s.damping, before, after)
             if after < before:
                 s.mu, s.albedo, s.weights, s.gbar = trial.mu, trial.albedo, trial.weights, trial.gbar
