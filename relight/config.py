@@ -189,8 +189,8 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     """`--config FILE` and `--set KEY=VALUE …` (see `from_args`)."""
     parser.add_argument("--config", metavar="FILE", help="YAML config (defaults for missing keys)")
     parser.add_argument(
-        "--set", dest="overrides", metavar="KEY=VALUE", nargs="+", default=[],
-        help="override config keys, e.g. --set prior.weight=0.5 steps=200",
+        "--set", dest="overrides", metavar="KEY=VALUE", nargs="+", action="extend", default=[],
+        help="override config keys, e.g. --set prior.weight=0.5 steps=200 (may be repeated)",
     )
 
 

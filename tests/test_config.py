@@ -78,6 +78,10 @@ def test_command_line_arguments():
     config.add_config_arguments(parser)
     args = parser.parse_args(["--set", "steps=2", "prior.weight=0.5"])
     assert config.from_args(Run, args) == Run(steps=2, prior=Prior(weight=0.5))
+    # repeated --set adds to the earlier ones (it used to keep only the last)
+    args = parser.parse_args(["--set", "steps=3", "--set", "prior.weight=0.25", "seed=1"])
+    assert config.from_args(Run, args) == Run(steps=3, seed=1, prior=Prior(weight=0.25))
+    assert parser.parse_args([]).overrides == []
 
 
 @dataclass
