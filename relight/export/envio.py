@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from relight.colour import linear_to_srgb, srgb_to_linear  # noqa: F401 (re-exported)
+
 from relight.errors import UserError
 
 HDR_SUFFIXES = (".exr", ".hdr")
@@ -34,13 +36,6 @@ def solid_angles(h: int, w: int) -> np.ndarray:
     return np.repeat(rows[:, None], w, 1)
 
 
-def srgb_to_linear(x: np.ndarray) -> np.ndarray:
-    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
-
-
-def linear_to_srgb(x: np.ndarray) -> np.ndarray:
-    x = np.clip(x, 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1.0 / 2.4) - 0.055)
 
 
 def validate(image: np.ndarray, name: str) -> np.ndarray:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from relight.colour import linear_to_srgb, srgb_to_linear
 from relight.errors import UserError
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".mkv", ".avi", ".webm", ".m4v")
@@ -26,15 +27,12 @@ DEFAULT_FPS = fractions.Fraction(30)
 def srgb_decode(pixels: np.ndarray) -> np.ndarray:
     """8/16-bit sRGB → linear float32 in [0, 1]."""
     scale = 65535.0 if pixels.dtype == np.uint16 else 255.0
-    x = pixels.astype(np.float64) / scale
-    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+    return srgb_to_linear(pixels.astype(np.float64) / scale).astype(np.float32)
 
 
 def srgb_encode(linear: np.ndarray) -> np.ndarray:
     """Linear → 8-bit sRGB (clipped to [0, 1] first), uint8."""
-    x = np.clip(np.asarray(linear, np.float64), 0.0, 1.0)
-    x = np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1.0 / 2.4) - 0.055)
-    return np.round(x * 255.0).astype(np.uint8)
+    return np.round(linear_to_srgb(np.asarray(linear, np.float64)) * 255.0).astype(np.uint8)
 
 
 @dataclass

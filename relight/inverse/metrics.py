@@ -45,8 +45,9 @@ HDR_PEAK = 4.0
 
 def srgb(x: np.ndarray) -> np.ndarray:
     """sRGB encoding of linear values in [0, 1] (IEC 61966-2-1)."""
-    x = np.clip(x, 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
+    from relight.colour import linear_to_srgb
+
+    return linear_to_srgb(x)
 
 
 def erode(mask: Bool[np.ndarray, "H W"], size: int = ERODE) -> Bool[np.ndarray, "H W"]:

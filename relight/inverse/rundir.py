@@ -14,7 +14,7 @@
     RUN/materials/{albedo,specular,roughness}.{exr,png}   the atlas images (roughness = √α)
     RUN/checkpoints/*.safetensors   training state, newest last (train only)
     RUN/metrics.jsonl               one JSON object per logged step (train only)
-    RUN/mesh.glb                    glTF 2.0 PBR — not written yet (no glTF writer)
+    RUN/mesh.glb                    glTF 2.0 PBR with KHR_materials_specular (relight.inverse.gltf)
     RUN/report.md                   (train only)
 
 The material model per texel (row, col of the `AtlasMesh` atlas, v down from the top row):
@@ -207,6 +207,7 @@ def write_run(root: str | Path, mesh, cameras, light, materials: Materials, kind
     tools make runs from known materials. Returns run.json's content."""
     import torch
 
+    from relight.inverse.gltf import write_glb
     from relight.lighting import envmap, fit
 
     root = Path(root)
@@ -218,6 +219,7 @@ def write_run(root: str | Path, mesh, cameras, light, materials: Materials, kind
     envmap.write(root / "light/env.exr", fit.render(light, *ENV_SIZE).to(torch.float32))
     save_materials(root / MATERIALS_FILE, materials)
     write_material_images(root / "materials", materials)
+    clamped = write_glb(root / "mesh.glb", mesh, materials)
     summary = {
         "kind": kind,
         "texture_resolution": int(mesh.resolution),
@@ -225,6 +227,7 @@ def write_run(root: str | Path, mesh, cameras, light, materials: Materials, kind
         "light_lobes": len(light),
         "views": len(cameras),
         "observed_texels": int(materials.observed.sum()),
+        "glb_clamped_texels": clamped,
         **(info or {}),
     }
     atomic_write_text(root / "run.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")

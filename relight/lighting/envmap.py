@@ -34,6 +34,7 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
+from relight.colour import linear_to_srgb, srgb_to_linear  # noqa: F401 (re-exported)
 from relight.errors import UserError
 from relight.sphere.directions import normalize
 
@@ -75,15 +76,6 @@ def list_maps(folder: str | os.PathLike, limit: int = 0) -> list[Path]:
 # --- colour ---------------------------------------------------------------------------------
 
 
-def srgb_to_linear(x: np.ndarray) -> np.ndarray:
-    """The sRGB decoding curve (IEC 61966-2-1) for values in [0, 1]."""
-    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
-
-
-def linear_to_srgb(x: np.ndarray) -> np.ndarray:
-    """The sRGB encoding curve; the input is clipped to [0, 1] first."""
-    x = np.clip(x, 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1.0 / 2.4) - 0.055)
 
 
 # --- files ----------------------------------------------------------------------------------

@@ -44,7 +44,7 @@ def test_train_writes_the_run_directory(tiny_capture, tmp_path, capsys):
     assert _train(capture, out, "iterations=3", "refine.steps=10", extra=["--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["train_psnr"] > 30.0  # the model is exact here: the fit must reproduce the images
-    for name in ("config.yaml", "run.json", "metrics.jsonl", "light/light.json", "light/env.exr", "report.md",
+    for name in ("config.yaml", "run.json", "metrics.jsonl", "light/light.json", "light/env.exr", "report.md", "mesh.glb",
                  "materials/materials.safetensors", "materials/albedo.png", "materials/roughness.exr",
                  "scene/mesh.ply", "scene/sparse/images.txt", "views.png", "metrics.png"):
         assert (out / name).is_file(), name
