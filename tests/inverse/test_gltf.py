@@ -103,3 +103,20 @@ def test_empty_mesh_is_refused(glb, tmp_path):
     with pytest.raises(ValueError, match="no faces"):
         gltf.write_glb(tmp_path / "x.glb", empty, materials)
     assert not (tmp_path / "x.glb").exists()
+
+
+def test_known_run_has_no_black_texels_at_chart_edges(tiny_capture, tmp_path):
+    """Every covered pixel of a relit view reads a chart texel: the albedo AOV is never the
+    zeros outside the charts (the nearest texel of a pixel at a chart's edge can lie outside)."""
+    from relight.geometry.cameras import read_colmap
+    from relight.inverse import rundir
+    from relight.inverse.relighting import render_run
+
+    capture, materials, light, mesh = tiny_capture
+    assert materials.albedo[materials.observed].min() > 0
+    cameras = read_colmap(capture / "sparse")
+    rundir.write_run(tmp_path / "run", mesh, cameras, light, materials, info={"visibility": "off"})
+    rendered = render_run(rundir.Run.load(tmp_path / "run"), cameras[:2], [light], aovs=("albedo",))
+    for r in rendered:
+        covered = r.alpha > 0
+        assert (r.aovs["albedo"][covered].max(-1) > 0).all()
