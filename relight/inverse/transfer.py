@@ -25,12 +25,39 @@ from torch import Tensor
 from relight.render import shading
 
 
-def _csr(rows: Tensor, cols: Tensor, values: Tensor, shape: tuple[int, int]) -> Tensor:
+def _csr(crow: Tensor, col: Tensor, values: Tensor, shape: tuple[int, int]) -> Tensor:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # CSR support is flagged beta on every construction
-        coo = torch.sparse_coo_tensor(torch.stack([rows, cols]), values, shape).coalesce()
-        csr = coo.to_sparse_csr()
-        return torch.sparse_csr_tensor(csr.crow_indices().int(), csr.col_indices().int(), csr.values(), shape)
+        return torch.sparse_csr_tensor(crow.int(), col.int(), values, shape)
+
+
+def _sorted_csr(rows: Tensor, cols: Tensor, values: Tensor, shape: tuple[int, int]) -> tuple[Tensor, Tensor, Tensor]:
+    """(crow [R + 1] int64, col [nnz] int32, values [nnz] float32) of triplets, rows and then
+    columns ascending, repeated (row, col) pairs summed. Entries below float32's smallest
+    normal number are left out (subnormals slow every product and carry nothing)."""
+    values = values.detach().float()
+    keep = values.abs() >= torch.finfo(torch.float32).tiny
+    rows, cols, values = rows[keep], cols[keep], values[keep]
+    key = rows.long() * shape[1] + cols.long()
+    key, order = torch.sort(key)
+    values = values[order]
+    if len(key) > 1 and bool((key[1:] == key[:-1]).any()):
+        key, inverse = torch.unique_consecutive(key, return_inverse=True)
+        values = torch.zeros(len(key), dtype=values.dtype).index_add_(0, inverse, values)
+    rows, cols = key // shape[1], (key % shape[1]).int()
+    crow = torch.zeros(shape[0] + 1, dtype=torch.long)
+    crow[1:] = torch.cumsum(torch.bincount(rows.long(), minlength=shape[0]), 0)
+    return crow, cols, values
+
+
+def _transpose(crow: Tensor, col: Tensor, values: Tensor, shape: tuple[int, int]) -> tuple[Tensor, Tensor, Tensor]:
+    """The CSR parts of the transpose `[C, R]` of the CSR matrix `[R, C]` (a stable sort by
+    column keeps each column's rows ascending)."""
+    order = torch.sort(col, stable=True).indices
+    rows = torch.repeat_interleave(torch.arange(shape[0], dtype=torch.int32), crow[1:] - crow[:-1])
+    tcrow = torch.zeros(shape[1] + 1, dtype=torch.long)
+    tcrow[1:] = torch.cumsum(torch.bincount(col.long(), minlength=shape[1]), 0)
+    return tcrow, rows[order], values[order]
 
 
 @dataclass
@@ -41,9 +68,27 @@ class SparseMatrix:
     transpose: Tensor
 
     @classmethod
-    def from_triplets(cls, rows: Tensor, cols: Tensor, values: Tensor, shape: tuple[int, int]) -> SparseMatrix:
+    def from_csr(cls, crow: Tensor, col: Tensor, values: Tensor, shape: tuple[int, int]) -> SparseMatrix:
+        """From CSR parts (rows' columns ascending, each entry once)."""
         values = values.detach().float()
-        return cls(_csr(rows, cols, values, shape), _csr(cols, rows, values, (shape[1], shape[0])))
+        return cls(_csr(crow, col, values, shape), _csr(*_transpose(crow, col, values, shape), (shape[1], shape[0])))
+
+    @classmethod
+    def from_triplets(cls, rows: Tensor, cols: Tensor, values: Tensor, shape: tuple[int, int]) -> SparseMatrix:
+        """From triplets that hold each (row, col) at most once."""
+        return cls.from_csr(*_sorted_csr(rows, cols, values, shape), shape)
+
+    @classmethod
+    def vstack(cls, parts: list[tuple[Tensor, Tensor, Tensor]], columns: int) -> SparseMatrix:
+        """The matrix whose rows are those of the CSR parts `(crow, col, values)` in order."""
+        crows, offset = [torch.zeros(1, dtype=torch.long)], 0
+        for crow, _, _ in parts:
+            crows.append(crow[1:] + offset)
+            offset += int(crow[-1])
+        crow = torch.cat(crows)
+        col = torch.cat([p[1] for p in parts]) if parts else torch.zeros(0, dtype=torch.int32)
+        values = torch.cat([p[2] for p in parts]) if parts else torch.zeros(0)
+        return cls.from_csr(crow, col, values, (len(crow) - 1, columns))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -128,10 +173,10 @@ class PackedTransfer:
         def hstack(a: SparseMatrix, b: SparseMatrix) -> SparseMatrix:
             rows, cols, vals = [], [], []
             for m, offset in ((a, 0), (b, a.shape[1])):
-                coo = m.matrix.to_sparse_coo().coalesce()
-                rows.append(coo.indices()[0])
-                cols.append(coo.indices()[1] + offset)
-                vals.append(coo.values())
+                crow = m.matrix.crow_indices().long()
+                rows.append(torch.repeat_interleave(torch.arange(m.shape[0], dtype=torch.int32), crow[1:] - crow[:-1]))
+                cols.append(m.matrix.col_indices().int() + offset)
+                vals.append(m.matrix.values())
             return SparseMatrix.from_triplets(torch.cat(rows), torch.cat(cols), torch.cat(vals),
                                               (a.shape[0], a.shape[1] + b.shape[1]))
 
@@ -164,13 +209,15 @@ def view_surface(mesh, camera):
     return g, surface, torch.from_numpy(g.texel.reshape(-1)[hit]).long()
 
 
-def _triplets(blocks: list[shading.Block], offset: int) -> tuple[Tensor, Tensor, Tensor]:
-    rows = [b.points.repeat_interleave(len(b.lobes)) + offset for b in blocks]
-    cols = [b.lobes.repeat(len(b.points)) for b in blocks]
-    vals = [b.values.detach().reshape(-1) for b in blocks]
-    if not rows:
-        return torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.long), torch.zeros(0)
-    return torch.cat(rows).cpu(), torch.cat(cols).cpu().long(), torch.cat(vals).cpu()
+def _view_csr(blocks: list[shading.Block], points: int, lobes: int) -> tuple[Tensor, Tensor, Tensor]:
+    """CSR parts `[points, lobes]` of one view's blocks (the blocks partition the points, so
+    each (point, lobe) occurs once)."""
+    if not blocks:
+        return torch.zeros(points + 1, dtype=torch.long), torch.zeros(0, dtype=torch.int32), torch.zeros(0)
+    rows = torch.cat([b.points.int().repeat_interleave(len(b.lobes)) for b in blocks]).cpu()
+    cols = torch.cat([b.lobes.int().repeat(len(b.points)) for b in blocks]).cpu()
+    vals = torch.cat([b.values.detach().float().reshape(-1) for b in blocks]).cpu()
+    return _sorted_csr(rows, cols, vals, (points, lobes))
 
 
 def pack(
@@ -191,31 +238,27 @@ def pack(
     visibility = visibility or [None] * len(surfaces)
     J = xi.shape[0]
     diffuse, specular = [], [[] for _ in alphas]
-    offset, seconds, counts = 0, 0.0, {"diffuse_nnz": 0, "specular_nnz": 0}
+    offset, seconds = 0, 0.0
     for i, (s, vis) in enumerate(zip(surfaces, visibility, strict=True)):
         P = len(s)
         flat = shading.Surface(s.normals, s.view, torch.ones_like(s.normals), torch.zeros_like(s.normals[:, :1]),
                                torch.ones_like(s.normals[:, 0]))
-        t = shading.precompute(flat, xi, lam, vis, quality)
+        t = shading.precompute(flat, xi, lam, vis, quality, packed=False)
         seconds += t.report["precompute_s"]
-        diffuse.append(_triplets(t.diffuse, offset))
+        diffuse.append(_view_csr(t.diffuse, P, J))
         for m, a in enumerate(alphas):
             glossy = shading.Surface(s.normals, s.view, torch.zeros_like(s.normals[:, :1]),
                                      torch.ones_like(s.normals[:, :1]), torch.full_like(s.normals[:, 0], float(a)))
-            t = shading.precompute(glossy, xi, lam, vis, quality)
+            t = shading.precompute(glossy, xi, lam, vis, quality, packed=False)
             seconds += t.report["precompute_s"]
-            specular[m].append(_triplets(t.specular, offset))
+            specular[m].append(_view_csr(t.specular, P, J))
+        del t
         offset += P
         if progress is not None:
             progress(i)
 
-    def build(parts) -> SparseMatrix:
-        rows, cols, vals = (torch.cat([p[k] for p in parts]) for k in range(3))
-        return SparseMatrix.from_triplets(rows, cols, vals, (offset, J))
-
-    packed = PackedTransfer(build(diffuse), [build(p) for p in specular])
-    counts["diffuse_nnz"] = packed.diffuse.nnz
-    counts["specular_nnz"] = sum(m.nnz for m in packed.specular)
+    packed = PackedTransfer(SparseMatrix.vstack(diffuse, J), [SparseMatrix.vstack(p, J) for p in specular])
     packed.report = {"points": offset, "lobes": J, "alphas": [float(a) for a in alphas], "precompute_s": seconds,
-                     "bytes": packed.nbytes(), **counts}
+                     "bytes": packed.nbytes(), "diffuse_nnz": packed.diffuse.nnz,
+                     "specular_nnz": sum(m.nnz for m in packed.specular)}
     return packed

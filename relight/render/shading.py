@@ -573,6 +573,7 @@ def evaluate(
     xi: Float[Tensor, "J 3"],
     lam: Float[Tensor, "J"],
     visibility: Float[Tensor, "P J"] | None = None,
+    packed: bool = True,
 ) -> Transfer:
     """The unit-amplitude responses on a `plan` (module notes): the differentiable values.
 
@@ -580,7 +581,8 @@ def evaluate(
     specular are the transfer's defaults for `relight`. `surface` fixes dtype and device; `xi`,
     `lam` and `visibility` (given iff the plan was made with one) are converted to them.
     Differentiable in α, the normals and views (through the values, not the choices), the
-    lobe axes and sharpness, and the visibility. Returns a `Transfer` with its packed form.
+    lobe axes and sharpness, and the visibility. Returns a `Transfer` with its packed form
+    (`packed=False`: without, for callers that read the blocks only; `relight` packs on first use).
     """
     start = time.perf_counter()
     q = plan.quality
@@ -655,11 +657,12 @@ def evaluate(
                 S = S * V[idx][:, union]
             specular.append(Block(idx, union, S))
 
-    packed = (pack_blocks(diffuse, P, J), pack_blocks(specular, P, J))
+    terms = (pack_blocks(diffuse, P, J), pack_blocks(specular, P, J)) if packed else None
     evaluate_s = time.perf_counter() - start
-    report = {**plan.report, "evaluate_s": evaluate_s, "precompute_s": plan.report.get("plan_s", 0.0) + evaluate_s,
-              "packed_entries": packed[0].entries + packed[1].entries}
-    return Transfer(surface, J, diffuse, specular, report, packed)
+    report = {**plan.report, "evaluate_s": evaluate_s, "precompute_s": plan.report.get("plan_s", 0.0) + evaluate_s}
+    if terms is not None:
+        report["packed_entries"] = terms[0].entries + terms[1].entries
+    return Transfer(surface, J, diffuse, specular, report, terms)
 
 
 def precompute(
@@ -668,15 +671,16 @@ def precompute(
     lam: Float[Tensor, "J"],
     visibility: Float[Tensor, "P J"] | None = None,
     quality: str | Quality = "default",
+    packed: bool = True,
 ) -> Transfer:
     """Unit-amplitude responses of every point to every basis lobe, culled (module notes):
-    `evaluate(plan(...), ...)`.
+    `evaluate(plan(...), ..., packed)`.
 
     `surface` fixes dtype and device; `xi`, `lam` (and `visibility`) are converted to them.
     Differentiable in the surface (normals and view only through the culling-free values),
     α, the lobe axes and sharpness, and the visibility.
     """
-    return evaluate(plan(surface, xi, lam, visibility, quality), surface, xi, lam, visibility)
+    return evaluate(plan(surface, xi, lam, visibility, quality), surface, xi, lam, visibility, packed)
 
 
 def dense(transfer: Transfer) -> tuple[Float[Tensor, "P J"], Float[Tensor, "P J"] | None]:

@@ -62,6 +62,23 @@ def test_sparse_mm_gradient_matches_dense():
     assert torch.allclose(m.rows(torch.tensor([3, 7, 59])), dense[[3, 7, 59]])
 
 
+def test_sparse_matrix_sums_repeats_flushes_subnormals_and_transposes():
+    g = torch.Generator().manual_seed(1)
+    rows = torch.randint(0, 40, (500,), generator=g)
+    cols = torch.randint(0, 17, (500,), generator=g)
+    values = torch.rand(500, generator=g)
+    values[:20] = 1e-40  # subnormal in float32: left out
+    dense = torch.zeros(40, 17, dtype=torch.float64).index_put_((rows[20:], cols[20:]), values[20:].double(), accumulate=True)
+    m = SparseMatrix.from_triplets(rows, cols, values, (40, 17))
+    assert torch.allclose(m.matrix.to_dense().double(), dense, rtol=1e-6)
+    assert torch.allclose(m.transpose.to_dense().double(), dense.T, rtol=1e-6)
+    assert m.nnz == int((dense != 0).sum())
+    parts = (m.matrix.crow_indices().long(), m.matrix.col_indices(), m.matrix.values())
+    stacked = SparseMatrix.vstack([parts, parts], 17)
+    assert torch.allclose(stacked.matrix.to_dense().double(), torch.cat([dense, dense]), rtol=1e-6)
+    assert torch.allclose(stacked.transpose.to_dense().double(), torch.cat([dense, dense]).T, rtol=1e-6)
+
+
 def test_box_qp_matches_scipy_nnls_and_respects_bounds():
     g = torch.Generator().manual_seed(4)
     T, K = 200, 5
