@@ -39,6 +39,13 @@ light:
   # light and albedo together along their ambiguity; Levenberg–Marquardt damped), then the
   # materials again; "alternate" — the alternation alone (stalls far from the truth).
   solver: reduced
+  # srbf: the SRBF basis above; haar: piecewise constant on a haar_size × haar_size lat-long
+  # grid (the span of that many coarsest Haar wavelets; the thesis's wavelet baseline), all
+  # cells from round 0, no peaks (relight/inverse/haar.py).
+  basis: srbf
+  haar_size: 32
+  # Quadrature directions per cell side (the transfer and the shadow rays).
+  haar_quadrature: 2
 material:
   # GGX alpha of the basis specular lobes; each texel has a non-negative weight per lobe.
   alphas: [0.08, 0.2, 0.5]

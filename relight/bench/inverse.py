@@ -8,7 +8,9 @@ Rows per capture:
 - trivial: albedo from the images under a constant white light (the light fixed, one
   alternation round), no specular;
 - ours: the default config's alternation (no refinement);
-- ours + refinement: the same followed by the joint Adam refinement.
+- ours + refinement: the same followed by the joint Adam refinement;
+- haar 1024: ours with the light on the Haar basis (`light.basis: haar`, 32 × 32 cells) instead
+  of the SRBF one — the thesis's wavelet comparison in the same optimiser.
 Every row is relit under the capture's test maps (fitted with `fit-light`'s defaults) for its
 held-out cameras. `--image-scale` trains (and scores) on resized images to fit a session.
 """
@@ -127,9 +129,11 @@ def run(args: argparse.Namespace) -> dict:
             "trivial": base + [f"light.fixed={constant}", "iterations=1", "refine.steps=0", "material.weight_max=1e-6"],
             "ours": base + ["refine.steps=0", *args.overrides],
             "ours + refinement": base + [*args.overrides],
+            # the thesis's comparison: a Haar lighting basis with 1024 coefficients, same optimiser
+            "haar 1024": base + ["refine.steps=0", "light.basis=haar", "light.haar_size=32", *args.overrides],
         }
         for row, overrides in configs.items():
-            run_dir = work / name / row.replace(" + ", "_")
+            run_dir = work / name / row.replace(" + ", "_").replace(" ", "_")
             summary = train(capture, run_dir, cfg.load(TrainConfig, None, overrides), force=True)
             rows.append({"capture": name, "row": row, "train_s": summary["time_s"], "wall_s": summary["wall_s"],
                          "train_psnr": summary["train_psnr"], **_score(run_dir, truth, maps)})

@@ -77,6 +77,9 @@ class LightConfig:
     fixed: str | None = None  # a light.json or HDR map to keep fixed (known light; the oracle)
     peaks: int = 1  # compact sources to look for (sharp lobes added where the light concentrates)
     solver: Literal["reduced", "alternate"] = "reduced"  # + a reduced Gauss–Newton step per round, or the plain alternation
+    basis: Literal["srbf", "haar"] = "srbf"  # haar: piecewise constant on a haar_size² lat-long grid (relight.inverse.haar)
+    haar_size: int = 32  # cells per side of the Haar basis (32: 1024 coefficients)
+    haar_quadrature: int = 2  # quadrature directions per cell side
 
 
 @dataclass
@@ -117,6 +120,9 @@ class TrainConfig:
         need(8 <= self.data.texture_resolution <= 8192, "data.texture_resolution", "must lie in [8, 8192]")
         need(self.data.erode >= 0 and self.data.max_views >= 0, "data.erode/max_views", "must be ≥ 0")
         need(1 <= self.light.levels <= 6, "light.levels", "must lie in 1..6")
+        need(self.light.haar_size in (2, 4, 8, 16, 32, 64), "light.haar_size", "must be a power of two in 2..64")
+        need(1 <= self.light.haar_quadrature <= 8, "light.haar_quadrature", "must lie in 1..8")
+        need(self.light.basis == "srbf" or not self.light.fixed, "light.basis", "a fixed light needs the srbf basis")
         for key in ("ridge", "chroma"):
             value = getattr(self.light, key)
             need(0 <= value < math.inf, f"light.{key}", "must be finite and ≥ 0")
@@ -361,6 +367,23 @@ def initial_light(xi: Tensor, lam: Tensor, levels: int, init: str, brightness: f
 # --- visibility -----------------------------------------------------------------------------------
 
 
+def haar_visibility(mesh, samples, config: TrainConfig) -> tuple[Tensor | None, str]:
+    """V [T, J, Q] (uint8) of the Haar cells' quadrature directions at the texel samples, or
+    None when `visibility` is off or nothing occludes."""
+    from relight import visibility
+    from relight.inverse import haar
+
+    if config.visibility == "off":
+        return None, "visibility: off (config)"
+    occluder = visibility.Occluder.from_mesh(mesh.to_trimesh())
+    test = occluder.is_unoccluded(torch.from_numpy(samples.position).float(), torch.from_numpy(samples.normal).float())
+    if test:
+        return None, f"visibility: left out — {test.message}"
+    n, q = config.light.haar_size, config.light.haar_quadrature
+    V = haar.texel_cell_visibility(mesh, samples, n, q)
+    return V, f"visibility: shadow rays per texel ({len(samples.texel)} texels × {n * n} cells × {q * q} directions)"
+
+
 def scene_visibility(mesh, samples, xi: Tensor, lam: Tensor, mode: str, cache: Path) -> tuple[Tensor | None, str]:
     """V [T, J] at the texel samples (None: unoccluded) and what was done, for the report."""
     from relight import visibility
@@ -519,8 +542,8 @@ class Trainer:
 
     def active(self, it: int) -> Tensor | None:
         """Lobes the light step may use in round `it`: levels 0..it when coarse to fine (peak
-        lobes, appended after the grid, once they exist)."""
-        if not self.config.light.coarse_to_fine:
+        lobes, appended after the grid, once they exist); all cells of the Haar basis."""
+        if not self.config.light.coarse_to_fine or self.config.light.basis == "haar":
             return None
         sizes = [12 * 4**level for level in range(self.config.light.levels)]
         grid = sum(sizes)
@@ -572,7 +595,8 @@ class Trainer:
     def alternate(self, s: State, start: float, progress) -> State:
         c = self.config
         for it in range(s.step, c.iterations):
-            if it == PEAK_ROUND and c.light.peaks and not self.light_fixed and s.peaks is None:
+            if (it == PEAK_ROUND and c.light.peaks and not self.light_fixed and s.peaks is None
+                    and c.light.basis == "srbf"):
                 self.add_peaks(s)
             generator = torch.Generator().manual_seed(c.seed * 100003 + it)
             if self.light_fixed:
@@ -721,14 +745,25 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
         fixed = load_light(config.light.fixed)[0]
         xi, lam = fixed.axes, fixed.sharpness
         notes.append(f"light: fixed to {config.light.fixed} ({len(lam)} lobes), not recovered")
+    elif config.light.basis == "haar":
+        from relight.inverse import haar
+
+        n = config.light.haar_size
+        xi, lam = haar.cell_centres(n), torch.full((n * n,), float("nan"), dtype=torch.float64)
+        notes.append(f"light: Haar basis, piecewise constant on a {n}×{n} lat-long grid ({n * n} coefficients)")
     else:
         xi, lam = light_basis(config.light.levels)
-    V, vis_note = scene_visibility(mesh, samples, xi, lam, config.visibility, run / "cache")
+    if config.light.basis == "haar":
+        V, vis_note = haar_visibility(mesh, samples, config)
+    else:
+        V, vis_note = scene_visibility(mesh, samples, xi, lam, config.visibility, run / "cache")
     notes.append(vis_note)
     stage("visibility", t0)
 
     t0 = time.perf_counter()
     key = json.dumps({"views": [v.camera.name for v in views], "pixels": len(obs.rgb), "lobes": len(lam),
+                      "basis": [config.light.basis, config.light.haar_size, config.light.haar_quadrature]
+                      if config.light.basis == "haar" else "srbf",
                       "alphas": list(config.material.alphas), "quality": config.quality, "visibility": vis_note,
                       "scale": config.data.image_scale, "erode": config.data.erode})
     cache = run / "cache" / "transfer.safetensors"
@@ -752,7 +787,14 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
         return pack(surfaces, xi_c.float(), lam_c.float(), list(config.material.alphas), vis, config.quality,
                     progress=progress)
 
-    if transfer is None:
+    if transfer is None and config.light.basis == "haar":
+        from relight.inverse import haar
+
+        vis = [None if V is None else V[obs.texel[sl]] for sl in slices]
+        transfer = haar.pack(surfaces, vis, list(config.material.alphas), config.light.haar_size,
+                             config.light.haar_quadrature)
+        _save_transfer(cache, transfer, key)
+    elif transfer is None:
         transfer = columns(xi, lam, lambda i: print(f"train: transfer view {i + 1}/{len(views)}", file=sys.stderr))
         _save_transfer(cache, transfer, key)
     else:
@@ -762,8 +804,12 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
     texel_size = math.sqrt(float(mesh.to_trimesh().area) / max(len(samples.texel), 1))
     groups = solve.texel_groups(samples.position, texel_size, config.material.levels)
     brightness = float(obs.rgb.mean())
-    mu0 = fixed.amplitudes.float() if fixed is not None else initial_light(
-        xi, lam, config.light.levels, config.light.init, brightness)
+    if fixed is not None:
+        mu0 = fixed.amplitudes.float()
+    elif config.light.basis == "haar":
+        mu0 = torch.full((len(lam), 3), 2.0 * brightness)  # constant radiance L̄: the image ≈ 0.5 L̄
+    else:
+        mu0 = initial_light(xi, lam, config.light.levels, config.light.init, brightness)
     T, M = len(samples.texel), len(config.material.alphas)
     trainer = Trainer(config, run, obs, transfer, groups, mu0, T, xi, lam, columns)
     state = State(0, mu0.clone(), torch.full((T, 3), 0.5), torch.full((T, M), 0.05), torch.ones(3 + M))
@@ -813,8 +859,19 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
     mu = state.mu.double()
     xi, lam, transfer = trainer.xi, trainer.lam, trainer.transfer
     keep = (mu > 0).any(1)
-    light = fit.Light(xi[keep].double(), lam[keep].double(), mu[keep], {"source": "relight train", "levels": config.light.levels,
-                                                      "basis_lobes": len(lam), "nonzero_lobes": int(keep.sum())})
+    if config.light.basis == "haar":
+        from relight.inverse import haar
+
+        # light.json holds SG lobes: the recovered cells fitted by fit-light (for relight/export)
+        n = config.light.haar_size
+        cells = haar.light_map(state.mu.double(), n, 128, 256)
+        light = fit.fit(cells, levels=4, peaks="off")
+        light.meta.update({"source": "relight train (Haar basis, fitted by fit-light)", "basis_cells": n * n,
+                           "nonzero_cells": int(keep.sum())})
+        notes.append("light.json: the recovered Haar cells fitted by fit-light (4 levels, no peaks)")
+    else:
+        light = fit.Light(xi[keep].double(), lam[keep].double(), mu[keep], {"source": "relight train", "levels": config.light.levels,
+                                                          "basis_lobes": len(lam), "nonzero_lobes": int(keep.sum())})
     final = trainer.terms(state)
     summary = {
         "run": str(run), "steps": state.step, "loss": final["loss"], "train_psnr": final["train_psnr"],
