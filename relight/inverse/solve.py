@@ -157,6 +157,9 @@ def _projected_newton(gram: Float[Tensor, "N N"], rhs: Float[Tensor, "N"], x: Fl
     return x
 
 
+SCHUR_CHUNK = 2048  # texels per chunk of the reduced step's Schur complement (bounds its memory)
+
+
 def light_reduced_step(
     transfer: PackedTransfer,
     rgb: Float[Tensor, "P 3"],
@@ -231,27 +234,40 @@ def light_reduced_step(
     H, g_x = texel_normal_equations(dm, s_x, r, weight[index].double(), t, T)
     G = torch.zeros(3 * n, 3 * n, dtype=torch.float64)
     g_mu = torch.zeros(3 * n, dtype=torch.float64)
-    C = torch.zeros(T, K, 3 * n, dtype=torch.float64)
+    weighted = []
     for c in range(3):
         R = _light_rows(d, spec, a[t], w[t], c)  # [N, n]
         Rw = R * om[:, None]
         G[c * n : (c + 1) * n, c * n : (c + 1) * n] = R.T @ Rw
         g_mu[c * n : (c + 1) * n] = Rw.T @ r[:, c]
-        # the pixel's x-Jacobian entries for channel c: albedo c, then every weight
-        for k, jx in zip([c] + [3 + m for m in range(M)], [dm[:, c]] + [s[:, c] for s in sm], strict=True):
-            C[:, k, c * n : (c + 1) * n].index_add_(0, t, Rw * jx[:, None])
+        weighted.append(Rw)
+        del R
     # held variables: identity rows in H, no coupling, no gradient
     f2 = free[:, :, None] * free[:, None, :]
     eye_k = torch.eye(K, dtype=torch.float64)
     H = H * f2 + eye_k * (1 - free[:, :, None]) + torch.diag_embed(material_ridge.double().expand(T, K) * free)
-    C = C * free[:, :, None]
     g_x = g_x * free
     H_inv = torch.stack([spd_solve(H, eye_k[k].expand(T, K)) for k in range(K)], -1)  # [T, K, K]
     H_inv = torch.nan_to_num(H_inv, nan=0.0, posinf=0.0, neginf=0.0)
-    Y = H_inv @ C  # [T, K, 3n]
-    S = G - C.reshape(T * K, 3 * n).T @ Y.reshape(T * K, 3 * n)
+    # the Schur complement S = G − Σ_t C_tᵀ H_t⁻¹ C_t, with the coupling C_t [K, 3n] (pixel rows
+    # times their x-Jacobian: albedo c and every weight in channel c) built per chunk of texels
+    S, b = G.clone(), g_mu.clone()
+    jacobian = [[(c, dm[:, c])] + [(3 + m, sm[m][:, c]) for m in range(M)] for c in range(3)]
+    for t0 in range(0, T, SCHUR_CHUNK):
+        t1 = min(T, t0 + SCHUR_CHUNK)
+        sel = torch.nonzero((t >= t0) & (t < t1)).flatten()
+        tc = t[sel] - t0
+        C = torch.zeros(t1 - t0, K, 3 * n, dtype=torch.float64)
+        for c in range(3):
+            Rw = weighted[c][sel]
+            for k, jx in jacobian[c]:
+                C[:, k, c * n : (c + 1) * n].index_add_(0, tc, Rw * jx[sel][:, None])
+        C.mul_(free[t0:t1, :, None])
+        Y = H_inv[t0:t1] @ C  # [Tc, K, 3n]
+        S -= C.reshape(-1, 3 * n).T @ Y.reshape(-1, 3 * n)
+        b -= (Y.transpose(1, 2) @ g_x[t0:t1, :, None])[..., 0].sum(0)
+        del C, Y
     S = 0.5 * (S + S.T)
-    b = g_mu - (Y.transpose(1, 2) @ g_x[..., None])[..., 0].sum(0)
     # priors (as light_step) and the LM term, in μ_new = μ + Δμ
     rr, q = ridge * level, chroma * level
     lm = damping * max(float(G.diagonal().mean()), 1e-30)

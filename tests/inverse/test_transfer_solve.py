@@ -171,10 +171,13 @@ def test_black_images_give_zero_not_nan():
     assert torch.isfinite(x).all() and float(x.abs().max()) < 1e-6
 
 
-def test_reduced_light_step_is_the_joint_gauss_newton_step():
+@pytest.mark.parametrize("chunk", [2048, 5])
+def test_reduced_light_step_is_the_joint_gauss_newton_step(chunk, monkeypatch):
     """With the materials free (inside their bounds) and the step inside μ ≥ 0, the reduced
     step equals the μ part of the joint Gauss–Newton step on (albedo, weights, μ), solved
-    densely in float64 with the same ridges."""
+    densely in float64 with the same ridges (the Schur complement in one chunk of texels, and
+    in chunks of 5)."""
+    monkeypatch.setattr(solve, "SCHUR_CHUNK", chunk)
     transfer, texel, mu, albedo, weights, rgb = _linear_problem(seed=3, texels=12, per_texel=8, lobes=6)
     g = torch.Generator().manual_seed(4)
     T, M, J = albedo.shape[0], weights.shape[1], mu.shape[0]
