@@ -66,24 +66,30 @@ def write_results(out_dir: str | os.PathLike, name: str, data: dict, markdown: s
 
 
 def plot_panels(
-    path: Path, panels: list[tuple[str, str, dict[str, list[tuple[float, float, str]]]]], legend: str = "first"
+    path: Path, panels: list[tuple], legend: str = "first", labels: bool = True, columns: int = 2,
+    corner: str = "lower left",
 ) -> None:
-    """Log-log line plots drawn with OpenCV, two panels per row.
+    """Log-log line plots drawn with OpenCV, `columns` panels per row.
 
-    `panels`: (x label, y label, {series name: [(x, y, point label)]}); points with x or y ≤ 0
-    are skipped. The legend is drawn in the first panel (`legend="first"`) or in each
-    (`"all"`). matplotlib is not a dependency, hence OpenCV.
+    `panels`: (x label, y label, {series name: [(x, y, point label)]}[, title]); points with x
+    or y ≤ 0 are skipped. The legend is drawn in the first panel (`legend="first"`) or in each
+    (`"all"`), in its `corner` ("lower left" or "upper left"); `labels=False` leaves the point
+    labels out (the legend then says what is what).
+    matplotlib is not a dependency, hence OpenCV.
     """
     import cv2
     import numpy as np
 
     pw, ph, margin = 620, 460, 70
-    cols = min(2, len(panels))
+    cols = min(columns, len(panels))
     rows_n = math.ceil(len(panels) / cols)
     canvas = np.full((ph * rows_n, pw * cols, 3), 255, np.uint8)
     colours = [(200, 0, 0), (0, 150, 0), (0, 0, 220), (150, 0, 150), (0, 130, 200), (90, 90, 90), (0, 200, 200)]
     black = (0, 0, 0)
-    for p, (xlabel, ylabel, series) in enumerate(panels):
+    names = list(dict.fromkeys(name for panel in panels for name in panel[2]))  # one colour per series name
+    for p, panel in enumerate(panels):
+        xlabel, ylabel, series = panel[:3]
+        title = panel[3] if len(panel) > 3 else ""
         ox, oy = (p % cols) * pw, (p // cols) * ph
         points = [(x, y) for pts in series.values() for x, y, _ in pts if x > 0 and y > 0]
         if not points:
@@ -105,15 +111,21 @@ def plot_panels(
             cv2.putText(canvas, f"1e{k}", (ox + 15, to_px(10.0**x0, 10.0**k)[1] + 5), 0, 0.45, black)
         cv2.putText(canvas, xlabel, (ox + margin, oy + ph - 20), 0, 0.5, black)
         cv2.putText(canvas, ylabel, (ox + margin, oy + margin - 15), 0, 0.55, black)
+        if title:
+            cv2.putText(canvas, title, (ox + margin, oy + margin - 38), 0, 0.6, black, 2)
         for k, (name, pts) in enumerate(series.items()):
-            colour = colours[k % len(colours)]
+            colour = colours[names.index(name) % len(colours)]
             pixels = [(to_px(x, y), label) for x, y, label in pts if x > 0 and y > 0]
             for (a, _), (b, _) in itertools.pairwise(pixels):
                 cv2.line(canvas, a, b, colour, 2)
             for q, label in pixels:
                 cv2.circle(canvas, q, 4, colour, -1)
-                cv2.putText(canvas, label, (q[0] + 5, q[1] - 5), 0, 0.35, colour)
-            if p == 0 or legend == "all":  # legend in the lower left, where falling error curves leave room
-                legend_y = oy + ph - margin - 12 - 18 * (len(series) - 1 - k)
+                if labels:
+                    cv2.putText(canvas, label, (q[0] + 5, q[1] - 5), 0, 0.35, colour)
+            if p == 0 or legend == "all":  # lower left by default, where falling error curves leave room
+                if corner == "upper left":
+                    legend_y = oy + margin + 20 + 18 * k
+                else:
+                    legend_y = oy + ph - margin - 12 - 18 * (len(series) - 1 - k)
                 cv2.putText(canvas, name, (ox + margin + 10, legend_y), 0, 0.45, colour, 1)
     cv2.imwrite(str(path), canvas)

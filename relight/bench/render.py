@@ -418,6 +418,27 @@ def end_to_end(args: argparse.Namespace) -> dict:
     return result
 
 
+def plot_rows(rows: list[dict]) -> list[tuple]:
+    """One panel per scene and material, one line per method (SG presets draft → high, Monte
+    Carlo and Mitsuba 4 → 64 spp), each point at its time and error."""
+    panels: dict[tuple[str, str], dict[str, list]] = {}
+    order = {"draft": 0, "default": 1, "high": 2}
+    for r in rows:
+        if r["method"] == "check":
+            continue
+        kind, setting = r["method"].split()
+        t = r.get("relight_s", r.get("time_s"))
+        key = order.get(setting, float(setting) if setting.replace(".", "").isdigit() else 0)
+        panels.setdefault((r["scene"], r["material"]), {}).setdefault(
+            {"sg": "SG relight (draft, default, high)", "mc": "Monte Carlo (4, 16, 64 spp)",
+             "mitsuba": "Mitsuba 3 (4, 16, 64 spp)"}.get(kind, kind), []).append((key, t, r["rel_rmse"], setting))
+    out = []
+    for (scene, material), series in panels.items():
+        lines = {name: [(t, e, label) for _, t, e, label in sorted(pts)] for name, pts in series.items()}
+        out.append(("time (s)", "relative RMSE in the mask", lines, f"{scene}, {material}"))
+    return out
+
+
 def run(args: argparse.Namespace) -> dict:
     import torch
 
@@ -531,13 +552,7 @@ def run(args: argparse.Namespace) -> dict:
               f"Total {time.perf_counter() - start:.0f} s.\n\n")
     markdown = header + "\n".join(table) + "\n\n" + "\n".join(checks) + "\n"
     out = Path(args.out)
-    series: dict[str, list] = {}
-    for r in rows:
-        if r["method"] != "check":
-            kind = r["method"].split()[0]
-            t = r.get("relight_s", r.get("time_s"))
-            series.setdefault(kind, []).append((t, r["rel_rmse"], r["method"].split()[1]))
-    plot_panels(out / "render.png", [("time (s): SG relight, MC/Mitsuba render", "relative RMSE in the mask", series)])
+    plot_panels(out / "render.png", plot_rows(rows), legend="all", labels=False, columns=4, corner="upper left")
     result = {"machine": m, "load_average": list(load), "size": args.size, "reference_spp": args.ref_spp, "rows": rows,
               "table": markdown}
     write_results(out, "render", result, markdown)
