@@ -28,7 +28,7 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
-from relight.inverse.transfer import PackedTransfer, SparseMatrix
+from relight.inverse.transfer import PackedTransfer, TransferMatrix
 
 CHUNK = 256  # points per quadrature chunk
 
@@ -102,14 +102,9 @@ def pack(surfaces, visibility: list[Tensor | None], alphas: list[float], n: int,
                 f = DEFAULT_SPECULAR.evaluate(nn, wi, wo, {"specular": torch.ones(1), "alpha": torch.tensor(float(a))})[..., 0]
                 rows[1 + m].append((weight * f).sum(-1))
         for k in range(terms):
-            dense = torch.cat(rows[k])
-            r, c = torch.nonzero(dense, as_tuple=True)
-            parts[k].append(SparseMatrix.from_triplets(r.int(), c.int(), dense[r, c], tuple(dense.shape)))
-    def stacked(mats):
-        return SparseMatrix.vstack([(m.matrix.crow_indices().long(), m.matrix.col_indices(), m.matrix.values())
-                                    for m in mats], J)
-
-    packed = PackedTransfer(stacked(parts[0]), [stacked(p) for p in parts[1:]])
+            parts[k].append(torch.cat(rows[k]) if rows[k] else torch.zeros(0, J))
+    packed = PackedTransfer(TransferMatrix.from_dense(torch.cat(parts[0])),
+                            [TransferMatrix.from_dense(torch.cat(p)) for p in parts[1:]])
     packed.report = {"points": packed.points, "lobes": J, "alphas": [float(a) for a in alphas], "basis": f"haar {n}x{n}",
                      "quadrature": sub * sub, "bytes": packed.nbytes(), "diffuse_nnz": packed.diffuse.nnz,
                      "specular_nnz": sum(m.nnz for m in packed.specular)}

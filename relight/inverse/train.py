@@ -45,7 +45,7 @@ from relight.errors import UserError
 from relight.files import atomic_output, atomic_write_text
 from relight.inverse import solve
 from relight.inverse.rundir import Materials, write_run
-from relight.inverse.transfer import PackedTransfer, SparseMatrix, pack
+from relight.inverse.transfer import PackedTransfer, TransferMatrix, pack
 from relight.lighting.fit import LUMINANCE
 
 log = logging.getLogger(__name__)
@@ -429,17 +429,12 @@ def _load_tensors(path: Path) -> tuple[dict[str, Tensor], dict]:
 def _save_transfer(path: Path, transfer: PackedTransfer, key: str) -> None:
     tensors = {}
     for name, m in [("diffuse", transfer.diffuse)] + [(f"specular{k}", s) for k, s in enumerate(transfer.specular)]:
-        for part, csr in (("m", m.matrix), ("t", m.transpose)):
-            tensors[f"{name}.{part}.crow"] = csr.crow_indices()
-            tensors[f"{name}.{part}.col"] = csr.col_indices()
-            tensors[f"{name}.{part}.val"] = csr.values()
+        tensors.update(m.tensors(name))
     _save_tensors(path, tensors, {"key": key, "specular": len(transfer.specular), "report": transfer.report,
                                   "shape": list(transfer.diffuse.shape)})
 
 
 def _load_transfer(path: Path, key: str) -> PackedTransfer | None:
-    import warnings
-
     if not path.is_file():
         return None
     try:
@@ -451,11 +446,7 @@ def _load_transfer(path: Path, key: str) -> PackedTransfer | None:
     P, J = meta["shape"]
 
     def matrix(name):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            m = torch.sparse_csr_tensor(tensors[f"{name}.m.crow"], tensors[f"{name}.m.col"], tensors[f"{name}.m.val"], (P, J))
-            t = torch.sparse_csr_tensor(tensors[f"{name}.t.crow"], tensors[f"{name}.t.col"], tensors[f"{name}.t.val"], (J, P))
-        return SparseMatrix(m, t)
+        return TransferMatrix.from_tensors(tensors, name, (P, J))
 
     return PackedTransfer(matrix("diffuse"), [matrix(f"specular{k}") for k in range(meta["specular"])], meta["report"])
 

@@ -1,5 +1,5 @@
 """Packed transfer: the renderer's lighting-independent responses of many shading points as
-sparse CSR matrices, so that one batched product relights every point.
+matrices, so that one product relights every point.
 
 For a lobe basis of size J and P points, `PackedTransfer` holds the diffuse matrix `D [P, J]`
 and one specular matrix `S_m [P, J]` per basis α (each the unit-amplitude, unit-albedo
@@ -8,9 +8,11 @@ so that under lobe amplitudes μ [J, 3]
 
     radiance = albedo ⊙ (D μ) + Σ_m w_m ⊙ (S_m μ).
 
-Each matrix keeps its transpose too (built once), so products with μ are differentiable in μ
-at the cost of a second product (`sparse_mm`): torch's own CSR backward transposes the matrix
-on every call. Indices are int32; float32 values. The same code runs on CPU and CUDA.
+Each `TransferMatrix` is dense float32 when more than a quarter of its entries survive the
+culling (the usual case for the diffuse term and broad lobes: 4 bytes an entry, a BLAS
+product), else CSR with int32 indices, float32 values and its CSR transpose (built once, so
+products are differentiable in μ at the cost of a second product; torch's own CSR backward
+transposes the matrix on every call). The same code runs on CPU and CUDA.
 """
 
 from __future__ import annotations
@@ -60,46 +62,95 @@ def _transpose(crow: Tensor, col: Tensor, values: Tensor, shape: tuple[int, int]
     return tcrow, rows[order], values[order]
 
 
+DENSE_FRACTION = 0.25  # above this fraction of non-zeros a matrix is stored dense
+
+
+def _parts_to_dense(parts: list[tuple[Tensor, Tensor, Tensor]], rows: int, columns: int) -> Tensor:
+    out = torch.zeros(rows, columns)
+    offset = 0
+    for crow, col, values in parts:
+        n = len(crow) - 1
+        r = torch.repeat_interleave(torch.arange(n), crow[1:] - crow[:-1]) + offset
+        out[r, col.long()] = values.float()
+        offset += n
+    return out
+
+
 @dataclass
-class SparseMatrix:
-    """A CSR matrix `[P, J]` with its transpose `[J, P]` (both CSR)."""
+class TransferMatrix:
+    """A transfer matrix `[P, J]`, stored as CSR with its CSR transpose `[J, P]`, or dense
+    float32 when more than `DENSE_FRACTION` of its entries are non-zero (4 bytes an entry
+    against 16 a stored non-zero with the transpose, and a BLAS product). Exactly one of
+    (`matrix`, `transpose`) and `dense` is set."""
 
-    matrix: Tensor
-    transpose: Tensor
+    matrix: Tensor | None = None
+    transpose: Tensor | None = None
+    dense: Tensor | None = None
 
     @classmethod
-    def from_csr(cls, crow: Tensor, col: Tensor, values: Tensor, shape: tuple[int, int]) -> SparseMatrix:
+    def from_csr(cls, crow: Tensor, col: Tensor, values: Tensor, shape: tuple[int, int]) -> TransferMatrix:
         """From CSR parts (rows' columns ascending, each entry once)."""
-        values = values.detach().float()
-        return cls(_csr(crow, col, values, shape), _csr(*_transpose(crow, col, values, shape), (shape[1], shape[0])))
+        return cls.vstack([(crow, col, values)], shape[1]) if shape[0] else cls(dense=torch.zeros(shape))
 
     @classmethod
-    def from_triplets(cls, rows: Tensor, cols: Tensor, values: Tensor, shape: tuple[int, int]) -> SparseMatrix:
-        """From triplets that hold each (row, col) at most once."""
+    def from_dense(cls, dense: Float[Tensor, "P J"]) -> TransferMatrix:
+        """From a dense matrix, kept dense unless at most `DENSE_FRACTION` of it is non-zero."""
+        dense = dense.detach().float()
+        dense = torch.where(dense.abs() >= torch.finfo(torch.float32).tiny, dense, torch.zeros(()))
+        if torch.count_nonzero(dense) > DENSE_FRACTION * dense.numel():
+            return cls(dense=dense.contiguous())
+        r, c = torch.nonzero(dense, as_tuple=True)
+        return cls.from_triplets(r.int(), c.int(), dense[r, c], tuple(dense.shape))
+
+    @classmethod
+    def from_triplets(cls, rows: Tensor, cols: Tensor, values: Tensor, shape: tuple[int, int]) -> TransferMatrix:
+        """From triplets (repeated (row, col) pairs are summed)."""
         return cls.from_csr(*_sorted_csr(rows, cols, values, shape), shape)
 
     @classmethod
-    def vstack(cls, parts: list[tuple[Tensor, Tensor, Tensor]], columns: int) -> SparseMatrix:
+    def vstack(cls, parts: list[tuple[Tensor, Tensor, Tensor]], columns: int) -> TransferMatrix:
         """The matrix whose rows are those of the CSR parts `(crow, col, values)` in order."""
+        rows = sum(len(p[0]) - 1 for p in parts)
+        nnz = sum(int(p[0][-1]) for p in parts)
+        if rows and nnz > DENSE_FRACTION * rows * columns:
+            return cls(dense=_parts_to_dense(parts, rows, columns))
         crows, offset = [torch.zeros(1, dtype=torch.long)], 0
         for crow, _, _ in parts:
-            crows.append(crow[1:] + offset)
+            crows.append(crow[1:].long() + offset)
             offset += int(crow[-1])
         crow = torch.cat(crows)
-        col = torch.cat([p[1] for p in parts]) if parts else torch.zeros(0, dtype=torch.int32)
-        values = torch.cat([p[2] for p in parts]) if parts else torch.zeros(0)
-        return cls.from_csr(crow, col, values, (len(crow) - 1, columns))
+        col = torch.cat([p[1].int() for p in parts]) if parts else torch.zeros(0, dtype=torch.int32)
+        values = torch.cat([p[2].detach().float() for p in parts]) if parts else torch.zeros(0)
+        shape = (len(crow) - 1, columns)
+        return cls(_csr(crow, col, values, shape), _csr(*_transpose(crow, col, values, shape), (shape[1], shape[0])))
 
     @property
     def shape(self) -> tuple[int, int]:
-        return tuple(self.matrix.shape)
+        return tuple((self.dense if self.dense is not None else self.matrix).shape)
 
     @property
     def nnz(self) -> int:
+        """Stored non-zeros (all entries of a dense matrix that are not 0)."""
+        if self.dense is not None:
+            return int(torch.count_nonzero(self.dense))
         return int(self.matrix.values().numel())
+
+    def parts(self) -> tuple[Tensor, Tensor, Tensor]:
+        """CSR parts (crow int64, col int32, values float32) of the matrix."""
+        if self.dense is not None:
+            r, c = torch.nonzero(self.dense, as_tuple=True)
+            return _sorted_csr(r.int(), c.int(), self.dense[r, c], self.shape)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return self.matrix.crow_indices().long(), self.matrix.col_indices().int(), self.matrix.values()
+
+    def to_dense(self) -> Float[Tensor, "P J"]:
+        return self.dense if self.dense is not None else self.matrix.to_dense()
 
     def rows(self, index: Tensor) -> Float[Tensor, "N J"]:
         """Dense rows `index [N]` (for the lighting step's subsample)."""
+        if self.dense is not None:
+            return self.dense[index]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             crow = self.matrix.crow_indices().long()
@@ -112,14 +163,44 @@ class SparseMatrix:
                 self.matrix.values()[flat]
             return out
 
+    def mm(self, x: Float[Tensor, "J C"]) -> Float[Tensor, "P C"]:
+        """`matrix @ x`, differentiable in x (float32)."""
+        if self.dense is not None:
+            return self.dense @ x.float()
+        return _SparseMM.apply(self, x.float())
+
     def nbytes(self) -> int:
+        if self.dense is not None:
+            return self.dense.numel() * self.dense.element_size()
         return sum(t.numel() * t.element_size() for m in (self.matrix, self.transpose)
                    for t in (m.crow_indices(), m.col_indices(), m.values()))
+
+    def tensors(self, prefix: str) -> dict[str, Tensor]:
+        """The storage as named tensors (for a safetensors cache); `from_tensors` reads them."""
+        if self.dense is not None:
+            return {f"{prefix}.dense": self.dense}
+        out = {}
+        for part, csr in (("m", self.matrix), ("t", self.transpose)):
+            out[f"{prefix}.{part}.crow"] = csr.crow_indices()
+            out[f"{prefix}.{part}.col"] = csr.col_indices()
+            out[f"{prefix}.{part}.val"] = csr.values()
+        return out
+
+    @classmethod
+    def from_tensors(cls, tensors: dict[str, Tensor], prefix: str, shape: tuple[int, int]) -> TransferMatrix:
+        if f"{prefix}.dense" in tensors:
+            return cls(dense=tensors[f"{prefix}.dense"])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            m = torch.sparse_csr_tensor(tensors[f"{prefix}.m.crow"], tensors[f"{prefix}.m.col"], tensors[f"{prefix}.m.val"], shape)
+            t = torch.sparse_csr_tensor(tensors[f"{prefix}.t.crow"], tensors[f"{prefix}.t.col"], tensors[f"{prefix}.t.val"],
+                                        (shape[1], shape[0]))
+        return cls(m, t)
 
 
 class _SparseMM(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, matrix: SparseMatrix, x: Tensor) -> Tensor:
+    def forward(ctx, matrix: TransferMatrix, x: Tensor) -> Tensor:
         ctx.matrix = matrix
         return matrix.matrix @ x
 
@@ -128,17 +209,12 @@ class _SparseMM(torch.autograd.Function):
         return None, ctx.matrix.transpose @ grad
 
 
-def sparse_mm(matrix: SparseMatrix, x: Float[Tensor, "J C"]) -> Float[Tensor, "P C"]:
-    """`matrix @ x`, differentiable in x (float32)."""
-    return _SparseMM.apply(matrix, x.float())
-
-
 @dataclass
 class PackedTransfer:
     """`diffuse` D [P, J] and `specular` [S_m [P, J] per basis α] (module notes)."""
 
-    diffuse: SparseMatrix
-    specular: list[SparseMatrix]
+    diffuse: TransferMatrix
+    specular: list[TransferMatrix]
     report: dict = field(default_factory=dict)
 
     @property
@@ -151,8 +227,8 @@ class PackedTransfer:
 
     def responses(self, mu: Float[Tensor, "J 3"]) -> tuple[Float[Tensor, "P 3"], Float[Tensor, "M P 3"]]:
         """D μ and S_m μ: the diffuse irradiance/π and each basis lobe's reflected radiance."""
-        d = sparse_mm(self.diffuse, mu)
-        s = torch.stack([sparse_mm(m, mu) for m in self.specular]) if self.specular else d.new_zeros(0, *d.shape)
+        d = self.diffuse.mm(mu)
+        s = torch.stack([m.mm(mu) for m in self.specular]) if self.specular else d.new_zeros(0, *d.shape)
         return d, s
 
     def radiance(self, mu: Tensor, albedo: Float[Tensor, "P 3"], weights: Float[Tensor, "P M"]) -> Float[Tensor, "P 3"]:
@@ -170,15 +246,18 @@ class PackedTransfer:
         if other.points != self.points or len(other.specular) != len(self.specular):
             raise ValueError("append: transfers of different points or basis α")
 
-        def hstack(a: SparseMatrix, b: SparseMatrix) -> SparseMatrix:
+        def hstack(a: TransferMatrix, b: TransferMatrix) -> TransferMatrix:
+            if a.dense is not None:
+                extra = b.dense if b.dense is not None else b.matrix.to_dense()
+                return TransferMatrix(dense=torch.cat([a.dense, extra.float()], 1))
             rows, cols, vals = [], [], []
             for m, offset in ((a, 0), (b, a.shape[1])):
-                crow = m.matrix.crow_indices().long()
+                crow, col, values = m.parts()
                 rows.append(torch.repeat_interleave(torch.arange(m.shape[0], dtype=torch.int32), crow[1:] - crow[:-1]))
-                cols.append(m.matrix.col_indices().int() + offset)
-                vals.append(m.matrix.values())
-            return SparseMatrix.from_triplets(torch.cat(rows), torch.cat(cols), torch.cat(vals),
-                                              (a.shape[0], a.shape[1] + b.shape[1]))
+                cols.append(col + offset)
+                vals.append(values)
+            return TransferMatrix.from_triplets(torch.cat(rows), torch.cat(cols), torch.cat(vals),
+                                                (a.shape[0], a.shape[1] + b.shape[1]))
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -257,7 +336,7 @@ def pack(
         if progress is not None:
             progress(i)
 
-    packed = PackedTransfer(SparseMatrix.vstack(diffuse, J), [SparseMatrix.vstack(p, J) for p in specular])
+    packed = PackedTransfer(TransferMatrix.vstack(diffuse, J), [TransferMatrix.vstack(p, J) for p in specular])
     packed.report = {"points": offset, "lobes": J, "alphas": [float(a) for a in alphas], "precompute_s": seconds,
                      "bytes": packed.nbytes(), "diffuse_nnz": packed.diffuse.nnz,
                      "specular_nnz": sum(m.nnz for m in packed.specular)}

@@ -9,7 +9,8 @@ import scipy.optimize
 import torch
 
 from relight.inverse import solve
-from relight.inverse.transfer import SparseMatrix, pack, sparse_mm
+from relight.inverse import transfer as transfer_module
+from relight.inverse.transfer import TransferMatrix, pack
 from relight.render import shading
 
 
@@ -30,7 +31,7 @@ def _lobes(J: int, seed: int = 1):
     return xi, lam, mu
 
 
-def test_pack_equals_shading_relight():
+def test_pack_equals_shading_relight(storage):
     s = _surface(300)
     xi, lam, mu = _lobes(40)
     reference = shading.relight(shading.precompute(s, xi, lam), mu)
@@ -39,7 +40,7 @@ def test_pack_equals_shading_relight():
     assert torch.allclose(ours, reference, rtol=1e-5, atol=1e-6 * float(reference.abs().max()))
 
 
-def test_pack_stacks_surfaces_and_append_adds_columns():
+def test_pack_stacks_surfaces_and_append_adds_columns(storage):
     a, b = _surface(50, 2), _surface(70, 3)
     xi, lam, mu = _lobes(20)
     whole = pack([a, b], xi, lam, [0.3])
@@ -50,33 +51,45 @@ def test_pack_stacks_surfaces_and_append_adds_columns():
     assert torch.allclose(left.radiance(mu, albedo, spec), whole.radiance(mu, albedo, spec), rtol=1e-6, atol=1e-7)
 
 
-def test_sparse_mm_gradient_matches_dense():
+@pytest.fixture(params=["csr", "dense"])
+def storage(request, monkeypatch):
+    """Both storages of a TransferMatrix: CSR for any density, or dense for any."""
+    monkeypatch.setattr(transfer_module, "DENSE_FRACTION", 1.0 if request.param == "csr" else 0.0)
+    return request.param
+
+
+def test_product_gradient_and_rows_match_dense(storage):
     g = torch.Generator().manual_seed(0)
     dense = torch.rand(60, 15, generator=g) * (torch.rand(60, 15, generator=g) < 0.3)
     rows, cols = torch.nonzero(dense, as_tuple=True)
-    m = SparseMatrix.from_triplets(rows, cols, dense[rows, cols], (60, 15))
+    m = TransferMatrix.from_triplets(rows, cols, dense[rows, cols], (60, 15))
+    assert (m.dense is not None) == (storage == "dense")
     x = torch.rand(15, 3, generator=g, requires_grad=True)
     weight = torch.rand(60, 3, generator=g)
-    (sparse_mm(m, x) * weight).sum().backward()
+    (m.mm(x) * weight).sum().backward()
     assert torch.allclose(x.grad, dense.T @ weight, rtol=1e-5)
     assert torch.allclose(m.rows(torch.tensor([3, 7, 59])), dense[[3, 7, 59]])
+    assert m.nnz == int((dense != 0).sum())
+    restored = TransferMatrix.from_tensors(m.tensors("x"), "x", (60, 15))
+    assert torch.equal(restored.to_dense(), m.to_dense())
 
 
-def test_sparse_matrix_sums_repeats_flushes_subnormals_and_transposes():
+def test_matrix_sums_repeats_flushes_subnormals_and_stacks(storage):
     g = torch.Generator().manual_seed(1)
     rows = torch.randint(0, 40, (500,), generator=g)
     cols = torch.randint(0, 17, (500,), generator=g)
     values = torch.rand(500, generator=g)
     values[:20] = 1e-40  # subnormal in float32: left out
     dense = torch.zeros(40, 17, dtype=torch.float64).index_put_((rows[20:], cols[20:]), values[20:].double(), accumulate=True)
-    m = SparseMatrix.from_triplets(rows, cols, values, (40, 17))
-    assert torch.allclose(m.matrix.to_dense().double(), dense, rtol=1e-6)
-    assert torch.allclose(m.transpose.to_dense().double(), dense.T, rtol=1e-6)
+    m = TransferMatrix.from_triplets(rows, cols, values, (40, 17))
+    assert torch.allclose(m.to_dense().double(), dense, rtol=1e-6)
+    if storage == "csr":
+        assert torch.allclose(m.transpose.to_dense().double(), dense.T, rtol=1e-6)
     assert m.nnz == int((dense != 0).sum())
-    parts = (m.matrix.crow_indices().long(), m.matrix.col_indices(), m.matrix.values())
-    stacked = SparseMatrix.vstack([parts, parts], 17)
-    assert torch.allclose(stacked.matrix.to_dense().double(), torch.cat([dense, dense]), rtol=1e-6)
-    assert torch.allclose(stacked.transpose.to_dense().double(), torch.cat([dense, dense]).T, rtol=1e-6)
+    stacked = TransferMatrix.vstack([m.parts(), m.parts()], 17)
+    assert torch.allclose(stacked.to_dense().double(), torch.cat([dense, dense]), rtol=1e-6)
+    wide = TransferMatrix.from_dense(torch.cat([dense, dense], 1).float())
+    assert torch.allclose(wide.to_dense().double(), torch.cat([dense, dense], 1), rtol=1e-6)
 
 
 def test_box_qp_matches_scipy_nnls_and_respects_bounds():
@@ -116,7 +129,7 @@ def _linear_problem(seed: int = 0, texels: int = 40, per_texel: int = 12, lobes:
 
     def sparse(x):
         rows, cols = torch.nonzero(x > 0, as_tuple=True)
-        return SparseMatrix.from_triplets(rows, cols, x[rows, cols], tuple(x.shape))
+        return TransferMatrix.from_triplets(rows, cols, x[rows, cols], tuple(x.shape))
 
     transfer = PackedTransfer(sparse(D), [sparse(s) for s in S])
     mu = torch.rand(lobes, 3, generator=g) + 0.2
