@@ -79,7 +79,7 @@ def write(run: Path, summary: dict, views, obs, transfer, state, config, max_vie
         f"({summary['observed_texels']} observed), {summary['lobes']} light lobes "
         f"({summary['light_lobes_nonzero']} non-zero), basis α {list(config.material.alphas)}",
         f"- final loss {summary['loss']:.5g}, training PSNR {summary['train_psnr']:.2f} dB after {summary['steps']} steps",
-        f"- stages: {stages}",
+        f"- stages: {stages}; peak memory (RSS) {summary['peak_rss_gib']:.2f} GiB",
         f"- transfer: {summary['transfer'].get('diffuse_nnz', 0)} diffuse and {summary['transfer'].get('specular_nnz', 0)} "
         f"specular non-zeros, {summary['transfer'].get('bytes', 0) / 2**20:.1f} MiB, "
         f"precompute {summary['transfer'].get('precompute_s', 0):.1f} s",

@@ -659,6 +659,13 @@ class Trainer:
         return s
 
 
+def _peak_rss_gib() -> float:
+    """Peak resident memory of this process so far (GiB; Linux reports KiB)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
 def _fill_unobserved(albedo: Tensor, weights: Tensor, observed: np.ndarray, position: np.ndarray) -> tuple[Tensor, Tensor]:
     from scipy.spatial import cKDTree
 
@@ -868,7 +875,8 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
         "run": str(run), "steps": state.step, "loss": final["loss"], "train_psnr": final["train_psnr"],
         "terms": {k: v for k, v in final.items() if k not in ("loss", "train_psnr")},
         "time_s": round(state.elapsed + sum(v for k, v in stages.items() if k in ("alternation", "refine")), 3),
-        "wall_s": round(time.perf_counter() - wall, 3), "stages_s": stages, "views": len(views),
+        "wall_s": round(time.perf_counter() - wall, 3), "peak_rss_gib": round(_peak_rss_gib(), 2),
+        "stages_s": stages, "views": len(views),
         "pixels": len(obs.rgb), "texels": T, "observed_texels": int(observed.sum()), "lobes": len(lam),
         "light_lobes_nonzero": int(keep.sum()), "transfer": transfer.report, "notes": notes,
     }
