@@ -9,6 +9,9 @@ The run's object is rendered from that pose under the recovered and the new ligh
 edges: the footage's own detail survives), `--mode replace` writes the render at the frame's
 exposure. LDR footage is sRGB-decoded, relit in linear and encoded back; EXR frames stay
 linear. A frame that does not register is passed through unchanged and reported.
+`--light-video` (a folder of HDR maps or a video) gives each frame its own light: the maps
+are fitted by fit-light's warm-started sequence fit (`relight.lighting.video`, resumable in the
+work folder) and frame k is relit under light k, looping when the light video is shorter.
 
 Resumable: results go to `.<OUT name>.work/` beside OUT, frame by frame; running the same
 command after an interruption skips the frames already done.
@@ -26,7 +29,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("run", metavar="RUN", help="run directory (relight train)")
     parser.add_argument("--input", required=True, help="video file or folder of frames")
-    parser.add_argument("--light", required=True, help="new light: HDR map (.hdr/.exr, fitted on the fly) or light.json")
+    light = parser.add_mutually_exclusive_group(required=True)
+    light.add_argument("--light", help="new light: HDR map (.hdr/.exr, fitted on the fly) or light.json")
+    light.add_argument("--light-video", help="new light per frame: a folder of HDR maps or a video (fit-light's warm-started "
+                                             "sequence fit; frame k of the footage under light frame k, looping)")
     parser.add_argument("--out", required=True, help="OUT.mp4 (H.264), or a folder for PNG (LDR) / EXR frames")
     parser.add_argument("--cameras", default=None, help="COLMAP model with the frames' poses (skips registration)")
     parser.add_argument("--mode", default="ratio", help="ratio or replace (default: %(default)s)")
@@ -50,8 +56,8 @@ def run(args: argparse.Namespace) -> dict:
     from relight.footage.shade import Options
 
     options = Options(args.mode, args.background, args.floor, args.max_ratio, args.edge, args.quality)
-    job = Job(args.run, args.input, args.light, args.out, args.cameras, options, args.workers, args.ray,
-              args.smooth, args.min_inliers, keep_work=args.keep_work)
+    job = Job(args.run, args.input, args.light or args.light_video, args.out, args.cameras, options, args.workers,
+              args.ray, args.smooth, args.min_inliers, keep_work=args.keep_work, light_video=args.light_video is not None)
     return footage(job)
 
 

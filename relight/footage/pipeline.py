@@ -70,6 +70,7 @@ class Job:
     refine_rounds: int = 1
     keep_work: bool = False
     progress: bool = True
+    light_video: bool = False  # `light` is a sequence (folder of maps or a video): one light per frame
 
 
 class _Progress:
@@ -102,11 +103,34 @@ def _job_key(job: Job, run_root: Path, source: fio.Source) -> dict:
     digest = hashlib.sha256(json.dumps([_file_id(p) for p in inputs]).encode()).hexdigest()
     return {
         "run": _file_id(run_root / "materials" / "materials.safetensors"),
-        "input": digest, "light": _file_id(Path(job.light)),
+        "input": digest, "light": _light_id(job),
         "cameras": None if job.cameras is None else str(Path(job.cameras).resolve()),
         "options": asdict(job.options), "smooth_sigma": job.smooth_sigma, "min_inliers": job.min_inliers,
         "reference_size": job.reference_size, "refine_rounds": job.refine_rounds,
     }
+
+
+def _light_id(job: Job) -> dict | str:
+    path = Path(job.light)
+    if job.light_video and path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.is_file())
+        return hashlib.sha256(json.dumps([_file_id(p) for p in files]).encode()).hexdigest()
+    return _file_id(path)
+
+
+def load_light_video(path: str, work: Path) -> tuple[list, list[np.ndarray]]:
+    """(lights, their lat-long maps [He, We, 3]) of a light video: fit-light's warm-started
+    sequence fit (`relight.lighting.video`, resumable in the work folder); each map is the
+    fitted light rendered (what the background shows with `--background env`)."""
+    from relight.inverse.rundir import ENV_SIZE
+    from relight.lighting import fit, video
+
+    out = work / "lights.jsonl"
+    video.fit_sequence(path, out, levels=FIT_LEVELS)
+    lights = [fit.from_dict(json.loads(line), str(out)) for line in out.read_text().splitlines() if line.strip()]
+    if not lights:
+        raise UserError(f"{path}: the light video has no frames")
+    return lights, [fit.render(light, *ENV_SIZE).numpy().astype(np.float32) for light in lights]
 
 
 def load_light(path: str):
@@ -144,7 +168,12 @@ def check(job: Job) -> None:
         raise UserError(f"{out}: expected an .mp4 file or a folder for frames")
     if out.suffix.lower() != ".mp4" and out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise UserError(f"{out}: exists and is not an empty folder (remove it first)")
-    if not Path(job.light).is_file():
+    if job.light_video:
+        from relight.lighting import video
+
+        if not (Path(job.light).is_dir() or Path(job.light).is_file()) or not video.is_sequence(job.light):
+            raise UserError(f"{job.light}: not a light video (a folder of HDR maps or a video file)")
+    elif not Path(job.light).is_file():
         raise UserError(f"{job.light}: no such light file")
 
 
@@ -247,11 +276,12 @@ def register_all(run, source: fio.Source, work: Path, job: Job) -> list[Pose]:
 
 @dataclass
 class Context:
-    """What every worker needs: the run, the new light and its map, the options, LDR or not."""
+    """What every worker needs: the run, the new lights and their maps (one, or one per frame
+    of a light video: frame k takes light k mod their count), the options, LDR or not."""
 
     run: object
-    light: object
-    env: np.ndarray
+    lights: list
+    envs: list[np.ndarray]
     options: Options
     ldr: bool
 
@@ -265,9 +295,10 @@ def relight_frame(ctx: Context, k: int, image: np.ndarray, camera) -> dict:
     from relight.inverse.relighting import render_run
 
     torch.set_num_threads(1)
-    rendered = render_run(ctx.run, [camera], [ctx.run.light, ctx.light], quality=ctx.options.quality)[0]
+    light, env = ctx.lights[k % len(ctx.lights)], ctx.envs[k % len(ctx.envs)]
+    rendered = render_run(ctx.run, [camera], [ctx.run.light, light], quality=ctx.options.quality)[0]
     old, new = rendered.images
-    env_view = shade.background_env(ctx.env, camera) if ctx.options.background == "env" else None
+    env_view = shade.background_env(env, camera) if ctx.options.background == "env" else None
     r = shade.combine(image, old, new, rendered.alpha > 0, ctx.ldr, ctx.options, env_view)
     out = fio.srgb_encode(r.image) if ctx.ldr else r.image
     return {"frame": k, "out": out, "coverage": r.coverage.astype(np.uint8), "exposure": np.float64(r.k)}
@@ -420,8 +451,13 @@ def footage(job: Job) -> dict:
     from relight.files import atomic_write_text
 
     atomic_write_text(work / "job.json", json.dumps(key, indent=1))
-    light, env = load_light(job.light)
-    times = {}
+    t0 = time.perf_counter()
+    if job.light_video:
+        lights, envs = load_light_video(job.light, work)
+    else:
+        light, env = load_light(job.light)
+        lights, envs = [light], [env]
+    times = {"light_s": time.perf_counter() - t0}
 
     t0 = time.perf_counter()
     if job.cameras is not None:
@@ -438,7 +474,7 @@ def footage(job: Job) -> dict:
     cameras = [Camera(name, w, h, K, p.R, p.t) if p.ok else None for name, p, K in zip(source.names, poses, Ks)]
 
     t0 = time.perf_counter()
-    ctx = Context(run, light, env, job.options, source.ldr)
+    ctx = Context(run, lights, envs, job.options, source.ldr)
     # finished frames only: NNNNN.npz (a kill may leave an atomic write's hidden temporary)
     done = {int(p.stem) for p in (work / "frames").glob("*.npz") if p.stem.isdigit()}
     todo = [k for k in range(len(source.names)) if k not in done]
@@ -488,6 +524,7 @@ def footage(job: Job) -> dict:
         "fps_input": float(source.fps),
         "ldr": source.ldr,
         "mode": job.options.mode,
+        "lights": len(lights),
         "background": job.options.background,
         "workers": job.workers,
         "ray": job.ray,

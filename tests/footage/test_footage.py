@@ -196,3 +196,44 @@ def test_mp4_audio_is_copied(tiny_footage, tmp_path):
             return [bytes(p) for p in c.demux(c.streams.audio[0]) if p.size]
 
     assert audio_packets(out) == audio_packets(clip) and len(audio_packets(clip)) > 5
+
+
+def test_light_video_relights_each_frame_under_its_light(tiny_footage, tmp_path, capsys):
+    """A light video of two maps (the new light's map, then twice it): frame k is relit under
+    the sequence's light k mod 2 — equal to a single-light run with that light (replace mode,
+    linear EXR frames), and the odd frames twice as bright as the even ones."""
+    from relight.lighting import envmap, fit
+
+    f = tiny_footage
+    base = fit.render(fit.load(f.new_light), 32, 64).numpy().astype(np.float32)
+    maps = tmp_path / "lights"
+    envmap.write(maps / "000.exr", base)
+    envmap.write(maps / "001.exr", 2 * base)
+    video = tmp_path / "video"
+    common = ["--input", f.exr_frames, "--cameras", f.cameras, "--mode", "replace", "--json"]
+    assert _cli(f.run, "--light-video", maps, "--out", video, "--keep-work", *common) == 0
+    assert json.loads(capsys.readouterr().out)["lights"] == 2
+    fitted = (tmp_path / ".video.work" / "lights.jsonl").read_text().splitlines()
+    singles = []
+    for i, line in enumerate(fitted):
+        fit.save(tmp_path / f"light{i}.json", fit.from_dict(json.loads(line), "lights.jsonl"))
+        singles.append(tmp_path / f"single{i}")
+        assert _cli(f.run, "--light", tmp_path / f"light{i}.json", "--out", singles[i], *common) == 0
+        capsys.readouterr()
+    ratios = []
+    for k in range(6):
+        a = envmap.read_image(singles[k % 2] / f"{k:05d}.exr")
+        b = envmap.read_image(video / f"{k:05d}.exr")
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
+        if k % 2:
+            even = envmap.read_image(singles[0] / f"{k:05d}.exr")
+            inside = f.masks[k] & (even.max(-1) > 0)
+            ratios.append(float(np.median(b[inside] / even[inside])))
+    assert np.allclose(ratios, 2.0, rtol=0.01), ratios
+
+
+def test_light_video_that_is_not_a_sequence_is_a_clear_error(tiny_footage, tmp_path, capsys):
+    f = tiny_footage
+    assert _cli(f.run, "--input", f.exr_frames, "--cameras", f.cameras, "--light-video", f.new_light,
+                "--out", tmp_path / "o") == 2
+    assert "not a light video" in capsys.readouterr().err
