@@ -8,7 +8,9 @@ Rows per capture:
 - trivial: albedo from the images under a constant white light (the light fixed, one
   alternation round), no specular;
 - ours: the default config's alternation (no refinement);
-- ours + refinement: the same followed by the joint Adam refinement;
+- ours + refinement: ours continued (`train --resume` from its last checkpoint, so the
+  alternation is not run twice) by the default config's joint Adam refinement; its time is
+  the whole run's;
 - haar 1024: ours with the light on the Haar basis (`light.basis: haar`, 32 × 32 cells) instead
   of the SRBF one — the thesis's wavelet comparison in the same optimiser.
 Every row is relit under the capture's test maps (fitted with `fit-light`'s defaults) for its
@@ -26,7 +28,9 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--captures", nargs="+", required=True, help="capture folders made by tools/make_capture.py")
+    parser.add_argument("--captures", nargs="+", default=[], help="capture folders made by tools/make_capture.py")
+    parser.add_argument("--merge", nargs="+", default=[], metavar="INVERSE_JSON",
+                        help="write one table from the rows of earlier results files (e.g. captures run apart)")
     parser.add_argument("--work", default="runs/bench_inverse", help="run directories (default: %(default)s)")
     parser.add_argument("--image-scale", type=float, default=0.5, help="training and scoring scale (default: %(default)s)")
     parser.add_argument("--set", dest="overrides", nargs="*", default=[], help="train config overrides for our rows")
@@ -83,6 +87,32 @@ def _score(run_dir: Path, truth, lights: dict) -> dict:
     return out
 
 
+def _copy_run(src: Path, dst: Path) -> None:
+    """A copy of run directory `src` at `dst` (links kept as links, so a shared cache stays shared)."""
+    import shutil
+
+    if dst.exists():
+        shutil.rmtree(dst) if not dst.is_symlink() else dst.unlink()
+    shutil.copytree(src, dst, symlinks=True)
+
+
+def _merged(paths: list[str]) -> tuple[list[dict], list[str]]:
+    """Rows and a header line per results file of earlier runs."""
+    from relight.errors import UserError
+    from relight.files import read_json
+    from relight.report import machine_line
+
+    rows, lines = [], []
+    for path in paths:
+        data = read_json(Path(path), "bench inverse results")
+        if "rows" not in data or "machine" not in data:
+            raise UserError(f"{path}: not a bench inverse results file (no rows)")
+        rows += data["rows"]
+        names = sorted({r["capture"] for r in data["rows"]})
+        lines.append(f"- {', '.join(names)}: " + machine_line(data["machine"], data.get("load")) + ".")
+    return rows, lines
+
+
 def run(args: argparse.Namespace) -> dict:
     import torch
 
@@ -98,8 +128,10 @@ def run(args: argparse.Namespace) -> dict:
     from relight.lighting import envmap, fit
 
     torch.set_num_threads(1)
+    if bool(args.captures) == bool(args.merge):
+        raise UserError("bench inverse: give --captures (run them) or --merge (earlier results), not both")
     work = Path(args.work)
-    rows = []
+    rows, parts = _merged(args.merge) if args.merge else ([], [])
     for capture in map(Path, args.captures):
         info_path = capture / "truth" / "truth.json"
         if not info_path.is_file():
@@ -134,7 +166,14 @@ def run(args: argparse.Namespace) -> dict:
         }
         for row, overrides in configs.items():
             run_dir = work / name / row.replace(" + ", "_").replace(" ", "_")
-            summary = train(capture, run_dir, cfg.load(TrainConfig, None, overrides), force=True)
+            config = cfg.load(TrainConfig, None, overrides)
+            if row == "ours + refinement":
+                # continue ours: its checkpoints and caches, this row's config
+                _copy_run(work / name / "ours", run_dir)
+                cfg.save(config, run_dir / "config.yaml")
+                summary = train(capture, run_dir, config, resume=True)
+            else:
+                summary = train(capture, run_dir, config, force=True)
             rows.append({"capture": name, "row": row, "train_s": summary["time_s"], "wall_s": summary["wall_s"],
                          "train_psnr": summary["train_psnr"], **_score(run_dir, truth, maps)})
             print(f"  {row} {rows[-1]}", file=sys.stderr, flush=True)
@@ -144,13 +183,23 @@ def run(args: argparse.Namespace) -> dict:
     for r in rows:
         table.append(f"| {r['capture']} | {r['row']} | {r['train_s']:.1f} | {r['psnr_h']:.2f} | {r['psnr_l']:.2f} | "
                      f"{r['ssim']:.3f} | {r['psnr_h_masked']:.2f} | {r['albedo_psnr']:.2f} |")
+    # the targets are means over objects (and their test maps): relit PSNR-H against the oracle, albedo PSNR
+    means = ["| row | captures | mean relit PSNR-H | below the oracle | mean albedo PSNR |", "|---|---|---|---|---|"]
+    oracle = {r["capture"]: r["psnr_h"] for r in rows if r["row"] == "oracle"}
+    for name in dict.fromkeys(r["row"] for r in rows):
+        picked = [r for r in rows if r["row"] == name and r["capture"] in oracle]
+        if picked:
+            gap = sum(oracle[r["capture"]] - r["psnr_h"] for r in picked) / len(picked)
+            means.append(f"| {name} | {len(picked)} | {sum(r['psnr_h'] for r in picked) / len(picked):.2f} | {gap:.2f} | "
+                         f"{sum(r['albedo_psnr'] for r in picked) / len(picked):.2f} |")
     load = [round(x, 2) for x in os.getloadavg()]
     markdown = "\n".join([
         "# bench inverse", "",
-        machine_line(m, load) + ".",
+        *(["Merged from runs made apart:", *parts, ""] if parts else [machine_line(m, load) + "."]),
         f"Captures: Mitsuba 3 renders (tools/make_capture.py); trained and scored at {args.image_scale} × their size, "
         f"{args.test_views} held-out views × the capture's test maps. Scores per Stanford-ORB (relight.inverse.metrics).",
         "", *table, "",
+        "Means over the captures (targets: within 1.5 dB of the oracle, albedo ≥ 30 dB):", "", *means, "",
         "![PSNR-H against training time](inverse.png)", "",
     ])
     out = Path(getattr(args, "out", "experiments/results"))

@@ -149,3 +149,24 @@ def test_bad_input_is_one_line_exit_2(tiny_capture, tmp_path, capsys):
                  "--out", str(tmp_path / "e")]) == 2
     err = capsys.readouterr().err
     assert "no such run directory" in err and err.count("\n") == 1
+
+
+@pytest.mark.slow
+def test_refinement_continues_a_finished_alternation(tiny_capture, tmp_path):
+    """What `bench inverse` does for "ours + refinement": a run trained without refinement,
+    copied, given a config with refinement steps and resumed, runs only the refinement — and
+    ends where one uninterrupted run with that config ends."""
+    from relight import config as cfg
+    from relight.bench.inverse import _copy_run
+    from relight.inverse.train import TrainConfig, train
+
+    capture, *_ = tiny_capture
+    base = ["iterations=2", "checkpoint_every=1"]
+    train(capture, tmp_path / "ours", cfg.load(TrainConfig, None, base + ["refine.steps=0"]))
+    _copy_run(tmp_path / "ours", tmp_path / "refined")
+    config = cfg.load(TrainConfig, None, base + ["refine.steps=5"])
+    cfg.save(config, tmp_path / "refined" / "config.yaml")
+    continued = train(capture, tmp_path / "refined", config, resume=True)
+    whole = train(capture, tmp_path / "whole", config)
+    assert continued["steps"] == whole["steps"] == 7
+    assert continued["loss"] == pytest.approx(whole["loss"], rel=1e-3)
