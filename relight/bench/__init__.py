@@ -22,6 +22,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "inverse": ("relight.bench.inverse", "inverse rendering on Mitsuba captures: relit/albedo PSNR vs time, oracle and baseline"),
     "export": ("relight.bench.export", "ONNX relighter: onnxruntime frame time vs error (rank, fp16) vs torch"),
     "footage": ("relight.bench.footage", "relight footage on a synthetic H.264 clip: registration, relit PSNR-H, flicker, frames/s"),
+    "reliability": ("relight.bench.reliability", "every command over a corpus of bad input, and a full disk: clean errors, bytes lost"),
 }
 
 

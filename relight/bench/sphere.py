@@ -133,6 +133,11 @@ def run(args: argparse.Namespace) -> dict:
     if args.compile:  # fused kernels: what the extra operations of the stable forms cost
         methods.update({f"{name}, compiled": (torch.compile(fn), is_log) for name, (fn, is_log) in methods.items()})
     torch.manual_seed(0)
+    from relight.errors import UserError
+
+    for flag, value in (("--batch", args.batch), ("--repeats", args.repeats)):
+        if value < 1:
+            raise UserError(f"{flag}: must be ≥ 1, got {value}")
     xis, lams, mus = _random_batch(args.batch)
     flat = [t for triple in zip(xis, lams, mus) for t in triple]
     log_flat = [t if i % 3 != 2 else t.log() for i, t in enumerate(flat)]

@@ -50,7 +50,10 @@ def run(args: argparse.Namespace) -> dict:
     from relight.errors import UserError
     from relight.export import onnx_export
 
+    from relight.files import check_folder
+
     size = onnx_export.parse_env_size(args.env_size)
+    check_folder(args.out)
     if not Path(args.run_dir).is_dir():
         raise UserError(f"{args.run_dir}: no such run directory")
     return onnx_export.export(args.run_dir, args.cameras, args.out, size, args.rank, args.fp16, args.levels,

@@ -253,8 +253,9 @@ def export(run_root: str, sparse: str, out: str, env_size: tuple[int, int] = (64
     spec = graph.GraphSpec(he, we, height, width, P.float().numpy() if rank is None or clusters else None, weights, fp16,
                            doc="relight relighter: env [He,We,3] linear lat-long, rotation [3,3] -> rgba [V,H,W,4]",
                            metadata=meta)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    from relight.files import make_dir
+
+    out = make_dir(out)
     model_path = out / "relighter.onnx"
     t = time.perf_counter()
     saved = graph.save(graph.build(spec), model_path)

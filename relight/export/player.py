@@ -169,6 +169,9 @@ def play(model: str, out: str, env: str | None = None, env_video: str | None = N
     video = out_path.suffix.lower() == ".mp4"
     if out_path.suffix and not video:
         raise UserError(f"{out}: expected an .mp4 file or a folder for frames")
+    from relight.files import check_folder
+
+    check_folder(out_path.parent if video else out_path)
     source = env_frames(env, env_video, frames, rotate)
     first = next(source, None)
     if first is None:

@@ -139,6 +139,8 @@ def check(job: Job) -> None:
         raise UserError(f"--edge: must be a positive number of pixels, got {o.edge}")
     if not (job.smooth_sigma >= 0 and math.isfinite(job.smooth_sigma)):
         raise UserError(f"--smooth: must be ≥ 0 frames, got {job.smooth_sigma}")
+    if job.min_inliers < 1:
+        raise UserError(f"--min-inliers: must be ≥ 1, got {job.min_inliers}")
     out = Path(job.out)
     if out.suffix.lower() in fio.VIDEO_SUFFIXES and out.suffix.lower() != ".mp4":
         raise UserError(f"{out}: expected an .mp4 file or a folder for frames")
@@ -411,6 +413,9 @@ def footage(job: Job) -> dict:
     out = Path(job.out)
     work = out.with_name(f".{out.name}.work")
     key = _job_key(job, run.root, source)
+    # the inputs read whole are checked before the work folder is made: a bad one leaves nothing
+    light, env = load_light(job.light)
+    model_poses = poses_from_model(job.cameras, source) if job.cameras is not None else None
     if work.is_dir():
         held = json.loads((work / "job.json").read_text()) if (work / "job.json").is_file() else None
         if held != key:
@@ -420,12 +425,11 @@ def footage(job: Job) -> dict:
     from relight.files import atomic_write_text
 
     atomic_write_text(work / "job.json", json.dumps(key, indent=1))
-    light, env = load_light(job.light)
     times = {}
 
     t0 = time.perf_counter()
-    if job.cameras is not None:
-        poses, Ks = poses_from_model(job.cameras, source)
+    if model_poses is not None:
+        poses, Ks = model_poses
         raw = poses
         how = "cameras"
     else:

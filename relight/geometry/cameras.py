@@ -84,6 +84,16 @@ def read_colmap(sparse_dir: str | Path) -> list[Camera]:
                 f"{sparse_dir}: camera {image.camera_id} of {image.name} uses the distorted model "
                 f"{camera.model_name}; undistort the images first (expected {'/'.join(PINHOLE_MODELS)})"
             )
+        name = Path(image.name)
+        if not image.name or name.is_absolute() or ".." in name.parts:
+            # outputs are written as OUT/<image name>: a name may not leave OUT
+            raise UserError(f"{sparse_dir}: image name {image.name!r} is absolute or goes up with '..' "
+                            "(expected a name relative to the images folder)")
+        K = np.asarray(camera.calibration_matrix(), dtype=np.float64)
+        if camera.width < 1 or camera.height < 1 or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise UserError(f"{sparse_dir}: camera {image.camera_id} of {image.name} has size "
+                            f"{camera.width}×{camera.height} and focal lengths {K[0, 0]:g}, {K[1, 1]:g} "
+                            "(expected a positive size and focal lengths)")
         pose = image.cam_from_world()
         matrix = np.asarray(pose.matrix(), dtype=np.float64)
         cameras.append(
@@ -91,7 +101,7 @@ def read_colmap(sparse_dir: str | Path) -> list[Camera]:
                 name=image.name,
                 width=int(camera.width),
                 height=int(camera.height),
-                K=np.asarray(camera.calibration_matrix(), dtype=np.float64),
+                K=K,
                 R=matrix[:, :3].copy(),
                 t=matrix[:, 3].copy(),
             )

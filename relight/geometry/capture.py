@@ -45,7 +45,10 @@ def _image_size(path: Path) -> tuple[int, int]:
 
         height, width = envmap._read_exr(path).shape[:2]  # an image, not a map: no 2:1 check
         return width, height
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    from relight.files import native_output_held
+
+    with native_output_held():
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise UserError(f"{path}: cannot read image")
     return image.shape[1], image.shape[0]
@@ -92,7 +95,10 @@ def read_mask(capture: Capture, name: str, threshold: int = 0) -> np.ndarray:
     import cv2
 
     path = capture.mask_path(name)
-    mask = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    from relight.files import native_output_held
+
+    with native_output_held():
+        mask = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if mask is None:
         raise UserError(f"{path}: cannot read mask")
     if mask.shape[:2] != (capture.height, capture.width):

@@ -102,7 +102,11 @@ def reconstruct(capture: str | os.PathLike, out: str | os.PathLike, options: Rec
     if mesh_path is None and cap.mask_dir is None:
         raise UserError(f"{cap.root}: no mesh.{{ply,obj}} and no masks/: the CPU meshing path needs object masks (or give --mesh)")
 
-    out.parent.mkdir(parents=True, exist_ok=True)
+    from relight.files import make_dir
+
+    make_dir(out.parent)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: exists and is not a folder")
     work = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-"))
     try:
         result = _build(options, cap, mesh_path, work, stages)
@@ -214,7 +218,10 @@ def _build(options: ReconstructOptions, cap, mesh_path: Path | None, work: Path,
     masks = None
     if cap.sparse_dir is not None:
         stages.begin("sfm", f"using the capture's model {cap.sparse_dir}")
-        model = pycolmap.Reconstruction(str(cap.sparse_dir))
+        try:
+            model = pycolmap.Reconstruction(str(cap.sparse_dir))
+        except Exception as error:  # pycolmap raises ValueError/IndexError/RuntimeError alike
+            raise UserError(f"{cap.sparse_dir}: cannot read COLMAP model ({error})") from None
         stages.end(f"{model.num_reg_images()} registered, {model.num_points3D()} points")
     else:
         masks = capture_mod.read_masks(cap)

@@ -50,7 +50,10 @@ def run(args: argparse.Namespace) -> dict:
     from relight.intrinsic.optimise import IntrinsicConfig, decompose
     from relight.lighting import light as lights
 
+    from relight.files import check_folder
+
     config = configs.from_args(IntrinsicConfig, args)
+    check_folder(args.out)
     image = io.read_image(args.image, args.encoding)
     mask = io.read_mask(args.mask, image.shape[:2]) if args.mask else np.ones(image.shape[:2], bool)
     log.info("intrinsic: %s (%d×%d, %d object pixels)", args.image, image.shape[1], image.shape[0], int(mask.sum()))

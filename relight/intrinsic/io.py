@@ -29,7 +29,10 @@ def _read_raw(path: Path) -> np.ndarray:
         return _read_exr(path)
     import cv2
 
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    from relight.files import native_output_held
+
+    with native_output_held():
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise UserError(f"{path}: unreadable or truncated image")
     if image.ndim == 3:
@@ -92,8 +95,9 @@ def write_folder(out: str | os.PathLike, files: dict[str, object]) -> list[str]:
     """
     from relight.lighting import envmap
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    from relight.files import make_dir
+
+    out = make_dir(out)
     staging = Path(tempfile.mkdtemp(dir=out, prefix=".staging-"))
     try:
         for name, content in files.items():

@@ -32,8 +32,22 @@ def run(args: argparse.Namespace) -> dict:
     from relight import config
     from relight.inverse.train import TrainConfig, train
 
+    from pathlib import Path
+
+    from relight.errors import UserError
+
     cfg = config.from_args(TrainConfig, args)
-    return train(args.capture, args.out, cfg, scene=args.scene, resume=args.resume, force=args.force)
+    out = Path(args.out)
+    created = not out.exists()
+    try:
+        return train(args.capture, args.out, cfg, scene=args.scene, resume=args.resume, force=args.force)
+    except UserError:
+        # bad input found before the first checkpoint: leave no run directory behind
+        if created and out.is_dir() and not any((out / "checkpoints").glob("*.safetensors")):
+            import shutil
+
+            shutil.rmtree(out, ignore_errors=True)
+        raise
 
 
 def summarize(result: dict) -> str:

@@ -51,6 +51,9 @@ def run(args: argparse.Namespace) -> dict:
         raise UserError(f"--light: light names must differ (output folders), got {stems}")
     if set(stems) & set(aovs):
         raise UserError(f"--light: a light may not be named like an AOV ({sorted(set(stems) & set(aovs))})")
+    from relight.files import check_folder
+
+    check_folder(args.out)
     trained = Run.load(args.run)
     cameras = read_colmap(args.cameras)
     lights = [load_light(p)[0] for p in args.light]

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+from pathlib import Path
 
 log = logging.getLogger(__name__)
 
@@ -70,6 +71,8 @@ def run(args: argparse.Namespace) -> dict:
             refine=not args.no_refine, nonfinite=args.nonfinite, warm=not args.no_warm_start,
         )
     args.out = args.out or "light.json"
+    if args.preview and Path(args.preview).suffix.lower() not in envmap.HDR_SUFFIXES + envmap.LDR_SUFFIXES:
+        raise UserError(f"{args.preview}: unsupported preview type (use .exr, .hdr, .png, .jpg)")
     image = torch.from_numpy(envmap.read(args.input, nonfinite=args.nonfinite))
     light = fit.fit(image, levels=args.levels, peaks=args.peaks, refine=not args.no_refine)
     light.meta["source"] = str(args.input)

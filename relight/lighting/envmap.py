@@ -92,8 +92,11 @@ def linear_to_srgb(x: np.ndarray) -> np.ndarray:
 def _read_exr(path: Path) -> np.ndarray:
     import OpenEXR
 
+    from relight.files import native_output_held
+
     try:
-        channels = OpenEXR.File(str(path), separate_channels=True).channels()
+        with native_output_held():
+            channels = OpenEXR.File(str(path), separate_channels=True).channels()
     except Exception as error:  # the binding raises ValueError/RuntimeError/OSError alike
         raise UserError(f"{path}: unreadable OpenEXR file ({error})") from None
     if all(c in channels for c in "RGB"):
@@ -111,8 +114,11 @@ def _read_cv2(path: Path) -> np.ndarray:
     # OpenCV logs its own decoder errors on stderr; the UserError below is the one line we want.
     level = cv2.utils.logging.getLogLevel()
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    from relight.files import native_output_held
+
     try:
-        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        with native_output_held():  # libjpeg/libpng print past OpenCV's log level
+            image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     finally:
         cv2.utils.logging.setLogLevel(level)
     if image is None:

@@ -153,6 +153,10 @@ def from_dict(data: dict, name: str = "light") -> Light:
         raise UserError(f"{name}: lobes contain NaN/Inf")
     if bool((lam < 0).any()) or bool((amp < 0).any()):
         raise UserError(f"{name}: lobes need sharpness ≥ 0 and amplitudes ≥ 0")
+    if not len(lam):
+        raise UserError(f"{name}: the light has no lobes")
+    if bool((torch.linalg.vector_norm(axes, dim=-1) <= 1e-12).any()):
+        raise UserError(f"{name}: a lobe axis is zero (axes must be nonzero directions)")
     return Light(normalize(axes), lam, amp, dict(data.get("meta", {})))
 
 

@@ -23,6 +23,7 @@ a folder that has grown fits only the new frames.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -73,7 +74,10 @@ def frames(
 
     if not path.is_file():
         raise UserError(f"{path}: no such file")
-    capture = cv2.VideoCapture(str(path))
+    from relight.files import native_output_held
+
+    with native_output_held():  # FFmpeg prints its own decoder errors
+        capture = cv2.VideoCapture(str(path))
     try:
         if not capture.isOpened():
             raise UserError(f"{path}: unreadable video (OpenCV could not open it)")
@@ -83,7 +87,8 @@ def frames(
                 return
             index += 1
         while True:
-            ok, frame = capture.read()
+            with native_output_held():
+                ok, frame = capture.read()
             if not ok:
                 if index == 0:
                     raise UserError(f"{path}: video has no readable frame")
@@ -134,6 +139,7 @@ def fit_sequence(
     `warm=False` fits every frame cold (for comparison). Progress goes to the log (stderr).
     """
     out = Path(out)
+    made = [p for p in (out.parent, *out.parent.parents) if not p.exists()]  # innermost first
     partial = out.with_name(out.name + ".partial")
     done = _completed(partial, out)
     options = {"levels": levels, "peaks_mode": peaks, "refine": refine}
@@ -172,6 +178,9 @@ def fit_sequence(
     except UserError:
         if total == 0:  # a bad source: leave nothing behind
             partial.unlink()
+            for folder in made:
+                with contextlib.suppress(OSError):
+                    folder.rmdir()
         raise
     os.replace(partial, out)
     return {

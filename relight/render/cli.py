@@ -84,7 +84,10 @@ def _texture(path: str) -> np.ndarray:
 
     if not Path(path).is_file():
         raise UserError(f"{path}: no such texture file")
-    data = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    from relight.files import native_output_held
+
+    with native_output_held():
+        data = cv2.imread(path, cv2.IMREAD_UNCHANGED)
     if data is None or data.ndim not in (2, 3):
         raise UserError(f"{path}: cannot read texture image")
     if data.ndim == 2:
@@ -206,6 +209,9 @@ def run(args: argparse.Namespace) -> dict:
     stems = [Path(p).stem for p in args.light]
     if len(set(stems)) != len(stems):
         raise UserError(f"--light: light names must differ (output folders), got {stems}")
+    from relight.files import check_folder
+
+    check_folder(args.out)
     views = _Views(args, material)
     mesh, cameras = views.mesh, views.cameras
     t = time.perf_counter()
