@@ -3,7 +3,7 @@ files import each other, directly or through others. Every import counts: module
 inside functions, under `if TYPE_CHECKING`.
 
 Layers, low to high; a file may import its own layer or lower ones:
-  0  sphere, and the shared utilities (errors, files, colour, config, report)
+  0  sphere, and the shared utilities (errors, files, colour, config, report, memory)
   1  wavelets, brdf, lighting, geometry
   2  visibility
   3  render, intrinsic
@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "relight"
 
 LAYERS = {
-    "sphere": 0, "errors": 0, "files": 0, "colour": 0, "config": 0, "report": 0, "__init__": 0,
+    "sphere": 0, "errors": 0, "files": 0, "colour": 0, "config": 0, "report": 0, "memory": 0, "__init__": 0,
     "wavelets": 1, "brdf": 1, "lighting": 1, "geometry": 1,
     "visibility": 2,
     "render": 3, "intrinsic": 3,

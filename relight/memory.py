@@ -1,0 +1,143 @@
+"""What a job will need in memory, checked before it allocates.
+
+A job that does not fit should stop at once with a `UserError` naming the knob to turn, rather
+than run for minutes and be killed by the kernel. `train_estimate` sizes the inverse problem's
+large tensors from its dimensions (texels × lobes × views × pixels × basis α); `check_fits`
+compares an estimate with the memory available (`available_bytes`: MemAvailable, lowered by a
+cgroup limit, overridden by $RELIGHT_MEMORY_LIMIT) and raises when the estimate exceeds
+`fraction` of it.
+
+The estimates are upper bounds of the dominant terms, not of every allocation: the packed
+transfer is counted at full density (no culled lobe pairs), which the renderer's culling only
+lowers. They are meant to catch the order-of-magnitude misfit (the thesis's 5 × 960 × 540
+views with 1020 lobes), not to budget the last gigabyte.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from relight.errors import UserError
+
+FLOAT32 = 4
+CSR_ENTRY = 2 * (FLOAT32 + 4)  # value + int32 column index, kept with its transpose (inverse.transfer)
+PRECOMPUTE_TEMPORARIES = 6  # dense [P, J] float32 arrays alive at once in shading.precompute
+
+
+def healpix_lobes(levels: int) -> int:
+    """Lobes of the SRBF basis on HEALPix levels 0..levels−1: Σ 12·4^l = 4·(4^levels − 1)."""
+    return 4 * (4 ** levels - 1)
+
+
+@dataclass
+class Part:
+    name: str
+    bytes: int
+    formula: str  # how it scales, in the job's dimensions
+    knob: str  # what lowers it
+
+
+@dataclass
+class Estimate:
+    """The dominant allocations of a job (`parts`) and their sum."""
+
+    what: str
+    parts: list[Part] = field(default_factory=list)
+
+    @property
+    def total(self) -> int:
+        return sum(p.bytes for p in self.parts)
+
+    def largest(self) -> Part:
+        return max(self.parts, key=lambda p: p.bytes)
+
+
+def train_estimate(texels: int, lobes: int, views: int, pixels_per_view: int, alphas: int = 3,
+                   coverage: float = 1.0, density: float = 1.0) -> Estimate:
+    """The large tensors of `relight train` (relight.inverse): the per-texel visibility table
+    [texels, lobes] float32, the packed transfer of every observed pixel (a diffuse and one
+    specular CSR matrix per basis α, [pixels, lobes], with transposes), the precompute's dense
+    working set for one view and the observations.
+
+    `coverage`: fraction of each view's pixels on the object; `density`: fraction of
+    (pixel, lobe) pairs the renderer keeps (1 = none culled, the bound)."""
+    for name, value in (("texels", texels), ("lobes", lobes), ("views", views), ("pixels_per_view", pixels_per_view),
+                        ("alphas", alphas)):
+        if value < 0:
+            raise ValueError(f"{name} must be ≥ 0, got {value}")
+    observed = int(views * pixels_per_view * coverage)
+    per_view = int(pixels_per_view * coverage)
+    return Estimate("train", [
+        Part("visibility", texels * lobes * FLOAT32, "texels × lobes × 4 B",
+             "data.texture_resolution or light.levels"),
+        Part("transfer", int(observed * lobes * (1 + alphas) * CSR_ENTRY * density),
+             "views × pixels × lobes × (1 + α) × 16 B",
+             "light.levels, data.image_scale, data.max_views or material.alphas"),
+        Part("precompute", per_view * lobes * FLOAT32 * PRECOMPUTE_TEMPORARIES, "pixels of a view × lobes × 24 B",
+             "data.image_scale or light.levels"),
+        Part("observations", observed * 3 * FLOAT32 * 4, "views × pixels × 48 B", "data.image_scale or data.max_views"),
+    ])
+
+
+def _cgroup_limit() -> int | None:
+    for path in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            text = Path(path).read_text().strip()
+        except OSError:
+            continue
+        if text.isdigit() and int(text) < 1 << 60:
+            return int(text)
+    return None
+
+
+def parse_bytes(text: str, key: str = "RELIGHT_MEMORY_LIMIT") -> int:
+    """'8G', '512M', '1.5T', '1000000' → bytes (binary units); `UserError` naming `key`."""
+    units = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
+    t = text.strip().upper().removesuffix("B").removesuffix("I")
+    unit = t[-1:] if t[-1:] in units else ""
+    try:
+        value = float(t[: len(t) - len(unit)])
+    except ValueError:
+        value = -1.0
+    if not value > 0 or value != value:
+        raise UserError(f"{key}: expected a positive size such as 8G or 512M, got {text!r}")
+    return int(value * units[unit])
+
+
+def available_bytes() -> int:
+    """Memory this process can still use: $RELIGHT_MEMORY_LIMIT when set, else MemAvailable of
+    /proc/meminfo (physical pages × page size where there is none), capped by a cgroup limit."""
+    limit = os.environ.get("RELIGHT_MEMORY_LIMIT")
+    if limit:
+        return parse_bytes(limit)
+    available = None
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                available = int(line.split()[1]) * 1024
+                break
+    except OSError:
+        pass
+    if available is None:
+        available = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    cgroup = _cgroup_limit()
+    return min(available, cgroup) if cgroup else available
+
+
+def gib(n: float) -> str:
+    return f"{n / (1 << 30):.1f} GiB"
+
+
+def check_fits(estimate: Estimate, available: int | None = None, fraction: float = 0.8) -> None:
+    """`UserError` when `estimate` needs more than `fraction` of `available` bytes (default:
+    `available_bytes()`), naming the largest part, how it scales and the knob that lowers it."""
+    available = available_bytes() if available is None else available
+    if estimate.total <= fraction * available:
+        return
+    big = estimate.largest()
+    raise UserError(
+        f"{estimate.what}: needs about {gib(estimate.total)} of memory but {gib(available)} is available; "
+        f"most of it is the {big.name} ({gib(big.bytes)}, {big.formula}): lower {big.knob}"
+    )

@@ -1,0 +1,74 @@
+"""`relight.memory`: the estimate of a job's memory against what it allocates, and the clear
+error naming the knob when it will not fit."""
+
+from __future__ import annotations
+
+import pytest
+
+from relight import memory
+from relight.errors import UserError
+
+
+def test_healpix_lobes_match_the_basis():
+    from relight.lighting.light import level_lobes
+
+    for levels in range(1, 5):
+        assert memory.healpix_lobes(levels) == sum(len(level_lobes(level)[1]) for level in range(levels))
+    assert memory.healpix_lobes(4) == 1020
+
+
+def test_transfer_estimate_bounds_what_pack_allocates():
+    """The transfer term against the bytes of a real packed transfer (no culling at all: a
+    bound that holds; within a small factor of it with the renderer's culling)."""
+    import torch
+
+    from relight.inverse.transfer import pack
+    from relight.render import shading
+
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    points, lobes, alphas = 400, memory.healpix_lobes(2), [0.2, 0.5]
+    normals = torch.nn.functional.normalize(torch.randn(points, 3), dim=-1)
+    view = torch.nn.functional.normalize(normals + 0.3 * torch.randn(points, 3), dim=-1)
+    surface = shading.Surface(normals, view, torch.ones(points, 3), torch.zeros(points, 1), torch.full((points,), 0.3))
+    from relight.lighting.light import level_lobes
+
+    xi = torch.cat([level_lobes(level)[0] for level in range(2)]).float()
+    lam = torch.cat([level_lobes(level)[1] for level in range(2)]).float()
+    packed = pack([surface], xi, lam, alphas)
+    nbytes = 0
+    for m in [packed.diffuse, *packed.specular]:
+        for t in (m.matrix, m.transpose):
+            nbytes += sum(x.numel() * x.element_size() for x in (t.values(), t.col_indices(), t.crow_indices()))
+    estimate = memory.train_estimate(texels=0, lobes=lobes, views=1, pixels_per_view=points, alphas=len(alphas))
+    transfer = next(p for p in estimate.parts if p.name == "transfer").bytes
+    assert nbytes <= transfer * 1.05  # crow indices aside, full density is the bound
+    assert nbytes >= transfer / 20  # and not a vacuous one
+
+
+def test_the_thesis_size_does_not_fit_a_small_machine_and_names_the_knob():
+    """5 views of 960 × 540 (a third of each on the object), 900k texels, 1020 lobes, 3 α."""
+    estimate = memory.train_estimate(texels=900_000, lobes=1020, views=5, pixels_per_view=960 * 540,
+                                     alphas=3, coverage=1 / 3)
+    assert estimate.total > 24 << 30
+    with pytest.raises(UserError, match=r"train: needs about .* GiB .*transfer.*lower light.levels"):
+        memory.check_fits(estimate, available=24 << 30)
+    memory.check_fits(memory.train_estimate(texels=32 * 32, lobes=84, views=8, pixels_per_view=40 * 40),
+                      available=24 << 30)  # the tests' tiny capture fits
+
+
+def test_the_largest_part_decides_the_knob():
+    estimate = memory.train_estimate(texels=4096 ** 2, lobes=1020, views=1, pixels_per_view=100)
+    with pytest.raises(UserError, match="visibility .*lower data.texture_resolution"):
+        memory.check_fits(estimate, available=8 << 30)
+
+
+def test_available_memory_and_its_override(monkeypatch):
+    monkeypatch.delenv("RELIGHT_MEMORY_LIMIT", raising=False)
+    assert 0 < memory.available_bytes() < 1 << 50
+    monkeypatch.setenv("RELIGHT_MEMORY_LIMIT", "2G")
+    assert memory.available_bytes() == 2 << 30
+    assert memory.parse_bytes("512MiB") == 512 << 20 and memory.parse_bytes("1000") == 1000
+    for bad in ("lots", "-1G", "0", "nanG"):
+        with pytest.raises(UserError, match="RELIGHT_MEMORY_LIMIT"):
+            memory.parse_bytes(bad)
