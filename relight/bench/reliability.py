@@ -1291,14 +1291,14 @@ for _name, _make in MODEL_FILES.items():
         return [str(path), "--env", str(kit.sky), "--out", str(d / "frames")], path.name
 
 
-@case("play", "model truncated", slow=True)
+@case("play", "model truncated")
 def _(kit, d):
     path = truncated(kit.model, d / "cut.onnx", 0.5)
     return [str(path), "--env", str(kit.sky), "--out", str(d / "frames")], "cut.onnx"
 
 
 for _name in ("zero-byte.exr", "text-named.png", "truncated.hdr", "nan-pixels.exr", "png-header-only", "missing-file"):
-    @case("play", f"--env {_name}", slow=True)
+    @case("play", f"--env {_name}")
     def _(kit, d, name=_name):
         path = MAPS[name](kit, d)
         return [*_play(kit, d, None, env=False), "--env", str(path)], path.name
@@ -1309,7 +1309,7 @@ for _name, _make in (("empty folder", lambda kit, d: (d / "vid").mkdir() or d / 
                      ("text mp4", lambda kit, d: text_file(d / "vid.mp4")),
                      ("truncated mp4", lambda kit, d: truncated(
                          mp4_file(d / "full.mp4", [np.full((8, 16, 3), 90, np.uint8)] * 4), d / "vid.mp4", 0.4))):
-    @case("play", f"--env-video {_name}", slow=True)
+    @case("play", f"--env-video {_name}")
     def _(kit, d, make=_make):
         path = make(kit, d)
         return [*_play(kit, d, None, env=False), "--env-video", str(path)], path.name
@@ -1317,17 +1317,17 @@ for _name, _make in (("empty folder", lambda kit, d: (d / "vid").mkdir() or d / 
 
 for _flag, _value in (("--frames", "0"), ("--fps", "0"), ("--rotate", "nan"), ("--exposure", "-1"),
                       ("--exposure", "bright"), ("--frame-format", "gif")):
-    @case("play", f"{_flag} {_value}", slow=True)
+    @case("play", f"{_flag} {_value}")
     def _(kit, d, flag=_flag, value=_value):
         return [*_play(kit, d), flag, value], flag
 
 
-@case("play", "--out with a video suffix other than .mp4", slow=True)
+@case("play", "--out with a video suffix other than .mp4")
 def _(kit, d):
     return [str(kit.model), "--env", str(kit.sky), "--out", str(d / "out.avi")], "out.avi"
 
 
-@case("play", "--out is a file", slow=True)
+@case("play", "--out is a file")
 def _(kit, d):
     text_file(d / "frames")
     return _play(kit, d), "frames"
@@ -1549,6 +1549,177 @@ FAULTS = [
 
 
 # ---------------------------------------------------------------------------------------------
+# faults: kill -9 at a random moment, then the same command again
+
+
+def _subprocess_env() -> dict:
+    root = Path(__file__).resolve().parents[2]
+    return {**os.environ, "PYTHONPATH": f"{root}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
+            "RELIGHT_THREADS": "1"}
+
+
+def kill_at_random(command: list[str], ready: str, window_s: float, seed: int,
+                   watch: Callable[[], None] | None = None) -> bool:
+    """Start `relight COMMAND` in a subprocess, wait for its stderr line containing `ready`, then
+    SIGKILL its process group at a moment drawn uniformly from the next `window_s` seconds
+    (`seed`). `watch()` runs every few milliseconds until then (it asserts what may be visible).
+    Returns whether the process was still running when killed."""
+    import random
+    import signal
+    import subprocess
+    import threading
+
+    process = subprocess.Popen([sys.executable, "-m", "relight.cli", *command], stdout=subprocess.DEVNULL,
+                               stderr=subprocess.PIPE, text=True, env=_subprocess_env(), start_new_session=True)
+    seen = threading.Event()
+
+    def read():
+        for line in process.stderr:
+            if ready in line:
+                seen.set()
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        if not seen.wait(120):
+            raise RuntimeError(f"relight {command[0]} never printed {ready!r}")
+        deadline = time.monotonic() + random.Random(seed).uniform(0.05, window_s)
+        while time.monotonic() < deadline and process.poll() is None:
+            if watch:
+                watch()
+            time.sleep(0.005)
+        killed = process.poll() is None
+        if killed:
+            os.killpg(process.pid, signal.SIGKILL)
+        process.wait(30)
+        return killed
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait(30)
+        reader.join(5)
+
+
+@dataclass
+class KillOutcome:
+    command: str
+    fault: str
+    killed: bool
+    seed: int
+    published_early: bool  # something appeared under the final name before the job was done
+    rerun_status: int | None
+    equal: bool  # the rerun's outputs equal an uninterrupted run's
+    stale: list[str] = field(default_factory=list)  # hidden temporaries the kill left
+
+    @property
+    def survived(self) -> bool:
+        return self.killed and not self.published_early and self.rerun_status == 0 and self.equal
+
+
+def sky_sequence(folder: Path, frames: int) -> Path:
+    """`frames` HDR maps of 32 × 64 with a sun moving in azimuth."""
+    from relight.render.scene import demo_sky
+
+    for k in range(frames):
+        image_file(folder / f"{k:03d}.exr", demo_sky(32, sun_azimuth_deg=20.0 * k, sun_radiance=50.0,
+                                                     sun_radius_deg=6.0))
+    return folder
+
+
+def _lobes(path: Path) -> list:
+    """The fitted lobes per frame of a lights.jsonl (the meta holds timings)."""
+    return [{k: v for k, v in json.loads(line).items() if k != "meta"} for line in path.read_text().splitlines()]
+
+
+def _scene_files(scene: Path) -> dict[str, bytes]:
+    """A scene folder's files, scene.json without its timings and paths."""
+    files = {}
+    for path in sorted(p for p in scene.rglob("*") if p.is_file()):
+        data = path.read_bytes()
+        if path.name == "scene.json":
+            info = {k: v for k, v in json.loads(data).items() if k not in ("time_s", "stage_times", "capture", "out")}
+            data = json.dumps(info, sort_keys=True).encode()
+        files[str(path.relative_to(scene))] = data
+    return files
+
+
+def _killed_and_rerun(name: str, argv: list[str], out: Path, moment: Callable[[int], tuple[str, float]], seed: int,
+                      complete: Callable[[Path], bool], same: Callable[[], bool]) -> KillOutcome:
+    """Kill `relight NAME ARGV` at `moment(seed)` = (stderr text to wait for, window in s), up
+    to three seeds until it dies before publishing `out`; then run it again in-process."""
+    from relight.cli import main
+
+    early = [False]
+
+    def watch():
+        if out.exists() and not complete(out):
+            early[0] = True
+
+    import shutil
+
+    killed, status, ready = False, None, ""
+    for attempt in range(3):  # a loaded machine may finish before the moment drawn
+        shutil.rmtree(out.parent, ignore_errors=True)
+        ready, window = moment(seed + attempt)
+        killed = kill_at_random([name, *argv], ready, window, seed + attempt, watch)
+        if killed and not (out.exists() and complete(out)):
+            seed += attempt
+            break  # killed before the job was done (not after it published, while exiting)
+        killed = False
+    early[0] = early[0] or (killed and out.exists())
+    stale = sorted(p.name for p in out.parent.iterdir()) if out.parent.exists() else []
+    fault = f"kill -9 after '{ready.strip()}'"
+    if not killed:
+        return KillOutcome(name, fault, killed, seed, early[0], None, False, stale)
+    with quiet_logging(), captured_output():
+        status = main([name, *argv])
+    after = sorted(p.name for p in out.parent.iterdir()) if out.parent.exists() else []
+    equal = status == 0 and same() and after == [out.name]  # the rerun leaves only its output
+    return KillOutcome(name, fault, killed, seed, early[0], status, equal, stale)
+
+
+def kill_fit_light_sequence(folder: Path, seed: int) -> KillOutcome:
+    """fit-light on a 6-frame sequence (3 levels), killed while it fits a random frame, then run again
+    (it resumes from lights.jsonl.partial); the lobes must equal an uninterrupted run's."""
+    from relight.cli import main
+
+    frames = sky_sequence(folder / "sky", 6)
+    import random
+
+    args = ["--levels", "3", "--peaks", "off"]
+    with quiet_logging(), captured_output():
+        assert main(["fit-light", str(frames), *args, "--out", str(folder / "full.jsonl")]) == 0
+    out = folder / "killed" / "lights.jsonl"
+    # the moment: a random frame's line on stderr (its record is written), then up to 0.15 s into the next
+    return _killed_and_rerun(
+        "fit-light", [str(frames), *args, "--out", str(out)], out,
+        lambda s: (f"frame {random.Random(s).randrange(0, 5)} ", 0.15),
+        seed, lambda path: len(path.read_text().splitlines()) == 6,
+        lambda: _lobes(out) == _lobes(folder / "full.jsonl"))
+
+
+def kill_reconstruct(kit: Kit, folder: Path, seed: int) -> KillOutcome:
+    """reconstruct of the kit's capture by its visual hull (mesh, cleaning, atlas, G-buffers),
+    killed at a random moment, then run again; the scene must equal an uninterrupted run's."""
+    from relight.cli import main
+
+    capture = kit.copy("capture", folder / "capture")
+    (capture / "mesh.ply").unlink()
+    import random
+
+    args = ["--resolution", "48", "--faces", "3000", "--texture", "32", "--gbuffer-scale", "1"]
+    with quiet_logging(), captured_output():
+        assert main(["reconstruct", str(capture), "--out", str(folder / "full"), *args]) == 0
+    out = folder / "killed" / "scene"
+    # the moment: the start or end line of a random stage on stderr, then up to 0.1 s later
+    stages = ["[sfm] done", "[mesh] visual", "[mesh] done", "[clean] done", "[atlas] xatlas", "[atlas] done",
+              "[gbuffers]"]
+    return _killed_and_rerun(
+        "reconstruct", [str(capture), "--out", str(out), *args], out, lambda s: (random.Random(s).choice(stages), 0.1),
+        seed, lambda path: (path / "scene.json").is_file(),
+        lambda: _scene_files(out) == _scene_files(folder / "full"))
+
+
+# ---------------------------------------------------------------------------------------------
 # the benchmark
 
 
@@ -1599,19 +1770,37 @@ def run(args: argparse.Namespace) -> dict:
                 outcomes.append(run_case(c, kit, scratch))
                 log.info("%s %s", "clean" if outcomes[-1].clean else "NOT CLEAN", c.id)
         faults = [] if args.no_faults else [run_fault(f, kit, scratch) for f in FAULTS if f.command in only]
+        seed = int.from_bytes(os.urandom(2), "little")
+        kills = []
+        if not args.no_faults and "fit-light" in only:
+            kills.append(kill_fit_light_sequence(scratch / "kill-fit-light", seed))
+        if not args.no_faults and "reconstruct" in only:
+            kills.append(kill_reconstruct(kit, scratch / "kill-reconstruct", seed))
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     rows = summary_rows(outcomes)
     failures = [{"case": f"{o.command}: {o.case}", "problems": o.problems} for o in outcomes if not o.clean]
+    def scrub(text):
+        return text.replace(str(scratch), "SCRATCH") if text else text
+
+    for f in failures:
+        f["problems"] = [scrub(p) for p in f["problems"]]
     fault_rows = [{"command": f.command, "fault": f.fault, "injected": f.injected, "survived": f.survived,
-                   "status": f.status, "message": f.lines[-1] if f.lines else f.crash, "bytes_lost": f.bytes_lost,
-                   "leftovers": f.leftovers} for f in faults]
+                   "status": f.status, "message": scrub(f.lines[-1] if f.lines else f.crash),
+                   "bytes_lost": f.bytes_lost, "leftovers": f.leftovers} for f in faults]
+    fault_rows += [{"command": k.command, "fault": k.fault, "injected": k.killed, "survived": k.survived,
+                    "status": k.rerun_status, "message": f"seed {k.seed}; rerun "
+                    f"{'equals' if k.equal else 'DIFFERS FROM'} an uninterrupted run"
+                    f"{'; PUBLISHED EARLY' if k.published_early else ''}"
+                    f"{'; the kill left ' + ', '.join(k.stale) + ' (gone after the rerun)' if k.stale else ''}",
+                    "bytes_lost": 0 if k.equal else None, "leftovers": k.stale} for k in kills]
     load_end = os.getloadavg()
     result = {
         "rows": rows, "failures": failures, "faults": fault_rows,
         "cases": len(outcomes), "clean": sum(o.clean for o in outcomes),
-        "faults_injected": sum(f.injected for f in faults), "faults_survived": sum(f.survived for f in faults),
-        "bytes_lost": sum(f.bytes_lost for f in faults),
+        "faults_injected": sum(f["injected"] for f in fault_rows),
+        "faults_survived": sum(f["survived"] for f in fault_rows),
+        "bytes_lost": sum(f["bytes_lost"] or 0 for f in fault_rows),
         "time_s": time.perf_counter() - start, "machine": machine(), "load_start": load_start, "load_end": load_end,
     }
     lines = ["# Reliability: bad input and faults", "",
@@ -1626,8 +1815,9 @@ def run(args: argparse.Namespace) -> dict:
     if failures:
         lines += ["", "Not clean:", ""] + [f"- {f['case']}: {'; '.join(f['problems'])}" for f in failures]
     if fault_rows:
-        lines += ["", "Faults: the atomic writer's n-th publish fails with ENOSPC after a successful run into the "
-                  "same output (the previous outputs).", "",
+        lines += ["", "Faults: a full disk — the atomic writer's n-th publish fails with ENOSPC after a successful "
+                  "run into the same output (the previous outputs, which must stay byte-identical) —, and kill -9 at a "
+                  "random moment of a subprocess, then the same command again.", "",
                   "| command | fault | injected | survived | bytes lost | message |", "|---|---|---|---|---:|---|"]
         lines += [f"| {f['command']} | {f['fault']} | {f['injected']} | {f['survived']} | {f['bytes_lost']} | "
                   f"{(f['message'] or '').replace('|', '/')[:140]} |" for f in fault_rows]

@@ -107,6 +107,8 @@ def reconstruct(capture: str | os.PathLike, out: str | os.PathLike, options: Rec
     make_dir(out.parent)
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: exists and is not a folder")
+    for stale in out.parent.glob(f".{out.name}.tmp-*"):  # the work folder of a killed run
+        shutil.rmtree(stale, ignore_errors=True)
     work = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-"))
     try:
         result = _build(options, cap, mesh_path, work, stages)
