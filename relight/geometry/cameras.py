@@ -84,7 +84,10 @@ def read_colmap(sparse_dir: str | Path) -> list[Camera]:
                 f"{sparse_dir}: camera {image.camera_id} of {image.name} uses the distorted model "
                 f"{camera.model_name}; undistort the images first (expected {'/'.join(PINHOLE_MODELS)})"
             )
-        name = Path(image.name)
+        try:
+            name = Path(image.name)
+        except UnicodeDecodeError:
+            raise UserError(f"{sparse_dir}: image {image.image_id} has a name that is not UTF-8 text") from None
         if not image.name or name.is_absolute() or ".." in name.parts:
             # outputs are written as OUT/<image name>: a name may not leave OUT
             raise UserError(f"{sparse_dir}: image name {image.name!r} is absolute or goes up with '..' "

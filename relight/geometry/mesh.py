@@ -32,6 +32,8 @@ def load_mesh(path: str | Path):
         loaded = trimesh.util.concatenate(geometry)
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise UserError(f"{path}: contains no triangles")
+    if loaded.vertices.ndim != 2 or loaded.vertices.shape[1] != 3 or loaded.faces.shape[1:] != (3,):
+        raise UserError(f"{path}: malformed mesh (vertices {loaded.vertices.shape}, faces {loaded.faces.shape})")
     if not np.isfinite(loaded.vertices).all():
         raise UserError(f"{path}: vertices contain NaN or Inf")
     loaded.remove_unreferenced_vertices()
