@@ -139,8 +139,13 @@ def native_output_held() -> Iterator[None]:
     try:
         for stream in streams:
             stream.flush()
-        saved = [os.dup(1), os.dup(2)]
-    except (OSError, ValueError):  # no usable descriptors: nothing to hold back
+        saved = [os.dup(1)]
+        saved.append(os.dup(2))
+    except (OSError, ValueError):  # no usable descriptors (a daemon, a closed stream): nothing to hold
+        for copy in locals().get("saved", []):
+            os.close(copy)
+        saved = None
+    if saved is None:
         yield
         return
     python = io.StringIO()

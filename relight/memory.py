@@ -15,6 +15,7 @@ views with 1020 lobes), not to budget the last gigabyte.
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -101,7 +102,7 @@ def parse_bytes(text: str, key: str = "RELIGHT_MEMORY_LIMIT") -> int:
         value = float(t[: len(t) - len(unit)])
     except ValueError:
         value = -1.0
-    if not value > 0 or value != value:
+    if not value > 0 or math.isinf(value):
         raise UserError(f"{key}: expected a positive size such as 8G or 512M, got {text!r}")
     return int(value * units[unit])
 

@@ -29,12 +29,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from relight import config
-    from relight.inverse.train import TrainConfig, train
-
     from pathlib import Path
 
+    from relight import config
     from relight.errors import UserError
+    from relight.inverse.train import TrainConfig, train
 
     cfg = config.from_args(TrainConfig, args)
     out = Path(args.out)

@@ -1,6 +1,6 @@
 """The image, mesh, light and camera readers over randomly mutated valid files (bit flips,
 truncations, insertions, duplicated spans; seeded): each either reads the file or raises the
-clear `UserError` — any other exception is a failure. Slow: a few hundred files per reader
+clear `UserError` — any other exception is a failure. Slow: 2000 files per reader
 (`-m slow`; RELIGHT_FUZZ_ITERATIONS sets how many)."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import pytest
 
 from relight.errors import UserError
 
-ITERATIONS = int(os.environ.get("RELIGHT_FUZZ_ITERATIONS", "300"))
+ITERATIONS = int(os.environ.get("RELIGHT_FUZZ_ITERATIONS", "2000"))
 
 
 def mutate(data: bytes, rng: random.Random) -> bytes:
