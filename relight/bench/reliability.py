@@ -1645,7 +1645,7 @@ def _scene_files(scene: Path) -> dict[str, bytes]:
 def _killed_and_rerun(name: str, argv: list[str], out: Path, moment: Callable[[int], tuple[str, float]], seed: int,
                       complete: Callable[[Path], bool], same: Callable[[], bool]) -> KillOutcome:
     """Kill `relight NAME ARGV` at `moment(seed)` = (stderr text to wait for, window in s), up
-    to three seeds until it dies before publishing `out`; then run it again in-process."""
+    to five seeds until it dies before publishing `out`; then run it again in-process."""
     from relight.cli import main
 
     early = [False]
@@ -1657,7 +1657,7 @@ def _killed_and_rerun(name: str, argv: list[str], out: Path, moment: Callable[[i
     import shutil
 
     killed, status, ready = False, None, ""
-    for attempt in range(3):  # a loaded machine may finish before the moment drawn
+    for attempt in range(5):  # a loaded machine may finish before the moment drawn
         shutil.rmtree(out.parent, ignore_errors=True)
         ready, window = moment(seed + attempt)
         killed = kill_at_random([name, *argv], ready, window, seed + attempt, watch)
@@ -1689,10 +1689,10 @@ def kill_fit_light_sequence(folder: Path, seed: int) -> KillOutcome:
     with quiet_logging(), captured_output():
         assert main(["fit-light", str(frames), *args, "--out", str(folder / "full.jsonl")]) == 0
     out = folder / "killed" / "lights.jsonl"
-    # the moment: a random frame's line on stderr (its record is written), then up to 0.15 s into the next
+    # the moment: a random frame's line on stderr (its record is written), then up to 0.1 s into the next
     return _killed_and_rerun(
         "fit-light", [str(frames), *args, "--out", str(out)], out,
-        lambda s: (f"frame {random.Random(s).randrange(0, 5)} ", 0.15),
+        lambda s: (f"frame {random.Random(s).randrange(0, 4)} ", 0.1),
         seed, lambda path: len(path.read_text().splitlines()) == 6,
         lambda: _lobes(out) == _lobes(folder / "full.jsonl"))
 
@@ -1711,8 +1711,8 @@ def kill_reconstruct(kit: Kit, folder: Path, seed: int) -> KillOutcome:
         assert main(["reconstruct", str(capture), "--out", str(folder / "full"), *args]) == 0
     out = folder / "killed" / "scene"
     # the moment: the start or end line of a random stage on stderr, then up to 0.1 s later
-    stages = ["[sfm] done", "[mesh] visual", "[mesh] done", "[clean] done", "[atlas] xatlas", "[atlas] done",
-              "[gbuffers]"]
+    # (not the last stages: G-buffers of two small views take less than the window)
+    stages = ["[sfm] done", "[mesh] visual", "[mesh] done", "[clean] done", "[atlas] xatlas"]
     return _killed_and_rerun(
         "reconstruct", [str(capture), "--out", str(out), *args], out, lambda s: (random.Random(s).choice(stages), 0.1),
         seed, lambda path: (path / "scene.json").is_file(),
