@@ -175,6 +175,12 @@ def fit_sequence(
                     "" if change is None else f", irradiance change {100 * change:.3f} %",
                 )
                 previous = light
+    except OSError as error:  # a full disk while appending: the frames done stay for a rerun
+        from relight.files import WRITE_ERRNOS
+
+        if error.errno not in WRITE_ERRNOS:
+            raise
+        raise UserError(f"{partial}: cannot write ({error.strerror}); {total} frames kept, run again to resume") from None
     except UserError:
         if total == 0:  # a bad source: leave nothing behind
             partial.unlink()
