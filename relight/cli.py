@@ -2,7 +2,8 @@
 
 Conventions (DESIGN.md): logs and progress go to stderr; a command that measures something
 accepts `--json` and then prints exactly one JSON object on stdout; user errors
-(`relight.errors.UserError`, bad arguments) print one line and exit with status 2.
+(`relight.errors.UserError`, bad arguments, and writes that fail for want of space or
+permission) print one line and exit with status 2.
 
 Threads and device are resolved here, once, for every command: `relight --threads N` (else
 $RELIGHT_THREADS, else 1) sets torch's intra-op threads and OMP_NUM_THREADS before the
@@ -158,6 +159,16 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"relight {top.command}: interrupted", file=sys.stderr)
         return 130
+    except OSError as error:
+        # a full disk, a read-only or forbidden place met by a write that is not atomic (a log
+        # appended to): the user's to fix, so one line too; other OSErrors stay tracebacks
+        from relight.files import WRITE_ERRNOS
+
+        if error.errno not in WRITE_ERRNOS:
+            raise
+        where = f"{error.filename}: " if error.filename else ""
+        print(f"relight {top.command}: error: {where}{error.strerror or error}", file=sys.stderr)
+        return 2
     if result is not None:
         if getattr(args, "json", False):
             print(json.dumps(result, allow_nan=False))

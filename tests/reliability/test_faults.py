@@ -78,3 +78,25 @@ def test_fit_light_sequence_under_a_real_file_size_limit(tmp_path):
     assert main(["fit-light", str(frames), *args, "--out", str(out)]) == 0
     assert main(["fit-light", str(frames), *args, "--out", str(tmp_path / "full.jsonl")]) == 0
     assert rel._lobes(out) == rel._lobes(tmp_path / "full.jsonl")
+
+
+def test_a_failed_write_anywhere_is_one_line(monkeypatch, capsys):
+    """A write outside the atomic writer (a log appended to) that meets a full disk: the CLI's
+    last resort prints one line naming the file; an OSError that is not about writing stays a
+    traceback (a bug to see)."""
+    import errno
+
+    def full(args):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), "run/metrics.jsonl")
+
+    monkeypatch.setattr("relight.render.cli.run", full)
+    assert main(["render", "--mesh", "m.obj", "--cameras", "c", "--light", "l.json", "--out", "o"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["relight render: error: run/metrics.jsonl: No space left on device"]
+
+    def refused(args):
+        raise ConnectionRefusedError(errno.ECONNREFUSED, "Connection refused")
+
+    monkeypatch.setattr("relight.render.cli.run", refused)
+    with pytest.raises(ConnectionRefusedError):
+        main(["render", "--mesh", "m.obj", "--cameras", "c", "--light", "l.json", "--out", "o"])
