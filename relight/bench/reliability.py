@@ -1719,6 +1719,41 @@ def kill_reconstruct(kit: Kit, folder: Path, seed: int) -> KillOutcome:
         lambda: _scene_files(out) == _scene_files(folder / "full"))
 
 
+def file_size_limit_fit_light_sequence(folder: Path, limit: int = 100_000) -> KillOutcome:
+    """A real write failure while a sequence is appended: fit-light in a subprocess under
+    RLIMIT_FSIZE (EFBIG, as a full disk fails an append; about two and a half frames fit),
+    then the same command without the limit. Survived when the limited run printed one clear
+    line with status 2, kept some frames, published nothing, and the rerun equals an
+    uninterrupted run. (`rerun_status` holds the limited run's status when it was not 2.)"""
+    import resource
+    import signal
+    import subprocess
+
+    from relight.cli import main
+
+    frames = sky_sequence(folder / "sky", 6)
+    args = ["--levels", "3", "--peaks", "off"]
+    out = folder / "limited" / "lights.jsonl"
+
+    def limited():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # the write then fails with EFBIG
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    done = subprocess.run([sys.executable, "-m", "relight.cli", "fit-light", str(frames), *args, "--out", str(out)],
+                          preexec_fn=limited, capture_output=True, text=True, env=_subprocess_env(), timeout=300)
+    errors = [line for line in done.stderr.splitlines() if "error" in line.lower() or "Traceback" in line]
+    partial = out.with_name(out.name + ".partial")
+    kept = len(partial.read_text().splitlines()) - 1 if partial.exists() else 0  # the last line is cut
+    clean = done.returncode == 2 and len(errors) == 1 and "File too large" in errors[0] and kept >= 1
+    published = out.exists()
+    with quiet_logging(), captured_output():
+        status = main(["fit-light", str(frames), *args, "--out", str(out)])
+        full = main(["fit-light", str(frames), *args, "--out", str(folder / "full.jsonl")])
+    equal = status == 0 and full == 0 and _lobes(out) == _lobes(folder / "full.jsonl")
+    return KillOutcome("fit-light", f"file-size limit {limit} B while appending a sequence ({kept} frames kept)",
+                       clean, 0, published, status if clean else done.returncode, equal)
+
+
 # ---------------------------------------------------------------------------------------------
 # the benchmark
 
@@ -1776,6 +1811,8 @@ def run(args: argparse.Namespace) -> dict:
             kills.append(kill_fit_light_sequence(scratch / "kill-fit-light", seed))
         if not args.no_faults and "reconstruct" in only:
             kills.append(kill_reconstruct(kit, scratch / "kill-reconstruct", seed))
+        if not args.no_faults and "fit-light" in only:
+            kills.append(file_size_limit_fit_light_sequence(scratch / "limit-fit-light"))
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     rows = summary_rows(outcomes)
@@ -1789,7 +1826,7 @@ def run(args: argparse.Namespace) -> dict:
                    "status": f.status, "message": scrub(f.lines[-1] if f.lines else f.crash),
                    "bytes_lost": f.bytes_lost, "leftovers": f.leftovers} for f in faults]
     fault_rows += [{"command": k.command, "fault": k.fault, "injected": k.killed, "survived": k.survived,
-                    "status": k.rerun_status, "message": f"seed {k.seed}; rerun "
+                    "status": k.rerun_status, "message": f"{f'seed {k.seed}; ' if k.seed else ''}rerun "
                     f"{'equals' if k.equal else 'DIFFERS FROM'} an uninterrupted run"
                     f"{'; PUBLISHED EARLY' if k.published_early else ''}"
                     f"{'; the kill left ' + ', '.join(k.stale) + ' (gone after the rerun)' if k.stale else ''}",

@@ -106,3 +106,17 @@ def test_the_judge_catches_what_it_should(kit):
         finally:
             render_cli.run = old
         assert not bad.clean and any(problem in p for p in bad.problems), bad.problems
+
+
+def test_names_with_spaces_and_non_ascii_work(kit, tmp_path):
+    """Valid inputs and outputs under names with spaces and non-ASCII letters are not bad input."""
+    from relight.cli import main
+
+    here = tmp_path / "été 2026 — données"
+    sky = kit.copy("sky", here / "ciel n°1.exr")
+    mesh = kit.copy("mesh", here / "maillage ü.obj")
+    cameras = kit.copy("cameras", here / "caméras")
+    assert main(["fit-light", str(sky), "--levels", "1", "--out", str(here / "sortie é" / "lumière.json")]) == 0
+    assert main(["render", "--mesh", str(mesh), "--cameras", str(cameras), "--light", str(here / "sortie é" / "lumière.json"),
+                 "--out", str(here / "rendus ñ"), "--quality", "draft"]) == 0
+    assert sorted(p.name for p in (here / "rendus ñ").iterdir()) == ["v00.exr", "v01.exr"]

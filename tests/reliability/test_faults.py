@@ -52,32 +52,12 @@ def test_reconstruct_survives_kill_9(kit, tmp_path):
 
 def test_fit_light_sequence_under_a_real_file_size_limit(tmp_path):
     """A real write failure (RLIMIT_FSIZE: EFBIG, as a full disk fails an append) while a
-    sequence is fitted: one clear line, exit 2, the frames done kept; a rerun without the limit
-    resumes and equals an uninterrupted run."""
-    import json
-    import resource
-    import signal
-    import subprocess
-    import sys
-
-    frames = rel.sky_sequence(tmp_path / "sky", 6)
-    args = ["--levels", "3", "--peaks", "off"]
-    out = tmp_path / "limited" / "lights.jsonl"
-
-    def limit():
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # the write then fails with EFBIG
-        resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, 100_000))  # about two and a half frames
-
-    done = subprocess.run([sys.executable, "-m", "relight.cli", "fit-light", str(frames), *args, "--out", str(out)],
-                          preexec_fn=limit, capture_output=True, text=True, env=rel._subprocess_env(), timeout=300)
-    errors = [line for line in done.stderr.splitlines() if "error" in line.lower() or "Traceback" in line]
-    assert done.returncode == 2 and len(errors) == 1 and "File too large" in errors[0], done.stderr[-2000:]
-    assert not out.exists()
-    kept = len([json.loads(line) for line in (out.parent / "lights.jsonl.partial").read_text().splitlines()[:-1]])
-    assert 1 <= kept < 6
-    assert main(["fit-light", str(frames), *args, "--out", str(out)]) == 0
-    assert main(["fit-light", str(frames), *args, "--out", str(tmp_path / "full.jsonl")]) == 0
-    assert rel._lobes(out) == rel._lobes(tmp_path / "full.jsonl")
+    sequence is fitted: one clear line, exit 2, some frames kept and nothing published; a rerun
+    without the limit resumes and equals an uninterrupted run."""
+    outcome = rel.file_size_limit_fit_light_sequence(tmp_path)
+    assert outcome.killed, f"the limited run was not one clear error (status {outcome.rerun_status})"
+    assert not outcome.published_early
+    assert outcome.rerun_status == 0 and outcome.equal, outcome
 
 
 def test_a_failed_write_anywhere_is_one_line(monkeypatch, capsys):
