@@ -50,6 +50,7 @@ def test_reconstruct_survives_kill_9(kit, tmp_path):
     assert outcome.rerun_status == 0 and outcome.equal, outcome
 
 
+@pytest.mark.slow  # three fits of a sequence and a subprocess; the bench runs it too
 def test_fit_light_sequence_under_a_real_file_size_limit(tmp_path):
     """A real write failure (RLIMIT_FSIZE: EFBIG, as a full disk fails an append) while a
     sequence is fitted: one clear line, exit 2, some frames kept and nothing published; a rerun
