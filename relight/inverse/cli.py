@@ -29,11 +29,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict:
+    from pathlib import Path
+
     from relight import config
+    from relight.errors import UserError
     from relight.inverse.train import TrainConfig, train
 
     cfg = config.from_args(TrainConfig, args)
-    return train(args.capture, args.out, cfg, scene=args.scene, resume=args.resume, force=args.force)
+    out = Path(args.out)
+    created = not out.exists()
+    try:
+        return train(args.capture, args.out, cfg, scene=args.scene, resume=args.resume, force=args.force)
+    except UserError:
+        # bad input found before the first checkpoint: leave no run directory behind
+        if created and out.is_dir() and not any((out / "checkpoints").glob("*.safetensors")):
+            import shutil
+
+            shutil.rmtree(out, ignore_errors=True)
+        raise
 
 
 def summarize(result: dict) -> str:
