@@ -59,8 +59,9 @@ def train_estimate(texels: int, lobes: int, views: int, pixels_per_view: int, al
                    coverage: float = 1.0, density: float = 1.0) -> Estimate:
     """The large tensors of `relight train` (relight.inverse): the per-texel visibility table
     [texels, lobes] float32, the packed transfer of every observed pixel (a diffuse and one
-    specular CSR matrix per basis α, [pixels, lobes], with transposes), the precompute's dense
-    working set for one view and the observations.
+    specular matrix per basis α, [pixels, lobes]: dense float32 above a quarter of non-zeros,
+    else CSR with its transpose, `relight.inverse.transfer.TransferMatrix`), the precompute's
+    dense working set for one view and the observations.
 
     `coverage`: fraction of each view's pixels on the object; `density`: fraction of
     (pixel, lobe) pairs the renderer keeps (1 = none culled, the bound)."""
@@ -73,8 +74,8 @@ def train_estimate(texels: int, lobes: int, views: int, pixels_per_view: int, al
     return Estimate("train", [
         Part("visibility", texels * lobes * FLOAT32, "texels × lobes × 4 B",
              "data.texture_resolution or light.levels"),
-        Part("transfer", int(observed * lobes * (1 + alphas) * CSR_ENTRY * density),
-             "views × pixels × lobes × (1 + α) × 16 B",
+        Part("transfer", int(observed * lobes * (1 + alphas) * min(FLOAT32, CSR_ENTRY * density)),
+             "views × pixels × lobes × (1 + α) × min(4 B, 16 B × density)",
              "light.levels, data.image_scale, data.max_views or material.alphas"),
         Part("precompute", per_view * lobes * FLOAT32 * PRECOMPUTE_TEMPORARIES, "pixels of a view × lobes × 24 B",
              "data.image_scale or light.levels"),

@@ -36,23 +36,20 @@ def test_transfer_estimate_bounds_what_pack_allocates():
     xi = torch.cat([level_lobes(level)[0] for level in range(2)]).float()
     lam = torch.cat([level_lobes(level)[1] for level in range(2)]).float()
     packed = pack([surface], xi, lam, alphas)
-    nbytes = 0
-    for m in [packed.diffuse, *packed.specular]:
-        for t in (m.matrix, m.transpose):
-            nbytes += sum(x.numel() * x.element_size() for x in (t.values(), t.col_indices(), t.crow_indices()))
+    nbytes = sum(m.nbytes() for m in [packed.diffuse, *packed.specular])
     estimate = memory.train_estimate(texels=0, lobes=lobes, views=1, pixels_per_view=points, alphas=len(alphas))
     transfer = next(p for p in estimate.parts if p.name == "transfer").bytes
-    assert nbytes <= transfer * 1.05  # crow indices aside, full density is the bound
+    assert nbytes <= transfer * 1.05  # crow indices aside, full density (stored dense) is the bound
     assert nbytes >= transfer / 20  # and not a vacuous one
 
 
-def test_the_thesis_size_does_not_fit_a_small_machine_and_names_the_knob():
+def test_the_thesis_size_does_not_fit_16_gib_and_names_the_knob():
     """5 views of 960 × 540 (a third of each on the object), 900k texels, 1020 lobes, 3 α."""
     estimate = memory.train_estimate(texels=900_000, lobes=1020, views=5, pixels_per_view=960 * 540,
                                      alphas=3, coverage=1 / 3)
-    assert estimate.total > 24 << 30
+    assert estimate.total > 16 << 30
     with pytest.raises(UserError, match=r"train: needs about .* GiB .*transfer.*lower light.levels"):
-        memory.check_fits(estimate, available=24 << 30)
+        memory.check_fits(estimate, available=16 << 30)
     memory.check_fits(memory.train_estimate(texels=32 * 32, lobes=84, views=8, pixels_per_view=40 * 40),
                       available=24 << 30)  # the tests' tiny capture fits
 
