@@ -28,6 +28,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="scene folder to create")
     parser.add_argument("--force", action="store_true", help="replace --out if it exists")
     parser.add_argument("--mesh", help="use this mesh (registered to the cameras) instead of building one")
+    parser.add_argument("--masks", choices=("auto", "given", "none"), default="auto",
+                        help="object masks: auto = the capture's masks/ if any, else made from the cameras and "
+                             "sparse points (GrabCut) and written to SCENE/masks/; given = masks/ required; "
+                             "none = ignore masks/ (then meshing needs --mesh) (default %(default)s)")
     g = parser.add_argument_group("structure from motion")
     g.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",
                    help="exhaustive for small photo sets, sequential for video frames (default %(default)s)")
@@ -64,7 +68,8 @@ def run(args: argparse.Namespace) -> dict:
 
 def summarize(result: dict) -> str:
     stages = ", ".join(f"{k} {v:.1f} s" for k, v in result["stage_times"].items())
-    return (f"{result['registered']}/{result['images']} images registered, {result['points']} points, "
+    made = f", {result['masks_made']} masks made" if result.get("masks_made") else ""
+    return (f"{result['registered']}/{result['images']} images registered{made}, {result['points']} points, "
             f"{result['faces']} faces, {result['texels']} texels "
             f"({100 * result['texel_utilization']:.1f} % of {result['texture_resolution']}²) -> {result['out']} "
             f"in {result['time_s']:.1f} s ({stages})")

@@ -39,6 +39,7 @@ class ReconstructOptions:
     """The knobs of `reconstruct` (the `relight reconstruct` options of the same names)."""
 
     mesh: Path | None = None  # use this mesh (registered to the cameras) instead of building one
+    masks: str = "auto"  # "auto" (masks/ when the capture has it, else made here), "given", "none"
     matcher: str = "exhaustive"  # "exhaustive" (photo sets) or "sequential" (video frames)
     max_image_size: int = 1200  # longer image side for SIFT features (cameras stay full size)
     max_features: int = 4096  # SIFT features per image
@@ -56,6 +57,8 @@ class ReconstructOptions:
         """UserError naming the first option out of range (as its command-line flag)."""
         from relight.errors import UserError
 
+        if self.masks not in ("auto", "given", "none"):
+            raise UserError(f"--masks: expected auto, given or none, got {self.masks!r}")
         if self.matcher not in ("exhaustive", "sequential"):
             raise UserError(f"--matcher: expected exhaustive or sequential, got {self.matcher!r}")
         if self.principal_point not in ("auto", "refine", "fixed"):
@@ -99,13 +102,16 @@ def reconstruct(capture: str | os.PathLike, out: str | os.PathLike, options: Rec
     stages.end(f"{len(cap.names)} images {cap.width}x{cap.height}, masks {'yes' if cap.mask_dir else 'no'}, "
                f"sparse {'given' if cap.sparse_dir else 'to compute'}, mesh {'given' if (options.mesh or cap.mesh_path) else 'to build'}")
     mesh_path = Path(options.mesh) if options.mesh else cap.mesh_path
-    if mesh_path is None and cap.mask_dir is None:
-        raise UserError(f"{cap.root}: no mesh.{{ply,obj}} and no masks/: the CPU meshing path needs object masks (or give --mesh)")
+    if options.masks == "given" and cap.mask_dir is None:
+        raise UserError(f"{cap.root / 'masks'}: no such folder (--masks given needs the capture's masks)")
+    if options.masks == "none" and cap.mask_dir is not None:
+        cap = dataclasses.replace(cap, mask_dir=None)
 
     out.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-"))
+    summary: dict = {}
     try:
-        result = _build(options, cap, mesh_path, work, stages)
+        result = _build(options, cap, mesh_path, work, stages, summary)
         result["time_s"] = round(stages.total, 3)
         result["stage_times"] = stages.times
         info = {**result, "capture": str(cap.root), "options": options.to_dict()}
@@ -114,6 +120,23 @@ def reconstruct(capture: str | os.PathLike, out: str | os.PathLike, options: Rec
         if out.exists():
             shutil.rmtree(out)
         work.rename(out)
+    except UserError as error:
+        if not (work / "sparse" / "images.txt").is_file():  # failed before the cameras: leave nothing
+            shutil.rmtree(work, ignore_errors=True)
+            raise
+        # The cameras came out: keep them (and any masks made) as an incomplete scene.
+        info = {**summary, "incomplete": f"{stages.current}: {error}", "stage_times": stages.times,
+                "capture": str(cap.root), "options": options.to_dict()}
+        for part in ("sfm", "mesh.ply", "gbuffers"):
+            path = work / part
+            shutil.rmtree(path, ignore_errors=True) if path.is_dir() else path.unlink(missing_ok=True)
+        atomic_write_text(work / "scene.json", json.dumps(info, indent=2) + "\n")
+        if out.exists():
+            shutil.rmtree(out)
+        work.rename(out)
+        made = " and the masks made (masks/)" if (out / "masks").is_dir() else ""
+        raise UserError(f"{stages.current} failed: {error}; the cameras ({summary.get('registered', '?')} "
+                        f"registered images){made} are in {out}") from None
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise
@@ -129,6 +152,11 @@ class Stages:
         self.start = time.perf_counter()
         self.times: dict[str, float] = {}
         self._stage, self._t0 = None, None
+
+    @property
+    def current(self) -> str | None:
+        """The stage begun last."""
+        return self._stage
 
     def begin(self, name: str, what: str) -> None:
         self._stage, self._t0 = name, time.perf_counter()
@@ -201,8 +229,10 @@ def register_mesh(mesh, points: np.ndarray, stages: Stages):
     return matrix
 
 
-def _build(options: ReconstructOptions, cap, mesh_path: Path | None, work: Path, stages: Stages) -> dict:
-    """The stages after the capture check, writing into `work`; returns the summary."""
+def _build(options: ReconstructOptions, cap, mesh_path: Path | None, work: Path, stages: Stages,
+           summary: dict) -> dict:
+    """The stages after the capture check, writing into `work`; returns the summary. `summary`
+    is filled as the stages go (what an incomplete scene.json records when a later stage fails)."""
     import pycolmap
 
     from relight.errors import UserError
@@ -214,12 +244,15 @@ def _build(options: ReconstructOptions, cap, mesh_path: Path | None, work: Path,
     masks = None
     if cap.sparse_dir is not None:
         stages.begin("sfm", f"using the capture's model {cap.sparse_dir}")
-        model = pycolmap.Reconstruction(str(cap.sparse_dir))
+        try:
+            model = pycolmap.Reconstruction(str(cap.sparse_dir))
+        except Exception as error:
+            raise UserError(f"{cap.sparse_dir}: cannot read COLMAP model ({error})") from None
         stages.end(f"{model.num_reg_images()} registered, {model.num_points3D()} points")
     else:
         masks = capture_mod.read_masks(cap)
         stages.begin("sfm", f"pycolmap on {len(cap.names)} images ({options.matcher} matching, "
-                            f"features at ≤ {options.max_image_size} px{', masked' if masks else ''})")
+                            f"features at ≤ {options.max_image_size} px{', masked' if masks else ', whole frames'})")
         model = sfm.reconstruct(
             cap.image_dir, cap.names, work / "sfm", masks=masks, matcher=options.matcher,
             max_image_size=options.max_image_size, max_features=options.max_features, threads=options.threads,
@@ -236,6 +269,30 @@ def _build(options: ReconstructOptions, cap, mesh_path: Path | None, work: Path,
     model.write_text(str(_mkdir(work / "sparse")))
     cameras = read_colmap(work / "sparse")
     points = np.array([p.xyz for p in model.points3D.values()]).reshape(-1, 3)
+    kept = {cam.name for cam in cameras}
+    summary.update({"images": len(cap.names), "registered": registered, "points": len(points),
+                    "frames_kept": len(kept), "frames_dropped": len(cap.names) - len(kept),
+                    "dropped": [name for name in cap.names if name not in kept],
+                    "sfm": "given" if cap.sparse_dir else "pycolmap",
+                    "reprojection_error_px": float(model.compute_mean_reprojection_error())})
+    summary.update({"masks": "given" if cap.mask_dir is not None else "none", "masks_made": 0})
+    made = None
+
+    if mesh_path is None and cap.mask_dir is None:
+        if options.masks == "none":
+            stages.begin("mesh", "no mesh to load and --masks none")
+            raise UserError(f"{cap.root}: no mesh.{{ply,obj}} (or --mesh) and --masks none: the visual hull needs masks")
+        from relight.geometry import masks as masks_mod
+
+        stages.begin("masks", f"object masks for {len(cameras)} views (GrabCut seeded by the sparse points)")
+        all_points, observations = masks_mod.observations_from_model(model)
+        made = masks_mod.make_masks(
+            cameras, all_points, observations, lambda name: masks_mod.read_image(cap.image_dir / name),
+            masks_mod.MaskOptions(threads=options.threads), progress=stages.note)
+        masks_mod.write_masks(made.masks, work / "masks")
+        masks = made.masks
+        summary.update({"masks": "auto", **made.stats})
+        stages.end(f"{len(masks)} masks, mean area {100 * made.stats['mask_area_mean']:.1f} % of the frame -> masks/")
 
     stages.begin("mesh", f"loading {mesh_path}" if mesh_path else
                  f"visual hull of {len(cameras)} masks at {options.resolution} voxels")
@@ -249,9 +306,14 @@ def _build(options: ReconstructOptions, cap, mesh_path: Path | None, work: Path,
             transform = None
         stages.end(f"{len(mesh.faces)} faces")
     else:
-        if masks is None:
+        if masks is None or any(cam.name not in masks for cam in cameras):
             masks = capture_mod.read_masks(cap, [cam.name for cam in cameras])
-        lo, hi = meshing.bounds_from_points(points, margin=0.25) if len(points) >= 10 else meshing.bounds_from_cameras(cameras)
+        if made is not None:  # the object's box, not the background's
+            lo, hi = made.object.centre - 1.5 * made.object.radius, made.object.centre + 1.5 * made.object.radius
+        elif len(points) >= 10:
+            lo, hi = meshing.bounds_from_points(points, margin=0.25)
+        else:
+            lo, hi = meshing.bounds_from_cameras(cameras)
         mesh = meshing.visual_hull(
             cameras, [masks[cam.name] for cam in cameras], lo, hi, resolution=options.resolution,
             tolerance=options.tolerance, min_views=max(options.tolerance + 1, math.ceil(options.min_views * len(cameras))),
@@ -298,15 +360,13 @@ def _build(options: ReconstructOptions, cap, mesh_path: Path | None, work: Path,
         stages.end()
 
     result = {
-        "images": len(cap.names), "registered": registered, "points": len(points),
+        **summary, "points": len(points),
         "faces": len(atlas_mesh.faces), "vertices": len(atlas_mesh.vertices),
         "texels": atlas_stats["texels"], "texel_utilization": atlas_stats["utilization"],
         "texture_resolution": options.texture, "charts": atlas_stats["charts"],
         "watertight": bool(mesh.is_watertight), "gbuffer_views": views,
         "gbuffer_scale": options.gbuffer_scale,
-        "sfm": "given" if cap.sparse_dir else "pycolmap",
         "mesh": "given" if mesh_path else "visual_hull",
-        "reprojection_error_px": float(model.compute_mean_reprojection_error()),
     }
     return result
 

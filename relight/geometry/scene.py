@@ -4,6 +4,10 @@
     SCENE/mesh.ply          triangle mesh with smooth vertex normals and the UV atlas (s, t)
     SCENE/gbuffers/*.npz    per registered view, at `gbuffer_scale` × the image size
     SCENE/scene.json        texture resolution, frame transform, statistics, options
+    SCENE/masks/*.png       the object masks made by `reconstruct --masks auto` (when it made them)
+
+A run that fails after structure from motion leaves SCENE/sparse/ (and masks/ when made) with
+a scene.json whose `incomplete` says what failed; `Scene.load` refuses such a folder.
 
 `Scene.gbuffers(cameras)` gives G-buffers for any cameras: stored ones when a camera matches
 the one a file was cast for, else ray cast now (novel views).
@@ -36,6 +40,9 @@ class Scene:
 
         root = Path(root)
         info = read_json(root / "scene.json", "(not a scene folder?)")
+        if info.get("incomplete"):
+            raise UserError(f"{root}: an incomplete scene (cameras only; {info['incomplete']}); "
+                            "rerun relight reconstruct once the problem is fixed")
         mesh = load_mesh(root / "mesh.ply")
         if getattr(mesh.visual, "uv", None) is None:
             raise UserError(f"{root / 'mesh.ply'}: the scene mesh has no UV atlas")

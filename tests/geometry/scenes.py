@@ -97,3 +97,62 @@ def write_capture(folder, mesh, cameras, masks: bool = True, light=(0.3, 0.8, 0.
         if masks:
             coverage = hits.hit.reshape(cam.height, 2, cam.width, 2).mean((1, 3))
             cv2.imwrite(str(folder / "masks" / cam.name), (255 * (coverage >= 0.5)).astype(np.uint8))
+
+
+def object_on_floor():
+    """A brick with a ball on it standing on a floor (y = −0.25) inside a backdrop sphere
+    (radius 6): returns (object mesh, background mesh: the floor disc and the sphere, facing in)."""
+    import trimesh
+
+    obj = brick_and_ball()
+    obj.apply_scale(0.7)
+    obj.apply_translation([0.0, -0.25 - obj.bounds[0, 1], 0.0])
+    floor = trimesh.creation.cylinder(radius=5.0, height=0.02, sections=48)
+    floor.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+    floor.apply_translation([0.0, -0.26, 0.0])
+    sky = trimesh.creation.icosphere(3, radius=6.0)
+    sky.invert()
+    return obj, trimesh.util.concatenate([floor, sky])
+
+
+def write_cluttered_capture(folder, obj, background, cameras, step: int = 5):
+    """A capture of `obj` before a textured `background` (floor and walls of other colours),
+    no masks/. Returns (true masks {name: bool [H, W]}, points [N, 3] seen on the surfaces
+    every `step` pixels, observations {name: (xy [M, 2] COLMAP pixels, point index [M])},
+    object flag per point [N])."""
+    import cv2
+    import trimesh
+
+    from relight.geometry.rays import RayCaster
+
+    folder = Path(folder)
+    (folder / "images").mkdir(parents=True)
+    both = trimesh.util.concatenate([obj, background])
+    caster = RayCaster(both.vertices, both.faces)
+    n_obj = len(obj.faces)
+    light = np.array([0.3, 0.8, 0.5]) / np.linalg.norm([0.3, 0.8, 0.5])
+    truth, points, flags, observations = {}, [], [], {}
+    for cam in cameras:
+        fine = cam.scaled(2.0)
+        origins, directions = fine.pixel_rays()
+        hits = caster.intersect(origins.reshape(-1, 3), directions.reshape(-1, 3))
+        p = origins.reshape(-1, 3) + hits.t[:, None] * directions.reshape(-1, 3)
+        face = np.where(hits.hit, hits.face, 0)
+        on_obj = hits.hit & (face < n_obj)
+        shade = 0.35 + 0.65 * np.abs(both.face_normals[face] @ light)
+        colour = solid_texture(p, seed=0) * shade[:, None]
+        backdrop = solid_texture(0.6 * p, seed=7) * np.array([1.0, 0.75, 0.45]) * (0.5 + 0.5 * shade[:, None])
+        image = np.where(on_obj[:, None], colour, backdrop).reshape(cam.height, 2, cam.width, 2, 3).mean((1, 3))
+        cv2.imwrite(str(folder / "images" / cam.name), (255 * np.clip(image, 0, 1)).round().astype(np.uint8))
+        truth[cam.name] = on_obj.reshape(cam.height, 2, cam.width, 2).mean((1, 3)) >= 0.5
+        # sparse "features": the surface points at every step-th pixel, observed by this view
+        o, d = cam.pixel_rays()
+        o, d = o[::step, ::step].reshape(-1, 3), d[::step, ::step].reshape(-1, 3)
+        h = caster.intersect(o, d)
+        v, u = np.mgrid[0:cam.height:step, 0:cam.width:step]
+        xy = np.stack([u.ravel() + 0.5, v.ravel() + 0.5], 1)[h.hit]
+        start = sum(len(q) for q in points)
+        points.append(o[h.hit] + h.t[h.hit, None] * d[h.hit])
+        flags.append(h.face[h.hit] < n_obj)
+        observations[cam.name] = (xy, start + np.arange(len(xy)))
+    return truth, np.concatenate(points), observations, np.concatenate(flags)

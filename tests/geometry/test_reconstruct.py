@@ -103,9 +103,10 @@ def test_user_errors(synthetic, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "masks missing" in err and "004.png" in err and "Traceback" not in err
     assert not (tmp_path / "x").exists()
-    shutil.rmtree(broken / "masks")
-    assert main(["reconstruct", str(broken), "--out", str(tmp_path / "x")]) == 2
-    assert "needs object masks" in capsys.readouterr().err
+    shutil.rmtree(broken / "masks")  # without masks/ they are made (test_masks); unless asked for
+    assert main(["reconstruct", str(broken), "--out", str(tmp_path / "x"), "--masks", "given"]) == 2
+    assert "--masks given needs the capture's masks" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
     assert main(["reconstruct", str(root), "--out", str(tmp_path / "x"), "--texture", "3"]) == 2
     assert "--texture" in capsys.readouterr().err
 

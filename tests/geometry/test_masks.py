@@ -1,0 +1,151 @@
+"""Masks made from cameras and sparse points (relight.geometry.masks) on a synthetic capture
+with a textured floor and backdrop, and `relight reconstruct --masks auto|given|none`."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from relight.cli import main
+from relight.errors import UserError
+from relight.geometry import masks
+from relight.geometry.cameras import write_colmap
+from relight.geometry.scene import Scene
+from tests.geometry import scenes
+
+
+def iou(a, b):
+    return float((a & b).sum() / (a | b).sum())
+
+
+@pytest.fixture(scope="module")
+def cluttered(tmp_path_factory):
+    """12 views of an object on a textured floor before a textured backdrop, no masks."""
+    root = tmp_path_factory.mktemp("cluttered")
+    obj, background = scenes.object_on_floor()
+    cameras = scenes.ring(12, width=160, height=120, focal=220.0)
+    truth, points, observations, on_object = scenes.write_cluttered_capture(root, obj, background, cameras)
+    return root, cameras, truth, points, observations, on_object
+
+
+def test_find_object_keeps_the_object_and_drops_floor_and_backdrop(cluttered):
+    _, cameras, _, points, _, on_object = cluttered
+    found = masks.find_object(cameras, points)
+    assert found.support is not None and found.support[0][1] > 0.99  # the floor, normal +Y
+    precision = (found.inside & on_object).sum() / found.inside.sum()
+    recall = (found.inside & on_object).sum() / on_object.sum()
+    assert precision > 0.99 and recall > 0.9, (precision, recall)
+    assert 0.5 < found.radius < 0.9  # the object's half-diagonal is ≈ 0.6
+
+
+def test_made_masks_match_the_true_silhouettes(cluttered):
+    root, cameras, truth, points, observations, _ = cluttered
+    result = masks.make_masks(cameras, points, observations, lambda name: masks.read_image(root / "images" / name),
+                              masks.MaskOptions(threads=1))
+    scores = [iou(result.masks[cam.name], truth[cam.name]) for cam in cameras]
+    assert min(scores) > 0.85 and np.mean(scores) > 0.9, scores
+    assert result.stats["masks_made"] == 12
+    area = np.mean([truth[cam.name].mean() for cam in cameras])
+    assert abs(result.stats["mask_area_mean"] - area) < 0.2 * area
+
+
+def test_cross_view_agreement_removes_what_other_views_call_background(cluttered):
+    """A blob of background one view's GrabCut calls object is outside the others' masks:
+    the agreed silhouette drops it."""
+    root, cameras, truth, points, observations, _ = cluttered
+    import cv2
+
+    calls = {"n": 0}
+    real = masks.grabcut
+
+    def faulty(image, labels, iterations=5):
+        mask = real(image, labels, iterations)
+        calls["n"] += 1
+        if calls["n"] == 1:  # round one, view 0: a false object region in a corner
+            mask = mask.copy()
+            mask[:30, :40] = True
+        return mask
+
+    masks.grabcut = faulty
+    try:
+        result = masks.make_masks(cameras, points, observations, lambda n: masks.read_image(root / "images" / n),
+                                  masks.MaskOptions(threads=1))
+    finally:
+        masks.grabcut = real
+    first = cameras[0].name
+    assert not result.masks[first][:30, :40].any()
+    assert iou(result.masks[first], truth[first]) > 0.85
+    assert cv2 is not None
+
+
+def test_seed_labels():
+    import cv2
+
+    labels = masks.seed_labels((60, 80), np.array([[30.0, 20.0], [50.0, 20.0], [40.0, 40.0]]),
+                               background_xy=np.array([[5.0, 5.0], [40.0, 30.0]]), margin=0.1)
+    assert labels[20, 30] == cv2.GC_FGD and labels[5, 5] == cv2.GC_BGD
+    assert labels[30, 40] == cv2.GC_BGD  # a background point observed inside the hull
+    assert labels[27, 38] == cv2.GC_PR_FGD and labels[45, 40] == cv2.GC_PR_BGD and labels[59, 0] == cv2.GC_BGD
+    # GrabCut needs both colour models: all probable object comes back unchanged
+    everything = np.full((10, 10), cv2.GC_PR_FGD, np.uint8)
+    assert masks.grabcut(np.zeros((10, 10, 3), np.uint8), everything).all()
+
+
+def test_find_object_needs_an_orbit():
+    cameras = scenes.ring(8)
+    with pytest.raises(UserError, match="common focus"):
+        masks.find_object(cameras, np.random.default_rng(0).normal(size=(50, 3)) * 20 + 40)
+
+
+@pytest.fixture(scope="module")
+def auto_scene(cluttered, tmp_path_factory):
+    """`relight reconstruct` of the capture with the true cameras and points as sparse/, no masks."""
+    root, cameras, _, points, _, _ = cluttered
+    write_colmap(cameras, root / "sparse", points=points[::3])
+    out = tmp_path_factory.mktemp("auto") / "scene"
+    code = main(["reconstruct", str(root), "--out", str(out), "--resolution", "64", "--texture", "128",
+                 "--faces", "4000", "--gbuffer-scale", "1", "--threads", "1"])
+    assert code == 0
+    return out
+
+
+def test_reconstruct_makes_masks_and_meshes_them(cluttered, auto_scene):
+    _, cameras, truth, _, _, _ = cluttered
+    info = json.loads((auto_scene / "scene.json").read_text())
+    assert info["masks"] == "auto" and info["masks_made"] == 12 and info["frames_kept"] == 12
+    assert info["frames_dropped"] == 0 and 0 < info["mask_area_mean"] < 0.5
+    import cv2
+
+    written = {cam.name: cv2.imread(str(auto_scene / "masks" / cam.name), cv2.IMREAD_GRAYSCALE) > 0 for cam in cameras}
+    assert np.mean([iou(written[n], truth[n]) for n in truth]) > 0.9
+    scene = Scene.load(auto_scene)  # the frame is the capture's (sparse/ given)
+    silhouettes = {g.camera.name: g.hit for g in scene.gbuffers()}
+    assert np.mean([iou(silhouettes[n], truth[n]) for n in truth]) > 0.88
+
+
+def test_masks_given_and_none(cluttered, auto_scene, tmp_path, capsys):
+    root, _, _, _, _, _ = cluttered
+    assert main(["reconstruct", str(root), "--out", str(tmp_path / "g"), "--masks", "given"]) == 2
+    err = capsys.readouterr().err
+    assert "masks: no such folder" in err and "Traceback" not in err and not (tmp_path / "g").exists()
+    # --masks none and no mesh: the cameras come out, the error says the meshing failed
+    assert main(["reconstruct", str(root), "--out", str(tmp_path / "n"), "--masks", "none"]) == 2
+    err = capsys.readouterr().err
+    assert "mesh failed" in err and "visual hull needs masks" in err and str(tmp_path / "n") in err
+    info = json.loads((tmp_path / "n" / "scene.json").read_text())
+    assert info["incomplete"].startswith("mesh:") and info["registered"] == 12
+    assert (tmp_path / "n" / "sparse" / "images.txt").is_file() and not (tmp_path / "n" / "mesh.ply").exists()
+    with pytest.raises(UserError, match="incomplete scene"):
+        Scene.load(tmp_path / "n")
+    # the masks written by the auto run, copied into the capture, are used as given
+    import shutil
+
+    capture = tmp_path / "capture"
+    shutil.copytree(root, capture)
+    shutil.copytree(auto_scene / "masks", capture / "masks")
+    assert main(["reconstruct", str(capture), "--out", str(tmp_path / "m"), "--masks", "given", "--resolution", "32",
+                 "--texture", "64", "--gbuffer-scale", "0", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["masks"] == "given" and result["masks_made"] == 0 and not (tmp_path / "m" / "masks").exists()
