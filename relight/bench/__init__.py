@@ -21,6 +21,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "intrinsic": ("relight.bench.intrinsic", "single-image decomposition on MIT intrinsic images: LMSE"),
     "inverse": ("relight.bench.inverse", "inverse rendering on Mitsuba captures: relit/albedo PSNR vs time, oracle and baseline"),
     "export": ("relight.bench.export", "ONNX relighter: onnxruntime frame time vs error (rank, fp16) vs torch"),
+    "reconstruct": ("relight.bench.reconstruct", "reconstruct DTU scan 37 with its masks hidden vs given: mask IoU, camera errors, mesh IoU, stage times"),
     "footage": ("relight.bench.footage", "relight footage on a synthetic H.264 clip: registration, relit PSNR-H, flicker, frames/s"),
 }
 

@@ -1,9 +1,12 @@
-"""Turn a capture folder into a scene: COLMAP cameras, mesh, UV atlas, G-buffers.
+"""Turn a capture folder or a video into a scene: COLMAP cameras, mesh, UV atlas, G-buffers.
 
 The command line of `relight.geometry.reconstruct.reconstruct`. Stages (each reports on
-stderr): capture checks → structure from motion with pycolmap (SIFT
-with the masks, exhaustive or sequential matching, incremental mapping with bundle
-adjustment; skipped when the capture has sparse/) → mesh (the capture's mesh.{ply,obj} or
+stderr): frame selection (a video: sharpest frame per window, blurred and near-duplicate
+frames dropped, see relight.geometry.video) → capture checks → structure from motion with
+pycolmap (SIFT on the whole frames, within the masks when given; exhaustive or sequential
+matching, incremental mapping with bundle adjustment; skipped when the capture has sparse/) →
+masks when there are none (made from the cameras and sparse points, GrabCut, agreed across
+views: relight.geometry.masks; written to SCENE/masks/) → mesh (the capture's mesh.{ply,obj} or
 --mesh, registered to the sparse points when SfM ran here; else the CPU path: a visual hull of
 the masks, see relight.geometry.meshing) → cleaning and decimation → xatlas UV atlas →
 G-buffers by Embree ray casting. A scene reconstructed here is put in a frame with +Y up (the
@@ -24,7 +27,7 @@ import dataclasses
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from relight.cli import add_json_flag
 
-    parser.add_argument("capture", help="capture folder: images/, optional masks/, sparse/, mesh.{ply,obj}")
+    parser.add_argument("capture", help="capture folder (images/, optional masks/, sparse/, mesh.{ply,obj}) or a video file")
     parser.add_argument("--out", required=True, help="scene folder to create")
     parser.add_argument("--force", action="store_true", help="replace --out if it exists")
     parser.add_argument("--mesh", help="use this mesh (registered to the cameras) instead of building one")
@@ -33,8 +36,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "sparse points (GrabCut) and written to SCENE/masks/; given = masks/ required; "
                              "none = ignore masks/ (then meshing needs --mesh) (default %(default)s)")
     g = parser.add_argument_group("structure from motion")
-    g.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",
-                   help="exhaustive for small photo sets, sequential for video frames (default %(default)s)")
+    g.add_argument("--matcher", choices=("auto", "exhaustive", "sequential"), default="auto",
+                   help="exhaustive for small photo sets, sequential for video frames; auto: by the input (default)")
+    g.add_argument("--frame-rate", type=float, default=2.0,
+                   help="video input: frames kept per second of video, before the blur/duplicate drops (default %(default)s)")
+    g.add_argument("--max-frames", type=int, default=150, help="video input: at most this many frames (default %(default)s)")
     g.add_argument("--max-image-size", type=int, default=1200,
                    help="downscale images to this many pixels on the longer side for features only; "
                         "cameras stay at full resolution (default %(default)s)")

@@ -254,10 +254,11 @@ def read_image(path: str | Path) -> np.ndarray:
 
     path = Path(path)
     if path.suffix.lower() == ".exr":
-        from relight.footage.frames import srgb_encode
         from relight.lighting import envmap
 
-        return np.ascontiguousarray(srgb_encode(envmap._read_exr(path)[..., :3])[..., ::-1])
+        x = np.clip(np.asarray(envmap._read_exr(path)[..., :3], np.float64), 0.0, 1.0)
+        x = np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1.0 / 2.4) - 0.055)
+        return np.ascontiguousarray(np.round(255 * x).astype(np.uint8)[..., ::-1])
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
         raise UserError(f"{path}: cannot read image")

@@ -1,8 +1,10 @@
-"""Capture folder → scene: COLMAP cameras, mesh, UV atlas, G-buffers (`reconstruct`).
+"""Capture folder or video → scene: COLMAP cameras, mesh, UV atlas, G-buffers (`reconstruct`).
 
-Stages (each reports on the `relight.geometry.reconstruct` logger): capture checks →
-structure from motion with pycolmap (SIFT with the masks, exhaustive or sequential matching,
-incremental mapping with bundle adjustment; skipped when the capture has sparse/) → mesh (the
+Stages (each reports on the `relight.geometry.reconstruct` logger): frame selection (video
+input, relight.geometry.video) → capture checks → structure from motion with pycolmap (SIFT
+on the whole frames, or within the masks when the capture has them; exhaustive or sequential
+matching, incremental mapping with bundle adjustment; skipped when the capture has sparse/) →
+masks when the capture has none and a mesh must be built (relight.geometry.masks) → mesh (the
 capture's mesh.{ply,obj} or `options.mesh`, registered to the sparse points when SfM ran here;
 else a visual hull of the masks, see relight.geometry.meshing) → cleaning and decimation →
 xatlas UV atlas → G-buffers by Embree ray casting. A scene reconstructed here is put in a frame
@@ -40,7 +42,9 @@ class ReconstructOptions:
 
     mesh: Path | None = None  # use this mesh (registered to the cameras) instead of building one
     masks: str = "auto"  # "auto" (masks/ when the capture has it, else made here), "given", "none"
-    matcher: str = "exhaustive"  # "exhaustive" (photo sets) or "sequential" (video frames)
+    matcher: str = "auto"  # "exhaustive" (photo sets), "sequential" (video frames), auto: by the input
+    frame_rate: float = 2.0  # video input: frames kept per second of video (before the blur/duplicate drops)
+    max_frames: int = 150  # video input: at most this many frames
     max_image_size: int = 1200  # longer image side for SIFT features (cameras stay full size)
     max_features: int = 4096  # SIFT features per image
     min_registered: float = 0.5  # fail unless this fraction of the images registers
@@ -59,14 +63,15 @@ class ReconstructOptions:
 
         if self.masks not in ("auto", "given", "none"):
             raise UserError(f"--masks: expected auto, given or none, got {self.masks!r}")
-        if self.matcher not in ("exhaustive", "sequential"):
-            raise UserError(f"--matcher: expected exhaustive or sequential, got {self.matcher!r}")
+        if self.matcher not in ("auto", "exhaustive", "sequential"):
+            raise UserError(f"--matcher: expected auto, exhaustive or sequential, got {self.matcher!r}")
         if self.principal_point not in ("auto", "refine", "fixed"):
             raise UserError(f"--principal-point: expected auto, refine or fixed, got {self.principal_point!r}")
         for name, ok in (("--max-image-size", self.max_image_size >= 64), ("--max-features", self.max_features >= 64),
                          ("--min-registered", 0 < self.min_registered <= 1), ("--resolution", 16 <= self.resolution <= 1024),
                          ("--tolerance", self.tolerance >= 0), ("--min-views", 0 < self.min_views <= 1),
-                         ("--faces", self.faces >= 100), ("--texture", 16 <= self.texture <= 16384),
+                         ("--faces", self.faces >= 100), ("--frame-rate", self.frame_rate > 0),
+                         ("--max-frames", self.max_frames >= 3), ("--texture", 16 <= self.texture <= 16384),
                          ("--gbuffer-scale", 0 <= self.gbuffer_scale <= 1), ("--threads", self.threads >= 1)):
             if not ok:
                 raise UserError(f"{name}: value {getattr(self, name[2:].replace('-', '_'))} out of range")
@@ -80,12 +85,17 @@ class ReconstructOptions:
 
 def reconstruct(capture: str | os.PathLike, out: str | os.PathLike, options: ReconstructOptions | None = None,
                 force: bool = False) -> dict:
-    """Build the scene folder `out` from the capture folder `capture` (DESIGN.md's layout).
+    """Build the scene folder `out` from the capture folder (or video file) `capture`
+    (DESIGN.md's layout).
 
     Returns the summary also written to `out/scene.json`: image, registered-image, point,
     face, vertex and texel counts, atlas utilisation, whether SfM and the mesh were given or
-    computed, the reprojection error (px), `time_s` and per-stage `stage_times`, `out`.
-    `force` replaces an existing `out`; without it an existing `out` is a UserError."""
+    computed, the reprojection error (px), frames kept/dropped, masks given/made and their
+    mean area, `time_s` and per-stage `stage_times`, `out`. A video's selected frames are
+    written to `out/images/` (see relight.geometry.video); masks made here to `out/masks/`.
+    `force` replaces an existing `out`; without it an existing `out` is a UserError. When a
+    stage after structure from motion fails, `out` keeps the cameras (sparse/, masks/ if made)
+    with `incomplete` in its scene.json, and the UserError names the stage."""
     from relight.errors import UserError
     from relight.files import atomic_write_text
     from relight.geometry import capture as capture_mod
@@ -97,24 +107,46 @@ def reconstruct(capture: str | os.PathLike, out: str | os.PathLike, options: Rec
         raise UserError(f"{out}: already exists (use --force to replace it)")
     stages = Stages()
 
+    from relight.geometry import video
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-"))
+    frames = None
+    if video.is_video(capture):
+        if options.masks == "given":
+            shutil.rmtree(work, ignore_errors=True)
+            raise UserError(f"{capture}: --masks given, but a video has no masks (auto makes them)")
+        stages.begin("frames", f"selecting frames of {capture} (≈ {options.frame_rate:g} per second, sharpest per window)")
+        try:
+            frames = video.extract_frames(capture, work, rate=options.frame_rate, max_frames=options.max_frames,
+                                          progress=stages.note)
+        except BaseException:
+            shutil.rmtree(work, ignore_errors=True)
+            raise
+        stages.end(f"{len(frames.names)} of {frames.decoded} frames kept ({len(frames.blurred)} blurred, "
+                   f"{len(frames.duplicates)} near-duplicates dropped) -> images/")
     stages.begin("capture", f"checking {capture}")
-    cap = capture_mod.open_capture(capture)
+    try:
+        cap = capture_mod.open_capture(work if frames else capture)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
     stages.end(f"{len(cap.names)} images {cap.width}x{cap.height}, masks {'yes' if cap.mask_dir else 'no'}, "
                f"sparse {'given' if cap.sparse_dir else 'to compute'}, mesh {'given' if (options.mesh or cap.mesh_path) else 'to build'}")
     mesh_path = Path(options.mesh) if options.mesh else cap.mesh_path
     if options.masks == "given" and cap.mask_dir is None:
+        shutil.rmtree(work, ignore_errors=True)
         raise UserError(f"{cap.root / 'masks'}: no such folder (--masks given needs the capture's masks)")
     if options.masks == "none" and cap.mask_dir is not None:
         cap = dataclasses.replace(cap, mask_dir=None)
-
-    out.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-"))
-    summary: dict = {}
+    matcher = options.matcher if options.matcher != "auto" else "sequential" if frames else "exhaustive"
+    source = str(out) if frames else str(cap.root)  # a video's frames stay in the scene (images/)
+    summary: dict = {"input": "video", **frames.stats()} if frames else {"input": "folder"}
     try:
-        result = _build(options, cap, mesh_path, work, stages, summary)
+        result = _build(options, cap, mesh_path, work, stages, summary, matcher)
         result["time_s"] = round(stages.total, 3)
         result["stage_times"] = stages.times
-        info = {**result, "capture": str(cap.root), "options": options.to_dict()}
+        info = {**result, "capture": source, "options": options.to_dict()}
         atomic_write_text(work / "scene.json", json.dumps(info, indent=2) + "\n")
         shutil.rmtree(work / "sfm", ignore_errors=True)
         if out.exists():
@@ -126,7 +158,7 @@ def reconstruct(capture: str | os.PathLike, out: str | os.PathLike, options: Rec
             raise
         # The cameras came out: keep them (and any masks made) as an incomplete scene.
         info = {**summary, "incomplete": f"{stages.current}: {error}", "stage_times": stages.times,
-                "capture": str(cap.root), "options": options.to_dict()}
+                "capture": source, "options": options.to_dict()}
         for part in ("sfm", "mesh.ply", "gbuffers"):
             path = work / part
             shutil.rmtree(path, ignore_errors=True) if path.is_dir() else path.unlink(missing_ok=True)
@@ -230,7 +262,7 @@ def register_mesh(mesh, points: np.ndarray, stages: Stages):
 
 
 def _build(options: ReconstructOptions, cap, mesh_path: Path | None, work: Path, stages: Stages,
-           summary: dict) -> dict:
+           summary: dict, matcher: str) -> dict:
     """The stages after the capture check, writing into `work`; returns the summary. `summary`
     is filled as the stages go (what an incomplete scene.json records when a later stage fails)."""
     import pycolmap
@@ -251,10 +283,10 @@ def _build(options: ReconstructOptions, cap, mesh_path: Path | None, work: Path,
         stages.end(f"{model.num_reg_images()} registered, {model.num_points3D()} points")
     else:
         masks = capture_mod.read_masks(cap)
-        stages.begin("sfm", f"pycolmap on {len(cap.names)} images ({options.matcher} matching, "
+        stages.begin("sfm", f"pycolmap on {len(cap.names)} images ({matcher} matching, "
                             f"features at ≤ {options.max_image_size} px{', masked' if masks else ', whole frames'})")
         model = sfm.reconstruct(
-            cap.image_dir, cap.names, work / "sfm", masks=masks, matcher=options.matcher,
+            cap.image_dir, cap.names, work / "sfm", masks=masks, matcher=matcher,
             max_image_size=options.max_image_size, max_features=options.max_features, threads=options.threads,
             refine_principal_point={"auto": None, "refine": True, "fixed": False}[options.principal_point],
             progress=lambda stage, seconds: stages.note(f"{stage} {seconds:.1f} s"),
