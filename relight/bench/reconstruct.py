@@ -14,6 +14,14 @@ given`: masked SIFT, as before). Each run is scored against the given data at th
   silhouette against the given masks per view;
 - wall time per stage (`stage_times` of the run), the load average before and after.
 
+A third run (`synthetic`) has full truth: the ray-cast object on a textured floor before a
+textured backdrop (relight.geometry.synthetic), 40 frames on a handheld-like path at 480×360,
+encoded as an H.264 clip and given to `relight reconstruct` as a video (no masks): mask IoU
+against the true masks, camera errors against the true cameras, the mesh's silhouette IoU, and
+how far the visual hull is from the true surface (it is an outer bound: hull → object distance
+is its excess, object → hull its misses), in object radii. (The issue's Mitsuba-rendered
+version of this run is not done: the ray caster renders a Lambertian object under one light.)
+
 Writes experiments/results/reconstruct.{md,json}.
 """
 
@@ -36,7 +44,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", default=None, help="the DTU scan 37 folder (default: ../shared/data/capture/dtu_scan37)")
     parser.add_argument("--scale", type=float, default=0.5, help="image scale for the run (default: %(default)s → 800×600)")
     parser.add_argument("--views", type=int, default=49, help="use the first N views (default: %(default)s)")
-    parser.add_argument("--runs", default="hidden,given", help="which runs: hidden (masks made), given (default: %(default)s)")
+    parser.add_argument("--runs", default="hidden,given,synthetic",
+                        help="which runs: hidden (DTU, masks made), given (DTU, masks given), synthetic (a clip, "
+                             "full truth) (default: %(default)s)")
+    parser.add_argument("--frames", type=int, default=40, help="synthetic run: frames of the clip (default: %(default)s)")
     parser.add_argument("--threads", type=int, default=2, help="CPU threads for pycolmap and the hull (default: %(default)s)")
     parser.add_argument("--keep", default=None, help="keep the scenes in this folder (default: a temporary one)")
     parser.add_argument("--options", default="", help="extra `relight reconstruct` options, one string")
@@ -90,14 +101,8 @@ def evaluate(scene_dir: Path, src: Path, names: list[str], scale: float) -> dict
     truth = [cam.scaled(scale) for cam in truth if cam.name in names]
     errors = camera_formats.pose_errors(scene.cameras, truth, align="centers")
     s, R, t = errors["scale"], np.array(errors["R"]), np.array(errors["t"])
-    caster = RayCaster(s * scene.mesh.vertices @ R.T + t, scene.mesh.faces)
     reference = given_masks(src, names, (width, height))
-    mesh_iou = {}
-    for cam in truth:
-        origins, directions = cam.pixel_rays()
-        hit = caster.occluded(origins.reshape(-1, 3), directions.reshape(-1, 3)).reshape(cam.height, cam.width)
-        mask = reference[cam.name]
-        mesh_iou[cam.name] = float((mask & hit).sum() / (mask | hit).sum())
+    mesh_iou = _silhouette_iou(s * scene.mesh.vertices @ R.T + t, scene.mesh.faces, truth, reference)
     out = {
         "registered": len(scene.cameras), "matched": errors["matched"],
         "median_rotation_deg": errors["median_rotation_deg"], "max_rotation_deg": max(errors["rotation_deg"]),
@@ -117,6 +122,86 @@ def evaluate(scene_dir: Path, src: Path, names: list[str], scale: float) -> dict
     return out
 
 
+def _silhouette_iou(vertices, faces, cameras, masks: dict[str, np.ndarray]) -> dict[str, float]:
+    """Per camera, IoU of the mesh's ray-cast silhouette against `masks[camera.name]`."""
+    from relight.geometry.rays import RayCaster
+
+    caster = RayCaster(vertices, faces)
+    out = {}
+    for cam in cameras:
+        origins, directions = cam.pixel_rays()
+        hit = caster.occluded(origins.reshape(-1, 3), directions.reshape(-1, 3)).reshape(cam.height, cam.width)
+        mask = masks[cam.name]
+        out[cam.name] = float((mask & hit).sum() / (mask | hit).sum())
+    return out
+
+
+def _synthetic(base: Path, frames: int, threads: int, extra: list[str], keep: Path | None) -> dict:
+    """The synthetic clip run (module notes): render, encode, reconstruct, score."""
+    import dataclasses
+
+    import cv2
+    from scipy.spatial import cKDTree
+
+    from relight.cli import main as relight
+    from relight.errors import UserError
+    from relight.geometry import camera_formats, synthetic, video
+    from relight.geometry.scene import Scene
+
+    obj, background = synthetic.object_on_floor()
+    truth_cameras = synthetic.handheld(frames, width=480, height=360, focal=450.0)
+    truth, _, _, _ = synthetic.write_cluttered_capture(base / "render", obj, background, truth_cameras)
+    clip = base / "clip.mp4"
+    video.write_video(clip, [cv2.imread(str(base / "render" / "images" / c.name)) for c in truth_cameras], fps=10,
+                      crf=18)
+    scene_dir = (keep or base) / "scene-synthetic"
+    load = os.getloadavg()
+    start = time.perf_counter()
+    code = relight(["reconstruct", str(clip), "--out", str(scene_dir), "--force", "--frame-rate", "10",
+                    "--threads", str(threads), *extra])
+    wall = time.perf_counter() - start
+    if code != 0:
+        raise UserError(f"reconstruct (synthetic clip) failed with status {code}")
+    summary = json.loads((scene_dir / "scene.json").read_text())
+    scene = Scene.load(scene_dir)
+    # frames are named by their index in the clip: <index>.jpg
+    truth_cameras = [dataclasses.replace(c, name=f"{Path(c.name).stem}.jpg") for c in truth_cameras]
+    truth = {f"{Path(k).stem}.jpg": v for k, v in truth.items()}
+    radius = float(np.linalg.norm(obj.vertices - obj.bounds.mean(0), axis=1).max())
+    errors = camera_formats.pose_errors(scene.cameras, truth_cameras, align="centers")
+    s, R, t = errors["scale"], np.array(errors["R"]), np.array(errors["t"])
+    vertices = s * scene.mesh.vertices @ R.T + t
+    mesh_iou = _silhouette_iou(vertices, scene.mesh.faces, truth_cameras, truth)
+    mask_iou = {}
+    for path in sorted((scene_dir / "masks").glob("*.png")):
+        made, ref = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) > 0, truth[f"{path.stem}.jpg"]
+        mask_iou[path.name] = float((made & ref).sum() / (made | ref).sum())
+    import trimesh
+
+    hull = trimesh.Trimesh(vertices, scene.mesh.faces, process=False)
+    hull_samples, object_samples = hull.sample(50_000, seed=0), obj.sample(50_000, seed=1)
+    excess = cKDTree(object_samples).query(hull_samples)[0] / radius
+    missed = cKDTree(hull_samples).query(object_samples)[0] / radius
+    metrics = {
+        "registered": len(scene.cameras), "matched": errors["matched"],
+        "median_rotation_deg": errors["median_rotation_deg"], "max_rotation_deg": max(errors["rotation_deg"]),
+        "median_center_error_radii": errors["median_center_error"] / radius,
+        "max_center_error_radii": max(errors["center_error"]) / radius,
+        "mesh_iou_mean": float(np.mean(list(mesh_iou.values()))), "mesh_iou_min": float(min(mesh_iou.values())),
+        "mesh_iou_worst": min(mesh_iou, key=mesh_iou.get), "mesh_iou": mesh_iou,
+        "mask_iou_mean": float(np.mean(list(mask_iou.values()))), "mask_iou_min": float(min(mask_iou.values())),
+        "mask_iou_worst": min(mask_iou, key=mask_iou.get), "mask_iou": mask_iou,
+        "mask_area_given": float(np.mean([m.mean() for m in truth.values()])),
+        "hull_to_object_radii": {"mean": float(excess.mean()), "p95": float(np.percentile(excess, 95)),
+                                 "max": float(excess.max())},
+        "object_to_hull_radii": {"mean": float(missed.mean()), "p95": float(np.percentile(missed, 95)),
+                                 "max": float(missed.max())},
+    }
+    return {"wall_s": wall, "load_before": list(load), "load_after": list(os.getloadavg()),
+            "stage_times": summary["stage_times"], "metrics": metrics, "views": frames,
+            "summary": {k: v for k, v in summary.items() if k not in ("stage_times", "options")}}
+
+
 def run(args: argparse.Namespace) -> dict:
     import shlex
 
@@ -134,8 +219,8 @@ def run(args: argparse.Namespace) -> dict:
     if not 0.1 <= args.scale <= 1:
         raise UserError(f"--scale: {args.scale} out of range [0.1, 1]")
     runs = [r for r in args.runs.split(",") if r]
-    if not runs or set(runs) - {"hidden", "given"}:
-        raise UserError(f"--runs: expected hidden and/or given, got {args.runs!r}")
+    if not runs or set(runs) - {"hidden", "given", "synthetic"}:
+        raise UserError(f"--runs: expected hidden, given and/or synthetic, got {args.runs!r}")
     extra = shlex.split(args.options)
     keep = Path(args.keep) if args.keep else None
     base = Path(tempfile.mkdtemp(prefix="relight-bench-reconstruct-"))
@@ -146,6 +231,9 @@ def run(args: argparse.Namespace) -> dict:
               "options": extra, "threads": args.threads, "runs": {}}
     try:
         for name in runs:
+            if name == "synthetic":
+                result["runs"][name] = _synthetic(base / "synthetic", args.frames, args.threads, extra, keep)
+                continue
             capture = base / f"capture-{name}"
             names = _downscale(src, capture, args.scale, args.views, with_masks=name == "given")
             scene = (keep or base) / f"scene-{name}"
@@ -159,6 +247,7 @@ def run(args: argparse.Namespace) -> dict:
             summary = json.loads((scene / "scene.json").read_text())
             metrics = evaluate(scene, src, names, args.scale)
             result["runs"][name] = {"wall_s": wall, "load_before": list(load), "load_after": list(os.getloadavg()),
+                                    "views": len(names),
                                     "stage_times": summary["stage_times"], "metrics": metrics,
                                     "summary": {k: v for k, v in summary.items() if k not in ("stage_times", "options")}}
     finally:
@@ -170,17 +259,24 @@ def run(args: argparse.Namespace) -> dict:
     return result
 
 
+LABELS = {"hidden": "DTU, masks hidden", "given": "DTU, masks given", "synthetic": "synthetic clip, no masks"}
+
+
 def _markdown(result: dict, header: str) -> str:
     runs = result["runs"]
     w, h = result["image_size"]
     lines = [
-        f"# `relight reconstruct` on DTU scan 37: masks hidden vs given ({result['views']} views at {w}×{h}, scale {result['scale']})",
+        f"# `relight reconstruct`: DTU scan 37 with its masks hidden vs given, and a synthetic clip",
         "",
         f"{header}; pycolmap/hull threads {result['threads']} (the machine is shared). "
-        f"Options beyond the defaults: `{' '.join(result['options']) or 'none'}`. "
-        "Scores against the capture's given masks and calibration at the same scale; camera errors after a "
-        "Umeyama similarity on the centres (unit-sphere frame: the object's radius is 1); mesh IoU: the scene "
-        "mesh seen by the given cameras against the given masks.",
+        f"Options beyond the defaults: `{' '.join(result['options']) or 'none'}`.",
+        "",
+        f"DTU: {result['views']} views downscaled by {result['scale']} to {w}×{h}; scores against the capture's "
+        "given masks and calibration at that scale. Synthetic: 40 frames (480×360, H.264) of a ray-cast "
+        "object on a textured floor before a textured backdrop, handheld path, read as a video at 10 frames/s; "
+        "scores against the true masks and cameras. Camera errors after a Umeyama similarity on the centres, "
+        "centre errors in object radii (DTU: the unit-sphere frame); mesh IoU: the scene mesh seen by the "
+        "reference cameras against the reference masks.",
         "",
         "| run | registered | mask IoU mean (min) | median rot ° (max) | median centre % radius | mesh IoU mean (min) | wall s | load 1-min before → after |",
         "|---|---|---|---|---|---|---|---|",
@@ -189,7 +285,7 @@ def _markdown(result: dict, header: str) -> str:
         m = r["metrics"]
         masks = f"{m['mask_iou_mean']:.4f} ({m['mask_iou_min']:.4f})" if "mask_iou_mean" in m else "given"
         lines.append(
-            f"| masks {name} | {m['registered']}/{result['views']} | {masks} | {m['median_rotation_deg']:.3f} "
+            f"| {LABELS[name]} | {m['registered']}/{r['views']} | {masks} | {m['median_rotation_deg']:.3f} "
             f"({m['max_rotation_deg']:.3f}) | {100 * m['median_center_error_radii']:.3f} | "
             f"{m['mesh_iou_mean']:.4f} ({m['mesh_iou_min']:.4f}) | {r['wall_s']:.0f} | "
             f"{r['load_before'][0]:.1f} → {r['load_after'][0]:.1f} |")
@@ -197,16 +293,26 @@ def _markdown(result: dict, header: str) -> str:
     lines += ["", "Wall time per stage (s):", "",
               "| run | " + " | ".join(stages) + " |", "|---|" + "---|" * len(stages)]
     for name, r in runs.items():
-        lines.append(f"| masks {name} | " + " | ".join(f"{r['stage_times'][s]:.1f}" if s in r["stage_times"] else "–"
-                                                     for s in stages) + " |")
-    if "hidden" in runs:
-        m, s = runs["hidden"]["metrics"], runs["hidden"]["summary"]
-        met = {k: (m[k] >= v if k != "median_rotation_deg" else m[k] <= v) for k, v in TARGETS.items() if k in m}
-        lines += ["", "Targets with the masks hidden: " + ", ".join(
-            f"{k} {'≤' if k == 'median_rotation_deg' else '≥'} {v}: {'met' if met.get(k) else 'not met'}"
-            for k, v in TARGETS.items()) + ".",
-            "", f"Masks made: {s.get('masks_made')} (mean area {100 * s.get('mask_area_mean', 0):.1f} % of the frame; "
-            f"the given masks {100 * m.get('mask_area_given', 0):.1f} %), object points {s.get('object_points')} "
-            f"of {s.get('points')}, supporting plane found: {s.get('support_plane')}; worst mask {m.get('mask_iou_worst')}."]
+        lines.append(f"| {LABELS[name]} | " + " | ".join(f"{r['stage_times'][s]:.1f}" if s in r["stage_times"] else "–"
+                                                        for s in stages) + " |")
     lines.append("")
+    for name in ("hidden", "synthetic"):
+        if name not in runs:
+            continue
+        m, s = runs[name]["metrics"], runs[name]["summary"]
+        met = {k: (m[k] <= v if k == "median_rotation_deg" else m[k] >= v) for k, v in TARGETS.items()}
+        lines += [f"{LABELS[name]}: targets " + ", ".join(
+            f"{k} {'≤' if k == 'median_rotation_deg' else '≥'} {v} {'met' if met[k] else 'NOT met'}"
+            for k, v in TARGETS.items()) + f". Masks made: {s.get('masks_made')} (mean area "
+            f"{100 * s.get('mask_area_mean', 0):.1f} % of the frame, reference {100 * m['mask_area_given']:.1f} %), "
+            f"object points {s.get('object_points')} of {s.get('points')}, supporting plane found: "
+            f"{s.get('support_plane')}; worst mask {m['mask_iou_worst']}, worst mesh view {m['mesh_iou_worst']}.", ""]
+    if "synthetic" in runs:
+        m, s = runs["synthetic"]["metrics"], runs["synthetic"]["summary"]
+        e, o = m["hull_to_object_radii"], m["object_to_hull_radii"]
+        lines += [f"Synthetic clip: {s.get('video_frames')} frames decoded, {s.get('frames_extracted')} kept "
+                  f"({s.get('frames_blurred')} blurred, {s.get('frames_duplicate')} near-duplicates dropped). "
+                  f"The hull is an outer bound: hull → true surface {100 * e['mean']:.2f} % of the object radius "
+                  f"on average (95th percentile {100 * e['p95']:.2f} %, max {100 * e['max']:.2f} %); true surface → "
+                  f"hull {100 * o['mean']:.2f} % (95th percentile {100 * o['p95']:.2f} %).", ""]
     return "\n".join(lines)

@@ -45,7 +45,8 @@ __all__ = ["ObjectPoints", "MaskOptions", "orbit_focus", "find_object", "seed_la
 class ObjectPoints:
     """The object among the sparse points: `inside` bool [N] (the object's points), `centre`
     [3] and `radius` (of the object's points around their median), the orbit `focus` [3],
-    `support` (unit normal n [3], offset d with n·x = d, or None): the plane the object stands on."""
+    `support` (unit normal n [3] towards the cameras, offset d with n·x = d, or None): the
+    plane the object stands on, raised by a margin for the points' noise."""
 
     inside: np.ndarray
     centre: np.ndarray
@@ -111,8 +112,8 @@ def _largest_cluster(points: np.ndarray, neighbours: int = 4, factor: float = 4.
 
 def _support_plane(points: np.ndarray, cameras: list[Camera], threshold: float, rng) -> tuple[np.ndarray, float, np.ndarray] | None:
     """RANSAC's dominant plane of `points` if it is a support: the cameras all on one side,
-    (almost) no point below it, and its inliers spreading ≥ 1.5 × as far as the other points
-    do (within the plane). Returns
+    (almost) no point more than 5 × `threshold` below it (beyond the points' noise), and its
+    inliers spreading ≥ 1.2 × as far as the other points do (within the plane). Returns
     (normal towards the cameras, offset, inlier mask) or None."""
     if len(points) < 30:
         return None
@@ -137,14 +138,14 @@ def _support_plane(points: np.ndarray, cameras: list[Camera], threshold: float, 
         n, d = -n, -d
     height = points @ n - d
     rest = points[~inliers & (height > threshold)]
-    if len(rest) < 0.1 * len(points) or (height < -threshold).sum() > 0.02 * len(points):
-        return None  # too little on it, or things below it: not what the object stands on
+    if len(rest) < 0.1 * len(points) or (height < -5 * threshold).sum() > 0.02 * len(points):
+        return None  # too little on it, or things below it (beyond the points' noise): not a support
 
     def spread(p):  # extent within the plane: RMS distance from the centre
         q = p - np.outer(p @ n - d, n)
         return float(np.sqrt(((q - np.median(q, 0)) ** 2).sum(1).mean()))
 
-    if spread(points[inliers]) < 1.5 * spread(rest):
+    if spread(points[inliers]) < 1.2 * spread(rest):
         return None
     return n, d, inliers
 
@@ -167,10 +168,11 @@ def find_object(cameras: list[Camera], points: Float[np.ndarray, "N 3"], seed: i
     keep = np.linalg.norm(candidates - centre, axis=1) < 4.0 * scale  # drop far stragglers first
     support = None
     plane = _support_plane(candidates[keep], cameras, 0.02 * scale, np.random.default_rng(seed))
-    if plane is not None:
-        n, d, _ = plane
-        above = candidates @ n - d > 0.02 * scale
-        keep &= above
+    if plane is not None:  # drop it, raised by 3σ of its points' scatter (their noise)
+        n, d, inliers = plane
+        residual = candidates[keep][inliers] @ n - d
+        d += 3.0 * 1.4826 * float(np.median(np.abs(residual - np.median(residual)))) + 1e-6 * scale
+        keep &= candidates @ n - d > 0
         support = (n, d)
     sub = np.flatnonzero(keep)
     cluster = _largest_cluster(candidates[sub])
@@ -290,7 +292,7 @@ class MaskResult:
     masks: dict[str, np.ndarray]
     object: ObjectPoints
     stats: dict = field(default_factory=dict)
-    rounds: dict | None = None  # with keep_rounds: per name (round 1, hull silhouette) at work size
+    rounds: dict | None = None  # with keep_rounds: per name (round one, agreed silhouette, mask) at work size
 
 
 def make_masks(cameras: list[Camera], points: Float[np.ndarray, "N 3"],
@@ -314,9 +316,15 @@ def make_masks(cameras: list[Camera], points: Float[np.ndarray, "N 3"],
         f"{', a supporting plane removed' if obj.support is not None else ''}")
     object_points = points[obj.inside]
     far = ~obj.inside & (np.linalg.norm(points - obj.centre, axis=1) > 1.05 * obj.radius)
-    if obj.support is not None:  # the table under the object is background however near
+    if obj.support is not None:  # the table is background however near, except right at the object
+        from scipy.spatial import cKDTree
+
         n, d = obj.support
-        far |= ~obj.inside & (points @ n - d < 0.02 * obj.radius)
+        table = ~obj.inside & (points @ n - d < 0)
+        tree = cKDTree(object_points)
+        spacing = float(np.median(tree.query(object_points, 2)[0][:, 1]))
+        clear = tree.query(points[table])[0] > 3.0 * spacing  # not where the object meets it
+        far[np.flatnonzero(table)[clear]] = True
 
     work, images, first = [], {}, []
     for cam in cameras:

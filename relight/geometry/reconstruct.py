@@ -155,6 +155,8 @@ def reconstruct(capture: str | os.PathLike, out: str | os.PathLike, options: Rec
     except UserError as error:
         if not (work / "sparse" / "images.txt").is_file():  # failed before the cameras: leave nothing
             shutil.rmtree(work, ignore_errors=True)
+            if frames:  # name the clip, not the temporary folder of its frames
+                raise UserError(str(error).replace(str(work / "images"), f"{capture} (frames)")) from None
             raise
         # The cameras came out: keep them (and any masks made) as an incomplete scene.
         info = {**summary, "incomplete": f"{stages.current}: {error}", "stage_times": stages.times,

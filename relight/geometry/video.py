@@ -160,3 +160,22 @@ def _frame_count(video: Path) -> int:
 
     with av.open(str(video)) as container:
         return int(container.streams.video[0].frames or 0)
+
+
+def write_video(path: str | Path, frames: list[np.ndarray], fps: float = 10.0, crf: int = 12) -> None:
+    """Encode BGR uint8 frames [H, W, 3] (even sizes) as H.264 (yuv420p, CRF `crf`) with PyAV:
+    a clip as a camera gives it, for tests and benchmarks."""
+    import fractions
+
+    import av
+
+    with av.open(str(path), mode="w") as container:
+        stream = container.add_stream("libx264", rate=fractions.Fraction(fps).limit_denominator(1001))
+        stream.pix_fmt = "yuv420p"
+        stream.height, stream.width = frames[0].shape[:2]
+        stream.options = {"crf": str(crf)}
+        for pixels in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(pixels), format="bgr24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)

@@ -10,19 +10,7 @@ from relight.errors import UserError
 from relight.geometry import video
 
 
-def write_clip(path, frames, fps=10):
-    import av
-
-    with av.open(str(path), mode="w") as container:
-        stream = container.add_stream("libx264", rate=fps)
-        stream.pix_fmt = "yuv420p"
-        stream.height, stream.width = frames[0].shape[:2]
-        stream.options = {"crf": "12"}
-        for pixels in frames:
-            for packet in stream.encode(__import__("av").VideoFrame.from_ndarray(pixels, format="bgr24")):
-                container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
+write_clip = video.write_video
 
 
 def panning_frames(count, width=160, height=120, seed=0):
@@ -75,3 +63,36 @@ def test_bad_videos(tmp_path):
     write_clip(tmp_path / "still.mp4", [panning_frames(1)[0]] * 10)
     with pytest.raises(UserError, match="only 1 usable frames of 10"):
         video.extract_frames(tmp_path / "still.mp4", tmp_path / "out2", rate=10.0)
+
+
+@pytest.mark.slow
+def test_reconstruct_a_clip_without_masks(tmp_path):
+    """A 24-frame clip of an object on a textured floor before a textured backdrop, handheld
+    path, no masks: every frame registers, the masks made and the mesh's silhouettes match
+    the true ones (≈ 30 s: pycolmap on the frames)."""
+    import json
+
+    import cv2
+
+    from relight.cli import main
+    from relight.geometry.scene import Scene
+    from tests.geometry import scenes
+
+    obj, background = scenes.object_on_floor()
+    cameras = scenes.handheld(24)
+    truth, _, _, _ = scenes.write_cluttered_capture(tmp_path / "render", obj, background, cameras)
+    frames = [cv2.imread(str(tmp_path / "render" / "images" / cam.name)) for cam in cameras]
+    write_clip(tmp_path / "clip.mp4", frames, fps=10)
+    out = tmp_path / "scene"
+    assert main(["reconstruct", str(tmp_path / "clip.mp4"), "--out", str(out), "--frame-rate", "10",
+                 "--resolution", "64", "--texture", "128", "--faces", "4000", "--gbuffer-scale", "1",
+                 "--threads", "1"]) == 0
+    info = json.loads((out / "scene.json").read_text())
+    assert info["input"] == "video" and info["frames_extracted"] == 24 and info["registered"] >= 22
+    assert info["masks"] == "auto" and info["options"]["matcher"] == "auto" and info["capture"] == str(out)
+    truth = {name[:5]: mask for name, mask in truth.items()}  # frames are named by their index
+    made = {p.stem: cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) > 0 for p in (out / "masks").glob("*.png")}
+    assert np.mean([(made[k] & truth[k]).sum() / (made[k] | truth[k]).sum() for k in made]) > 0.88
+    scene = Scene.load(out)
+    iou = [(g.hit & truth[g.camera.name[:5]]).sum() / (g.hit | truth[g.camera.name[:5]]).sum() for g in scene.gbuffers()]
+    assert np.mean(iou) > 0.85, iou
