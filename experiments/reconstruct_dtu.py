@@ -6,7 +6,8 @@ rotation error (°) and centre error (in object radii; also after the orientatio
 alignment); the scene mesh moved by that similarity and ray cast with the *given* cameras at
 full resolution against the given masks (IoU per view); wall time per stage and the CPU time
 (the machine is shared: load averages before and after are recorded). Writes
-experiments/results/reconstruct.{md,json}.
+experiments/results/reconstruct_dtu_full.{md,json} (`relight bench reconstruct` writes
+reconstruct.{md,json}: the same capture downscaled, masks hidden vs given).
 
     .venv/bin/python experiments/reconstruct_dtu.py [--scene /tmp/dtu37] [--reuse] [relight reconstruct options]
 """
@@ -132,7 +133,7 @@ def main() -> None:
         *[f"| {k} | {v:.1f} |" for k, v in (stage_times or {}).items()],
         "",
     ]
-    for path in write_results(args.out, "reconstruct", data, "\n".join(lines)):
+    for path in write_results(args.out, "reconstruct_dtu_full", data, "\n".join(lines)):
         print(path, file=sys.stderr)
     print("\n".join(lines))
 

@@ -16,10 +16,11 @@ given`: masked SIFT, as before). Each run is scored against the given data at th
 
 A third run (`synthetic`) has full truth: the ray-cast object on a textured floor before a
 textured backdrop (relight.geometry.synthetic), 40 frames on a handheld-like path at 480×360,
-encoded as an H.264 clip and given to `relight reconstruct` as a video (no masks): mask IoU
+encoded as an H.264 clip and given to `relight reconstruct` as a video (no masks; with a motion-blurred frame and a pause of two
+repeated frames inserted, which the frame selection must drop): mask IoU
 against the true masks, camera errors against the true cameras, the mesh's silhouette IoU, and
-how far the visual hull is from the true surface (it is an outer bound: hull → object distance
-is its excess, object → hull its misses), in object radii. (The issue's Mitsuba-rendered
+how far the visual hull is from the true surface (it is an outer bound: the distance of its
+surface samples to the true surface is its excess), in object radii. (The issue's Mitsuba-rendered
 version of this run is not done: the ray caster renders a Lambertian object under one light.)
 
 Writes experiments/results/reconstruct.{md,json}.
@@ -91,7 +92,6 @@ def evaluate(scene_dir: Path, src: Path, names: list[str], scale: float) -> dict
     import cv2
 
     from relight.geometry import camera_formats
-    from relight.geometry.rays import RayCaster
     from relight.geometry.scene import Scene
 
     scene = Scene.load(scene_dir)
@@ -151,9 +151,21 @@ def _synthetic(base: Path, frames: int, threads: int, extra: list[str], keep: Pa
     obj, background = synthetic.object_on_floor()
     truth_cameras = synthetic.handheld(frames, width=480, height=360, focal=450.0)
     truth, _, _, _ = synthetic.write_cluttered_capture(base / "render", obj, background, truth_cameras)
+    # The clip: the views in order, plus a motion-blurred copy of one (a whip) and two repeats of
+    # another (a pause), which the frame selection must drop; `source[k]`: the view of clip frame k.
+    images = [cv2.imread(str(base / "render" / "images" / c.name)) for c in truth_cameras]
+    clip_frames, source = [], []
+    for i, image in enumerate(images):
+        clip_frames.append(image)
+        source.append(i)
+        if i == frames // 3:
+            clip_frames.append(cv2.filter2D(image, -1, np.full((1, 15), 1 / 15)))
+            source.append(i)
+        if i == 2 * frames // 3:
+            clip_frames += [image, image]
+            source += [i, i]
     clip = base / "clip.mp4"
-    video.write_video(clip, [cv2.imread(str(base / "render" / "images" / c.name)) for c in truth_cameras], fps=10,
-                      crf=18)
+    video.write_video(clip, clip_frames, fps=10, crf=18)
     scene_dir = (keep or base) / "scene-synthetic"
     load = os.getloadavg()
     start = time.perf_counter()
@@ -165,8 +177,9 @@ def _synthetic(base: Path, frames: int, threads: int, extra: list[str], keep: Pa
     summary = json.loads((scene_dir / "scene.json").read_text())
     scene = Scene.load(scene_dir)
     # frames are named by their index in the clip: <index>.jpg
-    truth_cameras = [dataclasses.replace(c, name=f"{Path(c.name).stem}.jpg") for c in truth_cameras]
-    truth = {f"{Path(k).stem}.jpg": v for k, v in truth.items()}
+    kept = [Path(c.name).stem for c in scene.cameras]
+    truth_cameras = [dataclasses.replace(truth_cameras[source[int(k)]], name=f"{k}.jpg") for k in kept]
+    truth = {cam.name: truth[f"{source[int(Path(cam.name).stem)]:05d}.png"] for cam in truth_cameras}
     radius = float(np.linalg.norm(obj.vertices - obj.bounds.mean(0), axis=1).max())
     errors = camera_formats.pose_errors(scene.cameras, truth_cameras, align="centers")
     s, R, t = errors["scale"], np.array(errors["R"]), np.array(errors["t"])
@@ -179,9 +192,7 @@ def _synthetic(base: Path, frames: int, threads: int, extra: list[str], keep: Pa
     import trimesh
 
     hull = trimesh.Trimesh(vertices, scene.mesh.faces, process=False)
-    hull_samples, object_samples = hull.sample(50_000, seed=0), obj.sample(50_000, seed=1)
-    excess = cKDTree(object_samples).query(hull_samples)[0] / radius
-    missed = cKDTree(hull_samples).query(object_samples)[0] / radius
+    excess = cKDTree(obj.sample(100_000, seed=1)).query(hull.sample(50_000, seed=0))[0] / radius
     metrics = {
         "registered": len(scene.cameras), "matched": errors["matched"],
         "median_rotation_deg": errors["median_rotation_deg"], "max_rotation_deg": max(errors["rotation_deg"]),
@@ -194,8 +205,6 @@ def _synthetic(base: Path, frames: int, threads: int, extra: list[str], keep: Pa
         "mask_area_given": float(np.mean([m.mean() for m in truth.values()])),
         "hull_to_object_radii": {"mean": float(excess.mean()), "p95": float(np.percentile(excess, 95)),
                                  "max": float(excess.max())},
-        "object_to_hull_radii": {"mean": float(missed.mean()), "p95": float(np.percentile(missed, 95)),
-                                 "max": float(missed.max())},
     }
     return {"wall_s": wall, "load_before": list(load), "load_after": list(os.getloadavg()),
             "stage_times": summary["stage_times"], "metrics": metrics, "views": frames,
@@ -228,7 +237,7 @@ def run(args: argparse.Namespace) -> dict:
     load_start = os.getloadavg()
     result = {"benchmark": "reconstruct", "machine": info, "load_start": list(load_start), "scale": args.scale,
               "image_size": [round(1600 * args.scale), round(1200 * args.scale)], "views": args.views,
-              "options": extra, "threads": args.threads, "runs": {}}
+              "frames": args.frames, "options": extra, "threads": args.threads, "runs": {}}
     try:
         for name in runs:
             if name == "synthetic":
@@ -266,17 +275,17 @@ def _markdown(result: dict, header: str) -> str:
     runs = result["runs"]
     w, h = result["image_size"]
     lines = [
-        f"# `relight reconstruct`: DTU scan 37 with its masks hidden vs given, and a synthetic clip",
+        "# `relight reconstruct`: DTU scan 37 with its masks hidden vs given, and a synthetic clip",
         "",
-        f"{header}; pycolmap/hull threads {result['threads']} (the machine is shared). "
-        f"Options beyond the defaults: `{' '.join(result['options']) or 'none'}`.",
+        (f"{header}; pycolmap/hull threads {result['threads']} (the machine is shared). "
+         f"Options beyond the defaults: `{' '.join(result['options']) or 'none'}`."),
         "",
-        f"DTU: {result['views']} views downscaled by {result['scale']} to {w}×{h}; scores against the capture's "
-        "given masks and calibration at that scale. Synthetic: 40 frames (480×360, H.264) of a ray-cast "
-        "object on a textured floor before a textured backdrop, handheld path, read as a video at 10 frames/s; "
-        "scores against the true masks and cameras. Camera errors after a Umeyama similarity on the centres, "
-        "centre errors in object radii (DTU: the unit-sphere frame); mesh IoU: the scene mesh seen by the "
-        "reference cameras against the reference masks.",
+        (f"DTU: {result['views']} views downscaled by {result['scale']} to {w}×{h}; scores against the capture's "
+         f"given masks and calibration at that scale. Synthetic: {result['frames']} frames (480×360, H.264) of a "
+         "ray-cast object on a textured floor before a textured backdrop, handheld path, read as a video at 10 "
+         "frames/s; scores against the true masks and cameras. Camera errors after a Umeyama similarity on the "
+         "centres, centre errors in object radii (DTU: the unit-sphere frame); mesh IoU: the scene mesh seen by "
+         "the reference cameras against the reference masks."),
         "",
         "| run | registered | mask IoU mean (min) | median rot ° (max) | median centre % radius | mesh IoU mean (min) | wall s | load 1-min before → after |",
         "|---|---|---|---|---|---|---|---|",
@@ -309,10 +318,12 @@ def _markdown(result: dict, header: str) -> str:
             f"{s.get('support_plane')}; worst mask {m['mask_iou_worst']}, worst mesh view {m['mesh_iou_worst']}.", ""]
     if "synthetic" in runs:
         m, s = runs["synthetic"]["metrics"], runs["synthetic"]["summary"]
-        e, o = m["hull_to_object_radii"], m["object_to_hull_radii"]
-        lines += [f"Synthetic clip: {s.get('video_frames')} frames decoded, {s.get('frames_extracted')} kept "
-                  f"({s.get('frames_blurred')} blurred, {s.get('frames_duplicate')} near-duplicates dropped). "
-                  f"The hull is an outer bound: hull → true surface {100 * e['mean']:.2f} % of the object radius "
-                  f"on average (95th percentile {100 * e['p95']:.2f} %, max {100 * e['max']:.2f} %); true surface → "
-                  f"hull {100 * o['mean']:.2f} % (95th percentile {100 * o['p95']:.2f} %).", ""]
+        e = m["hull_to_object_radii"]
+        lines += [(f"Synthetic clip: {s.get('video_frames')} frames decoded, {s.get('frames_extracted')} kept "
+                   f"({s.get('frames_blurred')} blurred, {s.get('frames_duplicate')} near-duplicates dropped). "
+                   f"The hull is an outer bound: the scene mesh (moved by the camera similarity) lies "
+                   f"{100 * e['mean']:.2f} % of the object radius from the true surface on average (95th "
+                   f"percentile {100 * e['p95']:.2f} %, max {100 * e['max']:.2f} %). A visual hull keeps what no "
+                   "silhouette carves away: concavities such as the ring where the ball sits on the brick, and, "
+                   "with every camera above the floor, a wedge under the object's base."), ""]
     return "\n".join(lines)

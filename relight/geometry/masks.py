@@ -37,8 +37,19 @@ from relight.geometry.cameras import Camera
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ObjectPoints", "MaskOptions", "orbit_focus", "find_object", "seed_labels", "grabcut",
-           "silhouette", "make_masks", "observations_from_model", "read_image", "write_masks"]
+__all__ = [
+    "MaskOptions",
+    "ObjectPoints",
+    "find_object",
+    "grabcut",
+    "make_masks",
+    "observations_from_model",
+    "orbit_focus",
+    "read_image",
+    "seed_labels",
+    "silhouette",
+    "write_masks",
+]
 
 
 @dataclass

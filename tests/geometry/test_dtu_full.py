@@ -27,3 +27,21 @@ def test_dtu_reconstruction_meets_the_targets(tmp_path):
     assert metrics["median_rotation_deg"] <= 1.0
     assert metrics["median_center_error_radii"] <= 0.01  # the unit-sphere frame: radius 1
     assert metrics["iou_mean"] >= 0.95
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not DTU.is_dir(), reason="shared DTU capture not present")
+def test_dtu_without_masks_meets_the_targets(tmp_path):
+    """DTU scan 37 at 400×300 with its masks hidden (`relight bench reconstruct`'s hidden run):
+    the masks made, the cameras and the mesh against the given ones (≈ 3 min)."""
+    import json
+
+    code = main(["bench", "reconstruct", "--scale", "0.25", "--runs", "hidden", "--out", str(tmp_path / "results"),
+                 "--options=--texture 256 --gbuffer-scale 0", "--json"])
+    assert code == 0
+    result = json.loads((tmp_path / "results" / "reconstruct.json").read_text())
+    metrics = result["runs"]["hidden"]["metrics"]
+    assert metrics["registered"] >= 45
+    assert metrics["mask_iou_mean"] >= 0.90, metrics["mask_iou"]
+    assert metrics["median_rotation_deg"] <= 0.5
+    assert metrics["mesh_iou_mean"] >= 0.90

@@ -9,7 +9,6 @@ import pytest
 from relight.errors import UserError
 from relight.geometry import video
 
-
 write_clip = video.write_video
 
 
@@ -96,3 +95,18 @@ def test_reconstruct_a_clip_without_masks(tmp_path):
     scene = Scene.load(out)
     iou = [(g.hit & truth[g.camera.name[:5]]).sum() / (g.hit | truth[g.camera.name[:5]]).sum() for g in scene.gbuffers()]
     assert np.mean(iou) > 0.85, iou
+
+
+def test_reconstruct_refuses_bad_clips_cleanly(tmp_path, capsys):
+    from relight.cli import main
+
+    (tmp_path / "broken.mp4").write_bytes(b"not a video")
+    assert main(["reconstruct", str(tmp_path / "broken.mp4"), "--out", str(tmp_path / "s")]) == 2
+    err = capsys.readouterr().err
+    assert "unreadable video" in err and "Traceback" not in err
+    write_clip(tmp_path / "still.mp4", [panning_frames(1)[0]] * 10)
+    assert main(["reconstruct", str(tmp_path / "still.mp4"), "--out", str(tmp_path / "s"), "--frame-rate", "10"]) == 2
+    assert "usable frames" in capsys.readouterr().err
+    assert main(["reconstruct", str(tmp_path / "still.mp4"), "--out", str(tmp_path / "s"), "--masks", "given"]) == 2
+    assert "a video has no masks" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["broken.mp4", "still.mp4"]  # nothing left behind
