@@ -49,6 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="which runs: hidden (DTU, masks made), given (DTU, masks given), synthetic (a clip, "
                              "full truth) (default: %(default)s)")
     parser.add_argument("--frames", type=int, default=40, help="synthetic run: frames of the clip (default: %(default)s)")
+    parser.add_argument("--size", default="480x360", help="synthetic run: WIDTHxHEIGHT of the clip (default: %(default)s)")
+    parser.add_argument("--name", default="reconstruct", help="results file name (default: %(default)s)")
     parser.add_argument("--threads", type=int, default=2, help="CPU threads for pycolmap and the hull (default: %(default)s)")
     parser.add_argument("--keep", default=None, help="keep the scenes in this folder (default: a temporary one)")
     parser.add_argument("--options", default="", help="extra `relight reconstruct` options, one string")
@@ -136,7 +138,7 @@ def _silhouette_iou(vertices, faces, cameras, masks: dict[str, np.ndarray]) -> d
     return out
 
 
-def _synthetic(base: Path, frames: int, threads: int, extra: list[str], keep: Path | None) -> dict:
+def _synthetic(base: Path, frames: int, size: tuple[int, int], threads: int, extra: list[str], keep: Path | None) -> dict:
     """The synthetic clip run (module notes): render, encode, reconstruct, score."""
     import dataclasses
 
@@ -149,8 +151,10 @@ def _synthetic(base: Path, frames: int, threads: int, extra: list[str], keep: Pa
     from relight.geometry.scene import Scene
 
     obj, background = synthetic.object_on_floor()
-    truth_cameras = synthetic.handheld(frames, width=480, height=360, focal=450.0)
-    truth, _, _, _ = synthetic.write_cluttered_capture(base / "render", obj, background, truth_cameras)
+    width, height = size
+    truth_cameras = synthetic.handheld(frames, width=width, height=height, focal=1.25 * height)
+    truth, _, _, _ = synthetic.write_cluttered_capture(base / "render", obj, background, truth_cameras,
+                                                       step=max(5, width // 100), samples=2 if width <= 640 else 1)
     # The clip: the views in order, plus a motion-blurred copy of one (a whip) and two repeats of
     # another (a pause), which the frame selection must drop; `source[k]`: the view of clip frame k.
     images = [cv2.imread(str(base / "render" / "images" / c.name)) for c in truth_cameras]
@@ -227,6 +231,10 @@ def run(args: argparse.Namespace) -> dict:
         raise UserError(f"{src}: no cameras_sphere.npz (the DTU scan 37 capture is not here; --data)")
     if not 0.1 <= args.scale <= 1:
         raise UserError(f"--scale: {args.scale} out of range [0.1, 1]")
+    from relight.config import parse_size
+
+    width, height = parse_size(args.size, "--size")
+    size = (width + width % 2, height + height % 2)  # H.264 yuv420p: even sizes
     runs = [r for r in args.runs.split(",") if r]
     if not runs or set(runs) - {"hidden", "given", "synthetic"}:
         raise UserError(f"--runs: expected hidden, given and/or synthetic, got {args.runs!r}")
@@ -237,11 +245,11 @@ def run(args: argparse.Namespace) -> dict:
     load_start = os.getloadavg()
     result = {"benchmark": "reconstruct", "machine": info, "load_start": list(load_start), "scale": args.scale,
               "image_size": [round(1600 * args.scale), round(1200 * args.scale)], "views": args.views,
-              "frames": args.frames, "options": extra, "threads": args.threads, "runs": {}}
+              "frames": args.frames, "size": list(size), "options": extra, "threads": args.threads, "runs": {}}
     try:
         for name in runs:
             if name == "synthetic":
-                result["runs"][name] = _synthetic(base / "synthetic", args.frames, args.threads, extra, keep)
+                result["runs"][name] = _synthetic(base / "synthetic", args.frames, size, args.threads, extra, keep)
                 continue
             capture = base / f"capture-{name}"
             names = _downscale(src, capture, args.scale, args.views, with_masks=name == "given")
@@ -263,7 +271,7 @@ def run(args: argparse.Namespace) -> dict:
         shutil.rmtree(base, ignore_errors=True)
     result["load_end"] = list(os.getloadavg())
     markdown = _markdown(result, machine_line(info, result["load_end"], load_start, threads=1))
-    result["files"] = write_results(args.out, "reconstruct", result, markdown)
+    result["files"] = write_results(args.out, args.name, result, markdown)
     result["table"] = markdown
     return result
 
@@ -280,8 +288,10 @@ def _markdown(result: dict, header: str) -> str:
         (f"{header}; pycolmap/hull threads {result['threads']} (the machine is shared). "
          f"Options beyond the defaults: `{' '.join(result['options']) or 'none'}`."),
         "",
-        (f"DTU: {result['views']} views downscaled by {result['scale']} to {w}×{h}; scores against the capture's "
-         f"given masks and calibration at that scale. Synthetic: {result['frames']} frames (480×360, H.264) of a "
+        ((f"DTU: {result['views']} views downscaled by {result['scale']} to {w}×{h}; scores against the capture's "
+          "given masks and calibration at that scale. " if {"hidden", "given"} & set(runs) else "") +
+         f"Synthetic: {result['frames']} frames "
+         f"({'×'.join(map(str, result.get('size', (480, 360))))}, H.264) of a "
          "ray-cast object on a textured floor before a textured backdrop, handheld path, read as a video at 10 "
          "frames/s; scores against the true masks and cameras. Camera errors after a Umeyama similarity on the "
          "centres, centre errors in object radii (DTU: the unit-sphere frame); mesh IoU: the scene mesh seen by "

@@ -65,7 +65,7 @@ def object_on_floor():
     return obj, trimesh.util.concatenate([floor, sky])
 
 
-def write_cluttered_capture(folder, obj, background, cameras, step: int = 5):
+def write_cluttered_capture(folder, obj, background, cameras, step: int = 5, samples: int = 2):
     """A capture of `obj` before a textured `background` (floor and walls of other colours),
     no masks/. Returns (true masks {name: bool [H, W]}, points [N, 3] seen on the surfaces
     every `step` pixels, observations {name: (xy [M, 2] COLMAP pixels, point index [M])},
@@ -83,7 +83,7 @@ def write_cluttered_capture(folder, obj, background, cameras, step: int = 5):
     light = np.array([0.3, 0.8, 0.5]) / np.linalg.norm([0.3, 0.8, 0.5])
     truth, points, flags, observations = {}, [], [], {}
     for cam in cameras:
-        fine = cam.scaled(2.0)
+        fine = cam.scaled(float(samples))  # samples × samples rays per pixel
         origins, directions = fine.pixel_rays()
         hits = caster.intersect(origins.reshape(-1, 3), directions.reshape(-1, 3))
         p = origins.reshape(-1, 3) + hits.t[:, None] * directions.reshape(-1, 3)
@@ -92,9 +92,9 @@ def write_cluttered_capture(folder, obj, background, cameras, step: int = 5):
         shade = 0.35 + 0.65 * np.abs(both.face_normals[face] @ light)
         colour = solid_texture(p, seed=0) * shade[:, None]
         backdrop = solid_texture(0.6 * p, seed=7) * np.array([1.0, 0.75, 0.45]) * (0.5 + 0.5 * shade[:, None])
-        image = np.where(on_obj[:, None], colour, backdrop).reshape(cam.height, 2, cam.width, 2, 3).mean((1, 3))
+        image = np.where(on_obj[:, None], colour, backdrop).reshape(cam.height, samples, cam.width, samples, 3).mean((1, 3))
         cv2.imwrite(str(folder / "images" / cam.name), (255 * np.clip(image, 0, 1)).round().astype(np.uint8))
-        truth[cam.name] = on_obj.reshape(cam.height, 2, cam.width, 2).mean((1, 3)) >= 0.5
+        truth[cam.name] = on_obj.reshape(cam.height, samples, cam.width, samples).mean((1, 3)) >= 0.5
         # sparse "features": the surface points at every step-th pixel, observed by this view
         o, d = cam.pixel_rays()
         o, d = o[::step, ::step].reshape(-1, 3), d[::step, ::step].reshape(-1, 3)
