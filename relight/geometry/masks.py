@@ -3,20 +3,22 @@
 Object-centric captures orbit the object: the cameras' optical axes pass near a common focus,
 and the structure-from-motion points around that focus are the object's. The steps:
 
-1. `find_object`: the points nearest the focus (closer to it than the cameras are), their
-   largest cluster (a radius graph at a few times the typical point spacing), without a
-   supporting plane (a table: the dominant plane through the cluster, with the cameras on one
-   side, whose points extend well beyond the rest) — the object's points and extent.
+1. `find_object`: the points nearest the focus (closer to it than the cameras are, inside
+   ≥ 30 % of the frames), their largest cluster (a radius graph at a few times the typical
+   point spacing), without a supporting plane (a table: the dominant plane of those points,
+   the cameras on one side, nothing below it, its points spreading beyond the rest; removed
+   with a margin of 3σ of its points' scatter) — the object's points and extent.
 2. `seed_labels` per view: GrabCut labels from the projected object points (certain object),
    their convex hull (probably object), a margin around it (probably background), everything
    beyond (the frame border included, except where the object reaches it) and the pixels where
    the view observed a background point (certain background).
 3. `grabcut` (OpenCV's GrabCut: colour models + graph cut, no learned weights) per view at a
    working resolution.
-4. Agreement across views: a visual hull of the per-view masks, tolerating a few bad views,
-   rasterised back into every view; a pixel outside it is background in every mask (the other
-   views call that part of space empty). GrabCut runs again inside that silhouette, and the
-   mask is its result inside the silhouette.
+4. Agreement across views: a visual hull of the per-view masks in which a point may lie
+   outside 10 % of them (bad views), ray cast back into every view; a pixel outside that
+   silhouette is background (the other views call that part of space empty): the mask is the
+   view's GrabCut mask inside it (`MaskOptions.refine`: GrabCut again inside it instead).
+See `relight bench reconstruct` for how well this does on real and synthetic captures.
 
 Masks are bool [H, W] at the camera's resolution, True = object (capture folders' convention).
 """

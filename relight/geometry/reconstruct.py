@@ -33,7 +33,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ReconstructOptions", "reconstruct", "register_mesh", "Stages"]
+__all__ = ["ReconstructOptions", "Stages", "object_points", "reconstruct", "register_mesh"]
 
 
 @dataclass
@@ -263,6 +263,18 @@ def register_mesh(mesh, points: np.ndarray, stages: Stages):
     return matrix
 
 
+def object_points(cameras, points: np.ndarray) -> np.ndarray:
+    """The sparse points [N, 3] of the object the cameras orbit (relight.geometry.masks.find_object):
+    SfM on whole frames has points on the background too. All points when none stand out."""
+    from relight.errors import UserError
+    from relight.geometry.masks import find_object
+
+    try:
+        return points[find_object(cameras, points).inside]
+    except UserError:
+        return points
+
+
 def _build(options: ReconstructOptions, cap, mesh_path: Path | None, work: Path, stages: Stages,
            summary: dict, matcher: str) -> dict:
     """The stages after the capture check, writing into `work`; returns the summary. `summary`
@@ -333,7 +345,7 @@ def _build(options: ReconstructOptions, cap, mesh_path: Path | None, work: Path,
     if mesh_path is not None:
         mesh = load_mesh(mesh_path)
         if cap.sparse_dir is None:  # SfM's frame is arbitrary: move the model onto the mesh
-            matrix = register_mesh(mesh, points, stages)
+            matrix = register_mesh(mesh, object_points(cameras, points) if cap.mask_dir is None else points, stages)
             scale = float(np.cbrt(np.linalg.det(matrix[:3, :3])))
             transform = (scale, matrix[:3, :3] / scale, matrix[:3, 3])
         else:

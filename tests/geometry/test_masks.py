@@ -149,3 +149,33 @@ def test_masks_given_and_none(cluttered, auto_scene, tmp_path, capsys):
                  "--texture", "64", "--gbuffer-scale", "0", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["masks"] == "given" and result["masks_made"] == 0 and not (tmp_path / "m" / "masks").exists()
+
+
+def test_a_given_mesh_registers_to_the_object_among_cluttered_points(cluttered):
+    """SfM on whole frames has floor and backdrop points: the mesh registers to the object's
+    (reconstruct.object_points), where all the points do not fit it."""
+    from scipy.spatial.transform import Rotation
+
+    from relight.geometry.reconstruct import Stages, object_points, register_mesh
+    from relight.geometry.synthetic import object_on_floor
+
+    _, cameras, _, points, _, on_object = cluttered
+    obj, _ = object_on_floor()
+    R = Rotation.from_rotvec([0.3, -1.2, 0.4]).as_matrix()
+    s, t = 2.5, np.array([1.0, 2.0, -3.0])  # SfM's arbitrary frame
+    from relight.geometry.camera_formats import transform_cameras
+
+    moved_cameras = transform_cameras(cameras, s, R, t)
+    moved = s * points @ R.T + t
+    stages = Stages()
+    stages.begin("mesh", "registration test")
+
+    def error(matrix):
+        back = moved[on_object] @ matrix[:3, :3].T + matrix[:3, 3]
+        return np.abs(back - points[on_object]).max()
+
+    try:  # all the points: no fit, or a wrong one (ICP with scale can shrink the clutter onto the mesh)
+        assert error(register_mesh(obj, moved, stages)) > 0.3
+    except UserError as failure:
+        assert "do not fit" in str(failure)
+    assert error(register_mesh(obj, object_points(moved_cameras, moved), stages)) < 0.03
