@@ -12,10 +12,13 @@ the masks, see relight.geometry.meshing) → cleaning and decimation → xatlas 
 G-buffers by Embree ray casting. A scene reconstructed here is put in a frame with +Y up (the
 cameras' mean up) and the mesh in the unit ball.
 
-The scene is built in a temporary folder beside SCENE and renamed at the end, so a failed run
-leaves nothing behind. Layout: see relight.geometry.scene.
+The scene is built in a temporary folder beside SCENE and renamed at the end, so a run that
+fails before structure from motion leaves nothing behind; one that fails later leaves the
+cameras (SCENE/sparse/, and SCENE/masks/ when made) with the failed stage in scene.json, and
+exits with status 2 naming the stage. Layout: see relight.geometry.scene.
 
-Example: relight reconstruct ../shared/data/capture/dtu_scan37 --out scenes/dtu37 --json
+Examples: relight reconstruct ../shared/data/capture/dtu_scan37 --out scenes/dtu37 --json
+          relight reconstruct clip.mp4 --out scenes/clip   (masks made; fix them, rerun --masks given)
 """
 
 from __future__ import annotations

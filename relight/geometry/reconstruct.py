@@ -10,9 +10,11 @@ else a visual hull of the masks, see relight.geometry.meshing) → cleaning and 
 xatlas UV atlas → G-buffers by Embree ray casting. A scene reconstructed here is put in a frame
 with +Y up (the cameras' mean up) and the mesh in the unit ball.
 
-The scene is built in a temporary folder beside `out` and renamed at the end, so a failed run
-leaves nothing behind. Layout: see relight.geometry.scene. Problems with the capture or the
-options raise `UserError` naming the folder or the option.
+The scene is built in a temporary folder beside `out` and renamed at the end, so a run that
+fails before structure from motion leaves nothing behind; one that fails later with a
+`UserError` leaves the cameras (sparse/, masks/ when made) with the failed stage in
+scene.json. Layout: see relight.geometry.scene. Problems with the capture or the options raise
+`UserError` naming the folder or the option.
 """
 
 from __future__ import annotations
