@@ -18,7 +18,9 @@ cameras (SCENE/sparse/, and SCENE/masks/ when made) with the failed stage in sce
 exits with status 2 naming the stage. Layout: see relight.geometry.scene.
 
 Examples: relight reconstruct ../shared/data/capture/dtu_scan37 --out scenes/dtu37 --json
-          relight reconstruct clip.mp4 --out scenes/clip   (masks made; fix them, rerun --masks given)
+          relight reconstruct clip.mp4 --out scenes/clip
+(a clip's frames go to SCENE/images/ and the masks made to SCENE/masks/: copy both into a new
+capture folder to correct the masks, then rerun on it with --masks given)
 """
 
 from __future__ import annotations
