@@ -19,8 +19,7 @@ exits with status 2 naming the stage. Layout: see relight.geometry.scene.
 
 Examples: relight reconstruct ../shared/data/capture/dtu_scan37 --out scenes/dtu37 --json
           relight reconstruct clip.mp4 --out scenes/clip
-(a clip's frames go to SCENE/images/ and the masks made to SCENE/masks/: copy both into a new
-capture folder to correct the masks, then rerun on it with --masks given)
+(the masks made go to SCENE/masks/: correct them there and rerun with --masks scenes/clip/masks)
 """
 
 from __future__ import annotations
@@ -36,10 +35,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="scene folder to create")
     parser.add_argument("--force", action="store_true", help="replace --out if it exists")
     parser.add_argument("--mesh", help="use this mesh (registered to the cameras) instead of building one")
-    parser.add_argument("--masks", choices=("auto", "given", "none"), default="auto",
+    parser.add_argument("--masks", default="auto", metavar="auto|given|none|FOLDER",
                         help="object masks: auto = the capture's masks/ if any, else made from the cameras and "
                              "sparse points (GrabCut) and written to SCENE/masks/; given = masks/ required; "
-                             "none = ignore masks/ (then meshing needs --mesh) (default %(default)s)")
+                             "none = ignore masks/ (then meshing needs --mesh); FOLDER = masks from there, one "
+                             "<image stem>.png per image (e.g. a run's SCENE/masks/, corrected) (default %(default)s)")
     g = parser.add_argument_group("structure from motion")
     g.add_argument("--matcher", choices=("auto", "exhaustive", "sequential"), default="auto",
                    help="exhaustive for small photo sets, sequential for video frames; auto: by the input (default)")

@@ -43,7 +43,7 @@ class ReconstructOptions:
     """The knobs of `reconstruct` (the `relight reconstruct` options of the same names)."""
 
     mesh: Path | None = None  # use this mesh (registered to the cameras) instead of building one
-    masks: str = "auto"  # "auto" (masks/ when the capture has it, else made here), "given", "none"
+    masks: str = "auto"  # "auto" (masks/ when the capture has it, else made here), "given", "none", or a folder
     matcher: str = "auto"  # "exhaustive" (photo sets), "sequential" (video frames), auto: by the input
     frame_rate: float = 2.0  # video input: frames kept per second of video (before the blur/duplicate drops)
     max_frames: int = 150  # video input: at most this many frames
@@ -63,8 +63,8 @@ class ReconstructOptions:
         """UserError naming the first option out of range (as its command-line flag)."""
         from relight.errors import UserError
 
-        if self.masks not in ("auto", "given", "none"):
-            raise UserError(f"--masks: expected auto, given or none, got {self.masks!r}")
+        if self.masks not in ("auto", "given", "none") and not Path(self.masks).is_dir():
+            raise UserError(f"--masks: expected auto, given, none or a masks folder, got {self.masks!r} (no such folder)")
         if self.matcher not in ("auto", "exhaustive", "sequential"):
             raise UserError(f"--matcher: expected auto, exhaustive or sequential, got {self.matcher!r}")
         if self.principal_point not in ("auto", "refine", "fixed"):
@@ -117,7 +117,8 @@ def reconstruct(capture: str | os.PathLike, out: str | os.PathLike, options: Rec
     if video.is_video(capture):
         if options.masks == "given":
             shutil.rmtree(work, ignore_errors=True)
-            raise UserError(f"{capture}: --masks given, but a video has no masks (auto makes them)")
+            raise UserError(f"{capture}: --masks given, but a video has no masks (auto makes them; "
+                            "--masks FOLDER reads corrected ones)")
         stages.begin("frames", f"selecting frames of {capture} (≈ {options.frame_rate:g} per second, sharpest per window)")
         try:
             frames = video.extract_frames(capture, work, rate=options.frame_rate, max_frames=options.max_frames,
@@ -141,6 +142,17 @@ def reconstruct(capture: str | os.PathLike, out: str | os.PathLike, options: Rec
         raise UserError(f"{cap.root / 'masks'}: no such folder (--masks given needs the capture's masks)")
     if options.masks == "none" and cap.mask_dir is not None:
         cap = dataclasses.replace(cap, mask_dir=None)
+    if options.masks not in ("auto", "given", "none"):  # a masks folder, e.g. the SCENE/masks/ of a run, corrected
+        cap = dataclasses.replace(cap, mask_dir=Path(options.masks))
+        missing = [name for name in cap.names if not cap.mask_path(name).is_file()]
+        if missing:
+            shutil.rmtree(work, ignore_errors=True)
+            raise UserError(f"{cap.mask_dir}: masks missing for {len(missing)} of {len(cap.names)} images "
+                            f"(first: {Path(missing[0]).stem}.png)")
+        (work / "masks").mkdir()  # the scene keeps the masks it was built from (the folder may be in `out`)
+        for name in cap.names:
+            shutil.copyfile(cap.mask_path(name), work / "masks" / cap.mask_path(name).name)
+        cap = dataclasses.replace(cap, mask_dir=work / "masks")
     matcher = options.matcher if options.matcher != "auto" else "sequential" if frames else "exhaustive"
     source = str(out) if frames else str(cap.root)  # a video's frames stay in the scene (images/)
     summary: dict = {"input": "video", **frames.stats()} if frames else {"input": "folder"}

@@ -179,3 +179,30 @@ def test_a_given_mesh_registers_to_the_object_among_cluttered_points(cluttered):
     except UserError as failure:
         assert "do not fit" in str(failure)
     assert error(register_mesh(obj, object_points(moved_cameras, moved), stages)) < 0.03
+
+
+def test_masks_from_a_folder_rerun_in_place(cluttered, auto_scene, tmp_path, capsys):
+    """The masks a run made, corrected, are read back with --masks FOLDER — even from the scene
+    being replaced (the new scene keeps a copy)."""
+    import shutil
+
+    import cv2
+
+    root = cluttered[0]
+    scene = tmp_path / "scene"
+    shutil.copytree(auto_scene, scene)
+    first = sorted((scene / "masks").glob("*.png"))[0]
+    corrected = cv2.imread(str(first), cv2.IMREAD_GRAYSCALE)
+    corrected[:10] = 0  # an edit the user made
+    cv2.imwrite(str(first), corrected)
+    assert main(["reconstruct", str(root), "--out", str(scene), "--force", "--masks", str(scene / "masks"),
+                 "--resolution", "32", "--texture", "64", "--gbuffer-scale", "0", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["masks"] == "given" and result["masks_made"] == 0
+    np.testing.assert_array_equal(cv2.imread(str(scene / "masks" / first.name), cv2.IMREAD_GRAYSCALE), corrected)
+    (scene / "masks" / first.name).unlink()
+    assert main(["reconstruct", str(root), "--out", str(tmp_path / "x"), "--masks", str(scene / "masks")]) == 2
+    assert f"masks missing for 1 of 12 images (first: {first.stem}.png)" in capsys.readouterr().err
+    assert main(["reconstruct", str(root), "--out", str(tmp_path / "x"), "--masks", str(tmp_path / "nowhere")]) == 2
+    assert "--masks: expected auto, given, none or a masks folder" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
