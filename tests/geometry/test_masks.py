@@ -191,7 +191,7 @@ def test_masks_from_a_folder_rerun_in_place(cluttered, auto_scene, tmp_path, cap
     root = cluttered[0]
     scene = tmp_path / "scene"
     shutil.copytree(auto_scene, scene)
-    first = sorted((scene / "masks").glob("*.png"))[0]
+    first = min((scene / "masks").glob("*.png"))
     corrected = cv2.imread(str(first), cv2.IMREAD_GRAYSCALE)
     corrected[:10] = 0  # an edit the user made
     cv2.imwrite(str(first), corrected)
