@@ -1,18 +1,25 @@
-"""Turn a capture folder into a scene: COLMAP cameras, mesh, UV atlas, G-buffers.
+"""Turn a capture folder or a video into a scene: COLMAP cameras, mesh, UV atlas, G-buffers.
 
 The command line of `relight.geometry.reconstruct.reconstruct`. Stages (each reports on
-stderr): capture checks → structure from motion with pycolmap (SIFT
-with the masks, exhaustive or sequential matching, incremental mapping with bundle
-adjustment; skipped when the capture has sparse/) → mesh (the capture's mesh.{ply,obj} or
+stderr): frame selection (a video: sharpest frame per window, blurred and near-duplicate
+frames dropped, see relight.geometry.video) → capture checks → structure from motion with
+pycolmap (SIFT on the whole frames, within the masks when given; exhaustive or sequential
+matching, incremental mapping with bundle adjustment; skipped when the capture has sparse/) →
+masks when there are none (made from the cameras and sparse points, GrabCut, agreed across
+views: relight.geometry.masks; written to SCENE/masks/) → mesh (the capture's mesh.{ply,obj} or
 --mesh, registered to the sparse points when SfM ran here; else the CPU path: a visual hull of
 the masks, see relight.geometry.meshing) → cleaning and decimation → xatlas UV atlas →
 G-buffers by Embree ray casting. A scene reconstructed here is put in a frame with +Y up (the
 cameras' mean up) and the mesh in the unit ball.
 
-The scene is built in a temporary folder beside SCENE and renamed at the end, so a failed run
-leaves nothing behind. Layout: see relight.geometry.scene.
+The scene is built in a temporary folder beside SCENE and renamed at the end, so a run that
+fails before structure from motion leaves nothing behind; one that fails later leaves the
+cameras (SCENE/sparse/, and SCENE/masks/ when made) with the failed stage in scene.json, and
+exits with status 2 naming the stage. Layout: see relight.geometry.scene.
 
-Example: relight reconstruct ../shared/data/capture/dtu_scan37 --out scenes/dtu37 --json
+Examples: relight reconstruct ../shared/data/capture/dtu_scan37 --out scenes/dtu37 --json
+          relight reconstruct clip.mp4 --out scenes/clip
+(the masks made go to SCENE/masks/: correct them there and rerun with --masks scenes/clip/masks)
 """
 
 from __future__ import annotations
@@ -24,13 +31,21 @@ import dataclasses
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from relight.cli import add_json_flag
 
-    parser.add_argument("capture", help="capture folder: images/, optional masks/, sparse/, mesh.{ply,obj}")
+    parser.add_argument("capture", help="capture folder (images/, optional masks/, sparse/, mesh.{ply,obj}) or a video file")
     parser.add_argument("--out", required=True, help="scene folder to create")
     parser.add_argument("--force", action="store_true", help="replace --out if it exists")
     parser.add_argument("--mesh", help="use this mesh (registered to the cameras) instead of building one")
+    parser.add_argument("--masks", default="auto", metavar="auto|given|none|FOLDER",
+                        help="object masks: auto = the capture's masks/ if any, else made from the cameras and "
+                             "sparse points (GrabCut) and written to SCENE/masks/; given = masks/ required; "
+                             "none = ignore masks/ (then meshing needs --mesh); FOLDER = masks from there, one "
+                             "<image stem>.png per image (e.g. a run's SCENE/masks/, corrected) (default %(default)s)")
     g = parser.add_argument_group("structure from motion")
-    g.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",
-                   help="exhaustive for small photo sets, sequential for video frames (default %(default)s)")
+    g.add_argument("--matcher", choices=("auto", "exhaustive", "sequential"), default="auto",
+                   help="exhaustive for small photo sets, sequential for video frames; auto: by the input (default)")
+    g.add_argument("--frame-rate", type=float, default=2.0,
+                   help="video input: frames kept per second of video, before the blur/duplicate drops (default %(default)s)")
+    g.add_argument("--max-frames", type=int, default=150, help="video input: at most this many frames (default %(default)s)")
     g.add_argument("--max-image-size", type=int, default=1200,
                    help="downscale images to this many pixels on the longer side for features only; "
                         "cameras stay at full resolution (default %(default)s)")
@@ -64,7 +79,8 @@ def run(args: argparse.Namespace) -> dict:
 
 def summarize(result: dict) -> str:
     stages = ", ".join(f"{k} {v:.1f} s" for k, v in result["stage_times"].items())
-    return (f"{result['registered']}/{result['images']} images registered, {result['points']} points, "
+    made = f", {result['masks_made']} masks made" if result.get("masks_made") else ""
+    return (f"{result['registered']}/{result['images']} images registered{made}, {result['points']} points, "
             f"{result['faces']} faces, {result['texels']} texels "
             f"({100 * result['texel_utilization']:.1f} % of {result['texture_resolution']}²) -> {result['out']} "
             f"in {result['time_s']:.1f} s ({stages})")

@@ -1,16 +1,20 @@
-"""Capture folder → scene: COLMAP cameras, mesh, UV atlas, G-buffers (`reconstruct`).
+"""Capture folder or video → scene: COLMAP cameras, mesh, UV atlas, G-buffers (`reconstruct`).
 
-Stages (each reports on the `relight.geometry.reconstruct` logger): capture checks →
-structure from motion with pycolmap (SIFT with the masks, exhaustive or sequential matching,
-incremental mapping with bundle adjustment; skipped when the capture has sparse/) → mesh (the
+Stages (each reports on the `relight.geometry.reconstruct` logger): frame selection (video
+input, relight.geometry.video) → capture checks → structure from motion with pycolmap (SIFT
+on the whole frames, or within the masks when the capture has them; exhaustive or sequential
+matching, incremental mapping with bundle adjustment; skipped when the capture has sparse/) →
+masks when the capture has none and a mesh must be built (relight.geometry.masks) → mesh (the
 capture's mesh.{ply,obj} or `options.mesh`, registered to the sparse points when SfM ran here;
 else a visual hull of the masks, see relight.geometry.meshing) → cleaning and decimation →
 xatlas UV atlas → G-buffers by Embree ray casting. A scene reconstructed here is put in a frame
 with +Y up (the cameras' mean up) and the mesh in the unit ball.
 
-The scene is built in a temporary folder beside `out` and renamed at the end, so a failed run
-leaves nothing behind. Layout: see relight.geometry.scene. Problems with the capture or the
-options raise `UserError` naming the folder or the option.
+The scene is built in a temporary folder beside `out` and renamed at the end, so a run that
+fails before structure from motion leaves nothing behind; one that fails later with a
+`UserError` leaves the cameras (sparse/, masks/ when made) with the failed stage in
+scene.json. Layout: see relight.geometry.scene. Problems with the capture or the options raise
+`UserError` naming the folder or the option.
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ReconstructOptions", "reconstruct", "register_mesh", "Stages"]
+__all__ = ["ReconstructOptions", "Stages", "object_points", "reconstruct", "register_mesh"]
 
 
 @dataclass
@@ -39,7 +43,10 @@ class ReconstructOptions:
     """The knobs of `reconstruct` (the `relight reconstruct` options of the same names)."""
 
     mesh: Path | None = None  # use this mesh (registered to the cameras) instead of building one
-    matcher: str = "exhaustive"  # "exhaustive" (photo sets) or "sequential" (video frames)
+    masks: str = "auto"  # "auto" (masks/ when the capture has it, else made here), "given", "none", or a folder
+    matcher: str = "auto"  # "exhaustive" (photo sets), "sequential" (video frames), auto: by the input
+    frame_rate: float = 2.0  # video input: frames kept per second of video (before the blur/duplicate drops)
+    max_frames: int = 150  # video input: at most this many frames
     max_image_size: int = 1200  # longer image side for SIFT features (cameras stay full size)
     max_features: int = 4096  # SIFT features per image
     min_registered: float = 0.5  # fail unless this fraction of the images registers
@@ -56,14 +63,17 @@ class ReconstructOptions:
         """UserError naming the first option out of range (as its command-line flag)."""
         from relight.errors import UserError
 
-        if self.matcher not in ("exhaustive", "sequential"):
-            raise UserError(f"--matcher: expected exhaustive or sequential, got {self.matcher!r}")
+        if self.masks not in ("auto", "given", "none") and not Path(self.masks).is_dir():
+            raise UserError(f"--masks: expected auto, given, none or a masks folder, got {self.masks!r} (no such folder)")
+        if self.matcher not in ("auto", "exhaustive", "sequential"):
+            raise UserError(f"--matcher: expected auto, exhaustive or sequential, got {self.matcher!r}")
         if self.principal_point not in ("auto", "refine", "fixed"):
             raise UserError(f"--principal-point: expected auto, refine or fixed, got {self.principal_point!r}")
         for name, ok in (("--max-image-size", self.max_image_size >= 64), ("--max-features", self.max_features >= 64),
                          ("--min-registered", 0 < self.min_registered <= 1), ("--resolution", 16 <= self.resolution <= 1024),
                          ("--tolerance", self.tolerance >= 0), ("--min-views", 0 < self.min_views <= 1),
-                         ("--faces", self.faces >= 100), ("--texture", 16 <= self.texture <= 16384),
+                         ("--faces", self.faces >= 100), ("--frame-rate", self.frame_rate > 0),
+                         ("--max-frames", self.max_frames >= 3), ("--texture", 16 <= self.texture <= 16384),
                          ("--gbuffer-scale", 0 <= self.gbuffer_scale <= 1), ("--threads", self.threads >= 1)):
             if not ok:
                 raise UserError(f"{name}: value {getattr(self, name[2:].replace('-', '_'))} out of range")
@@ -77,12 +87,17 @@ class ReconstructOptions:
 
 def reconstruct(capture: str | os.PathLike, out: str | os.PathLike, options: ReconstructOptions | None = None,
                 force: bool = False) -> dict:
-    """Build the scene folder `out` from the capture folder `capture` (DESIGN.md's layout).
+    """Build the scene folder `out` from the capture folder (or video file) `capture`
+    (DESIGN.md's layout).
 
     Returns the summary also written to `out/scene.json`: image, registered-image, point,
     face, vertex and texel counts, atlas utilisation, whether SfM and the mesh were given or
-    computed, the reprojection error (px), `time_s` and per-stage `stage_times`, `out`.
-    `force` replaces an existing `out`; without it an existing `out` is a UserError."""
+    computed, the reprojection error (px), frames kept/dropped, masks given/made and their
+    mean area, `time_s` and per-stage `stage_times`, `out`. A video's selected frames are
+    written to `out/images/` (see relight.geometry.video); masks made here to `out/masks/`.
+    `force` replaces an existing `out`; without it an existing `out` is a UserError. When a
+    stage after structure from motion fails, `out` keeps the cameras (sparse/, masks/ if made)
+    with `incomplete` in its scene.json, and the UserError names the stage."""
     from relight.errors import UserError
     from relight.files import atomic_write_text
     from relight.geometry import capture as capture_mod
@@ -94,13 +109,7 @@ def reconstruct(capture: str | os.PathLike, out: str | os.PathLike, options: Rec
         raise UserError(f"{out}: already exists (use --force to replace it)")
     stages = Stages()
 
-    stages.begin("capture", f"checking {capture}")
-    cap = capture_mod.open_capture(capture)
-    stages.end(f"{len(cap.names)} images {cap.width}x{cap.height}, masks {'yes' if cap.mask_dir else 'no'}, "
-               f"sparse {'given' if cap.sparse_dir else 'to compute'}, mesh {'given' if (options.mesh or cap.mesh_path) else 'to build'}")
-    mesh_path = Path(options.mesh) if options.mesh else cap.mesh_path
-    if mesh_path is None and cap.mask_dir is None:
-        raise UserError(f"{cap.root}: no mesh.{{ply,obj}} and no masks/: the CPU meshing path needs object masks (or give --mesh)")
+    from relight.geometry import video
 
     from relight.files import make_dir
 
@@ -110,16 +119,78 @@ def reconstruct(capture: str | os.PathLike, out: str | os.PathLike, options: Rec
     for stale in out.parent.glob(f".{out.name}.tmp-*"):  # the work folder of a killed run
         shutil.rmtree(stale, ignore_errors=True)
     work = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-"))
+    frames = None
+    if video.is_video(capture):
+        if options.masks == "given":
+            shutil.rmtree(work, ignore_errors=True)
+            raise UserError(f"{capture}: --masks given, but a video has no masks (auto makes them; "
+                            "--masks FOLDER reads corrected ones)")
+        stages.begin("frames", f"selecting frames of {capture} (≈ {options.frame_rate:g} per second, sharpest per window)")
+        try:
+            frames = video.extract_frames(capture, work, rate=options.frame_rate, max_frames=options.max_frames,
+                                          progress=stages.note)
+        except BaseException:
+            shutil.rmtree(work, ignore_errors=True)
+            raise
+        stages.end(f"{len(frames.names)} of {frames.decoded} frames kept ({len(frames.blurred)} blurred, "
+                   f"{len(frames.duplicates)} near-duplicates dropped) -> images/")
+    stages.begin("capture", f"checking {capture}")
     try:
-        result = _build(options, cap, mesh_path, work, stages)
+        cap = capture_mod.open_capture(work if frames else capture)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    stages.end(f"{len(cap.names)} images {cap.width}x{cap.height}, masks {'yes' if cap.mask_dir else 'no'}, "
+               f"sparse {'given' if cap.sparse_dir else 'to compute'}, mesh {'given' if (options.mesh or cap.mesh_path) else 'to build'}")
+    mesh_path = Path(options.mesh) if options.mesh else cap.mesh_path
+    if options.masks == "given" and cap.mask_dir is None:
+        shutil.rmtree(work, ignore_errors=True)
+        raise UserError(f"{cap.root / 'masks'}: no such folder (--masks given needs the capture's masks)")
+    if options.masks == "none" and cap.mask_dir is not None:
+        cap = dataclasses.replace(cap, mask_dir=None)
+    if options.masks not in ("auto", "given", "none"):  # a masks folder, e.g. the SCENE/masks/ of a run, corrected
+        cap = dataclasses.replace(cap, mask_dir=Path(options.masks))
+        missing = [name for name in cap.names if not cap.mask_path(name).is_file()]
+        if missing:
+            shutil.rmtree(work, ignore_errors=True)
+            raise UserError(f"{cap.mask_dir}: masks missing for {len(missing)} of {len(cap.names)} images "
+                            f"(first: {Path(missing[0]).stem}.png)")
+        (work / "masks").mkdir()  # the scene keeps the masks it was built from (the folder may be in `out`)
+        for name in cap.names:
+            shutil.copyfile(cap.mask_path(name), work / "masks" / cap.mask_path(name).name)
+        cap = dataclasses.replace(cap, mask_dir=work / "masks")
+    matcher = options.matcher if options.matcher != "auto" else "sequential" if frames else "exhaustive"
+    source = str(out) if frames else str(cap.root)  # a video's frames stay in the scene (images/)
+    summary: dict = {"input": "video", **frames.stats()} if frames else {"input": "folder"}
+    try:
+        result = _build(options, cap, mesh_path, work, stages, summary, matcher)
         result["time_s"] = round(stages.total, 3)
         result["stage_times"] = stages.times
-        info = {**result, "capture": str(cap.root), "options": options.to_dict()}
+        info = {**result, "capture": source, "options": options.to_dict()}
         atomic_write_text(work / "scene.json", json.dumps(info, indent=2) + "\n")
         shutil.rmtree(work / "sfm", ignore_errors=True)
         if out.exists():
             shutil.rmtree(out)
         work.rename(out)
+    except UserError as error:
+        if not (work / "sparse" / "images.txt").is_file():  # failed before the cameras: leave nothing
+            shutil.rmtree(work, ignore_errors=True)
+            if frames:  # name the clip, not the temporary folder of its frames
+                raise UserError(str(error).replace(str(work / "images"), f"{capture} (frames)")) from None
+            raise
+        # The cameras came out: keep them (and any masks made) as an incomplete scene.
+        info = {**summary, "incomplete": f"{stages.current}: {error}", "stage_times": stages.times,
+                "capture": source, "options": options.to_dict()}
+        for part in ("sfm", "mesh.ply", "gbuffers"):
+            path = work / part
+            shutil.rmtree(path, ignore_errors=True) if path.is_dir() else path.unlink(missing_ok=True)
+        atomic_write_text(work / "scene.json", json.dumps(info, indent=2) + "\n")
+        if out.exists():
+            shutil.rmtree(out)
+        work.rename(out)
+        made = " and the masks made (masks/)" if (out / "masks").is_dir() else ""
+        raise UserError(f"{stages.current} failed: {error}; the cameras ({summary.get('registered', '?')} "
+                        f"registered images){made} are in {out}") from None
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise
@@ -135,6 +206,11 @@ class Stages:
         self.start = time.perf_counter()
         self.times: dict[str, float] = {}
         self._stage, self._t0 = None, None
+
+    @property
+    def current(self) -> str | None:
+        """The stage begun last."""
+        return self._stage
 
     def begin(self, name: str, what: str) -> None:
         self._stage, self._t0 = name, time.perf_counter()
@@ -207,8 +283,22 @@ def register_mesh(mesh, points: np.ndarray, stages: Stages):
     return matrix
 
 
-def _build(options: ReconstructOptions, cap, mesh_path: Path | None, work: Path, stages: Stages) -> dict:
-    """The stages after the capture check, writing into `work`; returns the summary."""
+def object_points(cameras, points: np.ndarray) -> np.ndarray:
+    """The sparse points [N, 3] of the object the cameras orbit (relight.geometry.masks.find_object):
+    SfM on whole frames has points on the background too. All points when none stand out."""
+    from relight.errors import UserError
+    from relight.geometry.masks import find_object
+
+    try:
+        return points[find_object(cameras, points).inside]
+    except UserError:
+        return points
+
+
+def _build(options: ReconstructOptions, cap, mesh_path: Path | None, work: Path, stages: Stages,
+           summary: dict, matcher: str) -> dict:
+    """The stages after the capture check, writing into `work`; returns the summary. `summary`
+    is filled as the stages go (what an incomplete scene.json records when a later stage fails)."""
     import pycolmap
 
     from relight.errors import UserError
@@ -227,10 +317,10 @@ def _build(options: ReconstructOptions, cap, mesh_path: Path | None, work: Path,
         stages.end(f"{model.num_reg_images()} registered, {model.num_points3D()} points")
     else:
         masks = capture_mod.read_masks(cap)
-        stages.begin("sfm", f"pycolmap on {len(cap.names)} images ({options.matcher} matching, "
-                            f"features at ≤ {options.max_image_size} px{', masked' if masks else ''})")
+        stages.begin("sfm", f"pycolmap on {len(cap.names)} images ({matcher} matching, "
+                            f"features at ≤ {options.max_image_size} px{', masked' if masks else ', whole frames'})")
         model = sfm.reconstruct(
-            cap.image_dir, cap.names, work / "sfm", masks=masks, matcher=options.matcher,
+            cap.image_dir, cap.names, work / "sfm", masks=masks, matcher=matcher,
             max_image_size=options.max_image_size, max_features=options.max_features, threads=options.threads,
             refine_principal_point={"auto": None, "refine": True, "fixed": False}[options.principal_point],
             progress=lambda stage, seconds: stages.note(f"{stage} {seconds:.1f} s"),
@@ -245,22 +335,51 @@ def _build(options: ReconstructOptions, cap, mesh_path: Path | None, work: Path,
     model.write_text(str(_mkdir(work / "sparse")))
     cameras = read_colmap(work / "sparse")
     points = np.array([p.xyz for p in model.points3D.values()]).reshape(-1, 3)
+    kept = {cam.name for cam in cameras}
+    summary.update({"images": len(cap.names), "registered": registered, "points": len(points),
+                    "frames_kept": len(kept), "frames_dropped": len(cap.names) - len(kept),
+                    "dropped": [name for name in cap.names if name not in kept],
+                    "sfm": "given" if cap.sparse_dir else "pycolmap",
+                    "reprojection_error_px": float(model.compute_mean_reprojection_error())})
+    summary.update({"masks": "given" if cap.mask_dir is not None else "none", "masks_made": 0})
+    made = None
+
+    if mesh_path is None and cap.mask_dir is None:
+        if options.masks == "none":
+            stages.begin("mesh", "no mesh to load and --masks none")
+            raise UserError(f"{cap.root}: no mesh.{{ply,obj}} (or --mesh) and --masks none: the visual hull needs masks")
+        from relight.geometry import masks as masks_mod
+
+        stages.begin("masks", f"object masks for {len(cameras)} views (GrabCut seeded by the sparse points)")
+        all_points, observations = masks_mod.observations_from_model(model)
+        made = masks_mod.make_masks(
+            cameras, all_points, observations, lambda name: masks_mod.read_image(cap.image_dir / name),
+            masks_mod.MaskOptions(threads=options.threads), progress=stages.note)
+        masks_mod.write_masks(made.masks, work / "masks")
+        masks = made.masks
+        summary.update({"masks": "auto", **made.stats})
+        stages.end(f"{len(masks)} masks, mean area {100 * made.stats['mask_area_mean']:.1f} % of the frame -> masks/")
 
     stages.begin("mesh", f"loading {mesh_path}" if mesh_path else
                  f"visual hull of {len(cameras)} masks at {options.resolution} voxels")
     if mesh_path is not None:
         mesh = load_mesh(mesh_path)
         if cap.sparse_dir is None:  # SfM's frame is arbitrary: move the model onto the mesh
-            matrix = register_mesh(mesh, points, stages)
+            matrix = register_mesh(mesh, object_points(cameras, points) if cap.mask_dir is None else points, stages)
             scale = float(np.cbrt(np.linalg.det(matrix[:3, :3])))
             transform = (scale, matrix[:3, :3] / scale, matrix[:3, 3])
         else:
             transform = None
         stages.end(f"{len(mesh.faces)} faces")
     else:
-        if masks is None:
+        if masks is None or any(cam.name not in masks for cam in cameras):
             masks = capture_mod.read_masks(cap, [cam.name for cam in cameras])
-        lo, hi = meshing.bounds_from_points(points, margin=0.25) if len(points) >= 10 else meshing.bounds_from_cameras(cameras)
+        if made is not None:  # the object's box, not the background's
+            lo, hi = made.object.centre - 1.5 * made.object.radius, made.object.centre + 1.5 * made.object.radius
+        elif len(points) >= 10:
+            lo, hi = meshing.bounds_from_points(points, margin=0.25)
+        else:
+            lo, hi = meshing.bounds_from_cameras(cameras)
         mesh = meshing.visual_hull(
             cameras, [masks[cam.name] for cam in cameras], lo, hi, resolution=options.resolution,
             tolerance=options.tolerance, min_views=max(options.tolerance + 1, math.ceil(options.min_views * len(cameras))),
@@ -307,15 +426,13 @@ def _build(options: ReconstructOptions, cap, mesh_path: Path | None, work: Path,
         stages.end()
 
     result = {
-        "images": len(cap.names), "registered": registered, "points": len(points),
+        **summary, "points": len(points),
         "faces": len(atlas_mesh.faces), "vertices": len(atlas_mesh.vertices),
         "texels": atlas_stats["texels"], "texel_utilization": atlas_stats["utilization"],
         "texture_resolution": options.texture, "charts": atlas_stats["charts"],
         "watertight": bool(mesh.is_watertight), "gbuffer_views": views,
         "gbuffer_scale": options.gbuffer_scale,
-        "sfm": "given" if cap.sparse_dir else "pycolmap",
         "mesh": "given" if mesh_path else "visual_hull",
-        "reprojection_error_px": float(model.compute_mean_reprojection_error()),
     }
     return result
 

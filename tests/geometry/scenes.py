@@ -7,6 +7,14 @@ from pathlib import Path
 import numpy as np
 
 from relight.geometry.cameras import Camera
+from relight.geometry.synthetic import (  # noqa: F401  (the tests' scenes live in the package)
+    brick_and_ball,
+    handheld,
+    look_at,
+    object_on_floor,
+    solid_texture,
+    write_cluttered_capture,
+)
 
 
 def blob_and_ball(subdivisions: int = 3):
@@ -22,30 +30,6 @@ def blob_and_ball(subdivisions: int = 3):
     return trimesh.util.concatenate([blob, ball]), len(blob.faces)
 
 
-def brick_and_ball():
-    """A box with a ball resting on it, like DTU's objects on their brick: flat textured faces
-    SIFT matches well across views, and a curved part."""
-    import trimesh
-
-    brick = trimesh.creation.box([1.4, 0.5, 1.0])
-    ball = trimesh.creation.icosphere(3, radius=0.4)
-    ball.apply_translation([0.2, 0.6, 0.0])
-    return trimesh.util.concatenate([brick, ball])
-
-
-def look_at(centre, target=(0.0, 0.0, 0.0), width=96, height=72, focal=110.0, offset=(0.0, 0.0),
-            name="view.png") -> Camera:
-    """An OpenCV camera at `centre` looking at `target` with world +Y up in the image."""
-    centre = np.asarray(centre, np.float64)
-    z = np.asarray(target, np.float64) - centre
-    z /= np.linalg.norm(z)
-    x = np.cross([0.0, -1.0, 0.0], z)
-    x /= np.linalg.norm(x)
-    R = np.stack([x, np.cross(z, x), z])
-    K = np.array([[focal, 0, width / 2 + offset[0]], [0, focal, height / 2 + offset[1]], [0, 0, 1]])
-    return Camera(name=name, width=width, height=height, K=K, R=R, t=-R @ centre)
-
-
 def ring(count: int, radius: float = 3.0, elevation: float = 0.25, **kwargs) -> list[Camera]:
     """`count` cameras on a ring around the origin, alternately a little above and below `elevation`."""
     cameras = []
@@ -55,19 +39,6 @@ def ring(count: int, radius: float = 3.0, elevation: float = 0.25, **kwargs) -> 
         centre = [radius * np.sin(a), y, radius * np.cos(a)]
         cameras.append(look_at(centre, name=f"{i:03d}.png", **kwargs))
     return cameras
-
-
-def solid_texture(points: np.ndarray, seed: int = 0) -> np.ndarray:
-    """RGB in [0.05, 0.95] from world positions [N, 3]: random grey levels and tints on 3D cells
-    at two scales, so the surface has the corners and blobs SIFT needs, without uv seams."""
-    rng = np.random.default_rng(seed)
-    brightness, tint = rng.uniform(0.0, 1.0, 4096), rng.uniform(0.6, 1.0, (4096, 3))
-    colour = np.zeros((len(points), 3))
-    for frequency, weight in ((5.0, 0.5), (13.0, 0.5)):
-        cell = np.floor(points * frequency + 0.37).astype(np.int64)  # cell walls off the box faces
-        key = ((cell[:, 0] * 73856093) ^ (cell[:, 1] * 19349663) ^ (cell[:, 2] * 83492791)) % 4096
-        colour += weight * brightness[key, None] * tint[key]  # SIFT sees grey levels: vary them
-    return 0.05 + 0.9 * colour
 
 
 def write_capture(folder, mesh, cameras, masks: bool = True, light=(0.3, 0.8, 0.5)) -> None:
