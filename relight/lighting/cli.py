@@ -51,6 +51,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--nonfinite", choices=("error", "zero"), default="error",
         help="NaN/Inf pixels: refuse the file (default) or replace them with 0",
     )
+    parser.add_argument(
+        "--error-grid", type=int, default=256, metavar="W",
+        help="width of the grid the reported errors are measured on (default 256, a quarter of "
+        "the cost of bench light's 512; any power-of-two fraction of the map's width)",
+    )
     add_json_flag(parser)
 
 
@@ -60,6 +65,8 @@ def run(args: argparse.Namespace) -> dict:
     from relight.errors import UserError
     from relight.lighting import envmap, fit, video
 
+    if args.error_grid < 8:
+        raise UserError(f"--error-grid: must be ≥ 8 columns, got {args.error_grid}")
     if not 1 <= args.levels <= 6:
         raise UserError(f"--levels: must be in 1..6, got {args.levels}")
     if video.is_sequence(args.input):
@@ -74,10 +81,10 @@ def run(args: argparse.Namespace) -> dict:
     light = fit.fit(image, levels=args.levels, peaks=args.peaks, refine=not args.no_refine)
     light.meta["source"] = str(args.input)
     fit.save(args.out, light)
-    reference = fit.metric_grid(image)
-    errors = fit.errors(reference, fit.render(light, *reference.shape[:2]))
+    reference = fit.metric_grid(image, max_width=args.error_grid)
+    errors = fit.errors(reference, fit.render_map(light, *reference.shape[:2]))
     if args.preview:
-        envmap.write(args.preview, fit.render(light, *image.shape[:2]).float())
+        envmap.write(args.preview, fit.render_map(light, *image.shape[:2]).float())
     log.info("%s: %d lobes in %.2f s -> %s", args.input, len(light), light.meta["time_s"], args.out)
     return {
         "lobes": len(light),

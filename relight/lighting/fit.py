@@ -89,7 +89,7 @@ from relight.lighting.light import (  # noqa: F401
 )
 from relight.sphere import healpix, quadrature, sg
 from relight.sphere.directions import normalize
-from relight.sphere.numerics import exp_neg
+from relight.sphere.numerics import EXP_NEG_MAX, exp_neg
 
 __all__ = [
     "LUMINANCE",
@@ -109,6 +109,7 @@ __all__ = [
     "from_dict",
     "ggx_prefilter",
     "metric_grid",
+    "render_map",
     "errors",
 ]
 
@@ -127,6 +128,9 @@ SPECTRAL_BANDS = 32
 SPECTRAL_WEIGHT = 100.0
 SPECTRAL_ALPHAS = (0.1, 0.3)
 SPECTRAL_GRID_ROWS = 128
+# The lobes' Legendre spectra (`_sg_legendre`): continued fraction below, quadrature above.
+SG_LAGUERRE_FROM = 400.0
+LAGUERRE_NODES = 96
 
 
 @dataclass
@@ -271,6 +275,40 @@ def _columns(M: Tensor, X: Tensor) -> Tensor:
     return torch.stack([M @ X[:, j] for j in range(X.shape[1])], dim=1)
 
 
+def _times(M: Tensor, X: Tensor) -> Tensor:
+    """M @ X `[K, C]` as `(Xᵀ Mᵀ)ᵀ`: with one thread, the row-vector product reads M once for
+    all C columns (3 matrix-vector products read it C times; 2.7× slower at K = 1020)."""
+    return (X.T @ M.T).T
+
+
+def _nnls_rows(
+    A: Float[Tensor, "K K"],
+    b: Float[Tensor, "K C"],
+    x0: Float[Tensor, "K C"] | None = None,
+    iterations: int = NNLS_ITERATIONS,
+) -> Float[Tensor, "K C"]:
+    """`nnls` for all columns at once (the same Jacobi-scaled FISTA with per-column restart),
+    iterating on the rows `Xᵀ` so that each step is one product `Yᵀ A` (A symmetric)."""
+    tiny = torch.finfo(A.dtype).tiny
+    scale = A.diagonal().clamp_min(tiny).rsqrt()
+    A = scale[:, None] * A * scale[None, :]
+    step = 1.0 / _largest_eigenvalue(A)
+    A = A * step
+    B = b.T.to(A.dtype) * (scale * step)[None, :]
+    X = torch.zeros_like(B) if x0 is None else x0.T.to(A.dtype).clamp_min(0.0) / scale[None, :]
+    Y, t = X, torch.ones(B.shape[0], 1, dtype=A.dtype)
+    for _ in range(iterations):
+        gradient = Y @ A - B
+        X_new = (Y - gradient).clamp_min(0.0)
+        t_new = 0.5 * (1.0 + torch.sqrt(1.0 + 4.0 * t * t))
+        # Restart a column's momentum when it points uphill (O'Donoghue & Candès 2015).
+        restart = ((X_new - X) * gradient).sum(1, keepdim=True) > 0.0
+        t_new = torch.where(restart, torch.ones_like(t_new), t_new)
+        Y = torch.where(restart, X_new, X_new + ((t - 1.0) / t_new) * (X_new - X))
+        X, t = X_new, t_new
+    return (X * scale[None, :]).T.to(b.dtype)
+
+
 def nnls(
     A: Float[Tensor, "K K"],
     b: Float[Tensor, "K C"],
@@ -339,6 +377,11 @@ def _ggx_distribution(cos: Tensor, alpha: float) -> Tensor:
     return torch.where(cos > 0.0, d, torch.zeros_like(d))
 
 
+@functools.lru_cache(maxsize=4)
+def _gauss_legendre(nodes: int) -> tuple[Tensor, Tensor]:
+    return tuple(torch.from_numpy(a) for a in np.polynomial.legendre.leggauss(nodes))
+
+
 def _legendre_spectrum(profile, bands: int, nodes: int = 256) -> Tensor:
     """Funk–Hecke coefficients `g_l = 2π ∫ f(t) P_l(t) dt / ∫ f` (l < bands) of a zonal f(t).
 
@@ -346,7 +389,7 @@ def _legendre_spectrum(profile, bands: int, nodes: int = 256) -> Tensor:
     g_l. Gauss–Legendre with `nodes` nodes on each of t ∈ [−1, 0] and [0, 1], so the horizon
     (a kink of the clamped cosine, a jump of the clipped GGX lobe) is a node boundary; float64.
     """
-    x, weights = (torch.from_numpy(a) for a in np.polynomial.legendre.leggauss(nodes))
+    x, weights = _gauss_legendre(nodes)
     t = torch.cat([(x - 1.0) / 2.0, (x + 1.0) / 2.0])
     f = profile(t) * torch.cat([weights, weights]) / 2.0
     p_prev, p = torch.zeros_like(t), torch.ones_like(t)
@@ -365,17 +408,52 @@ def _band_weights(bands: int, alphas: tuple[float, ...]) -> Tensor:
 
 
 def _sg_legendre(lam: Float[Tensor, "K"], bands: int) -> Float[Tensor, "K L"]:
-    """Funk–Hecke coefficients `4π e^{−λ} i_l(λ)` of `exp(λ(t − 1))`, l < bands, float64.
+    """Funk–Hecke coefficients `4π e^{−λ} i_l(λ) = 2π ∫ exp(λ(t − 1)) P_l(t) dt`, l < bands, float64.
 
-    `i_l` is the modified spherical Bessel function, `e^{−λ} i_l(λ) = √(π/2λ) ive(l + ½, λ)`
-    with scipy's exponentially scaled `ive`, so no overflow for any λ > 0. l = 0 is the SG's
-    integral `2π(1 − e^{−2λ})/λ`.
+    `i_l` is the modified spherical Bessel function; no special-function library (scipy's
+    `ive` cost a 0.3–0.5 s import per process). l = 0 is the SG's integral `2π(1 − e^{−2λ})/λ`.
+    For λ < SG_LAGUERRE_FROM the ratios `i_l / i_{l−1} = 1 / ((2l + 1)/λ + i_{l+1}/i_l)` by
+    their continued fraction from far above (Miller's backward recurrence, in ratios so
+    nothing overflows; it converges once the terms (2l + 1)/λ dominate). For sharper lobes,
+    Gauss–Laguerre in `s = λ(1 − t)`: `(2π/λ) ∫_0^∞ e^{−s} P_l(1 − s/λ) ds`, exact for the
+    polynomial P_l but for the tail t < −1, whose weight is below e^{−2λ + l²/2λ} (≤ 1e-19 at
+    λ ≥ 400, l < 32). Both agree with 60-digit quadrature to ~1e-13 (tests).
     """
-    from scipy.special import ive
+    lam = lam.double()
+    out = torch.empty(lam.shape[0], bands, dtype=torch.float64)
+    out[:, 0] = sg.integral(lam, torch.ones_like(lam))
+    small = lam < SG_LAGUERRE_FROM
+    if bool(small.any()) and bands > 1:
+        x = lam[small]
+        start = bands + 60 + int(2.0 * float(x.max()))
+        ratio = torch.zeros_like(x)
+        ratios = [None] * bands
+        for l in range(start, 0, -1):
+            ratio = 1.0 / ((2 * l + 1) / x + ratio)
+            if l < bands:
+                ratios[l] = ratio
+        out[small, 1:] = out[small, :1] * torch.cumprod(torch.stack(ratios[1:], dim=-1), dim=-1)
+    if bool((~small).any()):
+        s, weights = _gauss_laguerre(LAGUERRE_NODES)
+        l_big = lam[~small, None]
+        t = 1.0 - s[None] / l_big
+        out[~small] = (2.0 * math.pi / l_big) * _legendre_moments(weights[None].expand_as(t), t, bands)
+    return out
 
-    x = lam.double().numpy()[:, None]
-    order = np.arange(bands)[None, :] + 0.5
-    return torch.from_numpy(4.0 * math.pi * np.sqrt(math.pi / (2.0 * x)) * ive(order, x))
+
+def _legendre_moments(f: Tensor, t: Tensor, bands: int) -> Tensor:
+    """`[K, bands]` Σ_n f_kn P_l(t_kn), P_l by the three-term recurrence."""
+    p_prev, p = torch.zeros_like(t), torch.ones_like(t)
+    out = []
+    for l in range(bands):
+        out.append((f * p).sum(-1))
+        p, p_prev = ((2 * l + 1) * t * p - l * p_prev) / (l + 1), p
+    return torch.stack(out, dim=-1)
+
+
+@functools.lru_cache(maxsize=2)
+def _gauss_laguerre(nodes: int) -> tuple[Tensor, Tensor]:
+    return tuple(torch.from_numpy(a) for a in np.polynomial.laguerre.laggauss(nodes))
 
 
 def _degrees(bands: int) -> Tensor:
@@ -388,6 +466,30 @@ def _spectral_rows(axes: Tensor, lam: Tensor, bands: int) -> Float[Tensor, "K N"
     from relight.sphere import sh
 
     return _sg_legendre(lam, bands)[:, _degrees(bands)] * sh.evaluate(axes, bands)
+
+
+def gram_matrix(
+    axes1: Float[Tensor, "K 3"], lam1: Float[Tensor, "K"], mu1: Float[Tensor, "K"],
+    axes2: Float[Tensor, "M 3"], lam2: Float[Tensor, "M"], mu2: Float[Tensor, "M"],
+    rows: int = 512,
+) -> Float[Tensor, "K M"]:
+    """`[K, M]` float32 inner products `∫ G_k G_m dω` of unit-norm-axis SGs (float64 inputs).
+
+    The stable form of `sg.inner_product`: `4π μμ' e^{d} (1 − e^{−2r})/(2r)` with
+    `r = ‖λξ + λ'ξ'‖` and `d = r − λ − λ' = −λλ'‖ξ − ξ'‖² / (r + λ + λ')` ≤ 0, the geometry in
+    float64 and the exponentials in float32 (on this CPU float64 `exp` is ~40× slower); blocks
+    of `rows` rows bound the memory.
+    """
+    out = []
+    for s in range(0, axes1.shape[0], rows):
+        a, l1, m1 = axes1[s : s + rows], lam1[s : s + rows, None], mu1[s : s + rows, None]
+        dist2 = (2.0 - 2.0 * (a @ axes2.T)).clamp_min(0.0)
+        total = l1 + lam2[None]
+        r = (total.square() - l1 * lam2[None] * dist2).clamp_min(0.0).sqrt()
+        d = -(l1 * lam2[None] * dist2) / (r + total).clamp_min(torch.finfo(torch.float64).tiny)
+        value = exp_neg((-d).float()) * sg.one_minus_exp_neg_over_x((2.0 * r).float())
+        out.append((4.0 * math.pi) * (m1 * mu2[None]).float() * value)
+    return torch.cat(out) if out else torch.zeros(0, axes2.shape[0])
 
 
 @functools.lru_cache(maxsize=8)
@@ -408,22 +510,56 @@ def _grid_lobes(
     axes = torch.cat([a for a, _ in parts]) if parts else torch.zeros(0, 3, dtype=torch.float64)
     lam = torch.cat([s for _, s in parts]) if parts else torch.zeros(0, dtype=torch.float64)
     lam_b, mu_b = _blurred(lam, blur)
-    gram = sg.inner_product(axes[:, None], lam_b[:, None], mu_b[:, None], axes[None], lam_b[None], mu_b[None])
+    normal = gram_matrix(axes, lam_b, mu_b, axes, lam_b, mu_b).double()
     projector = None
     if spectral_weight > 0.0:
         rows = _spectral_rows(axes, lam, bands)
         projector = spectral_weight * rows * _band_weights(bands, SPECTRAL_ALPHAS)[_degrees(bands)]
-        gram = gram + projector @ rows.T
+        normal = normal + projector @ rows.T
         projector = projector.to(torch.float32)
-    return axes, lam, gram.to(torch.float32), projector, [a.shape[0] for a, _ in parts]
+    return axes, lam, normal.to(torch.float32), projector, [a.shape[0] for a, _ in parts]
 
 
-@functools.lru_cache(maxsize=4)
-def _sh_basis(h: int, w: int, bands: int) -> Float[Tensor, "P N"]:
-    """`[h·w, bands²]` float32 real SH at the pixel centres of an h × w grid (cached)."""
+@functools.lru_cache(maxsize=8)
+def _sh_rows(h: int, w: int, bands: int) -> tuple[Tensor, Tensor]:
+    """Separable factors of the real SH on an h × w lat-long grid (cached), float64.
+
+    On a lat-long grid `Y_l,±m(θ_i, φ_j) = A_l|m|(θ_i) · {cos, sin}(|m| φ_j)` (`sphere.sh`'s
+    convention), `A` being `sh.evaluate` at azimuth 0 of each row. Returns `A · ΔΩ_i
+    [h, bands²]` (each coefficient's row factor times the row's pixel solid angle) and the
+    column factors `[2, bands, w]` (cos mφ_j, sin mφ_j).
+    """
     from relight.sphere import sh
 
-    return sh.evaluate(envmap.directions(h, w).reshape(-1, 3), bands).to(torch.float32)
+    dirs = envmap.directions(h, w).to(torch.float64)
+    cos_theta = dirs[:, 0, 1]
+    sin_theta = torch.linalg.vector_norm(dirs[:, 0, [0, 2]], dim=-1)
+    # local axes (d.x, −d.z, d.y): azimuth 0 is world +X, in the plane of the row
+    row_dirs = torch.stack([sin_theta, cos_theta, torch.zeros_like(cos_theta)], dim=-1)
+    degrees = _degrees(bands)
+    order = torch.arange(bands * bands) - degrees * (degrees + 1)
+    row = sh.evaluate(row_dirs, bands)[:, degrees * (degrees + 1) + order.abs()]
+    phi = torch.atan2(-dirs[h // 2, :, 2], dirs[h // 2, :, 0])
+    angle = torch.arange(bands, dtype=torch.float64)[:, None] * phi[None, :]
+    omega = envmap.solid_angles(h, w)[:, 0].to(torch.float64)
+    return row * omega[:, None], torch.stack([torch.cos(angle), torch.sin(angle)])
+
+
+def sh_transform(image: Float[Tensor, "H W 3"], bands: int) -> Float[Tensor, "N 3"]:
+    """SH coefficients `[bands², 3]` of a lat-long map by pixel quadrature, float64.
+
+    `Σ_p Y_i(ω_p) L(ω_p) ΔΩ_p` over the pixel centres, computed separably (a sum over each row's
+    azimuths, then over rows: O(H·W·bands + H·bands²) instead of O(H·W·bands²)); equal to
+    `sh.project_samples` on the pixel directions and solid angles to rounding.
+    """
+    h, w = image.shape[:2]
+    row, trig = _sh_rows(h, w, bands)
+    degrees = _degrees(bands)
+    order = torch.arange(bands * bands) - degrees * (degrees + 1)
+    # Σ_j {cos, sin}(mφ_j) L_ij per row and order: [2, h, bands, 3]
+    parts = torch.einsum("smw,hwc->shmc", trig, image.to(torch.float64))
+    per_row = parts[(order < 0).long(), :, order.abs()]  # [bands², h, 3]
+    return torch.einsum("hi,ihc->ic", row, per_row)
 
 
 def _map_spectrum(grid: Float[Tensor, "H W 3"], bands: int) -> Float[Tensor, "N 3"]:
@@ -431,10 +567,7 @@ def _map_spectrum(grid: Float[Tensor, "H W 3"], bands: int) -> Float[Tensor, "N 
     factor = 1
     while grid.shape[0] // factor > SPECTRAL_GRID_ROWS and grid.shape[0] % (2 * factor) == 0:
         factor *= 2
-    small = envmap.downsample(grid, factor)
-    h, w = small.shape[:2]
-    weighted = (small.reshape(-1, 3) * envmap.solid_angles(h, w).reshape(-1, 1)).to(torch.float32)
-    return _columns(_sh_basis(h, w, bands).T, weighted)
+    return sh_transform(envmap.downsample(grid, factor), bands).to(torch.float32)
 
 
 def _design_rows(level: int, c: float, blur: float, h: int, w: int, rows: slice) -> Tensor:
@@ -445,11 +578,22 @@ def _design_rows(level: int, c: float, blur: float, h: int, w: int, rows: slice)
     """
     axes, lam = level_lobes(level, c)
     axes, lam = axes[rows], lam[rows]
-    lam_b, mu_b = _blurred(lam, blur / 2)
+    return _lobe_rows(axes, lam, blur / 2, h, w)
+
+
+def _lobe_rows(axes: Tensor, lam: Tensor, blur: float, h: int, w: int) -> Float[Tensor, "K P"]:
+    """(K' ⊛ G_k)(ω_p) `[K, P]` float32 at an h × w grid's pixels, K' the unit-mass SG kernel of
+    sharpness `blur` (∞: none), for unit-amplitude lobes (axes float64 `[K, 3]`, sharpness `[K]`).
+
+    The exponent `λ'ξ·ω − λ'` is one matrix product (float32; its rounding is λ'·6e-8, nothing
+    for grid lobes, λ ≲ 1e5); exponents below −EXP_NEG_MAX are floored there (exp's
+    underflow path is slow and most pixels are far out in a fine lobe's tail).
+    """
+    lam_b, mu_b = _blurred(lam, blur)
     dirs = envmap.directions(h, w).reshape(-1, 3).to(torch.float32)
-    cosine = torch.stack([dirs @ axes[k].to(torch.float32) for k in range(axes.shape[0])])
-    # exp_neg: most pixels are far out in a fine lobe's tail, where exp's underflow path is slow
-    return mu_b.to(torch.float32)[:, None] * exp_neg(lam_b.to(torch.float32)[:, None] * (1.0 - cosine))
+    lam32 = lam_b.to(torch.float32)[:, None]
+    out = torch.addmm(-lam32, lam32 * axes.to(torch.float32), dirs.T)
+    return out.clamp_min_(-EXP_NEG_MAX).exp_().mul_(mu_b.to(torch.float32)[:, None])
 
 
 @functools.lru_cache(maxsize=16)
@@ -462,19 +606,23 @@ def _design(level: int, c: float, blur: float, h: int, w: int) -> Tensor:
     return _design_rows(level, c, blur, h, w, slice(None))
 
 
-_CACHED_DESIGN_ENTRIES = 4e7
-
-
-def _rhs(level: int, c: float, blur: float, h: int, w: int, target: Tensor) -> Tensor:
-    """Σ_p (K⊛K⊛G_k)(ω_p) target_p for level ℓ; large levels in lobe chunks, uncached."""
-    size = healpix.npix(healpix.nside_for_level(level))
-    if size * h * w <= _CACHED_DESIGN_ENTRIES:
-        return _columns(_design(level, c, blur, h, w), target)
-    chunk = max(1, int(_CACHED_DESIGN_ENTRIES // (4 * h * w)))
-    return torch.cat([
-        _columns(_design_rows(level, c, blur, h, w, slice(s, s + chunk)), target)
-        for s in range(0, size, chunk)
-    ])
+def lobe_rhs(
+    axes: Float[Tensor, "K 3"], lam: Float[Tensor, "K"], blur: float, h: int, w: int,
+    target: Float[Tensor, "P C"], block: int = 1024,
+) -> Float[Tensor, "K C"]:
+    """`Σ_p (K'⊛G_k)(ω_p) target_p` float32 over an h × w grid's pixels (`_lobe_rows`, kernel
+    sharpness `blur`), streamed over blocks of pixels so no `[K, P]` matrix is kept: each
+    block's rows are formed and used while they are in cache."""
+    dirs = envmap.directions(h, w).reshape(-1, 3).to(torch.float32)
+    lam_b, mu_b = _blurred(lam, blur)
+    lam32 = lam_b.to(torch.float32)[:, None]
+    scaled_axes = lam32 * axes.to(torch.float32)
+    out = torch.zeros(axes.shape[0], target.shape[1], dtype=torch.float32)
+    target = target.to(torch.float32)
+    for s in range(0, dirs.shape[0], block):
+        rows = torch.addmm(-lam32, scaled_axes, dirs[s : s + block].T)
+        out.addmm_(rows.clamp_min_(-EXP_NEG_MAX).exp_(), target[s : s + block])
+    return out * mu_b.to(torch.float32)[:, None]
 
 
 def _fit_grid(h: int, levels: int) -> int:
@@ -528,9 +676,9 @@ def fit(
     axes, lam, gram, projector, sizes = _grid_lobes(levels, c, lam_blur, spectral_weight, spectral_bands)
     # b_k = ∫ (K⊛G_k)(K⊛L); the residual of the coarser levels enters through the Gram
     # (b − A_{ℓ,<ℓ} μ_{<ℓ} is the right-hand side of the residual), so the map is read once.
-    rhs = torch.cat([_rhs(ℓ, c, lam_blur, gh, gw, target) for ℓ in range(levels)])
+    rhs = lobe_rhs(axes, lam, lam_blur / 2, gh, gw, target)
     if projector is not None:
-        rhs = rhs + _columns(projector, _map_spectrum(grid, spectral_bands))
+        rhs = rhs + _times(projector, _map_spectrum(grid, spectral_bands))
     warm = warm_start is not None and warm_start.meta.get("grid_lobes") == len(axes)
     if warm:
         amplitudes = warm_start.amplitudes[: len(axes)].to(torch.float32)
@@ -540,11 +688,11 @@ def fit(
         level_iterations = max(iterations // 10, 1) if refine and levels > 1 else iterations
         for size in sizes:
             level = slice(offset, offset + size)
-            b = rhs[level] - _columns(gram[level, :offset], amplitudes[:offset])
-            amplitudes[level] = nnls(gram[level, level], b, iterations=level_iterations)
+            b = rhs[level] - _times(gram[level, :offset], amplitudes[:offset])
+            amplitudes[level] = _nnls_rows(gram[level, level], b, iterations=level_iterations)
             offset += size
     if refine and (levels > 1 or warm):
-        amplitudes = nnls(gram, rhs, amplitudes, iterations)
+        amplitudes = _nnls_rows(gram, rhs, amplitudes, iterations)
     amplitudes = amplitudes.to(torch.float64)
     scale = torch.ones(3, dtype=torch.float64)
     if conserve_energy:
@@ -613,16 +761,55 @@ def ggx_prefilter(
 
 @functools.lru_cache(maxsize=2)
 def _kernels(h: int, w: int, n_directions: int, alphas: tuple[float, ...]) -> dict[str, Tensor]:
-    """Quadrature rows of (b) and (c) on an h × w grid, float32 (cached across calls)."""
+    """Quadrature rows of (b) and (c) on an h × w grid, float32 (cached across calls).
+
+    Formed in float32 from closed forms (`max(0, n·ω) ΔΩ`; GGX `D = α²/(π(α² c² + s²)²)` with
+    `c² = (1 + ω·r)/2`, `s² = ‖ω − r‖²/4`, no cancellation near r), in blocks of directions.
+    """
     normals, _ = quadrature.fibonacci(n_directions)
-    dirs = envmap.directions(h, w).reshape(-1, 3)
-    weights = envmap.solid_angles(h, w).reshape(-1)
-    rows = {"irradiance": torch.cat([((n @ dirs.T).clamp_min(0.0) * weights).float() for n in normals.split(64)])}
+    normals = normals.to(torch.float32)
+    dirs = envmap.directions(h, w).reshape(-1, 3).to(torch.float32)
+    weights = envmap.solid_angles(h, w).reshape(-1).to(torch.float32)
+    rows = {"irradiance": torch.cat([(n @ dirs.T).clamp_min_(0.0).mul_(weights) for n in normals.split(16)])}
     for alpha in alphas:
-        rows[f"glossy_{alpha:g}"] = torch.cat(
-            [_ggx_kernel(n, dirs, weights, alpha).float() for n in normals.split(64)]
-        )
+        a2 = alpha * alpha
+        blocks = []
+        for n in normals.split(16):
+            cos = n @ dirs.T
+            s2 = (1.0 - cos).mul_(0.5)
+            c2 = (1.0 + cos).mul_(0.5)
+            d = c2.mul_(a2).add_(s2).square_().reciprocal_().mul_(a2 / math.pi)
+            d = d.masked_fill_(cos <= 0.0, 0.0).mul_(weights)
+            blocks.append(d.div_(d.sum(1, keepdim=True)))
+        rows[f"glossy_{alpha:g}"] = torch.cat(blocks)
     return rows
+
+
+def render_map(light: Light, h: int, w: int) -> Float[Tensor, "H W 3"]:
+    """`render` (pixel averages, float64 out) with the lobes wider than a pixel evaluated in
+    float32 — the exponent in the cancellation-free form `−λ‖ω − ξ‖²/2` — and summed in float64.
+
+    Relative differences from `render` are ~1e-7 of the map's scale; on this CPU float64 `exp`
+    is ~40× slower than float32's, and this is what the error report and the benches render.
+    """
+    omega = envmap.solid_angles(h, w)
+    sharp = light.sharpness * omega[h // 2, 0] > 0.5
+    image = render(Light(light.axes[sharp], light.sharpness[sharp], light.amplitudes[sharp]), h, w)
+    wide = ~sharp
+    if bool(wide.any()):
+        axes = normalize(light.axes[wide]).to(torch.float32)
+        lam = light.sharpness[wide].to(torch.float32)
+        amps = light.amplitudes[wide].to(torch.float32)
+        dirs = envmap.directions(h, w).reshape(-1, 3).to(torch.float32)
+        out = image.reshape(-1, 3)
+        # ‖ω − ξ‖² = 2 − 2ω·ξ: blocks of pixels, each one product; (−λ/2)·‖ω − ξ‖²
+        for start in range(0, dirs.shape[0], 4096):
+            d = dirs[start : start + 4096]
+            dist2 = torch.addmm(torch.full((1,), 2.0), d, axes.T, alpha=-2.0).clamp_min_(0.0)
+            # exponents floored at −EXP_NEG_MAX (exp's underflow path is ~20× slower)
+            values = dist2.mul_(-0.5 * lam).clamp_min_(-EXP_NEG_MAX).exp_() @ amps
+            out[start : start + 4096] += values.double()
+    return image
 
 
 def _relative(estimate: Tensor, reference: Tensor) -> tuple[float, float]:
@@ -661,8 +848,10 @@ def errors(
     result = {"rel_l2": num / den if den > 0 else 0.0}
     ref32 = (ref / scale).reshape(-1, 3).float()
     approx32 = (approx / scale).reshape(-1, 3).float()
+    both = torch.cat([approx32, ref32], dim=1)
     for name, rows in _kernels(h, w, n_directions, tuple(alphas)).items():
-        mean, worst = _relative(_columns(rows, approx32).double(), _columns(rows, ref32).double())
+        values = _times(rows, both).double()
+        mean, worst = _relative(values[:, :3], values[:, 3:])
         key = "irradiance" if name == "irradiance" else "glossy"
         suffix = "" if name == "irradiance" else name[len("glossy") :]
         result[f"{key}_rel_err{suffix}"], result[f"{key}_max_err{suffix}"] = mean, worst
