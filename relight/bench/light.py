@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import logging
+import math
 import os
 import time
 from pathlib import Path
@@ -40,6 +41,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from relight.errors import UserError
 from relight.files import shared_data
 from relight.report import machine_line
 
@@ -59,6 +61,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-levels", type=int, default=4, help="largest L (levels 0..L−1)")
     parser.add_argument("--limit", type=int, default=0, help="only the first N maps (0: all)")
     parser.add_argument("--no-sh", action="store_true", help="skip the SH baseline")
+    add_pareto_arguments(parser)
 
 
 def _sh_light_map(image: torch.Tensor, bands: int, h: int, w: int) -> tuple[torch.Tensor, float]:
@@ -121,6 +124,8 @@ def _video_coherence(image: torch.Tensor, levels: int) -> dict:
 
 
 def run(args: argparse.Namespace) -> dict:
+    if args.pareto:
+        return run_pareto(args)
     from relight.report import machine, plot_panels, write_results
     from relight.lighting import envmap, fit
 
@@ -148,7 +153,7 @@ def run(args: argparse.Namespace) -> dict:
         configs.append((main_levels, "auto"))
         for levels, peaks in configs:
             light = fit.fit(image, levels=levels, peaks=peaks)
-            errs = fit.errors(reference, fit.render(light, mh, mw), n_directions=DIRECTIONS)
+            errs = fit.errors(reference, fit.render_map(light, mh, mw), n_directions=DIRECTIONS)
             rows.append({
                 "map": path.stem, "method": f"srbf peaks={peaks}", "levels": levels,
                 "coefficients": len(light), "peaks": len(light.meta["peaks"]),
@@ -269,3 +274,237 @@ def run(args: argparse.Namespace) -> dict:
     data = {"machine": info, "setup_s": setup, "targets": targets, "video": coherence, "rows": rows}
     paths = write_results(out, "light", data, markdown)
     return {"table": table + "\n\n" + sweep_table, "targets": targets, "video": coherence, "files": paths + [str(out / "light.png")]}
+
+
+# --- the Pareto against SH (issue: adaptive SRBF) -------------------------------------------------
+
+PARETO_BUDGETS = (64, 256, 1024, 4096)
+
+
+def add_pareto_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--pareto", action="store_true",
+        help="instead: SH vs adaptive / free SRBF lights at equal stored floats, time and error "
+        "(experiments/results/light_pareto.{md,json,png})",
+    )
+    parser.add_argument(
+        "--budgets", default=",".join(map(str, PARETO_BUDGETS)),
+        help="--pareto: budgets B in grid lobes (3B floats = SH with √B bands); the largest runs "
+        "in a second pass over the maps",
+    )
+    parser.add_argument(
+        "--free-budgets", default="1024",
+        help="--pareto: budgets at which free lobes are fitted too (B/2 free lobes, 6 floats each)",
+    )
+    parser.add_argument("--free-steps", type=int, default=10, help="--pareto: free-lobe steps")
+    parser.add_argument(
+        "--free-limit", type=int, default=0, help="--pareto: free lobes on the first N maps only (0: all)"
+    )
+
+
+def _sh_pareto(image: torch.Tensor, bands: int, mh: int, mw: int) -> tuple[torch.Tensor, float]:
+    """SH projection (pixel quadrature on ≥ max(8·bands, 256) rows, `_sh_light_map`'s grid) by
+    the separable transform, rendered at mh × mw; returns (map, fit + render seconds)."""
+    from relight.lighting import envmap, fit
+
+    start = time.perf_counter()
+    factor = 1
+    while image.shape[0] // (2 * factor) >= max(8 * bands, 256) and image.shape[0] % (2 * factor) == 0:
+        factor *= 2
+    coeffs = fit.sh_transform(envmap.downsample(image.to(torch.float64), factor), bands)
+    out = fit.sh_synthesis(coeffs, mh, mw)
+    return out, time.perf_counter() - start
+
+
+def _log_interp_floats(points: list[tuple[float, float]], target: float) -> float | None:
+    """Floats at which the error curve [(floats, error)] crosses `target` (log-log), or None."""
+    points = sorted(points)
+    for (f0, e0), (f1, e1) in itertools.pairwise(points):
+        if e0 >= target >= e1 and e0 > 0 and e1 > 0 and e0 != e1:
+            t = (np.log(e0) - np.log(target)) / (np.log(e0) - np.log(e1))
+            return float(np.exp(np.log(f0) + t * (np.log(f1) - np.log(f0))))
+    if points and points[0][1] <= target:
+        return float(points[0][0])
+    return None
+
+
+def run_pareto(args: argparse.Namespace) -> dict:
+    from relight.lighting import adaptive, envmap, fit
+    from relight.report import machine, plot_panels, write_results
+
+    folder = Path(args.maps) if args.maps else shared_data("hdri")
+    files = envmap.list_maps(folder, args.limit)
+    budgets = sorted(int(b) for b in args.budgets.split(","))
+    free_budgets = {int(b) for b in args.free_budgets.split(",") if b}
+    for b in budgets:
+        if math.isqrt(b) ** 2 != b:
+            raise UserError(f"--budgets: {b} is not a square (SH with √B bands)")
+    passes = [budgets[:-1], budgets[-1:]] if len(budgets) > 1 else [budgets]
+    load_start = os.getloadavg()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict] = []
+    images: dict[str, torch.Tensor] = {}
+
+    def measure(name, method, budget, light_or_map, seconds, reference, extra=None):
+        mh, mw = reference.shape[:2]
+        if isinstance(light_or_map, torch.Tensor):
+            approx, floats, lobes = light_or_map, 3 * budget, None
+        else:
+            start = time.perf_counter()
+            approx = fit.render_map(light_or_map, mh, mw)
+            seconds += time.perf_counter() - start
+            floats, lobes = adaptive.stored_floats(light_or_map), len(light_or_map)
+        errs = fit.errors(reference, approx, n_directions=DIRECTIONS)
+        row = {"map": name, "method": method, "budget": budget, "floats": floats, "lobes": lobes,
+               "time_s": seconds, "load": os.getloadavg()[0], **errs, **(extra or {})}
+        rows.append(row)
+        log.info("%s %s B=%d: %d floats, %.2f s, GGX 0.1 %.3f %%, 0.3 %.3f %%", name, method, budget,
+                 floats, seconds, 100 * errs["glossy_rel_err_0.1"], 100 * errs["glossy_rel_err_0.3"])
+
+    def timed(fn):
+        start = time.perf_counter()
+        value = fn()
+        return value, time.perf_counter() - start
+
+    for pass_budgets in passes:
+        for index, path in enumerate(files):
+            image = images.get(path.stem)
+            if image is None:
+                image = images.setdefault(path.stem, torch.from_numpy(envmap.read(path)))
+            reference = fit.metric_grid(image)
+            mh, mw = reference.shape[:2]
+            for budget in pass_budgets:
+                bands = math.isqrt(budget)
+                approx, seconds = _sh_pareto(image, bands, mh, mw)
+                measure(path.stem, "sh", budget, approx, seconds, reference, {"bands": bands})
+                light, seconds = timed(lambda: adaptive.fit_adaptive(image, budget=budget))
+                measure(path.stem, "adaptive", budget, light, seconds, reference, {
+                    "lobes_per_level": light.meta["lobes_per_level"], "peaks": len(light.meta["peaks"]),
+                    "stopped": light.meta["stopped"]})
+                if budget == 1024:
+                    off, seconds = timed(lambda: adaptive.fit_adaptive(image, budget=budget, peaks="off"))
+                    measure(path.stem, "adaptive peaks=off", budget, off, seconds, reference)
+                    on, seconds = timed(lambda: adaptive.fit_adaptive(image, budget=budget, peaks="on"))
+                    measure(path.stem, "adaptive peaks=on", budget, on, seconds, reference, {
+                        "peak_fraction": _peak_fraction(on, reference)})
+                    grid, seconds = timed(lambda: fit.fit(image, levels=4))
+                    measure(path.stem, "grid L=4", budget, grid, seconds, reference)
+                if budget in free_budgets and (not args.free_limit or index < args.free_limit):
+                    def free():
+                        base = adaptive.fit_adaptive(image, budget=budget)
+                        return adaptive.refine_free(base, image, steps=args.free_steps, keep=budget // 2)
+                    light, seconds = timed(free)
+                    measure(path.stem, "free", budget, light, seconds, reference, {"objective": light.meta["objective"]})
+            data = _pareto_report(rows, files, budgets, load_start, machine())
+            write_results(out, "light_pareto", data["json"], data["markdown"])
+    _pareto_plot(out / "light_pareto.png", rows)
+    data = _pareto_report(rows, files, budgets, load_start, machine())
+    paths = write_results(out, "light_pareto", data["json"], data["markdown"])
+    return {"table": data["table"], "targets": data["json"]["targets"], "files": paths + [str(out / "light_pareto.png")]}
+
+
+def _peak_fraction(light, reference) -> float:
+    from relight.lighting import envmap
+
+    mh, mw = reference.shape[:2]
+    total = float((reference.sum(-1) * envmap.solid_angles(mh, mw)).sum())
+    return max((sum(p["energy"]) / total for p in light.meta["peaks"]), default=0.0)
+
+
+def _pareto_plot(path: Path, rows: list[dict]) -> None:
+    from relight.report import plot_panels
+
+    methods = sorted({r["method"] for r in rows})
+    panels = []
+    for key, label in (("glossy_rel_err_0.1", "GGX a=0.1"), ("glossy_rel_err_0.3", "GGX a=0.3")):
+        for xkey, xlabel in (("floats", "stored floats per light"), ("time_s", "fit + render time per map [s]")):
+            series = {}
+            for method in methods:
+                pts = []
+                for budget in sorted({r["budget"] for r in rows if r["method"] == method}):
+                    sel = [r for r in rows if r["method"] == method and r["budget"] == budget]
+                    pts.append((float(np.mean([r[xkey] for r in sel])), float(np.mean([r[key] for r in sel])), ""))
+                series[f"{method} (mean of {len({r['map'] for r in rows if r['method'] == method})} maps)"] = pts
+            panels.append((xlabel, f"mean {label} prefiltered rel. error", series))
+    plot_panels(path, panels, legend="all")
+
+
+def _pareto_report(rows, files, budgets, load_start, info) -> dict:
+    names = [p.stem for p in files]
+    done = sorted({r["map"] for r in rows}, key=names.index)
+
+    def pick(name, method, budget):
+        return next((r for r in rows if r["map"] == name and r["method"] == method and r["budget"] == budget), None)
+
+    sweep = ["| method | B | maps | mean floats | mean fit+render s | mean irr. | mean GGX 0.1 | mean GGX 0.3 | worst irr. |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for method in ("sh", "adaptive", "free", "grid L=4", "adaptive peaks=on", "adaptive peaks=off"):
+        for budget in budgets:
+            sel = [r for r in rows if r["method"] == method and r["budget"] == budget]
+            if not sel:
+                continue
+            m = {k: float(np.mean([r[k] for r in sel])) for k in
+                 ("floats", "time_s", "irradiance_rel_err", "glossy_rel_err_0.1", "glossy_rel_err_0.3")}
+            sweep.append(
+                f"| {method} | {budget} | {len(sel)} | {m['floats']:.0f} | {m['time_s']:.2f} |"
+                f" {100 * m['irradiance_rel_err']:.3f} % | {100 * m['glossy_rel_err_0.1']:.3f} % |"
+                f" {100 * m['glossy_rel_err_0.3']:.3f} % | {100 * max(r['irradiance_rel_err'] for r in sel):.3f} % |"
+            )
+    per_map = ["| map | sun | lobes per level (B=1024) | adaptive GGX 0.1 / 0.3 | free GGX 0.1 / 0.3 | SH32 GGX 0.1 / 0.3 |"
+               " peaks on/off ratio α 0.1 | floats to SH32's α 0.1 / 0.3 error |",
+               "|---|---|---|---|---|---|---|---|"]
+    targets: dict = {"maps": len(done)}
+    wins = {"0.1": [], "0.3": []}
+    free_wins = {"0.1": [], "0.3": []}
+    sun_ratios, on_off, floats_needed = {}, {}, {}
+    for n in done:
+        a, s, fr = pick(n, "adaptive", 1024), pick(n, "sh", 1024), pick(n, "free", 1024)
+        on, off = pick(n, "adaptive peaks=on", 1024), pick(n, "adaptive peaks=off", 1024)
+        if a is None or s is None:
+            continue
+        sun = on is not None and on.get("peak_fraction", 0.0) >= SUN_ENERGY_FRACTION
+        for alpha in ("0.1", "0.3"):
+            wins[alpha].append(a[f"glossy_rel_err_{alpha}"] < s[f"glossy_rel_err_{alpha}"])
+            if fr is not None:
+                free_wins[alpha].append(fr[f"glossy_rel_err_{alpha}"] < s[f"glossy_rel_err_{alpha}"])
+        if sun:
+            sun_ratios[n] = min(s[f"glossy_rel_err_{al}"] / max(a[f"glossy_rel_err_{al}"], 1e-12) for al in ("0.1", "0.3"))
+            on_off[n] = off["glossy_rel_err_0.1"] / max(on["glossy_rel_err_0.1"], 1e-12)
+        curve = {al: [(r["floats"], r[f"glossy_rel_err_{al}"]) for r in rows if r["map"] == n and r["method"] == "adaptive"]
+                 for al in ("0.1", "0.3")}
+        need = {al: _log_interp_floats(curve[al], s[f"glossy_rel_err_{al}"]) for al in ("0.1", "0.3")}
+        floats_needed[n] = need
+        fmt = lambda r: "–" if r is None else f"{100 * r['glossy_rel_err_0.1']:.3f} / {100 * r['glossy_rel_err_0.3']:.3f} %"
+        nf = lambda v: "> max" if v is None else f"{v:.0f}"
+        per_map.append(
+            f"| {n} | {'yes' if sun else ''} | {a.get('lobes_per_level')} | {fmt(a)} | {fmt(fr)} | {fmt(s)} |"
+            f" {'' if n not in on_off else f'{on_off[n]:.2f}'} | {nf(need['0.1'])} / {nf(need['0.3'])} |"
+        )
+    targets.update({
+        "adaptive_beats_sh32_ggx01": f"{sum(wins['0.1'])}/{len(wins['0.1'])}",
+        "adaptive_beats_sh32_ggx03": f"{sum(wins['0.3'])}/{len(wins['0.3'])}",
+        "free_beats_sh32_ggx01": f"{sum(free_wins['0.1'])}/{len(free_wins['0.1'])}",
+        "free_beats_sh32_ggx03": f"{sum(free_wins['0.3'])}/{len(free_wins['0.3'])}",
+        "sun_maps_sh32_over_adaptive_min_ratio": sun_ratios,
+        "peaks_on_over_off_ggx01_sun": on_off,
+    })
+    auto = [pick(n, "adaptive", 1024) for n in done if pick(n, "adaptive", 1024)]
+    if auto:
+        targets["adaptive_mean_irradiance_err"] = float(np.mean([r["irradiance_rel_err"] for r in auto]))
+        targets["adaptive_worst_irradiance_err"] = max(r["irradiance_rel_err"] for r in auto)
+    sweep_table, map_table = "\n".join(sweep), "\n".join(per_map)
+    info = {**info, "loadavg_start": list(load_start), "loadavg_end": list(os.getloadavg())}
+    markdown = (
+        "# Adaptive and free SRBF lights against SH: equal floats, equal time, equal error\n\n"
+        f"{machine_line(info, info['loadavg_end'], load_start)} (shared cores: timings are noisy;"
+        f" each row's 1-minute load is in the JSON). Maps done: {len(done)} of {len(names)}.\n\n"
+        "Budget B: SH with √B bands (3B floats) against the adaptive grid light with B lobes (3 floats"
+        " per grid lobe, 6 per peak lobe) and B/2 free lobes (6 floats each); `grid L=4` is the fixed"
+        " 1020-lobe fit of `relight fit-light`. Errors: `relight.lighting.fit.errors` on the 512 × 256"
+        " metric grid, 256 directions (bench light's (b), (c)); time: fit + render at the metric grid.\n\n"
+        f"Sweep (means over maps):\n\n{sweep_table}\n\nPer map at B = 1024 (3072 floats):\n\n{map_table}\n\n"
+        f"Targets: `{targets}`\n\n![error vs floats and time](light_pareto.png)\n"
+    )
+    data = {"machine": info, "budgets": budgets, "targets": targets, "floats_to_sh32_error": floats_needed, "rows": rows}
+    return {"json": data, "markdown": markdown, "table": sweep_table + "\n\n" + map_table}

@@ -425,7 +425,7 @@ def _sg_legendre(lam: Float[Tensor, "K"], bands: int) -> Float[Tensor, "K L"]:
     small = lam < SG_LAGUERRE_FROM
     if bool(small.any()) and bands > 1:
         x = lam[small]
-        start = bands + 60 + int(2.0 * float(x.max()))
+        start = bands + 60 + int(2.0 * float(x.detach().max()))
         ratio = torch.zeros_like(x)
         ratios = [None] * bands
         for l in range(start, 0, -1):
@@ -521,13 +521,13 @@ def _grid_lobes(
 
 
 @functools.lru_cache(maxsize=8)
-def _sh_rows(h: int, w: int, bands: int) -> tuple[Tensor, Tensor]:
+def _sh_rows(h: int, w: int, bands: int) -> tuple[Tensor, Tensor, Tensor]:
     """Separable factors of the real SH on an h × w lat-long grid (cached), float64.
 
     On a lat-long grid `Y_l,±m(θ_i, φ_j) = A_l|m|(θ_i) · {cos, sin}(|m| φ_j)` (`sphere.sh`'s
-    convention), `A` being `sh.evaluate` at azimuth 0 of each row. Returns `A · ΔΩ_i
-    [h, bands²]` (each coefficient's row factor times the row's pixel solid angle) and the
-    column factors `[2, bands, w]` (cos mφ_j, sin mφ_j).
+    convention), `A` being `sh.evaluate` at azimuth 0 of each row. Returns `A [h, bands²]`
+    (each coefficient's row factor), the column factors `[2, bands, w]` (cos mφ_j, sin mφ_j)
+    and the rows' pixel solid angles `[h]`.
     """
     from relight.sphere import sh
 
@@ -542,7 +542,12 @@ def _sh_rows(h: int, w: int, bands: int) -> tuple[Tensor, Tensor]:
     phi = torch.atan2(-dirs[h // 2, :, 2], dirs[h // 2, :, 0])
     angle = torch.arange(bands, dtype=torch.float64)[:, None] * phi[None, :]
     omega = envmap.solid_angles(h, w)[:, 0].to(torch.float64)
-    return row * omega[:, None], torch.stack([torch.cos(angle), torch.sin(angle)])
+    return row, torch.stack([torch.cos(angle), torch.sin(angle)]), omega
+
+
+def _orders(bands: int) -> Tensor:
+    degrees = _degrees(bands)
+    return torch.arange(bands * bands) - degrees * (degrees + 1)
 
 
 def sh_transform(image: Float[Tensor, "H W 3"], bands: int) -> Float[Tensor, "N 3"]:
@@ -553,13 +558,26 @@ def sh_transform(image: Float[Tensor, "H W 3"], bands: int) -> Float[Tensor, "N 
     `sh.project_samples` on the pixel directions and solid angles to rounding.
     """
     h, w = image.shape[:2]
-    row, trig = _sh_rows(h, w, bands)
-    degrees = _degrees(bands)
-    order = torch.arange(bands * bands) - degrees * (degrees + 1)
+    row, trig, omega = _sh_rows(h, w, bands)
+    order = _orders(bands)
     # Σ_j {cos, sin}(mφ_j) L_ij per row and order: [2, h, bands, 3]
     parts = torch.einsum("smw,hwc->shmc", trig, image.to(torch.float64))
     per_row = parts[(order < 0).long(), :, order.abs()]  # [bands², h, 3]
-    return torch.einsum("hi,ihc->ic", row, per_row)
+    return torch.einsum("hi,ihc->ic", row * omega[:, None], per_row)
+
+
+def sh_synthesis(coeffs: Float[Tensor, "N 3"], h: int, w: int) -> Float[Tensor, "H W 3"]:
+    """The SH expansion `Σ_i c_i Y_i(ω)` at the pixel centres of an h × w lat-long grid, float64
+    (separably, as `sh_transform`; equal to `sh.reconstruct` there to rounding)."""
+    bands = math.isqrt(coeffs.shape[0])
+    row, trig, _ = _sh_rows(h, w, bands)
+    order = _orders(bands)
+    per_row = row[:, :, None] * coeffs.to(torch.float64)[None]  # [h, bands², 3]
+    parts = torch.zeros(2, h, bands, coeffs.shape[1], dtype=torch.float64)
+    for s_ in (0, 1):
+        sel = (order < 0) if s_ else (order >= 0)
+        parts[s_].index_add_(1, order.abs()[sel], per_row[:, sel])
+    return torch.einsum("shmc,smw->hwc", parts, trig)
 
 
 def _map_spectrum(grid: Float[Tensor, "H W 3"], bands: int) -> Float[Tensor, "N 3"]:

@@ -97,3 +97,11 @@ def test_batched_nnls_matches_nnls():
     A = sg.inner_product(axes[:, None], lam[:, None], one, axes[None], lam[None], one)
     b = torch.randn(48, 3, dtype=F64, generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(fit._nnls_rows(A, b, iterations=400), fit.nnls(A, b, iterations=400), rtol=0, atol=1e-9)
+
+
+def test_sh_synthesis_matches_reconstruct():
+    torch.manual_seed(6)
+    coeffs = torch.randn(100, 3, dtype=F64)
+    dirs = envmap.directions(16, 32).reshape(-1, 3)
+    ref = sh.reconstruct(coeffs, dirs, 10).reshape(16, 32, 3)
+    torch.testing.assert_close(fit.sh_synthesis(coeffs, 16, 32), ref, atol=1e-12, rtol=0)
