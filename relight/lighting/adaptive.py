@@ -51,7 +51,7 @@ from relight.sphere.numerics import EXP_NEG_MAX
 __all__ = ["fit_adaptive", "refine_free", "stored_floats", "gram_stable"]
 
 GROWTH = 1.5
-SCORE = "absolute"
+SCORE_GAMMA = 0.5
 BLUR_LEVEL = None
 SCORE_ROWS = 128
 ROUND_ITERATIONS = 200
@@ -264,11 +264,9 @@ def fit_adaptive(
         # relative residual under the lobe × its solid angle (the errors are means over
         # directions of relative errors: a dim region counts as much as a bright one)
         under = F.lobe_rhs(axes[leaf], lam[leaf], math.inf, sh_, sw, torch.cat([power, brightness], 1))
-        if SCORE == "relative":
-            area = sg.integral(lam[leaf], torch.ones_like(lam[leaf])).to(torch.float32)
-            score = area * (under[:, 0] / under[:, 1].clamp_min(1e-30)).sqrt()
-        else:
-            score = under[:, 0]
+        area = sg.integral(lam[leaf], torch.ones_like(lam[leaf])).to(torch.float32)
+        # γ = 1: the residual energy (bright regions first); γ = 0: relative residual × area
+        score = under[:, 0].sqrt() * (area / under[:, 1].clamp_min(1e-30).sqrt()) ** (1.0 - SCORE_GAMMA)
         order = leaf[torch.argsort(score, descending=True)].tolist()
         # grow by about GROWTH × the lobe count per round (4 children per refined leaf)
         count = max(1, min(len(leaves), math.ceil((GROWTH - 1.0) * len(tree) / 4)))

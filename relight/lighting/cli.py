@@ -52,6 +52,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="NaN/Inf pixels: refuse the file (default) or replace them with 0",
     )
     parser.add_argument(
+        "--budget", type=int, default=None,
+        help="adaptive light: refine the HEALPix grid where the residual is, up to this many "
+        "lobes (peaks included; relight.lighting.adaptive); default: the fixed grid of --levels",
+    )
+    parser.add_argument(
+        "--tolerance", type=float, default=None,
+        help="adaptive light: stop refining once the relative residual is below this (with or "
+        "without --budget; alone, the budget is 4096)",
+    )
+    parser.add_argument(
+        "--max-level", type=int, default=4, help="adaptive light: finest HEALPix level (default 4)"
+    )
+    parser.add_argument(
+        "--free-lobes", type=int, default=0, metavar="STEPS",
+        help="then free the lobes' axes and sharpness for STEPS optimisation steps (0: off)",
+    )
+    parser.add_argument(
         "--error-grid", type=int, default=256, metavar="W",
         help="width of the grid the reported errors are measured on (default 256, a quarter of "
         "the cost of bench light's 512; any power-of-two fraction of the map's width)",
@@ -76,9 +93,33 @@ def run(args: argparse.Namespace) -> dict:
             args.input, args.out or "lights.jsonl", levels=args.levels, peaks=args.peaks,
             refine=not args.no_refine, nonfinite=args.nonfinite, warm=not args.no_warm_start,
         )
+    adaptive_fit = args.budget is not None or args.tolerance is not None
+    if args.budget is not None and args.budget < 60:
+        raise UserError(f"--budget: must be ≥ 60 lobes (levels 0–1), got {args.budget}")
+    if args.tolerance is not None and not args.tolerance > 0:
+        raise UserError(f"--tolerance: must be > 0, got {args.tolerance}")
+    if not 1 <= args.max_level <= 6:
+        raise UserError(f"--max-level: must be in 1..6, got {args.max_level}")
+    if args.free_lobes < 0:
+        raise UserError(f"--free-lobes: must be ≥ 0 steps, got {args.free_lobes}")
     args.out = args.out or "light.json"
     image = torch.from_numpy(envmap.read(args.input, nonfinite=args.nonfinite))
-    light = fit.fit(image, levels=args.levels, peaks=args.peaks, refine=not args.no_refine)
+    if adaptive_fit:
+        from relight.lighting import adaptive
+
+        try:
+            light = adaptive.fit_adaptive(
+                image, budget=args.budget or 4096, tolerance=args.tolerance, peaks=args.peaks,
+                max_level=args.max_level,
+            )
+        except ValueError as error:
+            raise UserError(f"--budget: {error}") from None
+    else:
+        light = fit.fit(image, levels=args.levels, peaks=args.peaks, refine=not args.no_refine)
+    if args.free_lobes:
+        from relight.lighting import adaptive
+
+        light = adaptive.refine_free(light, image, steps=args.free_lobes)
     light.meta["source"] = str(args.input)
     fit.save(args.out, light)
     reference = fit.metric_grid(image, max_width=args.error_grid)
@@ -89,6 +130,9 @@ def run(args: argparse.Namespace) -> dict:
     return {
         "lobes": len(light),
         "levels": args.levels,
+        **({"lobes_per_level": light.meta["lobes_per_level"], "stopped": light.meta["stopped"]}
+           if adaptive_fit else {}),
+        "free_lobes": light.meta.get("free_lobes", 0),
         "peaks": len(light.meta["peaks"]),
         "peaks_mode": args.peaks,
         "left_out": light.meta["left_out"],

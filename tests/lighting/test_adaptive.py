@@ -1,0 +1,137 @@
+"""Adaptive SRBF lights: budget, tolerance, where the lobes go, halo capture, free lobes."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from relight.lighting import adaptive, envmap, fit
+from relight.sphere import healpix, sg
+from relight.sphere.directions import normalize
+
+F64 = torch.float64
+
+
+def _lobe_map(h, w, axes, lam, amps, base=(0.05, 0.05, 0.05)):
+    dirs = envmap.directions(h, w).to(F64)
+    out = torch.tensor(base, dtype=F64).expand(h, w, 3).clone()
+    for a, l, m in zip(axes, lam, amps):
+        out += torch.exp(l * (dirs @ normalize(a) - 1.0))[..., None] * m
+    return out
+
+
+BRIGHT = normalize(torch.tensor([0.6, 0.5, -0.62], dtype=F64))
+
+
+def _bright_spot_map(h=64, w=128):
+    # a narrow bright lobe (finer than level 2) on a dim sky
+    return _lobe_map(h, w, [BRIGHT], torch.tensor([400.0], dtype=F64), [torch.tensor([3.0, 2.5, 2.0], dtype=F64)])
+
+
+def test_budget_is_kept_and_lobes_go_where_the_residual_is():
+    image = _bright_spot_map()
+    light = adaptive.fit_adaptive(image, budget=200, peaks="off", start_level=1, max_level=3)
+    assert len(light) <= 200 and light.meta["stopped"] == "budget"
+    assert (light.amplitudes >= 0).all()
+    fine = light.sharpness > light.sharpness.min() * 15  # levels ≥ 2
+    angle = torch.acos((light.axes[fine] @ BRIGHT).clamp(-1, 1))
+    # the refined lobes cluster around the bright spot (a random placement would put the
+    # median at ~90°)
+    assert float(angle.median()) < 0.5
+    # and fit it better than the fixed grid of the same size (levels 0–2: 252 lobes)
+    ref = fit.metric_grid(image, 128)
+    fixed = fit.fit(image, levels=3, peaks="off")
+    e_adapt = fit.errors(ref, fit.render_map(light, *ref.shape[:2]), n_directions=64)
+    e_fixed = fit.errors(ref, fit.render_map(fixed, *ref.shape[:2]), n_directions=64)
+    assert e_adapt["glossy_rel_err_0.1"] < 0.5 * e_fixed["glossy_rel_err_0.1"]
+
+
+def test_a_smooth_map_stops_early_on_the_tolerance():
+    dirs = envmap.directions(32, 64).to(F64)
+    image = (1.0 + 0.3 * dirs[..., 1:2]).expand(32, 64, 3).clone()
+    light = adaptive.fit_adaptive(image, budget=1000, tolerance=0.02, peaks="off", max_level=3)
+    assert light.meta["stopped"] == "tolerance" and light.meta["residual"] <= 0.02
+    assert len(light) < 300
+    ref = fit.metric_grid(image)
+    err = fit.errors(ref, fit.render_map(light, *ref.shape[:2]), n_directions=64)
+    assert err["irradiance_rel_err"] < 0.01
+
+
+def test_full_refinement_to_level_3_reproduces_the_fixed_grid_fit():
+    torch.manual_seed(0)
+    image = _bright_spot_map() + 0.2 * torch.rand(64, 128, 3, dtype=F64)
+    light = adaptive.fit_adaptive(image, budget=1020, peaks="off", start_level=1, max_level=3)
+    assert light.meta["lobes_per_level"] == {"0": 12, "1": 48, "2": 192, "3": 768}
+    fixed = fit.fit(image, levels=4, peaks="off")
+    ref = fit.metric_grid(image)
+    a = fit.render_map(light, *ref.shape[:2])
+    b = fit.render_map(fixed, *ref.shape[:2])
+    err = fit.errors(b, a, n_directions=64)
+    assert err["irradiance_rel_err"] < 2e-3 and err["glossy_rel_err_0.3"] < 5e-3
+
+
+def test_halo_capture_puts_fine_lobes_around_a_peak():
+    h, w = 128, 256
+    sun = normalize(torch.tensor([0.3, 0.8, 0.5], dtype=F64))
+    image = _lobe_map(h, w, [sun], torch.tensor([150.0], dtype=F64), [torch.tensor([2.0, 2.0, 2.0], dtype=F64)])
+    # a compact sun on top of its glow
+    dirs = envmap.directions(h, w)
+    image[(dirs @ sun) > math.cos(0.012)] += 5e4
+    light = adaptive.fit_adaptive(image, budget=400, peaks="on", halo=True, max_level=4)
+    assert len(light.meta["peaks"]) == 1
+    level4 = light.sharpness[: light.meta["grid_lobes"]] > 1000  # level 4: λ ≈ 1963
+    assert int(level4.sum()) >= 9  # the peak's cell and its 8 neighbours at least
+    near = torch.acos((light.axes[: light.meta["grid_lobes"]][level4] @ sun).clamp(-1, 1))
+    assert float(near.min()) < healpix.angular_spacing(16)
+
+
+def test_budget_below_the_start_levels_is_refused():
+    with pytest.raises(ValueError, match="budget"):
+        adaptive.fit_adaptive(_bright_spot_map(32, 64), budget=50, peaks="off")
+
+
+# --- free lobes ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("lam", [1e-6, 1e-2, 3.0, 5e3, 1e7])
+def test_gram_stable_values_and_gradients_are_finite_and_exact(lam):
+    axes = normalize(torch.tensor([[0.0, 1.0, 0.0], [0.0, 1.0, 0.0], [0.0, -1.0, 0.0], [1.0, 1e-9, 0.0]], dtype=F64))
+    lams = torch.tensor([lam, lam, lam, 2 * lam], dtype=F64)
+    v = axes.clone().requires_grad_(True)
+    log_l = lams.log().clone().requires_grad_(True)
+    got = adaptive.gram_stable(v / v.norm(dim=-1, keepdim=True), log_l.exp(), axes, lams)
+    ref = sg.inner_product(axes[:, None], lams[:, None], torch.ones((), dtype=F64), axes[None], lams[None], torch.ones((), dtype=F64))
+    torch.testing.assert_close(got.detach(), ref, rtol=1e-10, atol=1e-300)
+    got.sum().backward()
+    assert torch.isfinite(v.grad).all() and torch.isfinite(log_l.grad).all()
+
+
+def test_gram_stable_gradient_matches_finite_differences():
+    torch.manual_seed(1)
+    axes = normalize(torch.randn(4, 3, dtype=F64)).requires_grad_(True)
+    lam = torch.tensor([0.5, 20.0, 300.0, 4e3], dtype=F64).requires_grad_(True)
+    torch.autograd.gradcheck(lambda a, l: adaptive.gram_stable(a, l, a, l), (axes, lam), eps=1e-7, atol=1e-5, rtol=1e-4)
+
+
+def test_free_lobes_move_towards_off_grid_truth_and_lower_the_objective():
+    h, w = 64, 128
+    truth_axes = normalize(torch.tensor([[0.31, 0.72, 0.2], [-0.5, 0.1, 0.7]], dtype=F64))
+    image = _lobe_map(h, w, truth_axes, torch.tensor([60.0, 25.0], dtype=F64),
+                      [torch.tensor([1.0, 0.8, 0.6], dtype=F64), torch.tensor([0.5, 0.6, 0.9], dtype=F64)], base=(0.0, 0.0, 0.0))
+    base = adaptive.fit_adaptive(image, budget=60, peaks="off", start_level=1, max_level=1)
+    free = adaptive.refine_free(base, image, steps=40, lr=0.03, grid_rows=64, spectral_weight=0.0)
+    first, last = free.meta["objective"]
+    assert last < first
+    assert (free.amplitudes >= 0).all() and torch.isfinite(free.axes).all() and torch.isfinite(free.sharpness).all()
+    ref = fit.metric_grid(image)
+    e_base = fit.errors(ref, fit.render_map(base, *ref.shape[:2]), n_directions=64)
+    e_free = fit.errors(ref, fit.render_map(free, *ref.shape[:2]), n_directions=64)
+    assert e_free["glossy_rel_err_0.1"] < e_base["glossy_rel_err_0.1"]
+    assert adaptive.stored_floats(free) == 6 * len(free)
+
+
+def test_stored_floats_counts_grid_and_peak_lobes():
+    light = fit.Light(torch.zeros(5, 3, dtype=F64), torch.ones(5, dtype=F64), torch.zeros(5, 3, dtype=F64), {"grid_lobes": 4})
+    assert adaptive.stored_floats(light) == 3 * 4 + 6
