@@ -9,11 +9,13 @@ its lobes around the sun. Each round solves the fitter's objective (module notes
 sharpness FIT_BLUR × the finest level present) by the same Jacobi-scaled NNLS, warm-started,
 so the amplitudes stay ≥ 0.
 
-- Refinement score of a leaf lobe k (one without children, below `max_level`): the relative
-  residual under it times its solid angle, `∫G_k · (Σ_p G_k ‖R_p‖² ΔΩ_p / Σ_p G_k ‖M_p‖² ΔΩ_p)^½`,
-  R = map − light and M the map on a grid of SCORE_ROWS rows (box-filtered): the errors that
-  matter are means over directions of relative errors, so a dim region counts as much as a
-  bright one of the same size. A round refines the best-scoring leaves, enough to grow the lobe count by
+- Refinement score of a leaf lobe k (one without children, below `max_level`), from the
+  residual energy under it `P_k = Σ_p G_k(ω_p) ‖R_p‖² ΔΩ_p` and the map's `M_k = Σ_p G_k(ω_p)
+  ‖L_p‖² ΔΩ_p` (R = map − light, L the map, on a grid of SCORE_ROWS rows, box-filtered):
+  `√P_k · (∫G_k / √M_k)^(1−γ)`. γ = 1 ranks by residual energy (bright regions first, best for
+  irradiance), γ = 0 by relative residual times solid angle (the GGX errors are means over
+  directions of relative errors, where a dim region counts as much as a bright one);
+  SCORE_GAMMA = 0.5 (the choice is measured in experiments/results/light_notes.md). A round refines the best-scoring leaves, enough to grow the lobe count by
   about GROWTH×, never past the budget.
 - Tolerance: the relative L2 of R on that grid; the fit stops once it is below `tolerance`.
 - Halo capture (`halo=True`): the peak lobes of `detect_peaks` remove the compact core of a
@@ -189,9 +191,9 @@ def fit_adaptive(
     start = time.perf_counter()
     found, residual_map = F.detect_peaks(image, peaks, finest_level=3)
     grid_budget = budget - len(found)
-    if grid_budget < 12 * 4**start_level:
+    if grid_budget < sum(12 * 4**level for level in range(start_level + 1)):
         raise ValueError(
-            f"budget {budget} is below the {12 * 4 ** start_level} lobes of levels 0..{start_level} "
+            f"budget {budget} is below the {sum(12 * 4**l for l in range(start_level + 1))} lobes of levels 0..{start_level} "
             f"plus {len(found)} peaks"
         )
     factor = F._fit_grid(image.shape[0], max_level + 1)
