@@ -45,3 +45,32 @@ def test_fit_light_user_errors(tmp_path, capsys, monkeypatch, args, message):
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "light.json").exists()
+
+
+def test_fit_light_adaptive_and_free_lobes(tmp_path, capsys):
+    _sun_sky(tmp_path / "sky.exr")
+    out = tmp_path / "light.json"
+    code = main([
+        "fit-light", str(tmp_path / "sky.exr"), "--budget", "120", "--max-level", "3",
+        "--free-lobes", "2", "--out", str(out), "--json",
+    ])
+    assert code == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["peaks"] == 1 and result["lobes"] <= 120 and result["free_lobes"] > 0
+    assert sum(result["lobes_per_level"].values()) + 1 >= result["lobes"]
+    light = fit.load(out)
+    assert len(light) == result["lobes"] and (light.amplitudes >= 0).all()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["sky.exr", "--budget", "10"], "--budget"),
+    (["sky.exr", "--tolerance", "-1"], "--tolerance"),
+    (["sky.exr", "--error-grid", "2"], "--error-grid"),
+])
+def test_fit_light_adaptive_user_errors(tmp_path, capsys, monkeypatch, args, message):
+    monkeypatch.chdir(tmp_path)
+    _sun_sky(tmp_path / "sky.exr")
+    assert main(["fit-light", *args]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "light.json").exists()
