@@ -41,8 +41,17 @@ the normal matrix stays analytic, `A + β Sᵀ diag(w) S`.
 NNLS (`nnls`): accelerated projected gradient (FISTA with adaptive restart) with a Jacobi
 scaling `D = diag(A)` and the step `1/λ_max(D^-½ A D^-½)` (power iteration); the joint
 refinement runs NNLS_ITERATIONS, the coarse-to-fine pass a tenth of that. A warm start (video)
-lands where a cold fit does. The Gram and right-hand sides are float32, lights float64; large
-sharpness is safe throughout (exponents are formed as `λ(ω·ξ − 1) ≤ 0`).
+lands where a cold fit does; the fit iterates all three channels at once (`_nnls_rows`, one
+row-vector product `Yᵀ A` per step). The Gram and right-hand sides are float32, lights float64;
+large sharpness is safe throughout (exponents are formed as `λ(ω·ξ − 1) ≤ 0`).
+
+Cost (a command fits one map per process, so the grid is built every time): every
+exponential is taken in float32 (on this CPU torch's float64 `exp` is ~40× slower, and
+exponents below −EXP_NEG_MAX are floored, as exp's underflow path is ~20× slower still): the
+Gram (`gram_matrix`, geometry in float64), the right-hand sides (`lobe_rhs`, streamed over
+pixel blocks, no design matrix kept), the rendered light (`render_map`) and the error rows.
+The map's SH coefficients come from a separable transform (`sh_transform`), the lobes'
+Legendre spectra from a continued fraction or Gauss–Laguerre (`_sg_legendre`, no scipy).
 
 Where it breaks down: degrees l ≳ 12 of the map cannot be matched by non-negative lobes on a
 fixed grid, and the grid's ripple (at its spacing) reaches sharp GGX kernels through their
@@ -51,8 +60,8 @@ horizon clip. The errors over the 20 shared maps are measured by `relight bench 
 experiments/results/light_notes.md.
 
 Errors (`errors`), all by quadrature over the pixels of a metric grid (the map box-filtered to
-at most 512 × 256; the light is rendered there as pixel averages — lobes sharper than a pixel
-are deposited into the pixel of their axis with their exact integral): (a) the solid-angle-
+at most 512 × 256; the light is rendered there as pixel averages by `render_map` — lobes
+sharper than a pixel are deposited into the pixel of their axis with their exact integral): (a) the solid-angle-
 weighted relative L2 of the map, (b) diffuse irradiance `E(n) = ∫ L max(0, n·ω) dω`, (c) the
 map prefiltered with a GGX lobe (`ggx_prefilter`), over 256 Fibonacci directions. (b) and (c)
 report the mean over directions of `‖ΔE(n)‖ / ‖E(n)‖` (RGB norms; denominators floored at 1e-3

@@ -98,7 +98,7 @@ def frames(
 def irradiance_change(previous: fit.Light, current: fit.Light) -> float:
     """Mean relative change of diffuse irradiance over 256 normals from `previous`."""
     h, w = _CHANGE_GRID
-    before, after = fit.render(previous, h, w), fit.render(current, h, w)
+    before, after = fit.render_map(previous, h, w), fit.render_map(current, h, w)
     return fit.errors(before, after, alphas=())["irradiance_rel_err"]
 
 
