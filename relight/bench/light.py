@@ -385,9 +385,8 @@ def run_pareto(args: argparse.Namespace) -> dict:
                 if budget == 1024:
                     off, seconds = timed(lambda: adaptive.fit_adaptive(image, budget=budget, peaks="off"))
                     measure(path.stem, "adaptive peaks=off", budget, off, seconds, reference)
-                    on, seconds = timed(lambda: adaptive.fit_adaptive(image, budget=budget, peaks="on"))
-                    measure(path.stem, "adaptive peaks=on", budget, on, seconds, reference, {
-                        "peak_fraction": _peak_fraction(on, reference)})
+                    found, _ = fit.detect_peaks(image, "on")
+                    rows[-2]["peak_fraction"] = _peak_fraction(found, reference)
                     grid, seconds = timed(lambda: fit.fit(image, levels=4))
                     measure(path.stem, "grid L=4", budget, grid, seconds, reference)
                 if budget in free_budgets and (not args.free_limit or index < args.free_limit):
@@ -404,12 +403,13 @@ def run_pareto(args: argparse.Namespace) -> dict:
     return {"table": data["table"], "targets": data["json"]["targets"], "files": paths + [str(out / "light_pareto.png")]}
 
 
-def _peak_fraction(light, reference) -> float:
+def _peak_fraction(found, reference) -> float:
+    """The largest share of the map's energy one compact peak (`detect_peaks(…, "on")`) holds."""
     from relight.lighting import envmap
 
     mh, mw = reference.shape[:2]
     total = float((reference.sum(-1) * envmap.solid_angles(mh, mw)).sum())
-    return max((sum(p["energy"]) / total for p in light.meta["peaks"]), default=0.0)
+    return max((float(p.energy.sum()) / total for p in found), default=0.0)
 
 
 def _pareto_plot(path: Path, rows: list[dict]) -> None:
@@ -439,7 +439,7 @@ def _pareto_report(rows, files, budgets, load_start, info) -> dict:
 
     sweep = ["| method | B | maps | mean floats | mean fit+render s | mean irr. | mean GGX 0.1 | mean GGX 0.3 | worst irr. |",
              "|---|---|---|---|---|---|---|---|---|"]
-    for method in ("sh", "adaptive", "free", "grid L=4", "adaptive peaks=on", "adaptive peaks=off"):
+    for method in ("sh", "adaptive", "free", "grid L=4", "adaptive peaks=off"):
         for budget in budgets:
             sel = [r for r in rows if r["method"] == method and r["budget"] == budget]
             if not sel:
@@ -460,17 +460,17 @@ def _pareto_report(rows, files, budgets, load_start, info) -> dict:
     sun_ratios, on_off, floats_needed = {}, {}, {}
     for n in done:
         a, s, fr = pick(n, "adaptive", 1024), pick(n, "sh", 1024), pick(n, "free", 1024)
-        on, off = pick(n, "adaptive peaks=on", 1024), pick(n, "adaptive peaks=off", 1024)
+        off = pick(n, "adaptive peaks=off", 1024)
         if a is None or s is None:
             continue
-        sun = on is not None and on.get("peak_fraction", 0.0) >= SUN_ENERGY_FRACTION
+        sun = a.get("peak_fraction", 0.0) >= SUN_ENERGY_FRACTION
         for alpha in ("0.1", "0.3"):
             wins[alpha].append(a[f"glossy_rel_err_{alpha}"] < s[f"glossy_rel_err_{alpha}"])
             if fr is not None:
                 free_wins[alpha].append(fr[f"glossy_rel_err_{alpha}"] < s[f"glossy_rel_err_{alpha}"])
         if sun:
             sun_ratios[n] = min(s[f"glossy_rel_err_{al}"] / max(a[f"glossy_rel_err_{al}"], 1e-12) for al in ("0.1", "0.3"))
-            on_off[n] = off["glossy_rel_err_0.1"] / max(on["glossy_rel_err_0.1"], 1e-12)
+            on_off[n] = off["glossy_rel_err_0.1"] / max(a["glossy_rel_err_0.1"], 1e-12)
         curve = {al: [(r["floats"], r[f"glossy_rel_err_{al}"]) for r in rows if r["map"] == n and r["method"] == "adaptive"]
                  for al in ("0.1", "0.3")}
         need = {al: _log_interp_floats(curve[al], s[f"glossy_rel_err_{al}"]) for al in ("0.1", "0.3")}
@@ -482,6 +482,7 @@ def _pareto_report(rows, files, budgets, load_start, info) -> dict:
             f" {'' if n not in on_off else f'{on_off[n]:.2f}'} | {nf(need['0.1'])} / {nf(need['0.3'])} |"
         )
     targets.update({
+        "sun_maps": sorted(on_off),
         "adaptive_beats_sh32_ggx01": f"{sum(wins['0.1'])}/{len(wins['0.1'])}",
         "adaptive_beats_sh32_ggx03": f"{sum(wins['0.3'])}/{len(wins['0.3'])}",
         "free_beats_sh32_ggx01": f"{sum(free_wins['0.1'])}/{len(free_wins['0.1'])}",

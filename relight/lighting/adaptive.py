@@ -91,9 +91,12 @@ class _Tree:
         self.level.append(level)
         self.index.append(p)
         self.has_children.append(False)
+        # a parent counts as refined once all four children are in (a halo cell alone must
+        # not stop its parent's other children from being added)
         parent = self.members.get((level - 1, p // 4))
         if parent is not None:
-            self.has_children[parent] = True
+            q = 4 * (p // 4)
+            self.has_children[parent] = all((level, c) in self.members for c in range(q, q + 4))
         return True
 
     def refine(self, k: int, budget: int) -> int:
@@ -104,7 +107,6 @@ class _Tree:
             if len(self) >= budget:
                 break
             added += self._add(level + 1, child)
-        self.has_children[k] = True
         return added
 
     def add_cell(self, level: int, p: int, budget: int) -> None:
