@@ -140,3 +140,13 @@ def test_free_lobes_move_towards_off_grid_truth_and_lower_the_objective():
 def test_stored_floats_counts_grid_and_peak_lobes():
     light = fit.Light(torch.zeros(5, 3, dtype=F64), torch.ones(5, dtype=F64), torch.zeros(5, 3, dtype=F64), {"grid_lobes": 4})
     assert adaptive.stored_floats(light) == 3 * 4 + 6
+
+
+def test_a_halo_cell_does_not_close_its_parent_to_refinement():
+    tree = adaptive._Tree(1, fit.SHARPNESS_C)
+    tree.add_cell(3, 4 * (4 * 5) + 1, budget=1000)  # a level-3 cell: adds its level-2 parent
+    parent = tree.members[(2, 4 * 5)]
+    assert not tree.has_children[parent]  # 1 of 4 children present: still a leaf
+    tree.refine(parent, budget=1000)
+    assert tree.has_children[parent] and all((3, c) in tree.members for c in range(80, 84))
+    assert len(tree) == 60 + 1 + 4
