@@ -10,7 +10,15 @@ fitted light. `--json`
 prints lobe count, levels, peaks, fit time and the errors against the map: relative L2 of the
 map, diffuse irradiance and GGX-prefiltered (α = 0.1, 0.3) relative errors over 256 directions.
 
+By default the light is the fixed HEALPix grid of `--levels` (1020 lobes) plus peak lobes, a
+fit of about a second. `--budget B` (and/or `--tolerance`) fits an adaptive light instead
+(`relight.lighting.adaptive`: lobes refined into levels 4, 5, … where the residual is, up to B
+lobes; the JSON reports the lobes per level), and `--free-lobes STEPS` then optimises the kept
+lobes' axes and sharpness too; both take seconds to tens of seconds. The reported errors are
+measured on a grid of `--error-grid` columns (256; `relight bench light` uses 512).
+
 Examples: relight fit-light ../shared/data/hdri/noon_grass_1k.hdr --out light.json --json
+          relight fit-light studio.hdr --budget 1024 --free-lobes 10 --json
           relight fit-light frames/ --out lights.jsonl
 """
 
