@@ -377,7 +377,9 @@ def refine_free(
     grid_lobes = int(light.meta.get("grid_lobes", len(light)))
     peaks_light = Light(light.axes[grid_lobes:], light.sharpness[grid_lobes:], light.amplitudes[grid_lobes:])
     # the map less the peaks' energy, as the fit saw it: render the peaks and subtract
-    found, residual_map = F.detect_peaks(image, light.meta.get("peaks_mode", "off"), finest_level=3)
+    # the fixed-grid fit finds peaks against its finest level, the adaptive one against level 3
+    finest = int(light.meta["levels"]) - 1 if "levels" in light.meta else 3
+    _, residual_map = F.detect_peaks(image, light.meta.get("peaks_mode", "off"), finest_level=max(finest, 0))
     factor = 1
     while image.shape[0] // (2 * factor) >= grid_rows and image.shape[0] % (2 * factor) == 0:
         factor *= 2
