@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import json
 import logging
 import math
 import os
@@ -298,6 +299,10 @@ def add_pareto_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--free-steps", type=int, default=10, help="--pareto: free-lobe steps")
     parser.add_argument(
+        "--resume", action="store_true",
+        help="--pareto: keep the rows of an earlier light_pareto.json and skip the maps and budgets done",
+    )
+    parser.add_argument(
         "--free-limit", type=int, default=0, help="--pareto: free lobes on the first N maps only (0: all)"
     )
 
@@ -344,6 +349,9 @@ def run_pareto(args: argparse.Namespace) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = []
+    previous = out / "light_pareto.json"
+    if args.resume and previous.exists():
+        rows = json.loads(previous.read_text())["rows"]
     images: dict[str, torch.Tensor] = {}
 
     def measure(name, method, budget, light_or_map, seconds, reference, extra=None):
@@ -369,6 +377,9 @@ def run_pareto(args: argparse.Namespace) -> dict:
 
     for pass_budgets in passes:
         for index, path in enumerate(files):
+            if all(any(r["map"] == path.stem and r["budget"] == b and r["method"] == "sh" for r in rows)
+                   for b in pass_budgets):
+                continue
             image = images.get(path.stem)
             if image is None:
                 image = images.setdefault(path.stem, torch.from_numpy(envmap.read(path)))

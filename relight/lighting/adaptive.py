@@ -22,7 +22,8 @@ so the amplitudes stay ≥ 0.
   sun, its glow stays in the map; the cells around each peak (the peak's cell and its HEALPix
   neighbours at every level down to `max_level`) are refined first, so the glow gets lobes of
   its own size instead of being left to the coarse levels.
-- Budget: lobes counted are the grid lobes plus the peak lobes.
+- Budget: lobes counted are the grid lobes plus the peak lobes; where the budget cannot hold
+  the start levels and all the peaks, only the brightest peaks that fit are kept.
 
 `refine_free` then frees the lobes: their axes and sharpness are optimised (Adam on
 `(v, log λ)`, ξ = v/‖v‖) on the same objective, the amplitudes re-solved by NNLS at every step
@@ -191,13 +192,14 @@ def fit_adaptive(
     if not 0 <= start_level <= max_level <= 6:
         raise ValueError(f"need 0 ≤ start_level ≤ max_level ≤ 6, got {start_level}, {max_level}")
     start = time.perf_counter()
-    found, residual_map = F.detect_peaks(image, peaks, finest_level=3)
+    start_lobes = sum(12 * 4**level for level in range(start_level + 1))
+    if budget < start_lobes:
+        raise ValueError(f"budget {budget} is below the {start_lobes} lobes of levels 0..{start_level}")
+    # peaks count against the budget: the brightest that fit beside the start levels
+    found, residual_map = F.detect_peaks(
+        image, peaks, finest_level=3, max_peaks=min(F.MAX_PEAKS, budget - start_lobes)
+    ) if budget > start_lobes else F.detect_peaks(image, "off")
     grid_budget = budget - len(found)
-    if grid_budget < sum(12 * 4**level for level in range(start_level + 1)):
-        raise ValueError(
-            f"budget {budget} is below the {sum(12 * 4**l for l in range(start_level + 1))} lobes of levels 0..{start_level} "
-            f"plus {len(found)} peaks"
-        )
     factor = F._fit_grid(image.shape[0], max_level + 1)
     grid = envmap.downsample(residual_map, factor)
     gh, gw = grid.shape[:2]

@@ -150,3 +150,13 @@ def test_a_halo_cell_does_not_close_its_parent_to_refinement():
     tree.refine(parent, budget=1000)
     assert tree.has_children[parent] and all((3, c) in tree.members for c in range(80, 84))
     assert len(tree) == 60 + 1 + 4
+
+
+def test_peaks_beyond_the_budget_are_left_out_brightest_kept():
+    image = torch.full((64, 128, 3), 0.5, dtype=F64)
+    image[20, 40] = 1e6
+    image[44, 90] = 3e5
+    light = adaptive.fit_adaptive(image, budget=61, peaks="on", max_level=2)
+    assert len(light) == 61 and len(light.meta["peaks"]) == 1
+    assert light.meta["peaks"][0]["energy"][0] == pytest.approx(
+        max(p.energy[0] for p in fit.detect_peaks(image, "on")[0]).item(), rel=1e-12)
