@@ -335,7 +335,7 @@ def _log_interp_floats(points: list[tuple[float, float]], target: float) -> floa
 
 def run_pareto(args: argparse.Namespace) -> dict:
     from relight.lighting import adaptive, envmap, fit
-    from relight.report import machine, plot_panels, write_results
+    from relight.report import machine, write_results
 
     folder = Path(args.maps) if args.maps else shared_data("hdri")
     files = envmap.list_maps(folder, args.limit)

@@ -207,7 +207,6 @@ def fit_adaptive(
     target64 = grid.reshape(-1, 3) * omega
     energy = target64.sum(0)
     target = target64.to(torch.float32)
-    pixels = grid.reshape(-1, 3).to(torch.float32)
     spectrum = F._map_spectrum(grid, spectral_bands) if spectral_weight > 0 else None
     tree = _Tree(start_level, c)
     if halo:
