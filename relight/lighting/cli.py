@@ -97,6 +97,8 @@ def run(args: argparse.Namespace) -> dict:
     if video.is_sequence(args.input):
         if args.preview:
             raise UserError("--preview: only for a single map, not a sequence")
+        if args.budget is not None or args.tolerance is not None or args.free_lobes:
+            raise UserError("--budget/--tolerance/--free-lobes: only for a single map, not a sequence")
         return video.fit_sequence(
             args.input, args.out or "lights.jsonl", levels=args.levels, peaks=args.peaks,
             refine=not args.no_refine, nonfinite=args.nonfinite, warm=not args.no_warm_start,

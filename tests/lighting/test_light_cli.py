@@ -74,3 +74,13 @@ def test_fit_light_adaptive_user_errors(tmp_path, capsys, monkeypatch, args, mes
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "light.json").exists()
+
+
+def test_fit_light_adaptive_options_refused_for_a_sequence(tmp_path, capsys):
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for i in range(2):
+        _sun_sky(frames / f"f{i}.exr")
+    assert main(["fit-light", str(frames), "--budget", "200", "--out", str(tmp_path / "l.jsonl")]) == 2
+    assert "--budget" in capsys.readouterr().err
+    assert not (tmp_path / "l.jsonl").exists()
