@@ -10,7 +10,15 @@ fitted light. `--json`
 prints lobe count, levels, peaks, fit time and the errors against the map: relative L2 of the
 map, diffuse irradiance and GGX-prefiltered (α = 0.1, 0.3) relative errors over 256 directions.
 
+By default the light is the fixed HEALPix grid of `--levels` (1020 lobes) plus peak lobes, a
+fit of about a second. `--budget B` (and/or `--tolerance`) fits an adaptive light instead
+(`relight.lighting.adaptive`: lobes refined into levels 4, 5, … where the residual is, up to B
+lobes; the JSON reports the lobes per level), and `--free-lobes STEPS` then optimises the kept
+lobes' axes and sharpness too; both take seconds to tens of seconds. The reported errors are
+measured on a grid of `--error-grid` columns (256; `relight bench light` uses 512).
+
 Examples: relight fit-light ../shared/data/hdri/noon_grass_1k.hdr --out light.json --json
+          relight fit-light studio.hdr --budget 1024 --free-lobes 10 --json
           relight fit-light frames/ --out lights.jsonl
 """
 
@@ -52,6 +60,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--nonfinite", choices=("error", "zero"), default="error",
         help="NaN/Inf pixels: refuse the file (default) or replace them with 0",
     )
+    parser.add_argument(
+        "--budget", type=int, default=None,
+        help="adaptive light: refine the HEALPix grid where the residual is, up to this many "
+        "lobes (peaks included; relight.lighting.adaptive); default: the fixed grid of --levels",
+    )
+    parser.add_argument(
+        "--tolerance", type=float, default=None,
+        help="adaptive light: stop refining once the relative residual is below this (with or "
+        "without --budget; alone, the budget is 4096)",
+    )
+    parser.add_argument(
+        "--max-level", type=int, default=4, help="adaptive light: finest HEALPix level (default 4)"
+    )
+    parser.add_argument(
+        "--free-lobes", type=int, default=0, metavar="STEPS",
+        help="then free the lobes' axes and sharpness for STEPS optimisation steps (0: off)",
+    )
+    parser.add_argument(
+        "--error-grid", type=int, default=256, metavar="W",
+        help="width of the grid the reported errors are measured on (default 256, a quarter of "
+        "the cost of bench light's 512; any power-of-two fraction of the map's width)",
+    )
     add_json_flag(parser)
 
 
@@ -61,30 +91,61 @@ def run(args: argparse.Namespace) -> dict:
     from relight.errors import UserError
     from relight.lighting import envmap, fit, video
 
+    if args.error_grid < 8:
+        raise UserError(f"--error-grid: must be ≥ 8 columns, got {args.error_grid}")
     if not 1 <= args.levels <= 6:
         raise UserError(f"--levels: must be in 1..6, got {args.levels}")
     if video.is_sequence(args.input):
         if args.preview:
             raise UserError("--preview: only for a single map, not a sequence")
+        if args.budget is not None or args.tolerance is not None or args.free_lobes:
+            raise UserError("--budget/--tolerance/--free-lobes: only for a single map, not a sequence")
         return video.fit_sequence(
             args.input, args.out or "lights.jsonl", levels=args.levels, peaks=args.peaks,
             refine=not args.no_refine, nonfinite=args.nonfinite, warm=not args.no_warm_start,
         )
+    adaptive_fit = args.budget is not None or args.tolerance is not None
+    if args.budget is not None and args.budget < 60:
+        raise UserError(f"--budget: must be ≥ 60 lobes (levels 0–1), got {args.budget}")
+    if args.tolerance is not None and not args.tolerance > 0:
+        raise UserError(f"--tolerance: must be > 0, got {args.tolerance}")
+    if not 1 <= args.max_level <= 6:
+        raise UserError(f"--max-level: must be in 1..6, got {args.max_level}")
+    if args.free_lobes < 0:
+        raise UserError(f"--free-lobes: must be ≥ 0 steps, got {args.free_lobes}")
     args.out = args.out or "light.json"
     if args.preview and Path(args.preview).suffix.lower() not in envmap.HDR_SUFFIXES + envmap.LDR_SUFFIXES:
         raise UserError(f"{args.preview}: unsupported preview type (use .exr, .hdr, .png, .jpg)")
     image = torch.from_numpy(envmap.read(args.input, nonfinite=args.nonfinite))
-    light = fit.fit(image, levels=args.levels, peaks=args.peaks, refine=not args.no_refine)
+    if adaptive_fit:
+        from relight.lighting import adaptive
+
+        try:
+            light = adaptive.fit_adaptive(
+                image, budget=args.budget or 4096, tolerance=args.tolerance, peaks=args.peaks,
+                max_level=args.max_level,
+            )
+        except ValueError as error:
+            raise UserError(f"--budget: {error}") from None
+    else:
+        light = fit.fit(image, levels=args.levels, peaks=args.peaks, refine=not args.no_refine)
+    if args.free_lobes:
+        from relight.lighting import adaptive
+
+        light = adaptive.refine_free(light, image, steps=args.free_lobes)
     light.meta["source"] = str(args.input)
     fit.save(args.out, light)
-    reference = fit.metric_grid(image)
-    errors = fit.errors(reference, fit.render(light, *reference.shape[:2]))
+    reference = fit.metric_grid(image, max_width=args.error_grid)
+    errors = fit.errors(reference, fit.render_map(light, *reference.shape[:2]))
     if args.preview:
-        envmap.write(args.preview, fit.render(light, *image.shape[:2]).float())
+        envmap.write(args.preview, fit.render_map(light, *image.shape[:2]).float())
     log.info("%s: %d lobes in %.2f s -> %s", args.input, len(light), light.meta["time_s"], args.out)
     return {
         "lobes": len(light),
         "levels": args.levels,
+        **({"lobes_per_level": light.meta["lobes_per_level"], "stopped": light.meta["stopped"]}
+           if adaptive_fit else {}),
+        "free_lobes": light.meta.get("free_lobes", 0),
         "peaks": len(light.meta["peaks"]),
         "peaks_mode": args.peaks,
         "left_out": light.meta["left_out"],
