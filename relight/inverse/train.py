@@ -734,6 +734,14 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
     if sum(obs.saturated):
         notes.append(f"saturated: {sum(obs.saturated)} pixels left out of the loss")
     stage("observations", t0)
+    # stop with the knob to turn before the big allocations rather than be killed by the kernel
+    from relight import memory
+
+    lobes = (config.light.haar_size ** 2 if config.light.basis == "haar"
+             else memory.healpix_lobes(config.light.levels) + PEAK_CANDIDATES * config.light.peaks)
+    memory.check_fits(memory.train_estimate(
+        texels=len(samples.texel), lobes=lobes, views=len(views), pixels_per_view=len(obs.rgb) // max(len(views), 1),
+        alphas=len(config.material.alphas)))
 
     t0 = time.perf_counter()
     fixed = None

@@ -170,3 +170,14 @@ def test_refinement_continues_a_finished_alternation(tiny_capture, tmp_path):
     whole = train(capture, tmp_path / "whole", config)
     assert continued["steps"] == whole["steps"] == 7
     assert continued["loss"] == pytest.approx(whole["loss"], rel=1e-3)
+
+
+def test_a_job_that_will_not_fit_stops_before_allocating(tiny_capture, tmp_path, capsys, monkeypatch):
+    """train estimates its memory after reading the views (relight.memory) and stops with the
+    knob to turn, leaving no run directory behind."""
+    monkeypatch.setenv("RELIGHT_MEMORY_LIMIT", "1M")
+    capture, *_ = tiny_capture
+    assert _train(capture, tmp_path / "run") == 2
+    err = capsys.readouterr().err
+    assert "train: needs about" in err and "lower" in err
+    assert not (tmp_path / "run").exists()
