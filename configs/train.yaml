@@ -59,8 +59,10 @@ material:
   # Levels of 3-D groups, coarse to fine (cells of 2^levels … 2 texel spacings).
   levels: 4
 refine:
-  # Joint Adam steps after the alternation (0: off); log μ, albedo and weights together.
-  steps: 100
+  # Joint Adam steps after the alternation (0: off); log μ, albedo and weights together. Off by
+  # default: on the bench captures 100 steps raised the training PSNR and lowered the held-out
+  # relit and albedo PSNR (experiments/results/inverse.md).
+  steps: 0
   # Adam step: absolute for albedo and weights, relative for the light (log space).
   lr: 0.01
 # Alternation rounds (light step + materials step).

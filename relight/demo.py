@@ -88,8 +88,7 @@ def run(args: argparse.Namespace) -> dict:
     # 2. train
     run_dir = out / "run"
     config = cfg.load(TrainConfig, None, [f"data.texture_resolution={mesh.resolution}", "light.levels=3",
-                                          f"material.alphas=[{alphas[0]}, {alphas[1]}]", "iterations=5",
-                                          "refine.steps=60"])
+                                          f"material.alphas=[{alphas[0]}, {alphas[1]}]", "iterations=5"])
     say("training")
     summary = train(capture, run_dir, config, force=True)
     say(f"trained: {summary['steps']} steps, training PSNR {summary['train_psnr']:.1f} dB")

@@ -9,8 +9,8 @@ Rows per capture:
   alternation round), no specular;
 - ours: the default config's alternation (no refinement);
 - ours + refinement: ours continued (`train --resume` from its last checkpoint, so the
-  alternation is not run twice) by the default config's joint Adam refinement; its time is
-  the whole run's;
+  alternation is not run twice) by 100 steps of the joint Adam refinement; its time is the
+  whole run's;
 - haar 1024: ours with the light on the Haar basis (`light.basis: haar`, 32 × 32 cells) instead
   of the SRBF one — the thesis's wavelet comparison in the same optimiser.
 Every row is relit under the capture's test maps (fitted with `fit-light`'s defaults) for its
@@ -159,8 +159,8 @@ def run(args: argparse.Namespace) -> dict:
         fit.save(constant, fit.Light(*fit.level_lobes(0), torch.ones(12, 3, dtype=torch.float64)))
         configs = {
             "trivial": base + [f"light.fixed={constant}", "iterations=1", "refine.steps=0", "material.weight_max=1e-6"],
-            "ours": base + ["refine.steps=0", *args.overrides],
-            "ours + refinement": base + [*args.overrides],
+            "ours": base + [*args.overrides],
+            "ours + refinement": base + ["refine.steps=100", *args.overrides],
             # the thesis's comparison: a Haar lighting basis with 1024 coefficients, same optimiser
             "haar 1024": base + ["refine.steps=0", "light.basis=haar", "light.haar_size=32", *args.overrides],
         }

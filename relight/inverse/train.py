@@ -94,7 +94,7 @@ class MaterialConfig:
 
 @dataclass
 class RefineConfig:
-    steps: int = 100  # joint Adam steps after the alternation (0: off)
+    steps: int = 0  # joint Adam steps after the alternation (0: off; it overfits, experiments/results/inverse.md)
     lr: float = 0.01  # for albedo and weights (absolute) and log μ (relative)
 
 
