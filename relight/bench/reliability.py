@@ -491,8 +491,28 @@ def run_case(case: Case, kit: Kit, scratch: Path) -> Outcome:
     status, lines, crash, logs = run_cli([case.command, *argv], folder)
     seconds = time.perf_counter() - start
     left = [p for p in changes(before, snapshot(scratch)) if not any(a in p for a in case.allow)]
+    if case.command == "reconstruct":
+        left = _without_incomplete_scenes(left, scratch)
     named = bool(lines) and token in lines[-1]
     return Outcome(case.command, case.name, status, lines, crash, left, named, logs, seconds)
+
+
+def _without_incomplete_scenes(left: list[str], scratch: Path) -> list[str]:
+    """`left` without the scene folders `reconstruct` keeps on purpose: when a stage after
+    structure from motion fails, the cameras come out as a scene marked `incomplete` in its
+    scene.json (which `Scene.load` refuses) — a result the error line points to, not debris."""
+    import json
+
+    roots = []
+    for entry in left:
+        if entry.startswith("+") and entry.endswith("/scene.json"):
+            try:
+                info = json.loads((scratch / entry[1:]).read_text())
+            except (OSError, ValueError):
+                continue
+            if isinstance(info, dict) and info.get("incomplete"):
+                roots.append(entry[1:-len("/scene.json")])
+    return [e for e in left if not any(e[1:] == r or e[1:].startswith(r + "/") for r in roots)]
 
 
 CASES: list[Case] = []
