@@ -281,11 +281,8 @@ def fit_adaptive(
             tree.refine(k, grid_budget)
     # the last solve to convergence, from the last round's amplitudes
     amplitudes = F._nnls_rows(normal, rhs, amplitudes, iterations).to(torch.float64)
-    scale = torch.ones(3, dtype=torch.float64)
-    if conserve_energy:
-        carried = sg.integral(lam[:, None], amplitudes).sum(0)
-        scale = torch.where(carried > 0, energy / carried.clamp_min(torch.finfo(torch.float64).tiny), scale)
-        amplitudes = amplitudes * scale
+    amplitudes, scale = F.energy_scaled(lam, amplitudes, energy) if conserve_energy else (
+        amplitudes, torch.ones(3, dtype=torch.float64))
     light = Light(axes, lam, amplitudes)
     grid_lobes = len(light)
     if found:
@@ -423,9 +420,7 @@ def refine_free(
         lam = log_lam.detach().exp()
         amps = amps.clamp_min(0.0)
         if conserve_energy:
-            carried = sg.integral(lam[:, None], amps).sum(0)
-            scale = torch.where(carried > 0, energy / carried.clamp_min(1e-300), torch.ones(3, dtype=torch.float64))
-            amps = amps * scale
+            amps = F.energy_scaled(lam, amps, energy)[0]
     out = Light(axes, lam, amps).cat(peaks_light)
     out.meta = {
         **light.meta, "grid_lobes": int(keep.sum()), "free_lobes": int(keep.sum()), "free_steps": steps,

@@ -661,6 +661,16 @@ def _fit_grid(h: int, levels: int) -> int:
     return factor
 
 
+def energy_scaled(lam: Float[Tensor, "K"], amplitudes: Float[Tensor, "K 3"], energy: Float[Tensor, "3"]
+                  ) -> tuple[Float[Tensor, "K 3"], Float[Tensor, "3"]]:
+    """The amplitudes rescaled per channel so the lobes carry the map's `energy` (∫ L dω), and
+    the scale (1 for a channel whose lobes carry nothing)."""
+    carried = sg.integral(lam[:, None], amplitudes).sum(0)
+    scale = torch.where(carried > 0, energy / carried.clamp_min(torch.finfo(torch.float64).tiny),
+                        torch.ones(3, dtype=torch.float64))
+    return amplitudes * scale, scale
+
+
 def fit(
     image: Float[Tensor, "H W 3"],
     levels: int = 4,
@@ -721,11 +731,8 @@ def fit(
     if refine and (levels > 1 or warm):
         amplitudes = _nnls_rows(gram, rhs, amplitudes, iterations)
     amplitudes = amplitudes.to(torch.float64)
-    scale = torch.ones(3, dtype=torch.float64)
-    if conserve_energy:
-        carried = sg.integral(lam[:, None], amplitudes).sum(0)
-        scale = torch.where(carried > 0, energy / carried.clamp_min(torch.finfo(torch.float64).tiny), scale)
-        amplitudes = amplitudes * scale
+    amplitudes, scale = energy_scaled(lam, amplitudes, energy) if conserve_energy else (
+        amplitudes, torch.ones(3, dtype=torch.float64))
     light = Light(axes, lam, amplitudes)
     grid_lobes = len(light)
     if found:
