@@ -20,7 +20,7 @@ light:
   init: prior
   # Ridge towards the initial light, relative to the data's mean curvature. 0 by default: with
   # the reduced solver the scale gauge is held by the damping and albedo_max, and a ridge
-  # measured at 0.01 kept the light far from the truth (experiments/results/inverse.md).
+  # measured at 0.01 kept the light far from the truth (experiments/results/inverse_diagnosis.md).
   ridge: 0.0
   # White-balance prior: each lobe's colour towards grey, relative to the data (0: off).
   chroma: 0.0

@@ -10,7 +10,7 @@ per-channel scale-aligned. Each variant is a list of `--set` overrides.
 Usage: python experiments/inverse_diagnosis.py [--mesh suzanne] [--work DIR] \
            '{"known": ["light.fixed=TRAIN_LIGHT"], "free": [], "free_ridge0": ["light.ridge=0"]}'
 (`TRAIN_LIGHT` is replaced by the fitted training light's light.json.) Prints one JSON line per
-variant; results and their reading in experiments/results/inverse.md.
+variant; results and their reading in experiments/results/inverse_diagnosis.md.
 """
 
 from __future__ import annotations

@@ -32,7 +32,7 @@ one factor fixed); `light_reduced_step` is the Gauss–Newton step of the reduce
 min_μ min_x E that moves both (variable projection, as Wiberg's algorithm for factorisations).
 Where it breaks down: a texel seen by one or two pixels is under-determined in albedo versus
 specular; a light prior that pulls against the data moves the albedo a lot (measured in
-`experiments/results/inverse.md`).
+`experiments/results/inverse_diagnosis.md`).
 """
 
 from __future__ import annotations
