@@ -88,7 +88,7 @@ def _sh_light_map(image: torch.Tensor, bands: int, h: int, w: int) -> tuple[torc
     )
     seconds = time.perf_counter() - start
     dirs = envmap.directions(h, w).reshape(-1, 3)
-    out = torch.cat([sh.reconstruct(coeffs, d, bands) for d in dirs.split(8192)])
+    out = torch.cat([sh.synthesize(coeffs, d, bands) for d in dirs.split(8192)])
     return out.reshape(h, w, 3), seconds
 
 

@@ -319,7 +319,7 @@ def _build(options: ReconstructOptions, cap, mesh_path: Path | None, work: Path,
         masks = capture_mod.read_masks(cap)
         stages.begin("sfm", f"pycolmap on {len(cap.names)} images ({matcher} matching, "
                             f"features at ≤ {options.max_image_size} px{', masked' if masks else ', whole frames'})")
-        model = sfm.reconstruct(
+        model = sfm.structure_from_motion(
             cap.image_dir, cap.names, work / "sfm", masks=masks, matcher=matcher,
             max_image_size=options.max_image_size, max_features=options.max_features, threads=options.threads,
             refine_principal_point={"auto": None, "refine": True, "fixed": False}[options.principal_point],

@@ -29,7 +29,7 @@ def write_colmap_masks(masks: dict[str, np.ndarray], folder: Path) -> Path:
     return folder
 
 
-def reconstruct(
+def structure_from_motion(
     image_dir: Path,
     names: list[str],
     work_dir: Path,

@@ -577,7 +577,7 @@ def sh_transform(image: Float[Tensor, "H W 3"], bands: int) -> Float[Tensor, "N 
 
 def sh_synthesis(coeffs: Float[Tensor, "N 3"], h: int, w: int) -> Float[Tensor, "H W 3"]:
     """The SH expansion `Σ_i c_i Y_i(ω)` at the pixel centres of an h × w lat-long grid, float64
-    (separably, as `sh_transform`; equal to `sh.reconstruct` there to rounding)."""
+    (separably, as `sh_transform`; equal to `sh.synthesize` there to rounding)."""
     bands = math.isqrt(coeffs.shape[0])
     row, trig, _ = _sh_rows(h, w, bands)
     order = _orders(bands)

@@ -49,7 +49,7 @@ __all__ = [
     "evaluate",
     "project",
     "project_samples",
-    "reconstruct",
+    "synthesize",
     "gaunt",
     "triple_product",
     "product_matrix",
@@ -152,7 +152,7 @@ def project(
     return project_samples(dirs, weights, f(dirs), bands)
 
 
-def reconstruct(
+def synthesize(
     coeffs: Float[Tensor, "K *C"], dirs: Float[Tensor, "*B 3"], bands: int
 ) -> Float[Tensor, "*B *C"]:
     """Σ_i c_i Y_i(ω) at `dirs`: `[*B, *C]` for coefficients `[bands², *C]`."""

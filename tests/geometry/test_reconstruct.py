@@ -144,7 +144,7 @@ def test_sfm_on_a_dtu_subset(tmp_path):
         cv2.imwrite(str(tmp_path / "images" / name), cv2.resize(image, (400, 300), interpolation=cv2.INTER_AREA))
         cv2.imwrite(str(tmp_path / "masks" / name), cv2.resize(mask, (400, 300), interpolation=cv2.INTER_AREA))
     cap = capture.open_capture(tmp_path)
-    model = sfm.reconstruct(cap.image_dir, cap.names, tmp_path / "work", masks=capture.read_masks(cap),
+    model = sfm.structure_from_motion(cap.image_dir, cap.names, tmp_path / "work", masks=capture.read_masks(cap),
                             max_features=2048)
     assert model.num_reg_images() == 8
     model.write_text(str(tmp_path / "work"))

@@ -103,5 +103,5 @@ def test_sh_synthesis_matches_reconstruct():
     torch.manual_seed(6)
     coeffs = torch.randn(100, 3, dtype=F64)
     dirs = envmap.directions(16, 32).reshape(-1, 3)
-    ref = sh.reconstruct(coeffs, dirs, 10).reshape(16, 32, 3)
+    ref = sh.synthesize(coeffs, dirs, 10).reshape(16, 32, 3)
     torch.testing.assert_close(fit.sh_synthesis(coeffs, 16, 32), ref, atol=1e-12, rtol=0)

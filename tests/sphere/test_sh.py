@@ -79,7 +79,7 @@ def test_num_coeffs_and_bad_bands():
         with pytest.raises(ValueError, match="bands"):
             sh.evaluate(torch.zeros(3), bad)
     with pytest.raises(ValueError, match="leading dim"):
-        sh.reconstruct(torch.zeros(5), torch.zeros(3), 2)
+        sh.synthesize(torch.zeros(5), torch.zeros(3), 2)
     with pytest.raises(ValueError, match="leading dim"):
         sh.triple_product(torch.zeros(4), torch.zeros(9), torch.zeros(4))
 
@@ -196,9 +196,9 @@ def test_project_reconstruct_band_limited_polynomial():
     coeffs = sh.project(f, 4)
     assert coeffs.shape == (16, 2)
     d = random_dirs(100, 7)
-    torch.testing.assert_close(sh.reconstruct(coeffs, d, 4), f(d), rtol=0, atol=1e-12)
+    torch.testing.assert_close(sh.synthesize(coeffs, d, 4), f(d), rtol=0, atol=1e-12)
     # With one band less the cubic part is lost, so the round trip must fail there.
-    truncated = sh.reconstruct(sh.project(f, 3), d, 3)
+    truncated = sh.synthesize(sh.project(f, 3), d, 3)
     assert (truncated - f(d)).abs().max() > 0.1
 
 
@@ -207,7 +207,7 @@ def test_project_recovers_coefficients_and_samples_on_lat_long():
     coeffs = torch.randn(bands * bands, generator=torch.Generator().manual_seed(8)).double()
 
     def f(d):
-        return sh.reconstruct(coeffs, d, bands)
+        return sh.synthesize(coeffs, d, bands)
 
     torch.testing.assert_close(sh.project(f, bands), coeffs, rtol=0, atol=1e-12)
     # Lat-long map of DESIGN.md (pixel centres, solid-angle weights): midpoint rule, O(h²).
