@@ -82,7 +82,6 @@ from torch import Tensor
 from relight.brdf import DEFAULT_SPECULAR
 from relight.colour import LUMINANCE
 from relight.brdf import microfacet as mf
-from relight.errors import UserError
 from relight.render.packed import pack_blocks
 from relight.sphere import sg
 from relight.sphere.directions import frame, normalize
@@ -152,7 +151,7 @@ def _quality(quality: str | Quality) -> Quality:
     if isinstance(quality, Quality):
         return quality
     if quality not in PRESETS:
-        raise UserError(f"quality: expected one of {sorted(PRESETS)}, got {quality!r}")
+        raise ValueError(f"quality: expected one of {sorted(PRESETS)}, got {quality!r}")
     return PRESETS[quality]
 
 
@@ -463,7 +462,7 @@ def plan(
     start = time.perf_counter()
     P, J = len(surface), xi.shape[0]
     if visibility is not None and tuple(visibility.shape) != (P, J):
-        raise UserError(f"visibility: expected shape [{P}, {J}], got {list(visibility.shape)}")
+        raise ValueError(f"visibility: expected shape [{P}, {J}], got {list(visibility.shape)}")
     V = None if visibility is None else visibility.detach()
     specular_on = bool((surface.specular.detach() > 0).any())
     diffuse_on = bool((surface.albedo.detach() > 0).any())
@@ -589,11 +588,11 @@ def evaluate(
     dtype, device = surface.normals.dtype, surface.normals.device
     P, J = len(surface), xi.shape[0]
     if (P, J) != (plan.points, plan.lobes):
-        raise UserError(f"evaluate: the plan is for {plan.points} points × {plan.lobes} lobes, got {P} × {J}")
+        raise ValueError(f"evaluate: the plan is for {plan.points} points × {plan.lobes} lobes, got {P} × {J}")
     if (visibility is not None) != plan.visibility:
-        raise UserError("evaluate: give visibility exactly when the plan was made with it")
+        raise ValueError("evaluate: give visibility exactly when the plan was made with it")
     if visibility is not None and tuple(visibility.shape) != (P, J):
-        raise UserError(f"visibility: expected shape [{P}, {J}], got {list(visibility.shape)}")
+        raise ValueError(f"visibility: expected shape [{P}, {J}], got {list(visibility.shape)}")
     xi = normalize(xi.to(dtype=dtype, device=device))
     lam = lam.to(dtype=dtype, device=device)
     V = None if visibility is None else visibility.to(dtype=dtype, device=device)
@@ -712,7 +711,7 @@ def relight(
     built from."""
     surface = transfer.surface
     if mu.shape[0] != transfer.lobes:
-        raise UserError(f"amplitudes: expected {transfer.lobes} lobes, got {mu.shape[0]}")
+        raise ValueError(f"amplitudes: expected {transfer.lobes} lobes, got {mu.shape[0]}")
     dtype, device = surface.normals.dtype, surface.normals.device
     mu = mu.to(dtype=dtype, device=device)
 
@@ -722,7 +721,7 @@ def relight(
         value = value.to(dtype=dtype, device=device)
         value = value[:, None] if value.dim() == 1 else value
         if value.dim() != 2 or value.shape[0] != len(surface) or value.shape[1] not in (1, 3):
-            raise UserError(f"{name}: expected [{len(surface)}] or [{len(surface)}, 1 | 3], got {list(value.shape)}")
+            raise ValueError(f"{name}: expected [{len(surface)}] or [{len(surface)}, 1 | 3], got {list(value.shape)}")
         return value
 
     albedo = material(albedo, surface.albedo, "albedo")

@@ -8,7 +8,6 @@ import dataclasses
 import pytest
 import torch
 
-from relight.errors import UserError
 from relight.lighting import fit
 from relight.render import packed, shading
 from relight.sphere.directions import normalize
@@ -89,9 +88,9 @@ def test_evaluate_checks_its_plan():
     xi, lam, _ = _basis()
     surface = _surface()
     p = shading.plan(surface, xi, lam)
-    with pytest.raises(UserError):
+    with pytest.raises(ValueError):
         shading.evaluate(p, _surface(P=10), xi, lam)
-    with pytest.raises(UserError):
+    with pytest.raises(ValueError):
         shading.evaluate(p, surface, xi, lam, torch.ones(len(surface), len(lam), dtype=F64))
 
 

@@ -9,7 +9,6 @@ import pytest
 import torch
 
 from relight.brdf import DEFAULT
-from relight.errors import UserError
 from relight.render import shading
 from relight.sphere import quadrature, sg
 from relight.sphere.directions import normalize
@@ -167,7 +166,7 @@ def test_visibility_scales_each_lobe():
         surface, xi[3:4], lam[3:4], mu[3:4]
     )
     torch.testing.assert_close(shading.shade(surface, xi, lam, mu, visibility=V), expected)
-    with pytest.raises(UserError, match="visibility"):
+    with pytest.raises(ValueError, match="visibility"):
         shading.shade(surface, xi, lam, mu, visibility=V[:, :2])
 
 
@@ -209,7 +208,7 @@ def test_gradients_match_finite_differences_float64(exact_ratio, oblique_cos):
 
 def test_bad_quality_is_a_user_error():
     surface, (xi, lam, mu) = _points(), _light()
-    with pytest.raises(UserError, match="quality"):
+    with pytest.raises(ValueError, match="quality"):
         shading.shade(surface, xi, lam, mu, quality="ultra")
 
 
