@@ -53,7 +53,8 @@ def test_kill_and_resume(tiny_footage, reference, tmp_path):
                                stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and process.poll() is None:
-        if work.is_dir() and len(list(work.glob("*.npz"))) >= 2:
+        # finished frames only: an atomic write's hidden temporary (.NNNNN.xyz.npz) also matches *.npz
+        if work.is_dir() and len([p for p in work.glob("*.npz") if p.stem.isdigit()]) >= 2:
             break
         time.sleep(0.01)
     assert process.poll() is None, "the job ended before it could be killed"
