@@ -52,12 +52,9 @@ def cell_centres(n: int) -> Float[Tensor, "J 3"]:
     return envmap.directions(n, n).reshape(-1, 3)
 
 
-def texel_cell_visibility(mesh, samples, n: int, sub: int) -> Float[Tensor, "T J Q"]:
+def texel_cell_visibility(caster, samples, n: int, sub: int) -> Float[Tensor, "T J Q"]:
     """1 where the shadow ray from texel sample t towards quadrature direction q of cell j
-    escapes the mesh, uint8 `[T, J, Q]`."""
-    from relight.geometry.rays import RayCaster
-
-    caster = RayCaster.from_mesh(mesh.to_trimesh())
+    escapes the mesh (`caster`: its `relight.geometry.rays.RayCaster`), uint8 `[T, J, Q]`."""
     dirs, _ = cell_quadrature(n, sub)
     flat = dirs.reshape(-1, 3).numpy()
     K = len(flat)
@@ -82,11 +79,10 @@ def pack(surfaces, visibility: list[Tensor | None], alphas: list[float], n: int,
     dirs, omega = cell_quadrature(n, sub)
     J, Q = omega.shape
     dirs, omega = dirs.float(), omega.float()
-    terms = 1 + len(alphas)
-    parts = [[] for _ in range(terms)]
+    params = [{"specular": torch.ones(1), "alpha": torch.tensor(float(a))} for a in alphas]
+    rows = [[] for _ in range(1 + len(alphas))]  # per term, chunks of rows of every surface in order
     for s, vis in zip(surfaces, visibility, strict=True):
         normals, views = s.normals.float(), s.view.float()
-        rows = [[] for _ in range(terms)]
         for start in range(0, len(normals), CHUNK):
             nrm = normals[start:start + CHUNK]
             cos = torch.einsum("pc,jqc->pjq", nrm, dirs).clamp_min(0.0)
@@ -98,13 +94,11 @@ def pack(surfaces, visibility: list[Tensor | None], alphas: list[float], n: int,
             wi = dirs[None].expand(len(nrm), J, Q, 3)
             wo = views[start:start + CHUNK][:, None, None].expand_as(wi)
             nn = nrm[:, None, None].expand_as(wi)
-            for m, a in enumerate(alphas):
-                f = DEFAULT_SPECULAR.evaluate(nn, wi, wo, {"specular": torch.ones(1), "alpha": torch.tensor(float(a))})[..., 0]
+            for m, p in enumerate(params):
+                f = DEFAULT_SPECULAR.evaluate(nn, wi, wo, p)[..., 0]
                 rows[1 + m].append((weight * f).sum(-1))
-        for k in range(terms):
-            parts[k].append(torch.cat(rows[k]) if rows[k] else torch.zeros(0, J))
-    packed = PackedTransfer(TransferMatrix.from_dense(torch.cat(parts[0])),
-                            [TransferMatrix.from_dense(torch.cat(p)) for p in parts[1:]])
+    dense = [torch.cat(r) if r else torch.zeros(0, J) for r in rows]
+    packed = PackedTransfer(TransferMatrix.from_dense(dense[0]), [TransferMatrix.from_dense(d) for d in dense[1:]])
     packed.report = {"points": packed.points, "lobes": J, "alphas": [float(a) for a in alphas], "basis": f"haar {n}x{n}",
                      "quadrature": sub * sub, "bytes": packed.nbytes(), "diffuse_nnz": packed.diffuse.nnz,
                      "specular_nnz": sum(m.nnz for m in packed.specular)}

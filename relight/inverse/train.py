@@ -367,20 +367,31 @@ def initial_light(xi: Tensor, lam: Tensor, levels: int, init: str, brightness: f
 # --- visibility -----------------------------------------------------------------------------------
 
 
+def _occluder(mesh, samples, mode: str, test: bool):
+    """(the mesh's `visibility.Occluder`, "") when visibility is needed, else (None, why):
+    `mode` "off", or `test` and the texel samples' hemispheres found unoccluded."""
+    from relight import visibility
+
+    if mode == "off":
+        return None, "visibility: off (config)"
+    occluder = visibility.Occluder.from_mesh(mesh.to_trimesh())
+    if test:
+        report = occluder.is_unoccluded(torch.from_numpy(samples.position).float(), torch.from_numpy(samples.normal).float())
+        if report:
+            return None, f"visibility: left out — {report.message}"
+    return occluder, ""
+
+
 def haar_visibility(mesh, samples, config: TrainConfig) -> tuple[Tensor | None, str]:
     """V [T, J, Q] (uint8) of the Haar cells' quadrature directions at the texel samples, or
     None when `visibility` is off or nothing occludes."""
-    from relight import visibility
     from relight.inverse import haar
 
-    if config.visibility == "off":
-        return None, "visibility: off (config)"
-    occluder = visibility.Occluder.from_mesh(mesh.to_trimesh())
-    test = occluder.is_unoccluded(torch.from_numpy(samples.position).float(), torch.from_numpy(samples.normal).float())
-    if test:
-        return None, f"visibility: left out — {test.message}"
+    occluder, note = _occluder(mesh, samples, config.visibility, test=True)
+    if occluder is None:
+        return None, note
     n, q = config.light.haar_size, config.light.haar_quadrature
-    V = haar.texel_cell_visibility(mesh, samples, n, q)
+    V = haar.texel_cell_visibility(occluder.caster, samples, n, q)
     return V, f"visibility: shadow rays per texel ({len(samples.texel)} texels × {n * n} cells × {q * q} directions)"
 
 
@@ -388,13 +399,9 @@ def scene_visibility(mesh, samples, xi: Tensor, lam: Tensor, mode: str, cache: P
     """V [T, J] at the texel samples (None: unoccluded) and what was done, for the report."""
     from relight import visibility
 
-    if mode == "off":
-        return None, "visibility: off (config)"
-    occluder = visibility.Occluder.from_mesh(mesh.to_trimesh())
-    if mode == "auto":
-        test = occluder.is_unoccluded(torch.from_numpy(samples.position).float(), torch.from_numpy(samples.normal).float())
-        if test:
-            return None, f"visibility: left out — {test.message}"
+    occluder, note = _occluder(mesh, samples, mode, test=mode == "auto")
+    if occluder is None:
+        return None, note
     method = "shared" if mode == "auto" else mode
     ids, V = visibility.texel_visibility(mesh, xi, lam, method=method, cache=cache, occluder=occluder)
     rows = np.full(mesh.resolution ** 2, -1, np.int64)

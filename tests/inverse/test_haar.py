@@ -106,3 +106,27 @@ def test_bad_haar_size_is_a_clear_error(tiny_capture, tmp_path, capsys, value):
                      f"light.haar_size={value}"])
     assert code == 2
     assert "light.haar_size" in capsys.readouterr().err
+
+
+def test_cell_visibility_sees_a_neighbouring_sphere():
+    """Shadow rays from the point of one sphere that faces a second sphere: the cell towards
+    it is blocked, the cell 45° off it (outside its ±19.5° and above the tangent plane) is free."""
+    from types import SimpleNamespace
+
+    import numpy as np
+    import trimesh
+
+    from relight.geometry.rays import RayCaster
+
+    a, b = trimesh.creation.icosphere(4), trimesh.creation.icosphere(4)
+    b.apply_translation([3.0, 0.0, 0.0])
+    caster = RayCaster.from_mesh(trimesh.util.concatenate([a, b]))
+    samples = SimpleNamespace(position=np.array([[1.0, 0.0, 0.0]]), normal=np.array([[1.0, 0.0, 0.0]]))
+    n, sub = 16, 2
+    V = haar.texel_cell_visibility(caster, samples, n, sub)
+    assert V.shape == (1, n * n, sub * sub) and V.dtype == torch.uint8
+    centres = haar.cell_centres(n)
+    towards = int(torch.argmax(centres @ torch.tensor([1.0, 0.0, 0.0], dtype=centres.dtype)))
+    away = int(torch.argmax(centres @ torch.tensor([0.7071, 0.0, 0.7071], dtype=centres.dtype)))
+    assert V[0, towards].sum() == 0  # the other sphere subtends ±19.5°: the whole cell is blocked
+    assert V[0, away].sum() == sub * sub
