@@ -85,6 +85,11 @@ def add_json_flag(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
 
+def add_force_flag(parser: argparse.ArgumentParser, help_text: str = "write over an existing --out") -> None:
+    """The `--force` convention: an existing output is refused without it (`files.refuse_existing`)."""
+    parser.add_argument("--force", action="store_true", help=help_text)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="relight", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"relight {__version__}")

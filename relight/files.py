@@ -48,6 +48,23 @@ def check_folder(path: str | os.PathLike, flag: str = "--out") -> None:
             return
 
 
+def refuse_existing(path: str | os.PathLike, force: bool, flag: str = "--out", also: str = "") -> None:
+    """The one rule for outputs (every command but `demo` and `bench`, which regenerate their own
+    folders): before any work, a `UserError` when `path` exists — a file, or a folder that is not
+    empty — and `force` is off. An empty folder is taken as it is. With `force` the command
+    writes over the outputs it makes (other files in a folder are left alone; `reconstruct` and
+    `train` replace theirs). `also`: another way out, appended to the message (e.g. "--resume
+    to continue it")."""
+    from relight.errors import UserError
+
+    path = Path(path)
+    if force or not (path.is_file() or path.is_symlink() or (path.is_dir() and any(path.iterdir()))):
+        return
+    what = " and is not empty" if path.is_dir() else ""
+    other = f", or {also}" if also else ""
+    raise UserError(f"{path}: {flag} exists{what} (use --force to write over it{other})")
+
+
 def make_dir(path: str | os.PathLike) -> Path:
     """Create the folder `path` (and its parents) if missing; a `UserError` naming it when it is
     a file, lies under a file, or cannot be made."""
