@@ -1454,6 +1454,39 @@ def _(kit, d):
     return ["sphere", "--batch", "100", "--repeats", "1", "--out", str(d / "results")], "results"
 
 
+# an existing output, refused without --force (files.refuse_existing) -------------------------
+
+
+def _into_kept_folder(name: str, argv: Callable[[Kit, Path], list[str]]):
+    """A case maker: `d/name` is a folder holding a file of the user's, then `argv(kit, d)`."""
+    def make(kit, d):
+        (d / name).mkdir(parents=True)
+        (d / name / "keep.txt").write_text("mine\n")
+        return argv(kit, d), name
+    return make
+
+
+EXISTING_OUT = {
+    "fit-light": lambda kit, d: ([str(kit.sky), "--levels", "1", "--out", str(text_file(d / "light.json"))], "light.json"),
+    "fit-light sequence": lambda kit, d: (
+        [str(kit.sequence), "--levels", "1", "--out", str(text_file(d / "lights.jsonl"))], "lights.jsonl"),
+    "fit-light --preview": lambda kit, d: (
+        [str(kit.sky), "--levels", "1", "--out", str(d / "l.json"), "--preview", str(text_file(d / "p.exr"))], "p.exr"),
+    "relight": _into_kept_folder("out", _relight),
+    "export": _into_kept_folder("app", _export),
+    "intrinsic": _into_kept_folder("out", lambda kit, d: _intrinsic(_photo(kit, d), d)),
+    "play": _into_kept_folder("frames", _play),
+    "play mp4": lambda kit, d: (
+        [str(kit.model), "--env", str(kit.sky), "--out", str(text_file(d / "out.mp4"))], "out.mp4"),
+    "footage": _into_kept_folder("out", _footage),
+}
+
+for _name, _make in EXISTING_OUT.items():
+    @case(_name.split()[0], f"--out exists (no --force): {_name}")
+    def _(kit, d, make=_make):
+        return make(kit, d)
+
+
 def cases(command: str | None = None, slow: bool | None = None) -> list[Case]:
     """The corpus, optionally of one command and only the slow (or fast) cases."""
     return [c for c in CASES if (command is None or c.command == command) and (slow is None or c.slow == slow)]
@@ -1464,7 +1497,8 @@ COMMANDS_COVERED = ("fit-light", "render", "reconstruct", "intrinsic", "train", 
 
 
 # ---------------------------------------------------------------------------------------------
-# faults: a full disk when an output is published
+# faults: a full disk when an output is published (the rerun writes over the first run's
+# outputs, so it takes --force)
 
 
 @dataclass
@@ -1551,20 +1585,20 @@ def run_fault(fault: Fault, kit: Kit, scratch: Path) -> FaultOutcome:
 
 FAULTS = [
     Fault("fit-light", "disk full writing light.json",
-          lambda kit, out: [str(kit.sky), "--levels", "1", "--out", str(out / "light.json")]),
+          lambda kit, out: [str(kit.sky), "--levels", "1", "--out", str(out / "light.json"), "--force"]),
     Fault("fit-light", "disk full writing a sequence",
-          lambda kit, out: [str(kit.sequence), "--levels", "1", "--out", str(out / "lights.jsonl")]),
+          lambda kit, out: [str(kit.sequence), "--levels", "1", "--out", str(out / "lights.jsonl"), "--force"]),
     Fault("render", "disk full at the second image",
           lambda kit, out: ["--mesh", str(kit.mesh), "--cameras", str(kit.cameras), "--light", str(kit.light),
                             "--out", str(out), "--quality", "draft"], nth=2),
     Fault("intrinsic", "disk full at the third file",
-          lambda kit, out: [str(kit.views_exr), "--out", str(out), "--set", "iterations=2"], nth=3),
+          lambda kit, out: [str(kit.views_exr), "--out", str(out), "--set", "iterations=2", "--force"], nth=3),
     Fault("relight", "disk full at the first image",
           lambda kit, out: [str(kit.run), "--light", str(kit.light), "--cameras", str(kit.cameras), "--out",
-                            str(out), "--quality", "draft"]),
+                            str(out), "--quality", "draft", "--force"]),
     Fault("export", "disk full writing relighter.json",
           lambda kit, out: [str(kit.run), "--cameras", str(kit.cameras), "--out", str(out), "--env-size", "8x16",
-                            "--no-nnls-check"], nth=2),
+                            "--no-nnls-check", "--force"], nth=2),
 ]
 
 

@@ -19,7 +19,7 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from relight.cli import add_json_flag
+    from relight.cli import add_force_flag, add_json_flag
 
     parser.add_argument("run_dir", metavar="RUN", help="run directory (relight train, or made from known materials)")
     parser.add_argument("--cameras", required=True, help="COLMAP model folder of the cameras to export (one image size)")
@@ -41,6 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also write a static viewer (index.html, onnxruntime-web's WebAssembly build, the probe "
                              "and a few procedural maps); needs `make web` once")
     parser.add_argument("--no-nnls-check", action="store_true", help="skip the projection-vs-NNLS measurement")
+    add_force_flag(parser)
     add_json_flag(parser)
 
 
@@ -50,10 +51,11 @@ def run(args: argparse.Namespace) -> dict:
     from relight.errors import UserError
     from relight.export import onnx_export
 
-    from relight.files import check_folder
+    from relight.files import check_folder, refuse_existing
 
     size = onnx_export.parse_env_size(args.env_size)
     check_folder(args.out)
+    refuse_existing(args.out, args.force)
     if not Path(args.run_dir).is_dir():
         raise UserError(f"{args.run_dir}: no such run directory")
     return onnx_export.export(args.run_dir, args.cameras, args.out, size, args.rank, args.fp16, args.levels,

@@ -12,7 +12,7 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from relight.cli import add_json_flag
+    from relight.cli import add_force_flag, add_json_flag
 
     parser.add_argument("model", metavar="MODEL", help="relighter.onnx (relight export)")
     source = parser.add_mutually_exclusive_group(required=True)
@@ -26,12 +26,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--exposure", default="auto", help="tone-mapping scale, or auto (default: %(default)s)")
     parser.add_argument("--fps", type=int, default=30, help="video frame rate (default: %(default)s)")
     parser.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
+    add_force_flag(parser)
     add_json_flag(parser)
 
 
 def run(args: argparse.Namespace) -> dict:
     from relight.export import player
+    from relight.files import refuse_existing
 
+    refuse_existing(args.out, args.force)
     return player.play(args.model, args.out, args.env, args.env_video, args.rotate, args.frames, args.exposure,
                        args.frame_format, args.fps, args.threads)
 

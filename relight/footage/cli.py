@@ -25,7 +25,7 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from relight.cli import add_json_flag
+    from relight.cli import add_force_flag, add_json_flag
 
     parser.add_argument("run", metavar="RUN", help="run directory (relight train)")
     parser.add_argument("--input", required=True, help="video file or folder of frames")
@@ -48,12 +48,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--smooth", type=float, default=1.0, help="pose smoothing σ in frames, 0 = off (default: %(default)s)")
     parser.add_argument("--min-inliers", type=int, default=15, help="RANSAC inliers a registered frame needs (default: %(default)s)")
     parser.add_argument("--keep-work", action="store_true", help="keep the work folder after success")
+    add_force_flag(parser, "write over an existing --out (an interrupted run's work folder is resumed either way)")
     add_json_flag(parser)
 
 
 def run(args: argparse.Namespace) -> dict:
     from relight.footage.pipeline import Job, footage
     from relight.footage.shade import Options
+    from relight.files import refuse_existing
+
+    refuse_existing(args.out, args.force)
 
     options = Options(args.mode, args.background, args.floor, args.max_ratio, args.edge, args.quality)
     job = Job(args.run, args.input, args.light or args.light_video, args.out, args.cameras, options, args.workers,

@@ -23,7 +23,7 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from relight.cli import add_json_flag
+    from relight.cli import add_force_flag, add_json_flag
     from relight.config import add_config_arguments
 
     parser.add_argument("image", help="input image (.png, .jpg, .exr)")
@@ -36,6 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                           help="16-bit input is sRGB-encoded")
     parser.set_defaults(encoding="auto")
     add_config_arguments(parser)
+    add_force_flag(parser)
     add_json_flag(parser)
 
 
@@ -50,10 +51,11 @@ def run(args: argparse.Namespace) -> dict:
     from relight.intrinsic.optimise import IntrinsicConfig, decompose
     from relight.lighting import light as lights
 
-    from relight.files import check_folder
+    from relight.files import check_folder, refuse_existing
 
     config = configs.from_args(IntrinsicConfig, args)
     check_folder(args.out)
+    refuse_existing(args.out, args.force)
     image = io.read_image(args.image, args.encoding)
     mask = io.read_mask(args.mask, image.shape[:2]) if args.mask else np.ones(image.shape[:2], bool)
     log.info("intrinsic: %s (%d×%d, %d object pixels)", args.image, image.shape[1], image.shape[0], int(mask.sum()))

@@ -22,7 +22,7 @@ from relight.errors import UserError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from relight.cli import add_json_flag
+    from relight.cli import add_force_flag, add_json_flag
 
     parser.add_argument("run", help="run directory of relight train")
     parser.add_argument("--light", required=True, action="append", help="HDR map or light.json; repeat for several")
@@ -31,6 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--aov", default="", help="comma-separated: albedo,specular,alpha,normal")
     parser.add_argument("--quality", choices=("draft", "default", "high"), default="default",
                         help="SG tolerances (default: %(default)s)")
+    add_force_flag(parser)
     add_json_flag(parser)
 
 
@@ -51,9 +52,10 @@ def run(args: argparse.Namespace) -> dict:
         raise UserError(f"--light: light names must differ (output folders), got {stems}")
     if set(stems) & set(aovs):
         raise UserError(f"--light: a light may not be named like an AOV ({sorted(set(stems) & set(aovs))})")
-    from relight.files import check_folder
+    from relight.files import check_folder, refuse_existing
 
     check_folder(args.out)
+    refuse_existing(args.out, args.force)
     trained = Run.load(args.run)
     cameras = read_colmap(args.cameras)
     lights = [load_light(p)[0] for p in args.light]

@@ -32,7 +32,7 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from relight.cli import add_json_flag
+    from relight.cli import add_force_flag, add_json_flag
 
     parser.add_argument(
         "input",
@@ -82,6 +82,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="width of the grid the reported errors are measured on (default 256, a quarter of "
         "the cost of bench light's 512; any power-of-two fraction of the map's width)",
     )
+    parser.add_argument(
+        "--resume", action="store_true",
+        help="sequence: keep the frames an existing --out holds and fit only those the input gained since",
+    )
+    add_force_flag(parser, "write over an existing --out (and --preview); a sequence is fitted again from frame 0")
     add_json_flag(parser)
 
 
@@ -89,6 +94,7 @@ def run(args: argparse.Namespace) -> dict:
     import torch
 
     from relight.errors import UserError
+    from relight.files import refuse_existing
     from relight.lighting import envmap, fit, video
 
     if args.error_grid < 8:
@@ -100,8 +106,11 @@ def run(args: argparse.Namespace) -> dict:
             raise UserError("--preview: only for a single map, not a sequence")
         if args.budget is not None or args.tolerance is not None or args.free_lobes:
             raise UserError("--budget/--tolerance/--free-lobes: only for a single map, not a sequence")
+        out = Path(args.out or "lights.jsonl")
+        if not args.resume:
+            refuse_existing(out, args.force, also="--resume to fit only the new frames")
         return video.fit_sequence(
-            args.input, args.out or "lights.jsonl", levels=args.levels, peaks=args.peaks,
+            args.input, out, fresh=args.force and not args.resume, levels=args.levels, peaks=args.peaks,
             refine=not args.no_refine, nonfinite=args.nonfinite, warm=not args.no_warm_start,
         )
     adaptive_fit = args.budget is not None or args.tolerance is not None
@@ -113,7 +122,12 @@ def run(args: argparse.Namespace) -> dict:
         raise UserError(f"--max-level: must be in 1..6, got {args.max_level}")
     if args.free_lobes < 0:
         raise UserError(f"--free-lobes: must be ≥ 0 steps, got {args.free_lobes}")
+    if args.resume:
+        raise UserError("--resume: only for a sequence (a folder of maps or a video)")
     args.out = args.out or "light.json"
+    refuse_existing(args.out, args.force)
+    if args.preview:
+        refuse_existing(args.preview, args.force, flag="--preview")
     if args.preview and Path(args.preview).suffix.lower() not in envmap.HDR_SUFFIXES + envmap.LDR_SUFFIXES:
         raise UserError(f"{args.preview}: unsupported preview type (use .exr, .hdr, .png, .jpg)")
     image = torch.from_numpy(envmap.read(args.input, nonfinite=args.nonfinite))

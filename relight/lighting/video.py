@@ -133,15 +133,18 @@ def fit_sequence(
     refine: bool = True,
     nonfinite: str = "error",
     warm: bool = True,
+    fresh: bool = False,
 ) -> dict:
     """Fit every frame of `source` into `out` (lights.jsonl; module notes); returns a summary.
 
-    `warm=False` fits every frame cold (for comparison). Progress goes to the log (stderr).
+    `warm=False` fits every frame cold (for comparison). `fresh=True` fits from frame 0,
+    ignoring the frames an existing `out` or an interrupted run holds (`out` is replaced only
+    when the new fit is complete). Progress goes to the log (stderr).
     """
     out = Path(out)
     made = [p for p in (out.parent, *out.parent.parents) if not p.exists()]  # innermost first
     partial = out.with_name(out.name + ".partial")
-    done = _completed(partial, out)
+    done = [] if fresh else _completed(partial, out)
     options = {"levels": levels, "peaks_mode": peaks, "refine": refine}
     if done and any(done[0]["meta"].get(k) != v for k, v in options.items()):
         held = {k: done[0]["meta"].get(k) for k in options}

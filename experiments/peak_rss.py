@@ -1,0 +1,139 @@
+"""Peak memory (RSS) and wall time of every command at its default size, each run as its own
+process (`os.wait4`'s `ru_maxrss` of the child), and the estimate `relight.memory` gives for
+the thesis's inverse-problem size. Writes experiments/results/memory.{md,json}.
+
+The inputs are made here: the demo pebble with a 256² atlas, the procedural sky fitted on 4
+HEALPix levels (1020 lobes), known procedural materials written as a run, two 256² views; a
+10-view 128² capture of the same pebble for `train` (default config but 5 iterations, as the
+demo); an orbit clip for `reconstruct` (the synthetic capture of `bench reconstruct`).
+
+Usage: python experiments/peak_rss.py [--only train,relight] [--out experiments/results]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def _cameras(n: int, size: int, elevation: float, prefix: str):
+    from relight.inverse import synthetic
+
+    return synthetic.orbit_cameras(n, size, elevation, prefix)
+
+
+def make_inputs(root: Path) -> dict[str, Path]:
+    import numpy as np
+    import torch
+
+    from relight.geometry import atlas
+    from relight.geometry.cameras import write_colmap
+    from relight.inverse import synthetic
+    from relight.inverse.rundir import write_run
+    from relight.lighting import envmap, fit
+    from relight.render import scene as sc
+
+    torch.set_num_threads(1)
+    mesh, _ = atlas.parametrize(sc.demo_mesh(4), 256)
+    sky = sc.demo_sky(128)
+    light = fit.fit(torch.from_numpy(sky), levels=4)
+    materials = synthetic.procedural_materials(mesh, seed=1, patches=8, alphas=(0.12, 0.35))
+    views = _cameras(2, 256, 0.3, "view_")
+    write_run(root / "run", mesh, views, light, materials)
+    write_colmap(views, root / "cameras")
+    envmap.write(root / "sky.exr", sky.astype(np.float32))
+    fit.save(root / "light.json", light)
+    mesh.to_trimesh().export(root / "mesh.ply")
+
+    small, _ = atlas.parametrize(sc.demo_mesh(4), 128)
+    truth = synthetic.procedural_materials(small, seed=1, patches=8, alphas=(0.12, 0.35))
+    capture_cameras = _cameras(10, 128, 0.0, "view_")
+    shots = synthetic.render_views(small, truth, fit.fit(torch.from_numpy(sky), levels=3), capture_cameras, "default")
+    synthetic.write_capture(root / "capture", small, capture_cameras, shots)
+    envmap.write(root / "photo.exr", shots[0][..., :3].astype(np.float32) if shots[0].ndim == 3 else shots[0])
+    return {"root": root}
+
+
+def commands(root: Path) -> dict[str, tuple[list[str], str]]:
+    r = str(root)
+    return {
+        "fit-light": (["fit-light", f"{r}/sky.exr", "--out", f"{r}/out/fit/light.json"], "128×256 map, 4 levels"),
+        "render": (["render", "--mesh", f"{r}/mesh.ply", "--cameras", f"{r}/cameras", "--light", f"{r}/light.json",
+                    "--out", f"{r}/out/render"], "pebble, 2 views of 256², SG"),
+        "relight": (["relight", f"{r}/run", "--light", f"{r}/light.json", "--cameras", f"{r}/cameras", "--out",
+                     f"{r}/out/relight"], "run: 256² atlas, 1020 lobes, 2 views of 256²"),
+        "export": (["export", f"{r}/run", "--cameras", f"{r}/cameras", "--out", f"{r}/out/export"],
+                   "same run, env 64×128"),
+        "train": (["train", f"{r}/capture", "--out", f"{r}/out/train", "--set", "iterations=5"],
+                  "10 views of 128², default config, 5 iterations"),
+        "reconstruct": (["reconstruct", f"{r}/capture", "--out", f"{r}/out/scene"],
+                        "the 10-view 128² capture (its mesh given)"),
+    }
+
+
+def measure(argv: list[str], env: dict) -> tuple[int, float, float, str]:
+    """(exit status, peak RSS in GiB, wall s, last stderr line) of `relight ARGV` in a child."""
+    start = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "relight.cli", *argv], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, env=env, text=True)
+    err = proc.stderr.read()
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - start
+    last = (err.strip().splitlines() or [""])[-1]
+    return os.waitstatus_to_exitcode(status), usage.ru_maxrss / 2**20, wall, last
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--only", default="", help="comma-separated commands (default: all)")
+    parser.add_argument("--out", default="experiments/results")
+    args = parser.parse_args()
+    from relight import memory
+
+    env = {**os.environ, "RELIGHT_THREADS": "1"}
+    load = os.getloadavg()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        make_inputs(root)
+        for name, (argv, size) in commands(root).items():
+            if args.only and name not in args.only.split(","):
+                continue
+            code, rss, wall, last = measure(argv, env)
+            rows.append({"command": name, "size": size, "status": code, "peak_rss_gib": round(rss, 2),
+                         "wall_s": round(wall, 1), "note": "" if code == 0 else last})
+            print(f"{name:12s} {size:45s} exit {code}  {rss:6.2f} GiB  {wall:7.1f} s  {rows[-1]['note']}",
+                  file=sys.stderr)
+    thesis = memory.train_estimate(texels=900_000, lobes=1020, views=5, pixels_per_view=960 * 540, coverage=0.5)
+    result = {
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+        "load_before": load, "load_after": os.getloadavg(), "rows": rows,
+        "thesis_estimate_gib": round(thesis.total / 2**30, 1),
+        "thesis_parts_gib": {p.name: round(p.bytes / 2**30, 2) for p in thesis.parts},
+        "available_gib": round(memory.available_bytes() / 2**30, 1),
+    }
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "memory.json").write_text(json.dumps(result, indent=2) + "\n")
+    lines = ["# Peak memory of each command (experiments/peak_rss.py)", "",
+             f"Machine: {result['machine']}; load {load[0]:.1f} before, {result['load_after'][0]:.1f} after; "
+             "one process per command, 1 torch thread.", "",
+             "| command | size | peak RSS | wall | exit |", "|---|---|---:|---:|---:|"]
+    lines += [f"| `{r['command']}` | {r['size']} | {r['peak_rss_gib']:.2f} GiB | {r['wall_s']:.0f} s | {r['status']} |"
+              for r in rows]
+    lines += ["", f"Thesis size (5 × 960 × 540 views, half of each on the object, 900k texels, 1020 lobes): "
+              f"`relight.memory.train_estimate` gives {result['thesis_estimate_gib']} GiB "
+              f"({', '.join(f'{k} {v} GiB' for k, v in result['thesis_parts_gib'].items())}); "
+              f"{result['available_gib']} GiB was available here.", ""]
+    (out / "memory.md").write_text("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
