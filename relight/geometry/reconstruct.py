@@ -242,11 +242,18 @@ def _up_rotation(cameras) -> np.ndarray:
     return Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
 
 
+# A surface sample is covered when a registered point lies within this fraction of the mesh
+# radius; a registration must cover at least MIN_COVERAGE of the surface (full orbits reach
+# 0.85 on the tests' scenes, background clutter shrunk onto the object 0.24).
+COVERAGE_DISTANCE = 0.1
+MIN_COVERAGE = 0.3
+
+
 def register_mesh(mesh, points: np.ndarray, stages: Stages):
     """Similarity taking the sparse points onto the given mesh: the points' oriented box onto
     the mesh's in each of the 24 box rotations, each refined by ICP with scale against dense
     surface samples; the best fit wins. Returns the 4×4 matrix points → mesh; UserError when the
-    points do not fit. (Samples rather than exact closest points: trimesh needs rtree for those.)"""
+    points do not fit, or fit but cover less than `MIN_COVERAGE` of the surface. (Samples rather than exact closest points: trimesh needs rtree for those.)"""
     import trimesh
     from scipy.spatial import cKDTree
 
@@ -280,6 +287,15 @@ def register_mesh(mesh, points: np.ndarray, stages: Stages):
     if residual > 0.02:
         raise UserError(f"mesh registration: the sparse points do not fit the mesh (median distance "
                         f"{100 * residual:.1f} % of its radius); give sparse/ in the mesh's frame")
+    # A small residual alone also passes a fit of the points onto part of the mesh (ICP with
+    # scale can shrink background points onto the object): the registered points must also
+    # cover the surface the cameras saw — a one-sided capture covers about half of it.
+    gap, _ = cKDTree(trimesh.transform_points(points, matrix)).query(surface[::25])
+    coverage = float(np.mean(gap < COVERAGE_DISTANCE * radius))
+    stages.note(f"the registered points cover {100 * coverage:.0f} % of the mesh surface")
+    if coverage < MIN_COVERAGE:
+        raise UserError(f"mesh registration: the registered sparse points cover only {100 * coverage:.0f} % of the "
+                        f"mesh's surface (a fit onto part of it); give masks/, or sparse/ in the mesh's frame")
     return matrix
 
 

@@ -174,10 +174,10 @@ def test_a_given_mesh_registers_to_the_object_among_cluttered_points(cluttered):
         back = moved[on_object] @ matrix[:3, :3].T + matrix[:3, 3]
         return np.abs(back - points[on_object]).max()
 
-    try:  # all the points: no fit, or a wrong one (ICP with scale can shrink the clutter onto the mesh)
-        assert error(register_mesh(obj, moved, stages)) > 0.3
-    except UserError as failure:
-        assert "do not fit" in str(failure)
+    # all the points: ICP with scale shrinks the clutter onto part of the mesh (median distance
+    # small, pose off by ~0.5): the coverage guard refuses it
+    with pytest.raises(UserError, match="cover only"):
+        register_mesh(obj, moved, stages)
     assert error(register_mesh(obj, object_points(moved_cameras, moved), stages)) < 0.03
 
 
