@@ -98,7 +98,7 @@ def run(args: argparse.Namespace) -> dict:
     trained = rundir.Run.load(run_dir)
     new = ["low_sun", "overcast"]
     say("relighting two held-out views under two new skies")
-    relit = render_run(trained, test, [lights[n] for n in new], aovs=("albedo",))
+    relit = render_run(trained, test, [lights[n] for n in new], aovs=("albedo",), keep_plan=True)
     # the truth on the same plan (same pixels, lobes and basis α; the pebble occludes nothing)
     truth_albedo, truth_weights = (torch.from_numpy(a) for a in truth.flat())
     scores, rows = {n: [] for n in new}, []

@@ -83,6 +83,33 @@ def train_estimate(texels: int, lobes: int, views: int, pixels_per_view: int, al
     ])
 
 
+def relight_estimate(texels: int, lobes: int, pixels: int, alphas: int) -> Estimate:
+    """The large tensors of `relight relight` (`relight.inverse.relighting.relight_views`), which
+    holds one view at a time: the run's visibility [texels, lobes] float32 (0 texels: none),
+    the view's packed transfer of its `pixels` covered pixels at full density and the
+    precompute's working set."""
+    return Estimate("relight", [
+        Part("visibility", texels * lobes * FLOAT32, "texels × lobes × 4 B", "the run's atlas or the light's lobes"),
+        Part("transfer", pixels * lobes * (1 + alphas) * FLOAT32, "covered pixels of a view × lobes × (1 + α) × 4 B",
+             "the cameras' size (a COLMAP model of smaller images)"),
+        Part("precompute", pixels * lobes * FLOAT32 * PRECOMPUTE_TEMPORARIES, "covered pixels of a view × lobes × 24 B",
+             "the cameras' size (a COLMAP model of smaller images)"),
+    ])
+
+
+def export_estimate(pixels: int, largest_view: int, lobes: int, alphas: int) -> Estimate:
+    """The large tensors of `relight export` (`relight.export.transfer.view_transfer` of every
+    camera, kept for the graph): D [N, J] and S [M, N, J] per view, the renderer's transfers of
+    the reference relight and the packed [3, N, J] (`pixels`: covered pixels over all views),
+    and the float64 packing of the largest view."""
+    return Estimate("export", [
+        Part("transfers", pixels * lobes * (5 + 2 * alphas) * FLOAT32,
+             "covered pixels of all views × lobes × (5 + 2α) × 4 B", "--levels (or give fewer or smaller --cameras)"),
+        Part("packing", largest_view * lobes * 8 * (4 + alphas), "covered pixels of a view × lobes × (4 + α) × 8 B",
+             "--levels (or give smaller --cameras)"),
+    ])
+
+
 def _cgroup_limit() -> int | None:
     for path in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
         try:

@@ -163,10 +163,12 @@ def compress_clustered(T: torch.Tensor, clusters: int, rank: int, labels: np.nda
         "clustering": "k-means++ of the unit-normalised channel rows in the view's top 32 singular vectors"}
 
 
-def build_views(run, cameras, basis, visibility: str = "off", quality: str = "default") -> list:
-    """`transfer.ViewTransfer` of each camera of a loaded run (G-buffers cast now or stored)."""
+def build_views(run, cameras, basis, visibility: str = "off", quality: str = "default", gbuffers=None) -> list:
+    """`transfer.ViewTransfer` of each camera of a loaded run (`gbuffers`: the cameras'
+    G-buffers, default cast now or stored)."""
     views = []
-    for k, (camera, gbuffer) in enumerate(zip(cameras, run.scene.gbuffers(cameras), strict=True)):
+    gbuffers = run.scene.gbuffers(cameras) if gbuffers is None else gbuffers
+    for k, (camera, gbuffer) in enumerate(zip(cameras, gbuffers, strict=True)):
         log.info("view %d/%d: %s (%d pixels covered)", k + 1, len(cameras), camera.name, int(gbuffer.hit.sum()))
         views.append(transfer.view_transfer(run, camera, gbuffer, basis, visibility, quality))
     return views
@@ -211,8 +213,14 @@ def export(run_root: str, sparse: str, out: str, env_size: tuple[int, int] = (64
     vis_method, vis_note = visibility_mode(visibility, run.scene.mesh)
     left_out = [] if vis_note is None else [vis_note]
     left_out.append("light: the run light's peak lobes (its training map's sun) are not in the map-independent basis")
+    from relight import memory
+
+    gbuffers = list(run.scene.gbuffers(cameras))
+    covered = [int(g.hit.sum()) for g in gbuffers]
+    memory.check_fits(memory.export_estimate(sum(covered), max(covered, default=0), len(basis),
+                                             len(run.materials.alphas)))
     t = time.perf_counter()
-    views = build_views(run, cameras, basis, vis_method, quality)
+    views = build_views(run, cameras, basis, vis_method, quality, gbuffers)
     precompute_s = time.perf_counter() - t
     if views and views[0].report["left_out"]:
         left_out += views[0].report["left_out"]

@@ -29,16 +29,32 @@ class Rendered:
     aovs: dict
     plan_s: float
     relight_s: list[float]
-    # the plan, to evaluate other materials on the same pixels: the packed transfer of the
-    # covered pixels (row-major order) and their texel ids, and the lights' amplitudes
+    # the plan (with keep_plan), to evaluate other materials on the same pixels: the packed
+    # transfer of the covered pixels (row-major order), their texel ids, the lights' amplitudes
     transfer: object = None
     texel: object = None
     amplitudes: list | None = None
 
 
-def render_run(run, cameras, lights, aovs=(), quality: str = "default", progress=None) -> list[Rendered]:
+def render_run(run, cameras, lights, aovs=(), quality: str = "default", progress=None,
+               keep_plan: bool = False) -> list[Rendered]:
     """`run`: `rundir.Run`; `lights`: `relight.lighting.fit.Light` list; returns one `Rendered`
-    per camera (module notes)."""
+    per camera (module notes); `keep_plan` keeps each camera's packed transfer in its
+    `Rendered` (memory grows with the cameras: `relight_views` streams them instead)."""
+    out = []
+    for c, rendered in enumerate(relight_views(run, cameras, lights, aovs, quality, keep_plan)):
+        out.append(rendered)
+        if progress is not None:
+            progress(c)
+    return out
+
+
+def relight_views(run, cameras, lights, aovs=(), quality: str = "default", keep_plan: bool = False):
+    """`render_run`, one camera at a time: yields each camera's `Rendered` as it is done, so
+    only one view's transfer is alive at once. Before a view's transfer is built its size is
+    checked against the memory available (`relight.memory.check_fits`, a `UserError` naming
+    the knob)."""
+    from relight import memory
     from relight.geometry import atlas
     from relight.inverse.train import scene_visibility
     from relight.inverse.transfer import pack, view_surface
@@ -51,16 +67,18 @@ def render_run(run, cameras, lights, aovs=(), quality: str = "default", progress
     texel_row = None
     if run.info.get("visibility", "off") != "off":
         samples = atlas.texel_samples(mesh)
+        memory.check_fits(memory.relight_estimate(len(samples.texel), len(lam), 0, 0))
         V, _ = scene_visibility(mesh, samples, xi, lam, run.info["visibility"], run.root / "cache")
         texel_row = np.full(mesh.resolution ** 2, -1, np.int64)
         texel_row[samples.texel] = np.arange(len(samples.texel))
     albedo, weights = (torch.from_numpy(a) for a in run.materials.flat())
     alphas = [float(a) for a in run.materials.alphas]
-    out = []
-    for c, camera in enumerate(cameras):
+    for camera in cameras:
         t0 = time.perf_counter()
         g, surface, texel = view_surface(mesh, camera)
         hit = g.hit.reshape(-1)
+        memory.check_fits(memory.relight_estimate(0 if V is None else V.shape[0], len(lam), int(hit.sum()),
+                                                  len(alphas)))
         vis = None
         if V is not None:
             rows = torch.from_numpy(texel_row[texel.numpy()])
@@ -88,7 +106,5 @@ def render_run(run, cameras, lights, aovs=(), quality: str = "default", progress
             image = np.zeros((camera.height * camera.width, 3), np.float32)
             image[hit] = values
             maps[name] = image.reshape(camera.height, camera.width, 3)
-        out.append(Rendered(images, g.hit.astype(np.float32), maps, plan_s, times, transfer, texel, amplitudes))
-        if progress is not None:
-            progress(c)
-    return out
+        plan = (transfer, texel, amplitudes) if keep_plan else (None, None, None)
+        yield Rendered(images, g.hit.astype(np.float32), maps, plan_s, times, *plan)

@@ -69,3 +69,30 @@ def test_available_memory_and_its_override(monkeypatch):
     for bad in ("lots", "-1G", "0", "nanG"):
         with pytest.raises(UserError, match="RELIGHT_MEMORY_LIMIT"):
             memory.parse_bytes(bad)
+
+
+@pytest.mark.parametrize("command", ["relight", "export"])
+def test_relight_and_export_stop_before_a_transfer_that_does_not_fit(kit, tmp_path, monkeypatch, command):
+    """With 1 KiB available (the kit is tiny), the view's transfer (relight) or all views' (export) does not fit:
+    exit 2, one line naming the command's largest part and its knob, and nothing written."""
+    from relight.bench import reliability as rel
+
+    monkeypatch.setenv("RELIGHT_MEMORY_LIMIT", "1K")
+    out = tmp_path / "out"
+    argv = {"relight": ["relight", str(kit.run), "--light", str(kit.light), "--cameras", str(kit.cameras),
+                        "--out", str(out), "--quality", "draft"],
+            "export": ["export", str(kit.run), "--cameras", str(kit.cameras), "--out", str(out),
+                       "--env-size", "8x16", "--no-nnls-check"]}[command]
+    status, lines, crash, _ = rel.run_cli(argv, tmp_path)
+    knob = {"relight": "cameras' size", "export": "--levels"}[command]
+    assert crash is None and status == 2 and len(lines) == 1, lines
+    assert f"{command}: needs about" in lines[0] and knob in lines[0], lines[0]
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_relight_and_export_estimates_bound_a_real_view():
+    """The transfer parts against the bytes of one real view's packed transfer."""
+    relit = memory.relight_estimate(texels=0, lobes=84, pixels=1000, alphas=2)
+    exported = memory.export_estimate(pixels=3000, largest_view=1000, lobes=84, alphas=2)
+    assert next(p for p in relit.parts if p.name == "transfer").bytes == 1000 * 84 * 3 * 4
+    assert exported.largest().name == "transfers" and exported.total > 3 * relit.parts[1].bytes
