@@ -57,7 +57,7 @@ def make_inputs(root: Path) -> dict[str, Path]:
     capture_cameras = _cameras(10, 128, 0.0, "view_")
     shots = synthetic.render_views(small, truth, fit.fit(torch.from_numpy(sky), levels=3), capture_cameras, "default")
     synthetic.write_capture(root / "capture", small, capture_cameras, shots)
-    envmap.write(root / "photo.exr", shots[0][..., :3].astype(np.float32) if shots[0].ndim == 3 else shots[0])
+    envmap.write(root / "photo.exr", np.asarray(shots[0][0], np.float32))
     return {"root": root}
 
 
@@ -71,6 +71,9 @@ def commands(root: Path) -> dict[str, tuple[list[str], str]]:
                      f"{r}/out/relight"], "run: 256² atlas, 1020 lobes, 2 views of 256²"),
         "export": (["export", f"{r}/run", "--cameras", f"{r}/cameras", "--out", f"{r}/out/export"],
                    "same run, env 64×128"),
+        "play": (["play", f"{r}/out/export/relighter.onnx", "--env", f"{r}/sky.exr", "--rotate", "4", "--out",
+                  f"{r}/out/play.mp4"], "90 frames of a 64×128 env → MP4"),
+        "intrinsic": (["intrinsic", f"{r}/photo.exr", "--out", f"{r}/out/intrinsic"], "one 128² view"),
         "train": (["train", f"{r}/capture", "--out", f"{r}/out/train", "--set", "iterations=5"],
                   "10 views of 128², default config, 5 iterations"),
         "reconstruct": (["reconstruct", f"{r}/capture", "--out", f"{r}/out/scene"],
