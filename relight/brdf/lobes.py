@@ -119,7 +119,9 @@ def profile_lobes(
     if not 1 <= lobes <= MAX_LOBES:
         raise ValueError(f"lobes must be in 1..{MAX_LOBES}, got {lobes}")
     grid, table = _table(name, lobes, param.dtype, param.device)
-    log_p = torch.log(param).clamp(float(grid[0]), float(grid[-1]))
+    # the grid's ends from the host table, not read back from `grid` (no device sync per call)
+    nodes = PROFILES[name][1]
+    log_p = torch.log(param).clamp(math.log(nodes[0]), math.log(nodes[-1]))
     i = torch.searchsorted(grid, log_p.detach().contiguous()).clamp(1, len(grid) - 1)
     g0, g1 = grid[i - 1], grid[i]
     s = ((log_p - g0) / (g1 - g0))[..., None, None]

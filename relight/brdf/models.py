@@ -11,7 +11,12 @@ Conventions:
 - `params` is a dict of tensors: colour parameters (`albedo`, `specular`) `[*B, C]` with a
   trailing channel dim (C = 1 or 3), scalar ones (`alpha`, `exponent`) `[*B]`; results are
   `[*B, C]`. Any float dtype and device; everything is differentiable in directions and
-  parameters. Parameters are validated on every call (`UserError` naming the model and key).
+  parameters. Every method checks its parameters (a `TypeError` or `ValueError` naming the
+  model and key): the dict's keys and the tensors' types always, and with `validate=True` (the
+  default) their values too — finite, within the parameter's range. That value check reads the
+  tensors back on the host (a device sync), so code that evaluates a model many times on
+  parameters it has checked once (an optimiser's inner loop, chunked precomputes) passes
+  `validate=False`; the checks run at the public entry points (`validate`, the commands).
 - `sample(n, wo, params, u)` maps `u ∈ [0, 1)²` (`[*B, 2]`) to `(wi, pdf)`, pdf per unit solid
   angle. As in Mitsuba, `pdf` is zero where ωi falls below the horizon or the view is below it
   (such samples carry no value and must be discarded), so it integrates to ≤ 1.
@@ -53,7 +58,6 @@ from torch import Tensor
 
 from relight.brdf import microfacet as mf
 from relight.brdf import lobes as sg_lobes  # (`lobes` is the lobe count below)
-from relight.errors import UserError
 from relight.sphere import sg
 from relight.sphere.directions import normalize
 
@@ -87,19 +91,24 @@ class Parameter:
     low: float = 0.0
     high: float = math.inf
 
-    def check(self, model: str, value) -> Tensor:
+    def check(self, model: str, value, values: bool = True) -> Tensor:
+        """`value` as this parameter of `model`: a floating-point tensor (a colour with a
+        trailing channel dim), else a `TypeError`/`ValueError` naming `model.name`; with
+        `values`, also finite and within [low, high] (this part syncs with the host)."""
         key = f"{model}.{self.name}"
         if not isinstance(value, Tensor):
-            raise UserError(f"{key}: expected a tensor, got {type(value).__name__}")
+            raise TypeError(f"{key}: expected a tensor, got {type(value).__name__}")
         if not value.dtype.is_floating_point:
-            raise UserError(f"{key}: expected a floating-point tensor, got {value.dtype}")
+            raise TypeError(f"{key}: expected a floating-point tensor, got {value.dtype}")
         if self.colour and value.dim() == 0:
-            raise UserError(f"{key}: a colour needs a trailing channel dim [..., C], got a scalar")
+            raise ValueError(f"{key}: a colour needs a trailing channel dim [..., C], got a scalar")
+        if not values:
+            return value
         v = value.detach()
         if not bool(torch.isfinite(v).all()):
-            raise UserError(f"{key}: contains NaN or Inf")
+            raise ValueError(f"{key}: contains NaN or Inf")
         if v.numel() and not bool(((v >= self.low) & (v <= self.high)).all()):
-            raise UserError(
+            raise ValueError(
                 f"{key}: values must lie in [{self.low:g}, {self.high:g}],"
                 f" got [{float(v.min()):g}, {float(v.max()):g}]"
             )
@@ -134,29 +143,30 @@ class BRDF:
     parameters: tuple[Parameter, ...] = ()
     colour_parameter: str = "specular"  # the one that weights this model when sampling a Sum
 
-    def validate(self, params: Params) -> Params:
-        """Checks keys, types and ranges; returns the parameters this model uses."""
+    def validate(self, params: Params, values: bool = True) -> Params:
+        """The parameters this model uses, checked: keys and tensor types (`TypeError`,
+        `ValueError`), and with `values` finiteness and ranges (a host sync; module notes)."""
         if not isinstance(params, dict):
-            raise UserError(f"{self.name}: parameters must be a dict of tensors")
+            raise TypeError(f"{self.name}: parameters must be a dict of tensors")
         expected = {p.name for p in self.parameters}
         missing = sorted(expected - params.keys())
         unknown = sorted(params.keys() - expected)
         if missing:
-            raise UserError(f"{self.name}.{missing[0]}: missing (expects {sorted(expected)})")
+            raise ValueError(f"{self.name}.{missing[0]}: missing (expects {sorted(expected)})")
         if unknown:
-            raise UserError(f"{self.name}.{unknown[0]}: unknown parameter (expects {sorted(expected)})")
-        return {p.name: p.check(self.name, params[p.name]) for p in self.parameters}
+            raise ValueError(f"{self.name}.{unknown[0]}: unknown parameter (expects {sorted(expected)})")
+        return {p.name: p.check(self.name, params[p.name], values) for p in self.parameters}
 
-    def evaluate(self, n, wi, wo, params: Params) -> Tensor:
+    def evaluate(self, n, wi, wo, params: Params, validate: bool = True) -> Tensor:
         raise NotImplementedError
 
-    def pdf(self, n, wi, wo, params: Params) -> Tensor:
+    def pdf(self, n, wi, wo, params: Params, validate: bool = True) -> Tensor:
         raise NotImplementedError
 
-    def sample(self, n, wo, params: Params, u) -> tuple[Tensor, Tensor]:
+    def sample(self, n, wo, params: Params, u, validate: bool = True) -> tuple[Tensor, Tensor]:
         raise NotImplementedError
 
-    def to_sg(self, n, wo, params: Params, lobes: int = 1) -> SGLobes:
+    def to_sg(self, n, wo, params: Params, lobes: int = 1, validate: bool = True) -> SGLobes:
         raise NotImplementedError
 
 
@@ -173,29 +183,30 @@ class Lambert(BRDF):
         wi: Float[Tensor, "*B 3"],
         wo: Float[Tensor, "*B 3"],
         params: Params,
+        validate: bool = True,
     ) -> Float[Tensor, "*B C"]:
-        p = self.validate(params)
+        p = self.validate(params, validate)
         *_, up = _geometry(n, wi, wo)
         return up[..., None].to(p["albedo"].dtype) * p["albedo"] / math.pi
 
-    def pdf(self, n, wi, wo, params: Params) -> Float[Tensor, "*B"]:
+    def pdf(self, n, wi, wo, params: Params, validate: bool = True) -> Float[Tensor, "*B"]:
         """Cosine-weighted hemisphere: (n·ωi)/π."""
-        self.validate(params)
+        self.validate(params, validate)
         _, _, _, c_i, _, up = _geometry(n, wi, wo)
         return _masked(c_i / math.pi, up)
 
-    def sample(self, n, wo, params: Params, u) -> tuple[Float[Tensor, "*B 3"], Float[Tensor, "*B"]]:
-        self.validate(params)
+    def sample(self, n, wo, params: Params, u, validate: bool = True) -> tuple[Float[Tensor, "*B 3"], Float[Tensor, "*B"]]:
+        self.validate(params, validate)
         n = normalize(n)
         wi = mf.sample_around(n, 1.0 - torch.sqrt(u[..., 0]), u[..., 1])
-        return wi, self.pdf(n, wi, wo, params)
+        return wi, self.pdf(n, wi, wo, params, validate=False)
 
-    def to_sg(self, n, wo, params: Params, lobes: int = 1) -> SGLobes:
+    def to_sg(self, n, wo, params: Params, lobes: int = 1, validate: bool = True) -> SGLobes:
         """K co-axial lobes around n fitted to the clamped cosine, times albedo/π.
 
         Positive co-axial SGs cannot follow the concave clamped cosine better than one lobe
         does, so K > 1 splits the same shape; use `lambert_radiance` under SG light."""
-        p = self.validate(params)
+        p = self.validate(params, validate)
         n = normalize(n)
         albedo = p["albedo"]
         one = torch.ones(n.shape[:-1], dtype=n.dtype, device=n.device)
@@ -210,13 +221,15 @@ def lambert_radiance(
     xi: Float[Tensor, "*B J 3"],
     lam: Float[Tensor, "*B J"],
     mu: Float[Tensor, "*B J C"],
+    validate: bool = True,
 ) -> Float[Tensor, "*B C"]:
     """Outgoing radiance of a Lambertian surface under SG light: (albedo/π) Σ_j ∫ G_j (n·ω)⁺ dω.
 
     The preferred way to render the diffuse term with SG lighting: Tokuyoshi's clamped-cosine
     integral (≤ 0.64 % relative above the horizon, `sg.clamped_cosine_integral`) instead of
-    lobes fitted to the cosine. Unoccluded light only (visibility is the renderer's business)."""
-    Lambert().validate({"albedo": albedo})
+    lobes fitted to the cosine. Unoccluded light only (visibility is the renderer's business).
+    `validate`: check the albedo's values (module notes)."""
+    DEFAULT_DIFFUSE.validate({"albedo": albedo}, validate)
     per_lobe = sg.clamped_cosine_integral(xi, lam, mu, n[..., None, :])
     return albedo / math.pi * per_lobe.sum(-2)
 
@@ -232,27 +245,27 @@ class Phong(BRDF):
         r = mf.reflect(wo, n)
         return _masked(_cosine_power(0.5 * (r - wi).square().sum(-1), exponent), up)
 
-    def evaluate(self, n, wi, wo, params: Params) -> Float[Tensor, "*B C"]:
-        p = self.validate(params)
+    def evaluate(self, n, wi, wo, params: Params, validate: bool = True) -> Float[Tensor, "*B C"]:
+        p = self.validate(params, validate)
         e = p["exponent"]
         return ((e + 2.0) / (2.0 * math.pi) * self._lobe(n, wi, wo, e))[..., None] * p["specular"]
 
-    def pdf(self, n, wi, wo, params: Params) -> Float[Tensor, "*B"]:
+    def pdf(self, n, wi, wo, params: Params, validate: bool = True) -> Float[Tensor, "*B"]:
         """(p+1)/(2π)·max(0, r·ωi)^p on the upper hemisphere."""
-        p = self.validate(params)
+        p = self.validate(params, validate)
         e = p["exponent"]
         return (e + 1.0) / (2.0 * math.pi) * self._lobe(n, wi, wo, e)
 
-    def sample(self, n, wo, params: Params, u) -> tuple[Float[Tensor, "*B 3"], Float[Tensor, "*B"]]:
-        p = self.validate(params)
+    def sample(self, n, wo, params: Params, u, validate: bool = True) -> tuple[Float[Tensor, "*B 3"], Float[Tensor, "*B"]]:
+        p = self.validate(params, validate)
         n, wo = normalize(n), normalize(wo)
         r = mf.reflect(wo, n)
         wi = mf.sample_around(r, _one_minus_cos_power(u[..., 0], p["exponent"]), u[..., 1])
-        return wi, self.pdf(n, wi, wo, params)
+        return wi, self.pdf(n, wi, wo, params, validate=False)
 
-    def to_sg(self, n, wo, params: Params, lobes: int = 1) -> SGLobes:
+    def to_sg(self, n, wo, params: Params, lobes: int = 1, validate: bool = True) -> SGLobes:
         """Fitted lobes around r, times the normalisation, with (n·ωi) folded in to first order."""
-        p = self.validate(params)
+        p = self.validate(params, validate)
         n, wo = normalize(n), normalize(wo)
         e = p["exponent"]
         lam, mu = sg_lobes.profile_lobes("phong", e, lobes)
@@ -275,9 +288,9 @@ class _HalfVectorLobe(BRDF):
     def _sample_h(self, n, wo, p, u):
         raise NotImplementedError
 
-    def pdf(self, n, wi, wo, params: Params) -> Float[Tensor, "*B"]:
+    def pdf(self, n, wi, wo, params: Params, validate: bool = True) -> Float[Tensor, "*B"]:
         """pdf_h(h)/(4 ωo·h), zero below the horizon."""
-        p = self.validate(params)
+        p = self.validate(params, validate)
         n, wi, wo, c_i, c_o, up = _geometry(n, wi, wo)
         h = mf.half_vector(wi, wo)
         wo_h = mf.dot(wo, h)
@@ -285,12 +298,12 @@ class _HalfVectorLobe(BRDF):
         wo_h = torch.where(up, wo_h, torch.ones_like(wo_h))
         return _masked(self._pdf_h(n, h, wo, p) / (4.0 * wo_h), up)
 
-    def sample(self, n, wo, params: Params, u) -> tuple[Float[Tensor, "*B 3"], Float[Tensor, "*B"]]:
-        p = self.validate(params)
+    def sample(self, n, wo, params: Params, u, validate: bool = True) -> tuple[Float[Tensor, "*B 3"], Float[Tensor, "*B"]]:
+        p = self.validate(params, validate)
         n, wo = normalize(n), normalize(wo)
         h = self._sample_h(n, wo, p, u)
         wi = mf.reflect(wo, h)
-        return wi, self.pdf(n, wi, wo, params)
+        return wi, self.pdf(n, wi, wo, params, validate=False)
 
     def _lobe_sg(self, n, wo, param, lobes):
         """Warped profile lobes: (n, c_o, axes, sharpness, profile amplitudes)."""
@@ -313,8 +326,8 @@ class BlinnPhong(_HalfVectorLobe):
     profile = "phong"
     parameters = (Parameter("specular", True), Parameter("exponent", False, *EXPONENT_RANGE))
 
-    def evaluate(self, n, wi, wo, params: Params) -> Float[Tensor, "*B C"]:
-        p = self.validate(params)
+    def evaluate(self, n, wi, wo, params: Params, validate: bool = True) -> Float[Tensor, "*B C"]:
+        p = self.validate(params, validate)
         n, wi, wo, c_i, c_o, up = _geometry(n, wi, wo)
         h = mf.half_vector(wi, wo)
         e = p["exponent"]
@@ -328,8 +341,8 @@ class BlinnPhong(_HalfVectorLobe):
     def _sample_h(self, n, wo, p, u):
         return mf.sample_around(n, _one_minus_cos_power(u[..., 0], p["exponent"]), u[..., 1])
 
-    def to_sg(self, n, wo, params: Params, lobes: int = 1) -> SGLobes:
-        p = self.validate(params)
+    def to_sg(self, n, wo, params: Params, lobes: int = 1, validate: bool = True) -> SGLobes:
+        p = self.validate(params, validate)
         e = p["exponent"]
         n, c_o, xi, lam, mu = self._lobe_sg(n, wo, e, lobes)
         xi, lam, factor = sg_lobes.times_cosine_power(xi, lam, n, 1.0)
@@ -351,8 +364,8 @@ class Ward(_HalfVectorLobe):
     profile = "ward"
     parameters = (Parameter("specular", True), Parameter("alpha", False, *ALPHA_RANGE))
 
-    def evaluate(self, n, wi, wo, params: Params) -> Float[Tensor, "*B C"]:
-        p = self.validate(params)
+    def evaluate(self, n, wi, wo, params: Params, validate: bool = True) -> Float[Tensor, "*B C"]:
+        p = self.validate(params, validate)
         n, wi, wo, c_i, c_o, up = _geometry(n, wi, wo)
         h = mf.half_vector(wi, wo)
         a = p["alpha"]
@@ -368,9 +381,9 @@ class Ward(_HalfVectorLobe):
     def _sample_h(self, n, wo, p, u):
         return _beckmann_sample_h(n, p["alpha"], u)
 
-    def to_sg(self, n, wo, params: Params, lobes: int = 1) -> SGLobes:
+    def to_sg(self, n, wo, params: Params, lobes: int = 1, validate: bool = True) -> SGLobes:
         """Warped lobes × specular/(4πα²√cosθo) × √(n·ωi) folded in to first order."""
-        p = self.validate(params)
+        p = self.validate(params, validate)
         a = p["alpha"]
         n, c_o, xi, lam, mu = self._lobe_sg(n, wo, a, lobes)
         xi, lam, factor = sg_lobes.times_cosine_power(xi, lam, n, 0.5)
@@ -386,9 +399,9 @@ class CookTorrance(_HalfVectorLobe):
 
     def __init__(self, ndf: str = "ggx", fresnel: str = "none"):
         if ndf not in mf.NDFS:
-            raise UserError(f"cook_torrance.ndf: expected one of {mf.NDFS}, got {ndf!r}")
+            raise ValueError(f"cook_torrance.ndf: expected one of {mf.NDFS}, got {ndf!r}")
         if fresnel not in ("none", "schlick"):
-            raise UserError(f"cook_torrance.fresnel: expected 'none' or 'schlick', got {fresnel!r}")
+            raise ValueError(f"cook_torrance.fresnel: expected 'none' or 'schlick', got {fresnel!r}")
         self.ndf, self.fresnel, self.profile = ndf, fresnel, ndf
         self.name = ndf if fresnel == "none" else f"{ndf}_schlick"
         self._d = mf.ggx_d if ndf == "ggx" else mf.beckmann_d
@@ -399,8 +412,8 @@ class CookTorrance(_HalfVectorLobe):
             return specular
         return mf.fresnel_schlick(specular, cos_theta)
 
-    def evaluate(self, n, wi, wo, params: Params) -> Float[Tensor, "*B C"]:
-        p = self.validate(params)
+    def evaluate(self, n, wi, wo, params: Params, validate: bool = True) -> Float[Tensor, "*B C"]:
+        p = self.validate(params, validate)
         a = p["alpha"]
         n, wi, wo, c_i, c_o, up = _geometry(n, wi, wo)
         h = mf.half_vector(wi, wo)
@@ -427,12 +440,12 @@ class CookTorrance(_HalfVectorLobe):
             return mf.sample_ggx_visible(n, wo, p["alpha"], u)
         return _beckmann_sample_h(n, p["alpha"], u)
 
-    def to_sg(self, n, wo, params: Params, lobes: int = 1) -> SGLobes:
+    def to_sg(self, n, wo, params: Params, lobes: int = 1, validate: bool = True) -> SGLobes:
         """GGX: lobes fitted to the cosine-weighted slice itself (`lobes.slice_lobes`), axes in
         the plane of incidence, × specular (or Schlick's F at each lobe's half vector).
         Beckmann: warped NDF lobes × specular·F·G1(ωo)²/(4 n·ωo), all taken at the centre
         ωi = r (there n·ωi = n·ωo, and the slice's cosine cancels f's 1/(n·ωi))."""
-        p = self.validate(params)
+        p = self.validate(params, validate)
         a = p["alpha"]
         if self.ndf in sg_lobes.SLICE_NDFS:
             return self._slice_sg(n, wo, p, lobes)
@@ -470,11 +483,12 @@ class Sum(BRDF):
         self.parameters = tuple(p for m in models for p in m.parameters)
 
     def _split(self, params: Params) -> list[Params]:
-        self.validate(params)
+        """Each component's parameters (keys and types checked here; the components check values)."""
+        self.validate(params, values=False)
         return [{q.name: params[q.name] for q in m.parameters} for m in self.models]
 
-    def evaluate(self, n, wi, wo, params: Params) -> Float[Tensor, "*B C"]:
-        return sum(m.evaluate(n, wi, wo, q) for m, q in zip(self.models, self._split(params)))
+    def evaluate(self, n, wi, wo, params: Params, validate: bool = True) -> Float[Tensor, "*B C"]:
+        return sum(m.evaluate(n, wi, wo, q, validate) for m, q in zip(self.models, self._split(params)))
 
     def _weights(self, parts: list[Params]) -> Float[Tensor, "M *B"]:
         means = [q[m.colour_parameter].mean(-1) for m, q in zip(self.models, parts)]
@@ -483,13 +497,13 @@ class Sum(BRDF):
         uniform = torch.full_like(w, 1.0 / len(self.models))
         return torch.where(total > 0, w / torch.where(total > 0, total, torch.ones_like(total)), uniform)
 
-    def pdf(self, n, wi, wo, params: Params) -> Float[Tensor, "*B"]:
+    def pdf(self, n, wi, wo, params: Params, validate: bool = True) -> Float[Tensor, "*B"]:
         """The mixture Σ_k P(k) pdf_k, P(k) ∝ mean colour parameter of component k."""
         parts = self._split(params)
         w = self._weights(parts)
-        return sum(w[k] * m.pdf(n, wi, wo, q) for k, (m, q) in enumerate(zip(self.models, parts)))
+        return sum(w[k] * m.pdf(n, wi, wo, q, validate) for k, (m, q) in enumerate(zip(self.models, parts)))
 
-    def sample(self, n, wo, params: Params, u) -> tuple[Float[Tensor, "*B 3"], Float[Tensor, "*B"]]:
+    def sample(self, n, wo, params: Params, u, validate: bool = True) -> tuple[Float[Tensor, "*B 3"], Float[Tensor, "*B"]]:
         """Choose component k with P(k) by u0, rescale u0 within its interval, sample it."""
         parts = self._split(params)
         w = self._weights(parts)
@@ -501,13 +515,13 @@ class Sum(BRDF):
             last = k == len(self.models) - 1
             chosen = (u0 >= lower[k]) & ((u0 < upper[k]) | last)
             uk = ((u0 - lower[k]) / w[k].clamp_min(1e-30)).clamp(0.0, 1.0 - 1e-7)
-            wk, _ = m.sample(n, wo, q, torch.stack([uk, u[..., 1]], -1))
+            wk, _ = m.sample(n, wo, q, torch.stack([uk, u[..., 1]], -1), validate)
             wi = wk if wi is None else torch.where(chosen[..., None], wk, wi)
-        return wi, self.pdf(n, wi, wo, params)
+        return wi, self.pdf(n, wi, wo, params, validate=False)
 
-    def to_sg(self, n, wo, params: Params, lobes: int = 1) -> SGLobes:
+    def to_sg(self, n, wo, params: Params, lobes: int = 1, validate: bool = True) -> SGLobes:
         """K lobes per component, concatenated along the lobe dim (L = K × components)."""
-        out = [m.to_sg(n, wo, q, lobes) for m, q in zip(self.models, self._split(params))]
+        out = [m.to_sg(n, wo, q, lobes, validate) for m, q in zip(self.models, self._split(params))]
         shape = torch.broadcast_shapes(*[x[1].shape[:-1] for x in out])
         cat = [torch.cat([x[i].expand(*shape, *x[i].shape[len(shape):]) for x in out], len(shape)) for i in range(2)]
         channels = max(x[2].shape[-1] for x in out)

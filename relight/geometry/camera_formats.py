@@ -190,7 +190,7 @@ def pose_errors(estimate: list[Camera], reference: list[Camera], align: str = "c
     by_name = {cam.name: cam for cam in estimate}
     pairs = [(by_name[ref.name], ref) for ref in reference if ref.name in by_name]
     if len(pairs) < 3:
-        raise UserError(f"pose errors: only {len(pairs)} cameras in common (need ≥ 3)")
+        raise ValueError(f"pose errors: only {len(pairs)} cameras in common (need ≥ 3)")
     src = np.stack([e.center for e, _ in pairs])
     dst = np.stack([r.center for _, r in pairs])
     s, R, t = umeyama(src, dst)

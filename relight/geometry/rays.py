@@ -12,7 +12,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from relight.errors import UserError
 
 # Rays per Embree call: bounds the temporaries (Embree's ray packets are ~100 B per ray).
 CHUNK = 1 << 20
@@ -61,7 +60,7 @@ class RayCaster:
         if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
             raise ValueError(f"expected vertices [V, 3] and faces [F, 3], got {vertices.shape}, {faces.shape}")
         if len(faces) == 0:
-            raise UserError("ray caster: the mesh has no faces")
+            raise ValueError("ray caster: the mesh has no faces")
         self.vertices, self.faces = vertices, faces
         self.scale = float(np.ptp(vertices, axis=0).max()) if len(vertices) else 1.0
         self._scene = rtcore_scene.EmbreeScene()

@@ -86,7 +86,7 @@ def structure_from_motion(
     elif matcher == "sequential":
         pycolmap.match_sequential(database, matching_options=matching)
     else:
-        raise UserError(f"--matcher: expected exhaustive or sequential, got {matcher!r}")
+        raise ValueError(f"matcher: expected exhaustive or sequential, got {matcher!r}")
     if progress:
         progress("matching", time.perf_counter() - start)
 

@@ -98,12 +98,13 @@ def extract_frames(video: str | Path, folder: str | Path, rate: float = 2.0, max
                    blur: float = 0.35, duplicate: float = 0.01, progress=None) -> FrameSelection:
     """Write the selected frames of `video` to `folder/images/` (module notes). `rate`: frames
     per second of video to keep (before the drops); `max_frames`: the rate is lowered so that
-    at most this many are kept. UserError when fewer than 3 frames survive."""
+    at most this many are kept (ValueError unless rate > 0 and max_frames ≥ 3). UserError
+    when fewer than 3 frames survive."""
     import cv2
 
     video = Path(video)
     if rate <= 0 or max_frames < 3:
-        raise UserError(f"frame selection: rate {rate} and max_frames {max_frames} must be > 0 and ≥ 3")
+        raise ValueError(f"frame selection: rate {rate} and max_frames {max_frames} must be > 0 and ≥ 3")
     frames = _decode(video)
     fps = next(frames)
     count = _frame_count(video)

@@ -79,7 +79,8 @@ def pack(surfaces, visibility: list[Tensor | None], alphas: list[float], n: int,
     dirs, omega = cell_quadrature(n, sub)
     J, Q = omega.shape
     dirs, omega = dirs.float(), omega.float()
-    params = [{"specular": torch.ones(1), "alpha": torch.tensor(float(a))} for a in alphas]
+    # checked once here; the chunks below evaluate without the per-call check (a host sync)
+    params = [DEFAULT_SPECULAR.validate({"specular": torch.ones(1), "alpha": torch.tensor(float(a))}) for a in alphas]
     rows = [[] for _ in range(1 + len(alphas))]  # per term, chunks of rows of every surface in order
     for s, vis in zip(surfaces, visibility, strict=True):
         normals, views = s.normals.float(), s.view.float()
@@ -95,7 +96,7 @@ def pack(surfaces, visibility: list[Tensor | None], alphas: list[float], n: int,
             wo = views[start:start + CHUNK][:, None, None].expand_as(wi)
             nn = nrm[:, None, None].expand_as(wi)
             for m, p in enumerate(params):
-                f = DEFAULT_SPECULAR.evaluate(nn, wi, wo, p)[..., 0]
+                f = DEFAULT_SPECULAR.evaluate(nn, wi, wo, p, validate=False)[..., 0]
                 rows[1 + m].append((weight * f).sum(-1))
     dense = [torch.cat(r) if r else torch.zeros(0, J) for r in rows]
     packed = PackedTransfer(TransferMatrix.from_dense(dense[0]), [TransferMatrix.from_dense(d) for d in dense[1:]])

@@ -116,7 +116,7 @@ def shade_points(scene, g, sampler: EnvironmentSampler, generator: torch.Generat
     visible = torch.from_numpy(~scene.caster.occluded(origins, wi.numpy()))
     n2, wo2 = torch.cat([n, n]), torch.cat([wo, wo])
     params2 = {k: torch.cat([v, v]) for k, v in params.items()}
-    f = DEFAULT.evaluate(n2, wi, wo2, params2)
+    f = DEFAULT.evaluate(n2, wi, wo2, params2, validate=False)  # checked by `sample` above
     cos = (n2 * wi).sum(-1).clamp_min(0.0)
     pdf_own = torch.cat([p_e, p_b])
     pdf_other = torch.cat([DEFAULT.pdf(n, wi_e, wo, params), sampler.pdf(wi_b)])

@@ -22,7 +22,6 @@ from dataclasses import dataclass
 import numpy as np
 from jaxtyping import Float
 
-from relight.errors import UserError
 
 __all__ = ["GBuffer", "Material", "Scene", "ShadedMesh", "SurfaceHits", "demo_cameras", "demo_mesh", "demo_sky", "surface"]
 
@@ -82,7 +81,7 @@ class ShadedMesh:
         from relight.geometry.rays import RayCaster
 
         if material.texture is not None and getattr(mesh.visual, "uv", None) is None:
-            raise UserError("albedo texture: the mesh has no UV coordinates")
+            raise ValueError("albedo texture: the mesh has no UV coordinates")
         self.mesh = mesh
         self.material = material
         self.caster = RayCaster.from_mesh(mesh)

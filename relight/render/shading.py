@@ -294,10 +294,12 @@ def _specular_keep(xi: Tensor, lam: Tensor, k_xi: Tensor, k_lam: Tensor, tol: fl
     return torch.nonzero(lam_eff * (1.0 - torch.cos(theta)) <= -math.log(tol)).flatten()
 
 
-def _ggx_lobes(surface: Surface, lobes: int):
-    """Unit-colour GGX slice lobes (xi [P, K, 3], λ [P, K], μ [P, K])."""
+def _ggx_lobes(surface: Surface, lobes: int, validate: bool = True):
+    """Unit-colour GGX slice lobes (xi [P, K, 3], λ [P, K], μ [P, K]); `validate`: check α's
+    values (a `ValueError` outside `brdf.ALPHA_RANGE`; a host sync, `brdf.models` notes)."""
     one = torch.ones_like(surface.alpha)[:, None]
-    xi, lam, mu = GGX.to_sg(surface.normals, surface.view, {"specular": one, "alpha": surface.alpha}, lobes)
+    xi, lam, mu = GGX.to_sg(surface.normals, surface.view, {"specular": one, "alpha": surface.alpha}, lobes,
+                            validate=validate)
     return xi, lam, mu[..., 0]
 
 
@@ -573,6 +575,7 @@ def evaluate(
     lam: Float[Tensor, "J"],
     visibility: Float[Tensor, "P J"] | None = None,
     packed: bool = True,
+    validate: bool = True,
 ) -> Transfer:
     """The unit-amplitude responses on a `plan` (module notes): the differentiable values.
 
@@ -582,6 +585,9 @@ def evaluate(
     Differentiable in α, the normals and views (through the values, not the choices), the
     lobe axes and sharpness, and the visibility. Returns a `Transfer` with its packed form
     (`packed=False`: without, for callers that read the blocks only; `relight` packs on first use).
+    `validate=False` skips the check of α's values (`ValueError` outside `brdf.ALPHA_RANGE`), the
+    one part of an evaluation that waits for the device: for a loop that evaluates every step
+    on α it keeps in range itself (e.g. by clamping).
     """
     start = time.perf_counter()
     q = plan.quality
@@ -612,7 +618,7 @@ def evaluate(
 
     specular = []
     if plan.specular:
-        bxi, blam, bmu = _ggx_lobes(surface, q.brdf_lobes)
+        bxi, blam, bmu = _ggx_lobes(surface, q.brdf_lobes, validate)
         # back-facing points reflect nothing; their lobes may be degenerate (λ = ∞, μ = 0)
         facing = front[:, None] > 0
         blam = torch.where(facing, blam, torch.ones_like(blam))
@@ -679,7 +685,8 @@ def precompute(
     Differentiable in the surface (normals and view only through the culling-free values),
     α, the lobe axes and sharpness, and the visibility.
     """
-    return evaluate(plan(surface, xi, lam, visibility, quality), surface, xi, lam, visibility, packed)
+    # `plan` has checked the α this evaluation reads (when the specular term is planned)
+    return evaluate(plan(surface, xi, lam, visibility, quality), surface, xi, lam, visibility, packed, validate=False)
 
 
 def dense(transfer: Transfer) -> tuple[Float[Tensor, "P J"], Float[Tensor, "P J"] | None]:

@@ -9,7 +9,6 @@ import pytest
 import torch
 
 from relight.brdf import DEFAULT, MODELS, CookTorrance, lambert_radiance
-from relight.errors import UserError
 from relight.sphere import quadrature, sg
 from relight.sphere.directions import frame, normalize
 
@@ -197,27 +196,89 @@ def test_ggx_visible_sampling_weight_is_at_most_one():
 
 
 @pytest.mark.parametrize(
-    "params, message",
+    "params, error, message",
     [
-        ({"specular": torch.ones(1)}, "ggx.alpha: missing"),
-        ({"specular": torch.ones(1), "alpha": torch.tensor(0.1), "rough": torch.tensor(1.0)}, "ggx.rough: unknown"),
-        ({"specular": torch.ones(1), "alpha": torch.tensor(0.0)}, "ggx.alpha: values must lie in"),
-        ({"specular": torch.ones(1), "alpha": torch.tensor(1.5)}, "ggx.alpha: values must lie in"),
-        ({"specular": torch.tensor([float("nan")]), "alpha": torch.tensor(0.1)}, "ggx.specular: contains NaN"),
-        ({"specular": torch.tensor(1.0), "alpha": torch.tensor(0.1)}, "ggx.specular: a colour needs"),
-        ({"specular": -torch.ones(1), "alpha": torch.tensor(0.1)}, "ggx.specular: values must lie in"),
-        ({"specular": torch.ones(1), "alpha": 0.1}, "ggx.alpha: expected a tensor"),
+        ({"specular": torch.ones(1)}, ValueError, "ggx.alpha: missing"),
+        ({"specular": torch.ones(1), "alpha": torch.tensor(0.1), "rough": torch.tensor(1.0)}, ValueError,
+         "ggx.rough: unknown"),
+        ({"specular": torch.ones(1), "alpha": torch.tensor(0.0)}, ValueError, "ggx.alpha: values must lie in"),
+        ({"specular": torch.ones(1), "alpha": torch.tensor(1.5)}, ValueError, "ggx.alpha: values must lie in"),
+        ({"specular": torch.tensor([float("nan")]), "alpha": torch.tensor(0.1)}, ValueError, "ggx.specular: contains NaN"),
+        ({"specular": torch.tensor(1.0), "alpha": torch.tensor(0.1)}, ValueError, "ggx.specular: a colour needs"),
+        ({"specular": -torch.ones(1), "alpha": torch.tensor(0.1)}, ValueError, "ggx.specular: values must lie in"),
+        ({"specular": torch.ones(1), "alpha": 0.1}, TypeError, "ggx.alpha: expected a tensor"),
+        ({"specular": torch.ones(1, dtype=torch.int64), "alpha": torch.tensor(0.1)}, TypeError,
+         "ggx.specular: expected a floating-point"),
     ],
 )
-def test_bad_parameters_are_user_errors(params, message):
+def test_bad_parameters_are_value_or_type_errors(params, error, message):
+    """The core's errors are ValueError/TypeError (the commands turn the user's into UserError)."""
     n = torch.tensor([0.0, 1.0, 0.0])
-    with pytest.raises(UserError, match=message.replace("(", r"\(")):
-        MODELS["ggx"].evaluate(n, n, n, params)
+    for call in (lambda: MODELS["ggx"].evaluate(n, n, n, params), lambda: MODELS["ggx"].to_sg(n, n, params, 2),
+                 lambda: DEFAULT.evaluate(n, n, n, {"albedo": torch.ones(3), **params})):
+        with pytest.raises(error, match=message.replace("(", r"\(")):
+            call()
 
 
 def test_bad_model_options():
-    with pytest.raises(UserError, match="cook_torrance.ndf"):
+    with pytest.raises(ValueError, match="cook_torrance.ndf"):
         CookTorrance("phong")
+
+
+@pytest.fixture
+def no_host_sync(monkeypatch):
+    """Inside the block, reading a tensor back on the host (`bool`, `item`, `float`, `tolist`,
+    `numpy`) raises: what waits for the device on every call in an optimiser step."""
+
+    def synced(*_, **__):
+        raise AssertionError("host sync")
+
+    def patch():
+        for name in ("__bool__", "item", "__float__", "__int__", "tolist", "numpy"):
+            monkeypatch.setattr(torch.Tensor, name, synced)
+
+    return patch
+
+
+@pytest.mark.parametrize("name", ["lambert", "phong", "blinn_phong", "ward", "ggx", "beckmann", "ggx_schlick",
+                                  "lambert+ggx"])
+def test_evaluation_without_validate_does_no_host_sync(name, no_host_sync):
+    """With validate=False nothing reads tensors back on the host (the checks stay at the
+    boundary); with the default it does, and an out-of-range α is still a ValueError there."""
+    gen = torch.Generator().manual_seed(0)
+    n = normalize(torch.randn(16, 3, generator=gen, dtype=F64))
+    wi, wo = normalize(n + torch.randn(16, 3, generator=gen, dtype=F64)), normalize(n + 0.5 * torch.randn(16, 3, generator=gen, dtype=F64))
+    model = MODELS[name]
+    params = {p.name: torch.full((16, 3) if p.colour else (16,), 0.3 if p.high <= 1 else 20.0, dtype=F64)
+              for p in model.parameters}
+    u = torch.rand(16, 2, generator=gen, dtype=F64)
+    checked = model.validate(params)  # the boundary: once, before the loop
+    no_host_sync()
+    for _ in range(2):  # an inner loop
+        model.evaluate(n, wi, wo, checked, validate=False)
+        model.pdf(n, wi, wo, checked, validate=False)
+        model.sample(n, wo, checked, u, validate=False)
+        model.to_sg(n, wo, checked, 2, validate=False)
+    with pytest.raises(AssertionError, match="host sync"):
+        model.evaluate(n, wi, wo, checked)
+
+
+def test_lambert_radiance_without_validate_does_no_host_sync(no_host_sync):
+    n = torch.tensor([[0.0, 1.0, 0.0]], dtype=F64)
+    xi, lam, mu = n[:, None], torch.ones(1, 1, dtype=F64), torch.ones(1, 1, 3, dtype=F64)
+    no_host_sync()
+    lambert_radiance(n, torch.ones(1, 3, dtype=F64), xi, lam, mu, validate=False)
+    with pytest.raises(AssertionError, match="host sync"):
+        lambert_radiance(n, torch.ones(1, 3, dtype=F64), xi, lam, mu)
+
+
+def test_validate_false_still_checks_structure():
+    """Keys and types cost no sync and are checked in the inner loop too."""
+    n = torch.tensor([0.0, 1.0, 0.0])
+    with pytest.raises(ValueError, match="ggx.alpha: missing"):
+        MODELS["ggx"].evaluate(n, n, n, {"specular": torch.ones(1)}, validate=False)
+    with pytest.raises(TypeError, match="ggx.alpha: expected a tensor"):
+        MODELS["ggx"].to_sg(n, n, {"specular": torch.ones(1), "alpha": 0.1}, validate=False)
 
 
 # -- stiff cases ---------------------------------------------------------------------------------

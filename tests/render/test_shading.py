@@ -300,3 +300,33 @@ def test_broad_lobes_at_oblique_views_take_slice_following_nodes():
     plain = shading.shade(surface, xi, lam, mu, quality="default")
     assert err(oblique) < 0.01
     assert err(plain) > 3 * err(oblique)
+
+
+def _raise_on_host_sync(monkeypatch):
+    def synced(*_, **__):
+        raise AssertionError("host sync")
+
+    for name in ("__bool__", "item", "__float__", "__int__", "tolist", "numpy"):
+        monkeypatch.setattr(torch.Tensor, name, synced)
+
+
+@pytest.mark.parametrize("preset", ["draft", "high"])
+def test_evaluate_on_a_plan_does_no_host_sync(monkeypatch, preset):
+    """The per-step path (materials change, the plan stays): `evaluate(..., validate=False)`
+    never reads a tensor back on the host; the α check is at the boundary (`plan`, or
+    `evaluate`'s default), where a bad α is a ValueError."""
+    surface, (xi, lam, mu) = _points(), _light()
+    p = shading.plan(surface, xi, lam, quality=preset)
+    step = dataclasses.replace(surface, alpha=(surface.alpha * 0.9).requires_grad_(True))
+    with monkeypatch.context() as m:
+        _raise_on_host_sync(m)
+        transfer = shading.evaluate(p, step, xi, lam, packed=False, validate=False)
+        with pytest.raises(AssertionError, match="host sync"):
+            shading.evaluate(p, step, xi, lam, packed=False)
+    expected = shading.evaluate(p, step, xi, lam, packed=False)
+    torch.testing.assert_close(shading.dense(transfer)[1], shading.dense(expected)[1])
+    bad = dataclasses.replace(surface, alpha=torch.full_like(surface.alpha, 2.0))
+    with pytest.raises(ValueError, match="ggx.alpha: values must lie in"):
+        shading.evaluate(p, bad, xi, lam)
+    with pytest.raises(ValueError, match="ggx.alpha: values must lie in"):
+        shading.plan(bad, xi, lam)
