@@ -1,20 +1,24 @@
 """Run configs: YAML files mapped onto typed dataclasses, with `key=value` overrides.
 
 A config is a (nested) `@dataclass` whose fields have defaults and plain types (bool, int,
-float, str, Optional, tuples/lists of those, Literal, nested dataclasses). `load` builds one
-from an optional YAML file and overrides such as `prior.weight=0.5`; unknown keys, wrong types
-and unreadable files raise `UserError` naming the file or key, so a typo never silently falls
-back to a default. `save` writes the resolved config (run directories keep it).
+float, str, `pathlib.Path`, Optional, tuples/lists of those, Literal, nested dataclasses).
+`load` builds one from an optional YAML file and overrides such as `prior.weight=0.5`; unknown
+keys, wrong types and unreadable files raise `UserError` naming the file or key, so a typo
+never silently falls back to a default. A `Path` field reads a string (YAML has no path type)
+and is written back as one. `save` writes the resolved config (run directories and outputs keep
+it, so `--config` replays a run). Commands whose knobs are also flags pass the flags given to
+`from_args`: a flag given explicitly wins over the file, `--set` over both.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import types
 import typing
 from pathlib import Path
-from typing import Any, Sequence, TypeVar
+from typing import Any, Mapping, Sequence, TypeVar
 
 from relight.errors import UserError
 
@@ -94,6 +98,12 @@ def _convert(value: Any, tp, key: str):
         if not isinstance(value, str):
             raise UserError(f"{key}: expected a string, got {value!r}")
         return value
+    if tp is Path:
+        if isinstance(value, Path):
+            return value
+        if not isinstance(value, str) or not value:
+            raise UserError(f"{key}: expected a path (a non-empty string), got {value!r}")
+        return Path(value)
     raise TypeError(f"{key}: unsupported config annotation {tp!r}")
 
 
@@ -125,8 +135,10 @@ def _set(data: dict, cls: type, dotted: str, value: Any) -> None:
         node = node.setdefault(part, {})
 
 
-def load(cls: type[T], path: str | Path | None = None, overrides: Sequence[str] = ()) -> T:
-    """Build config `cls` from the YAML file at `path` (optional) and `key=value` overrides.
+def load(cls: type[T], path: str | Path | None = None, overrides: Sequence[str] = (),
+         values: Mapping[str, Any] | None = None) -> T:
+    """Build config `cls` from the YAML file at `path` (optional), then `values` (dotted key →
+    value, e.g. the command-line flags given), then `key=value` overrides.
 
     Override values are parsed as YAML scalars (`3`, `0.5`, `true`, `[1, 2]`, `null`)."""
     import yaml
@@ -146,6 +158,12 @@ def load(cls: type[T], path: str | Path | None = None, overrides: Sequence[str] 
         if not isinstance(loaded, dict):
             raise UserError(f"{path}: a config must be a mapping of keys, got {type(loaded).__name__}")
         data = loaded
+        try:  # the file on its own: a bad key in it is an error even where a flag or --set overrides it
+            _build(cls, copy.deepcopy(data))
+        except UserError as error:
+            raise UserError(f"{path}: {error}") from None
+    for key, value in (values or {}).items():
+        _set(data, cls, key, value)
     for item in overrides:
         key, sep, text = item.partition("=")
         if not sep or not key:
@@ -167,6 +185,8 @@ def to_dict(config) -> dict:
     """The config as plain data (tuples as lists), ready for YAML or JSON."""
 
     def plain(value):
+        if isinstance(value, Path):
+            return str(value)
         if isinstance(value, (list, tuple)):
             return [plain(v) for v in value]
         if isinstance(value, dict):
@@ -194,9 +214,18 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def from_args(cls: type[T], args: argparse.Namespace) -> T:
-    """`load(cls, args.config, args.overrides)`."""
-    return load(cls, args.config, args.overrides)
+def from_args(cls: type[T], args: argparse.Namespace, flags: Sequence[str] = (),
+              exclusive: Sequence[Sequence[str]] = ()) -> T:
+    """`load(cls, args.config, args.overrides)`, with the flags named in `flags` (argparse
+    dests that are also config keys, left at None unless given) over the file's values.
+    `exclusive`: groups of such flags of which one is given at a time (argparse's mutually
+    exclusive groups): one given resets the others of its group to their defaults."""
+    given = {name: getattr(args, name) for name in flags if getattr(args, name, None) is not None}
+    defaults = cls() if exclusive else None
+    for group in exclusive:
+        if any(name in given for name in group):
+            given.update({name: getattr(defaults, name) for name in group if name not in given})
+    return load(cls, args.config, args.overrides, given)
 
 
 def parse_size(text: str, key: str) -> tuple[int, int]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal, Optional
 
 import pytest
@@ -98,3 +99,58 @@ def test_yaml_booleans_spell_a_choice(tmp_path):
     assert config.load(Switch, path).visibility == "off"
     with pytest.raises(UserError, match="visibility: expected one of"):
         config.load(Switch, None, ["visibility=on"])  # no choice spells `on`
+
+
+@dataclass
+class Paths:
+    mesh: Optional[Path] = None
+    lights: list[Path] = field(default_factory=list)
+    out: Path = Path("out")
+
+
+def test_paths_read_strings_and_write_them_back(tmp_path):
+    got = config.load(Paths, None, ["mesh=a/b c.obj", "lights=[x.hdr, ../y.json]"])
+    assert got == Paths(Path("a/b c.obj"), [Path("x.hdr"), Path("../y.json")])
+    assert all(isinstance(p, Path) for p in [got.mesh, *got.lights, got.out])
+    assert config.to_dict(got) == {"mesh": "a/b c.obj", "lights": ["x.hdr", "../y.json"], "out": "out"}
+    config.save(got, tmp_path / "paths.yaml")
+    assert "!!python" not in (tmp_path / "paths.yaml").read_text()
+    assert config.load(Paths, tmp_path / "paths.yaml") == got
+    assert config.load(Paths, None, ["mesh=null"]).mesh is None
+    for bad, message in ((["mesh=3"], "mesh: expected a path"), (["out=''"], "out: expected a path"),
+                         (["lights=[a, 2]"], r"lights\[1\]: expected a path")):
+        with pytest.raises(UserError, match=message):
+            config.load(Paths, None, bad)
+
+
+def test_flags_given_override_the_file_and_set_overrides_both(tmp_path):
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--steps", type=int)
+    parser.add_argument("--device")
+    config.add_config_arguments(parser)
+    path = tmp_path / "run.yaml"
+    path.write_text("steps: 5\ndevice: cpu\nseed: 2\n")
+    args = parser.parse_args(["--config", str(path), "--steps", "7"])
+    assert config.from_args(Run, args, ["steps", "device"]) == Run(steps=7, device="cpu", seed=2)
+    args = parser.parse_args(["--config", str(path), "--steps", "7", "--set", "steps=9"])
+    assert config.from_args(Run, args, ["steps", "device"]).steps == 9
+    with pytest.raises(UserError, match="run.yaml: steps: expected an integer"):
+        path.write_text("steps: many\n")
+        config.from_args(Run, parser.parse_args(["--config", str(path)]), ["steps"])
+
+
+def test_a_flag_of_an_exclusive_group_resets_the_others_from_the_file(tmp_path):
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--mesh")
+    parser.add_argument("--lights", action="append")
+    config.add_config_arguments(parser)
+    path = tmp_path / "p.yaml"
+    path.write_text("mesh: m.obj\nlights: [a.hdr]\n")
+    args = parser.parse_args(["--config", str(path), "--lights", "b.hdr"])
+    assert config.from_args(Paths, args, ["mesh", "lights"], [("mesh", "lights")]) == Paths(None, [Path("b.hdr")])
+    args = parser.parse_args(["--config", str(path), "--lights", "b.hdr", "--set", "mesh=n.obj"])
+    assert config.from_args(Paths, args, ["mesh", "lights"], [("mesh", "lights")]).mesh == Path("n.obj")
