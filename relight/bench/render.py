@@ -274,7 +274,6 @@ def end_to_end(args: argparse.Namespace) -> dict:
     """`relight render` end to end against Mitsuba 3 at equal error (module notes)."""
     import os
     import tempfile
-    from argparse import Namespace
 
     import scipy.ndimage
     import torch
@@ -319,12 +318,11 @@ def end_to_end(args: argparse.Namespace) -> dict:
             m = MATERIALS[material]
 
             def call(lights, out, m=m):
-                ns = Namespace(mesh=str(mesh_path), scene=None, light=lights, cameras=str(tmp / "sparse"), out=str(out),
-                               albedo=",".join(str(a) for a in m["albedo"]), albedo_texture=None,
-                               specular=m["specular"], alpha=m["alpha"], method="sg", quality="default",
-                               visibility="auto", spp=64, device="cpu", json=True)
+                cfg = render_cli.RenderConfig(mesh=mesh_path, light=[Path(p) for p in lights], cameras=tmp / "sparse",
+                                              albedo=tuple(m["albedo"]), specular=m["specular"], alpha=m["alpha"],
+                                              device="cpu")
                 t = time.perf_counter()
-                result = render_cli.run(ns)
+                result = render_cli.render(cfg, out)
                 return result, time.perf_counter() - t
 
             first, first_s = call([str(map_path)], tmp / material / "first")

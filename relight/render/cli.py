@@ -15,6 +15,13 @@ otherwise; `--cameras` defaults to the scene's own), the texture is an image of 
 atlas UVs), and visibility is computed once per scene at the texel centres
 (`relight.visibility.texel_visibility`, cached in `SCENE/cache/`) and gathered by texel id.
 
+Every knob is also a key of `RenderConfig` (the flag's name with `_` for `-`; `--light` is
+the list `light`): `--config FILE` reads them from YAML, `--set key=value` overrides, and a
+flag given explicitly wins over the file. The resolved config is written to `DIR/config.yaml`,
+so `relight render --config DIR/config.yaml --out OTHER` renders the same images again. An
+existing non-empty `DIR` is refused unless `--force` (then the images and config.yaml made
+are written over, other files are left).
+
 Example: relight render --mesh ../shared/data/mesh/suzanne.obj --cameras sparse/ \\
              --light ../shared/data/hdri/noon_grass_1k.hdr --out renders/ --json
 """
@@ -24,7 +31,9 @@ from __future__ import annotations
 import argparse
 import logging
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -37,34 +46,93 @@ log = logging.getLogger(__name__)
 MC_MAP_HEIGHT = 256
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from relight.cli import add_json_flag
+@dataclass
+class RenderConfig:
+    """The knobs of `relight render` (the flags of the same names; module notes)."""
 
-    source = parser.add_mutually_exclusive_group(required=True)
+    mesh: Path | None = None  # triangle mesh (OBJ/PLY/GLB/OFF); or `scene`
+    scene: Path | None = None  # scene folder of `relight reconstruct`; or `mesh`
+    light: list[Path] = field(default_factory=list)  # HDR maps (.hdr/.exr) or light.json files
+    cameras: Path | None = None  # COLMAP model folder; with `scene` default SCENE/sparse
+    albedo: tuple[float, float, float] = (0.5, 0.5, 0.5)  # linear RGB (unless albedo_texture)
+    albedo_texture: Path | None = None  # sRGB albedo texture (PNG/JPG), looked up by the mesh's UVs
+    specular: float = 0.0  # GGX specular weight
+    alpha: float = 0.3  # GGX alpha in [1e-4, 1]
+    method: Literal["sg", "mc"] = "sg"  # SG triple products or the Monte Carlo reference
+    quality: Literal["draft", "default", "high"] = "default"  # SG tolerances
+    visibility: Literal["auto", "shared", "cones", "rays", "off"] = "auto"  # SG shadows
+    spp: int = 64  # Monte Carlo samples per pixel
+    device: str = "auto"  # SG device: auto|cpu|cuda
+
+    def check(self) -> None:
+        """UserError naming the first missing or out-of-range option (as its flag)."""
+        if (self.mesh is None) == (self.scene is None):
+            given = "both" if self.mesh is not None else "neither"
+            raise UserError(f"--mesh or --scene: give exactly one (config keys mesh, scene), got {given}")
+        if not self.light:
+            raise UserError("--light: required (config key light: a list of maps or light.json files)")
+        if self.mesh is not None and self.cameras is None:
+            raise UserError("--cameras: required with --mesh")
+        if len(self.albedo) != 3 or not all(np.isfinite(self.albedo)) or min(self.albedo) < 0:
+            raise UserError(f"--albedo: expected three non-negative numbers R,G,B, got {','.join(map(str, self.albedo))!r}")
+        if self.specular < 0 or not np.isfinite(self.specular):
+            raise UserError(f"--specular: must be ≥ 0, got {self.specular}")
+        if not 1e-4 <= self.alpha <= 1.0:
+            raise UserError(f"--alpha: must lie in [1e-4, 1], got {self.alpha}")
+        if self.spp < 1:
+            raise UserError(f"--spp: must be ≥ 1, got {self.spp}")
+        stems = [p.stem for p in self.light]
+        if len(set(stems)) != len(stems):
+            raise UserError(f"--light: light names must differ (output folders), got {stems}")
+
+
+# the flags that are config keys (argparse leaves them at None unless given; --device at auto)
+FLAGS = ("mesh", "scene", "light", "cameras", "albedo", "albedo_texture", "specular", "alpha", "method", "quality",
+         "visibility", "spp", "device")
+# flags of which one is given at a time: one given explicitly clears the others the file may set
+EXCLUSIVE = (("mesh", "scene"), ("albedo", "albedo_texture"))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from relight.cli import add_force_flag, add_json_flag
+    from relight.config import add_config_arguments
+
+    d = RenderConfig()
+    source = parser.add_mutually_exclusive_group()
     source.add_argument("--mesh", help="triangle mesh (OBJ/PLY/GLB/OFF; quads are triangulated)")
     source.add_argument("--scene", help="scene folder of `relight reconstruct` (mesh with atlas, G-buffers, cameras)")
     parser.add_argument(
-        "--light", required=True, action="append", help="HDR map (.hdr/.exr) or light.json; repeat for several"
+        "--light", action="append", help="HDR map (.hdr/.exr) or light.json; repeat for several (required)"
     )
     parser.add_argument("--cameras", help="COLMAP model folder (text or binary, pinhole); with --scene default "
                         "SCENE/sparse")
-    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--out", required=True, help="output folder (config.yaml and the images)")
+    add_force_flag(parser, "write over the outputs in an existing non-empty --out")
     albedo = parser.add_mutually_exclusive_group()
-    albedo.add_argument("--albedo", default="0.5,0.5,0.5", help="linear RGB albedo R,G,B (default: %(default)s)")
+    albedo.add_argument("--albedo", help=f"linear RGB albedo R,G,B (default: {','.join(map(str, d.albedo))})")
     albedo.add_argument("--albedo-texture", help="sRGB albedo texture (PNG/JPG), looked up by the mesh's UVs")
-    parser.add_argument("--specular", type=float, default=0.0, help="GGX specular weight (default: %(default)s)")
-    parser.add_argument("--alpha", type=float, default=0.3, help="GGX alpha in [1e-4, 1] (default: %(default)s)")
-    parser.add_argument("--method", choices=("sg", "mc"), default="sg", help="renderer (default: %(default)s)")
+    parser.add_argument("--specular", type=float, help=f"GGX specular weight (default: {d.specular})")
+    parser.add_argument("--alpha", type=float, help=f"GGX alpha in [1e-4, 1] (default: {d.alpha})")
+    parser.add_argument("--method", choices=("sg", "mc"), help=f"renderer (default: {d.method})")
+    parser.add_argument("--quality", choices=("draft", "default", "high"), help=f"SG tolerances (default: {d.quality})")
     parser.add_argument(
-        "--quality", choices=("draft", "default", "high"), default="default", help="SG tolerances (default: %(default)s)"
+        "--visibility", choices=("auto", "shared", "cones", "rays", "off"),
+        help=f"SG shadows: auto = none when nothing occludes, else shared rays (default: {d.visibility})",
     )
-    parser.add_argument(
-        "--visibility", choices=("auto", "shared", "cones", "rays", "off"), default="auto",
-        help="SG shadows: auto = none when nothing occludes, else shared rays (default: %(default)s)",
-    )
-    parser.add_argument("--spp", type=int, default=64, help="Monte Carlo samples per pixel (default: %(default)s)")
+    parser.add_argument("--spp", type=int, help=f"Monte Carlo samples per pixel (default: {d.spp})")
     parser.add_argument("--device", default="auto", help="SG device: auto|cpu|cuda (default: %(default)s)")
+    add_config_arguments(parser)
     add_json_flag(parser)
+
+
+def config_from_args(args: argparse.Namespace) -> RenderConfig:
+    """The resolved config: the --config file, the flags given over it, --set over both."""
+    from relight import config
+
+    flags = [name for name in FLAGS if name != "device" or args.device != "auto"]
+    if args.albedo is not None:
+        args = argparse.Namespace(**{**vars(args), "albedo": _albedo(args.albedo)})
+    return config.from_args(RenderConfig, args, flags, EXCLUSIVE)
 
 
 def _albedo(text: str) -> tuple[float, float, float]:
@@ -77,7 +145,7 @@ def _albedo(text: str) -> tuple[float, float, float]:
     return values
 
 
-def _texture(path: str) -> np.ndarray:
+def _texture(path: Path) -> np.ndarray:
     import cv2
 
     from relight.lighting.envmap import srgb_to_linear
@@ -87,7 +155,7 @@ def _texture(path: str) -> np.ndarray:
     from relight.files import native_output_held
 
     with native_output_held():
-        data = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+        data = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if data is None or data.ndim not in (2, 3):
         raise UserError(f"{path}: cannot read texture image")
     if data.ndim == 2:
@@ -110,17 +178,17 @@ class _Views:
     """Per camera, the pixels a renderer shades: the mesh path traces the mesh (`render.scene`),
     the scene path reads the scene's G-buffers (`geometry.scene`, texel ids)."""
 
-    def __init__(self, args, material):
+    def __init__(self, cfg: RenderConfig, material):
         from relight.geometry.cameras import read_colmap
         from relight.render.scene import ShadedMesh
 
         self.material, self.scene = material, None
-        if args.scene is not None:
+        if cfg.scene is not None:
             from relight.geometry.scene import Scene as SceneFolder
 
-            self.scene = SceneFolder.load(args.scene)
+            self.scene = SceneFolder.load(cfg.scene)
             self.mesh = self.scene.mesh.to_trimesh()
-            self.cameras = read_colmap(args.cameras) if args.cameras else self.scene.cameras
+            self.cameras = read_colmap(cfg.cameras) if cfg.cameras else self.scene.cameras
             r = self.scene.mesh.resolution
             if material.texture is not None and material.texture.shape[:2] != (r, r):
                 log.info("albedo texture %s² ≠ the atlas %d²: looked up bilinearly at the atlas UVs",
@@ -134,10 +202,10 @@ class _Views:
         else:
             from relight.geometry.mesh import load_mesh
 
-            if not args.cameras:
-                raise UserError("--cameras: required with --mesh")
-            self.mesh = mc_mesh = load_mesh(args.mesh)
-            self.cameras = read_colmap(args.cameras)
+            self.mesh = mc_mesh = load_mesh(cfg.mesh)
+            if material.texture is not None and getattr(mc_mesh.visual, "uv", None) is None:
+                raise UserError(f"{cfg.mesh}: the mesh has no UV coordinates (--albedo-texture needs them)")
+            self.cameras = read_colmap(cfg.cameras)
         self.tracer = ShadedMesh(mc_mesh, material)
 
     def view(self, camera, dtype, device):
@@ -189,43 +257,47 @@ def _scene_visibility(views: _Views, xi, lam, method: str):
 
 
 def run(args: argparse.Namespace) -> dict:
+    from relight.files import check_folder, refuse_existing
+
+    check_folder(args.out)
+    refuse_existing(args.out, args.force)
+    return render(config_from_args(args), args.out)
+
+
+def render(cfg: RenderConfig, out: str | Path) -> dict:
+    """Render as `cfg` says into the folder `out` (module notes) and write the resolved config
+    to `out/config.yaml` after the images; returns the summary `--json` prints. Writes over
+    what is there (the command refuses a non-empty `out` without --force)."""
     import torch
 
+    from relight import config
+    from relight.files import check_folder
     from relight.lighting import envmap, fit
     from relight.render import reference, shading
     from relight.render.scene import Material
     from relight.render.shadows import occluder, texel_lookup
 
     start = time.perf_counter()
-    if args.specular < 0 or not np.isfinite(args.specular):
-        raise UserError(f"--specular: must be ≥ 0, got {args.specular}")
-    if not 1e-4 <= args.alpha <= 1.0:
-        raise UserError(f"--alpha: must lie in [1e-4, 1], got {args.alpha}")
-    if args.spp < 1:
-        raise UserError(f"--spp: must be ≥ 1, got {args.spp}")
-    device = _device(args.device)
-    texture = _texture(args.albedo_texture) if args.albedo_texture else None
-    material = Material(_albedo(args.albedo), args.specular, args.alpha, texture)
-    stems = [Path(p).stem for p in args.light]
-    if len(set(stems)) != len(stems):
-        raise UserError(f"--light: light names must differ (output folders), got {stems}")
-    from relight.files import check_folder
-
-    check_folder(args.out)
-    views = _Views(args, material)
+    cfg.check()
+    device = _device(cfg.device)
+    texture = _texture(cfg.albedo_texture) if cfg.albedo_texture else None
+    material = Material(tuple(cfg.albedo), cfg.specular, cfg.alpha, texture)
+    stems = [p.stem for p in cfg.light]
+    check_folder(out)
+    views = _Views(cfg, material)
     mesh, cameras = views.mesh, views.cameras
     t = time.perf_counter()
-    lights = [load_light(p) for p in args.light]
+    lights = [load_light(p) for p in cfg.light]
     light_s = time.perf_counter() - t
-    vis_method, vis_note = visibility_mode(args.visibility, mesh) if args.method == "sg" else ("rays", None)
-    out = Path(args.out)
+    vis_method, vis_note = visibility_mode(cfg.visibility, mesh) if cfg.method == "sg" else ("rays", None)
+    out = Path(out)
     images, first_view_s = [], None
     seconds = {"visibility": 0.0, "precompute": 0.0, "texel_visibility": 0.0}
     relight_s, per_light_s = [], []
     left_out = [] if vis_note is None else [vis_note]
-    quality = shading.PRESETS[args.quality]
+    quality = shading.PRESETS[cfg.quality]
     lobes, table = None, None
-    if args.method == "sg":
+    if cfg.method == "sg":
         xi, lam, amplitudes, union = shading.lobe_union(
             [(lt.axes, lt.sharpness, lt.amplitudes) for lt, _ in lights], quality.energy_tol
         )
@@ -258,7 +330,7 @@ def run(args: argparse.Namespace) -> dict:
             envmap.write(path, rgba)  # linear RGBA EXR, atomically
             images.append(str(path))
 
-        if args.method == "sg":
+        if cfg.method == "sg":
             t = time.perf_counter()
             vis = None
             if table is not None:
@@ -292,20 +364,22 @@ def run(args: argparse.Namespace) -> dict:
         else:
             for k in range(len(lights)):
                 t = time.perf_counter()
-                image, _ = reference.render(views.tracer, camera, maps[k], args.spp, seed=c, sampler=samplers[k])
+                image, _ = reference.render(views.tracer, camera, maps[k], cfg.spp, seed=c, sampler=samplers[k])
                 write(k, image.reshape(-1, 3)[hit])
                 per_light_s.append(time.perf_counter() - t)
                 first_view_s = first_view_s or time.perf_counter() - start
     if fallback_pixels:
         left_out.append(f"visibility: {fallback_pixels} pixels on texels outside the atlas's samples, computed there")
-    sg = args.method == "sg"
+    config.save(cfg, out / "config.yaml")
+    sg = cfg.method == "sg"
     return {
         "images": images,
-        "method": args.method,
+        "config": str(out / "config.yaml"),
+        "method": cfg.method,
         "source": "scene" if views.scene is not None else "mesh",
-        "quality": args.quality if sg else None,
+        "quality": cfg.quality if sg else None,
         "visibility": vis_method if sg else "rays",
-        "spp": args.spp if args.method == "mc" else None,
+        "spp": cfg.spp if cfg.method == "mc" else None,
         "time_s": time.perf_counter() - start,
         "first_image_s": first_view_s,
         "light_load_s": light_s,

@@ -108,3 +108,91 @@ def test_sg_with_shared_visibility(inputs, tmp_path, capsys):
     assert status == 0, stderr
     result = json.loads(stdout)
     assert result["visibility"] == "shared" and len(result["images"]) == 2
+
+
+def _images(folder):
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*.exr"))}
+
+
+def test_saved_config_replays_the_render(inputs, tmp_path, capsys):
+    """OUT/config.yaml holds the resolved values (defaults, flags); `--config` of it renders
+    the same images byte for byte, and a flag given beside it wins over the file."""
+    import yaml
+
+    status, stdout, stderr = _render(capsys, inputs, "--light", str(inputs / "sky.exr"), "--out", str(tmp_path / "a"),
+                                     "--specular", "0.2", "--alpha", "0.15", "--albedo", "0.5,0.4,0.3",
+                                     "--quality", "draft", "--json")
+    assert status == 0, stderr
+    saved = yaml.safe_load((tmp_path / "a" / "config.yaml").read_text())
+    assert json.loads(stdout)["config"] == str(tmp_path / "a" / "config.yaml")
+    assert saved["mesh"] == str(inputs / "pebble.ply") and saved["scene"] is None
+    assert saved["light"] == [str(inputs / "sky.exr")] and saved["albedo"] == [0.5, 0.4, 0.3]
+    assert (saved["specular"], saved["alpha"], saved["quality"], saved["spp"]) == (0.2, 0.15, "draft", 64)
+    capsys.readouterr()
+    assert cli.main(["render", "--config", str(tmp_path / "a" / "config.yaml"), "--out", str(tmp_path / "b")]) == 0
+    assert _images(tmp_path / "b") == _images(tmp_path / "a") and len(_images(tmp_path / "a")) == 2
+    assert (tmp_path / "b" / "config.yaml").read_text() == (tmp_path / "a" / "config.yaml").read_text()
+    # explicit flags and --set over the file; --albedo-texture would clear the file's albedo
+    assert cli.main(["render", "--config", str(tmp_path / "a" / "config.yaml"), "--out", str(tmp_path / "c"),
+                     "--alpha", "0.5", "--set", "specular=0.0"]) == 0
+    again = yaml.safe_load((tmp_path / "c" / "config.yaml").read_text())
+    assert (again["alpha"], again["specular"], again["quality"]) == (0.5, 0.0, "draft")
+    assert _images(tmp_path / "c") != _images(tmp_path / "a")
+
+
+def test_scene_given_on_the_command_line_clears_the_files_mesh(tmp_path):
+    import argparse
+
+    from relight import config
+    from relight.render import cli as render_cli
+
+    parser = argparse.ArgumentParser()
+    render_cli.add_arguments(parser)
+    config.save(render_cli.RenderConfig(mesh=tmp_path / "m.obj", light=[tmp_path / "l.json"]), tmp_path / "c.yaml")
+    args = parser.parse_args(["--config", str(tmp_path / "c.yaml"), "--scene", "s", "--out", "o"])
+    cfg = render_cli.config_from_args(args)
+    assert cfg.scene == render_cli.Path("s") and cfg.mesh is None and cfg.light == [tmp_path / "l.json"]
+
+
+@pytest.mark.parametrize(
+    "text, extra, message",
+    [
+        ("mesh: pebble.ply\nlight: [sky.exr]\nroughness: 0.3\n", (), "c.yaml: roughness: unknown config key"),
+        ("albedo_texture: [a, b]\n", (), "c.yaml: albedo_texture: expected a path"),
+        ("spp: many\n", (), "c.yaml: spp: expected an integer"),
+        ("albedo: [0.5, 0.5]\n", (), "c.yaml: albedo: expected 3 values"),
+        ("mesh: 3\n", (), "c.yaml: mesh: expected a path"),
+        ("", ("--set", "alpha=rough"), "alpha: expected a number"),
+        ("", ("--set", "quality=best"), "quality: expected one of"),
+        ("", ("--set", "alpha=2"), "--alpha: must lie in"),
+        ("scene: s\n", ("--set", "scene=s"), "--mesh or --scene: give exactly one"),
+        ("light: []\n", ("--set", "mesh=null", "scene=null"), "--mesh or --scene"),
+    ],
+)
+def test_bad_configs_are_one_line_naming_the_file_or_key(inputs, tmp_path, capsys, text, extra, message):
+    (tmp_path / "c.yaml").write_text(text)
+    status, stdout, stderr = _render(capsys, inputs, "--light", str(inputs / "sky.exr"), "--config",
+                                     str(tmp_path / "c.yaml"), *extra, "--out", str(tmp_path / "out"))
+    assert status == 2 and stdout == "", stderr
+    assert len(stderr.strip().splitlines()) == 1 and message in stderr, stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_existing_output_is_refused_unless_force(inputs, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine\n")
+    args = ("--light", str(inputs / "sky.exr"), "--out", str(out), "--quality", "draft")
+    status, stdout, stderr = _render(capsys, inputs, *args)
+    assert status == 2 and "--out exists and is not empty (use --force" in stderr
+    assert sorted(p.name for p in out.iterdir()) == ["keep.txt"]
+    status, _, stderr = _render(capsys, inputs, *args, "--force")
+    assert status == 0, stderr
+    assert sorted(p.name for p in out.iterdir()) == ["config.yaml", "keep.txt", "view_00.exr", "view_01.exr"]
+    first = _images(out)
+    status, _, stderr = _render(capsys, inputs, *args, "--force", "--albedo", "0.9,0.9,0.9")
+    assert status == 0, stderr
+    assert _images(out) != first and (out / "keep.txt").read_text() == "mine\n"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert _render(capsys, inputs, "--light", str(inputs / "sky.exr"), "--out", str(empty), "--quality", "draft")[0] == 0
