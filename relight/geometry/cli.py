@@ -17,6 +17,11 @@ fails before structure from motion leaves nothing behind; one that fails later l
 cameras (SCENE/sparse/, and SCENE/masks/ when made) with the failed stage in scene.json, and
 exits with status 2 naming the stage. Layout: see relight.geometry.scene.
 
+Every option is also a key of `ReconstructOptions` (the flag's name with `_` for `-`, and
+`capture`): `--config FILE` reads them from YAML, `--set key=value` overrides, a flag given
+explicitly wins over the file. The resolved config is saved as SCENE/config.yaml, so
+`relight reconstruct --config SCENE/config.yaml --out OTHER` runs the same reconstruction.
+
 Examples: relight reconstruct ../shared/data/capture/dtu_scan37 --out scenes/dtu37 --json
           relight reconstruct clip.mp4 --out scenes/clip
 (the masks made go to SCENE/masks/: correct them there and rerun with --masks scenes/clip/masks)
@@ -30,51 +35,61 @@ import dataclasses
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from relight.cli import add_json_flag
+    from relight.config import add_config_arguments
+    from relight.geometry.reconstruct import ReconstructOptions
 
-    parser.add_argument("capture", help="capture folder (images/, optional masks/, sparse/, mesh.{ply,obj}) or a video file")
+    d = ReconstructOptions()  # the defaults; a flag left out takes the config's value (--config), else these
+    parser.add_argument("capture", nargs="?",
+                        help="capture folder (images/, optional masks/, sparse/, mesh.{ply,obj}) or a video file "
+                             "(required unless the --config names one)")
     parser.add_argument("--out", required=True, help="scene folder to create")
     parser.add_argument("--force", action="store_true", help="replace --out if it exists")
     parser.add_argument("--mesh", help="use this mesh (registered to the cameras) instead of building one")
-    parser.add_argument("--masks", default="auto", metavar="auto|given|none|FOLDER",
+    parser.add_argument("--masks", metavar="auto|given|none|FOLDER",
                         help="object masks: auto = the capture's masks/ if any, else made from the cameras and "
                              "sparse points (GrabCut) and written to SCENE/masks/; given = masks/ required; "
                              "none = ignore masks/ (then meshing needs --mesh); FOLDER = masks from there, one "
-                             "<image stem>.png per image (e.g. a run's SCENE/masks/, corrected) (default %(default)s)")
+                             f"<image stem>.png per image (e.g. a run's SCENE/masks/, corrected) (default {d.masks})")
     g = parser.add_argument_group("structure from motion")
-    g.add_argument("--matcher", choices=("auto", "exhaustive", "sequential"), default="auto",
+    g.add_argument("--matcher", choices=("auto", "exhaustive", "sequential"),
                    help="exhaustive for small photo sets, sequential for video frames; auto: by the input (default)")
-    g.add_argument("--frame-rate", type=float, default=2.0,
-                   help="video input: frames kept per second of video, before the blur/duplicate drops (default %(default)s)")
-    g.add_argument("--max-frames", type=int, default=150, help="video input: at most this many frames (default %(default)s)")
-    g.add_argument("--max-image-size", type=int, default=1200,
+    g.add_argument("--frame-rate", type=float,
+                   help=f"video input: frames kept per second of video, before the blur/duplicate drops (default {d.frame_rate})")
+    g.add_argument("--max-frames", type=int, help=f"video input: at most this many frames (default {d.max_frames})")
+    g.add_argument("--max-image-size", type=int,
                    help="downscale images to this many pixels on the longer side for features only; "
-                        "cameras stay at full resolution (default %(default)s)")
-    g.add_argument("--max-features", type=int, default=4096, help="SIFT features per image (default %(default)s)")
-    g.add_argument("--min-registered", type=float, default=0.5,
-                   help="fail unless this fraction of the images registers (default %(default)s)")
-    g.add_argument("--principal-point", choices=("auto", "refine", "fixed"), default="auto",
+                        f"cameras stay at full resolution (default {d.max_image_size})")
+    g.add_argument("--max-features", type=int, help=f"SIFT features per image (default {d.max_features})")
+    g.add_argument("--min-registered", type=float,
+                   help=f"fail unless this fraction of the images registers (default {d.min_registered})")
+    g.add_argument("--principal-point", choices=("auto", "refine", "fixed"),
                    help="bundle adjustment of the principal point: auto = refine with ≥ 20 images (default)")
     g = parser.add_argument_group("mesh")
-    g.add_argument("--resolution", type=int, default=256,
-                   help="visual hull: voxels along the object's longest side (default %(default)s)")
-    g.add_argument("--tolerance", type=int, default=0,
-                   help="visual hull: a point survives being outside this many masks (default %(default)s)")
-    g.add_argument("--min-views", type=float, default=0.25,
-                   help="visual hull: fraction of the views that must see a point (default %(default)s)")
-    g.add_argument("--faces", type=int, default=100_000, help="decimate to at most this many faces (default %(default)s)")
-    g.add_argument("--texture", type=int, default=1024, help="UV atlas resolution, square (default %(default)s)")
-    g.add_argument("--gbuffer-scale", type=float, default=0.5,
-                   help="G-buffer resolution relative to the images (default %(default)s); 0 skips them")
-    parser.add_argument("--threads", type=int, default=2, help="CPU threads (default %(default)s)")
+    g.add_argument("--resolution", type=int,
+                   help=f"visual hull: voxels along the object's longest side (default {d.resolution})")
+    g.add_argument("--tolerance", type=int,
+                   help=f"visual hull: a point survives being outside this many masks (default {d.tolerance})")
+    g.add_argument("--min-views", type=float,
+                   help=f"visual hull: fraction of the views that must see a point (default {d.min_views})")
+    g.add_argument("--faces", type=int, help=f"decimate to at most this many faces (default {d.faces})")
+    g.add_argument("--texture", type=int, help=f"UV atlas resolution, square (default {d.texture})")
+    g.add_argument("--gbuffer-scale", type=float,
+                   help=f"G-buffer resolution relative to the images (default {d.gbuffer_scale}); 0 skips them")
+    parser.add_argument("--threads", type=int, help=f"CPU threads (default {d.threads})")
+    add_config_arguments(parser)
     add_json_flag(parser)
 
 
 def run(args: argparse.Namespace) -> dict:
+    from relight import config
+    from relight.errors import UserError
     from relight.geometry.reconstruct import ReconstructOptions, reconstruct
 
-    names = [f.name for f in dataclasses.fields(ReconstructOptions)]
-    options = ReconstructOptions(**{name: getattr(args, name) for name in names})
-    return reconstruct(args.capture, args.out, options, force=args.force)
+    # every option is a flag of the same name (capture: the positional); given ones beat the file
+    options = config.from_args(ReconstructOptions, args, [f.name for f in dataclasses.fields(ReconstructOptions)])
+    if options.capture is None:
+        raise UserError("CAPTURE: required (a capture folder or video, or `capture` in the --config)")
+    return reconstruct(options.capture, args.out, options, force=args.force)
 
 
 def summarize(result: dict) -> str:

@@ -15,6 +15,11 @@ fails before structure from motion leaves nothing behind; one that fails later w
 `UserError` leaves the cameras (sparse/, masks/ when made) with the failed stage in
 scene.json. Layout: see relight.geometry.scene. Problems with the capture or the options raise
 `UserError` naming the folder or the option.
+
+`ReconstructOptions` is the command's config (`relight.config`: YAML, `key=value` overrides);
+the resolved one, with the capture it was run on, is written to `out/config.yaml` (in the
+temporary folder, so it is published with the scene), and `relight reconstruct --config
+SCENE/config.yaml --out OTHER` runs the same reconstruction again.
 """
 
 from __future__ import annotations
@@ -40,8 +45,10 @@ __all__ = ["ReconstructOptions", "Stages", "object_points", "reconstruct", "regi
 
 @dataclass
 class ReconstructOptions:
-    """The knobs of `reconstruct` (the `relight reconstruct` options of the same names)."""
+    """The knobs of `reconstruct` (the `relight reconstruct` options of the same names; the
+    config of the command)."""
 
+    capture: Path | None = None  # the capture folder or video (the command's CAPTURE; `reconstruct` takes it apart)
     mesh: Path | None = None  # use this mesh (registered to the cameras) instead of building one
     masks: str = "auto"  # "auto" (masks/ when the capture has it, else made here), "given", "none", or a folder
     matcher: str = "auto"  # "exhaustive" (photo sets), "sequential" (video frames), auto: by the input
@@ -79,9 +86,11 @@ class ReconstructOptions:
                 raise UserError(f"{name}: value {getattr(self, name[2:].replace('-', '_'))} out of range")
 
     def to_dict(self) -> dict:
-        """JSON-ready (the `options` of scene.json)."""
-        data = dataclasses.asdict(self)
-        data["mesh"] = None if self.mesh is None else str(self.mesh)
+        """JSON-ready, without the capture (the `options` of scene.json, which names its capture)."""
+        from relight import config
+
+        data = config.to_dict(self)
+        del data["capture"]
         return data
 
 
@@ -119,6 +128,14 @@ def reconstruct(capture: str | os.PathLike, out: str | os.PathLike, options: Rec
     for stale in out.parent.glob(f".{out.name}.tmp-*"):  # the work folder of a killed run
         shutil.rmtree(stale, ignore_errors=True)
     work = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-"))
+    from relight import config
+
+    # the resolved config goes out with the scene (complete or incomplete), for --config replays
+    try:
+        config.save(dataclasses.replace(options, capture=Path(capture)), work / "config.yaml")
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
     frames = None
     if video.is_video(capture):
         if options.masks == "given":

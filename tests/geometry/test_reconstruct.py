@@ -156,3 +156,50 @@ def test_sfm_on_a_dtu_subset(tmp_path):
     errors = camera_formats.pose_errors(estimate, truth, align="poses")
     assert errors["median_rotation_deg"] < 1.5, errors["rotation_deg"]
     assert errors["median_center_error"] < 0.05, errors["center_error"]  # unit-sphere frame
+
+
+def _scene_files(folder):
+    """The scene's files and bytes, scene.json without its timings and its own path."""
+    files = {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+    info = json.loads(files.pop("scene.json"))
+    return files, {k: v for k, v in info.items() if k not in ("time_s", "stage_times")}
+
+
+def test_saved_config_replays_the_reconstruction(synthetic, tmp_path, capsys):
+    """SCENE/config.yaml holds the resolved options and the capture; `--config` of it builds
+    the same scene (same mesh, atlas, cameras, byte for byte); flags beat the file."""
+    import yaml
+
+    root, _, _, _ = synthetic
+    assert main(["reconstruct", str(root), "--out", str(tmp_path / "a"), "--resolution", "32", "--texture", "64",
+                 "--gbuffer-scale", "0"]) == 0
+    saved = yaml.safe_load((tmp_path / "a" / "config.yaml").read_text())
+    assert saved["capture"] == str(root) and saved["mesh"] is None
+    assert (saved["resolution"], saved["texture"], saved["gbuffer_scale"], saved["faces"]) == (32, 64, 0.0, 100_000)
+    assert main(["reconstruct", "--config", str(tmp_path / "a" / "config.yaml"), "--out", str(tmp_path / "b")]) == 0
+    assert _scene_files(tmp_path / "b") == _scene_files(tmp_path / "a")
+    assert main(["reconstruct", "--config", str(tmp_path / "a" / "config.yaml"), "--out", str(tmp_path / "c"),
+                 "--texture", "32", "--set", "faces=500"]) == 0
+    again = yaml.safe_load((tmp_path / "c" / "config.yaml").read_text())
+    assert (again["texture"], again["faces"], again["resolution"]) == (32, 500, 32)
+    assert json.loads((tmp_path / "c" / "scene.json").read_text())["options"]["texture"] == 32
+
+
+@pytest.mark.parametrize(
+    "text, extra, message",
+    [
+        ("voxels: 32\n", (), "c.yaml: voxels: unknown config key"),
+        ("faces: many\n", (), "c.yaml: faces: expected an integer"),
+        ("mesh: [a, b]\n", (), "c.yaml: mesh: expected a path"),
+        ("capture: null\n", (), "CAPTURE: required"),
+        ("", ("--set", "min_views=lots"), "min_views: expected a number"),
+        ("capture: nowhere\n", ("--set", "texture=0"), "--texture: value 0 out of range"),
+    ],
+)
+def test_bad_configs_name_the_file_or_key(tmp_path, capsys, text, extra, message):
+    (tmp_path / "c.yaml").write_text(text)
+    capsys.readouterr()
+    status = main(["reconstruct", "--config", str(tmp_path / "c.yaml"), *extra, "--out", str(tmp_path / "s")])
+    err = capsys.readouterr().err
+    assert status == 2 and len(err.strip().splitlines()) == 1 and message in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.yaml"]
