@@ -568,6 +568,42 @@ def _register_map_cases(command: str, argv: Callable[[Kit, Path, Path], list[str
         case(command, f"map {name}")(build)
 
 
+def _register_config_cases(command: str, argv: Callable[[Kit, Path], list[str]], key: str, number: str) -> None:
+    """Config cases: unknown key, wrong type, malformed YAML, a missing/unreadable --config.
+    `key` is a real integer key of the command's config, `number` a float key."""
+    configs = {
+        "unknown key": (["--set", "no_such_key=1"], "no_such_key"),
+        "unknown nested key": (["--set", f"{key}.deeper=1"], key),
+        "wrong type (text for an integer)": (["--set", f"{key}=many"], key),
+        "wrong type (list for a number)": (["--set", f"{number}=[1,2]"], number),
+        "override without =": (["--set", key], key),
+        "unparsable value": (["--set", f"{number}=[1,"], number),
+    }
+    for name, (extra, token) in configs.items():
+        @case(command, f"config {name}")
+        def _(kit, d, extra=extra, token=token):
+            return [*argv(kit, d), *extra], token
+
+    files = {
+        "malformed YAML": "iterations: [1, 2\n  bad: : :\n",
+        "YAML list, not a mapping": "- 1\n- 2\n",
+        "unknown key in file": "no_such_key: 3\n",
+        "python object tag": "iterations: !!python/object/apply:os.system ['echo hi']\n",
+        "binary garbage": "\x00\x01\x02\xff",
+    }
+    for name, text in files.items():
+        @case(command, f"--config {name}")
+        def _(kit, d, text=text):
+            path = d / "my config.yaml"
+            path.write_text(text, errors="surrogateescape") if "\x00" not in text else path.write_bytes(
+                text.encode("latin-1"))
+            return [*argv(kit, d), "--config", str(path)], "my config.yaml"
+
+    @case(command, "--config missing")
+    def _(kit, d):
+        return [*argv(kit, d), "--config", str(d / "none.yaml")], "none.yaml"
+
+
 # fit-light -----------------------------------------------------------------------------------
 
 _register_map_cases("fit-light", lambda kit, d, p: [str(p), "--out", str(d / "out" / "light.json"), "--levels", "1"])
@@ -797,6 +833,34 @@ def _(kit, d):
     return ["--scene", str(d / "scene"), "--light", str(kit.light), "--out", str(d / "out")], "scene"
 
 
+_register_config_cases("render", lambda kit, d: _render(kit, d), "spp", "alpha")
+
+
+@case("render", "--config mesh not a path")
+def _(kit, d):
+    (d / "c.yaml").write_text("mesh: [a.obj, b.obj]\n")
+    return ["--config", str(d / "c.yaml"), "--light", str(kit.light), "--out", str(d / "out")], "mesh"
+
+
+@case("render", "--config without mesh or scene")
+def _(kit, d):
+    (d / "c.yaml").write_text("light: [sky.exr]\n")
+    return ["--config", str(d / "c.yaml"), "--out", str(d / "out")], "--mesh"
+
+
+@case("render", "--config out-of-range alpha")
+def _(kit, d):
+    (d / "c.yaml").write_text("alpha: 7\n")
+    return [*_render(kit, d), "--config", str(d / "c.yaml")], "alpha"
+
+
+@case("render", "--out exists (no --force)")
+def _(kit, d):
+    (d / "out").mkdir()
+    (d / "out" / "keep.txt").write_text("mine\n")
+    return _render(kit, d), "out"
+
+
 # reconstruct ---------------------------------------------------------------------------------
 
 
@@ -945,6 +1009,29 @@ for _flag, _value in (("--texture", "0"), ("--faces", "0"), ("--min-registered",
         return [str(kit.capture), "--out", str(d / "scene"), flag, value], flag
 
 
+_register_config_cases("reconstruct", lambda kit, d: _reconstruct(kit.capture, d), "faces", "min_views")
+
+
+@case("reconstruct", "--config without a capture")
+def _(kit, d):
+    (d / "c.yaml").write_text("faces: 500\n")
+    return ["--config", str(d / "c.yaml"), "--out", str(d / "scene")], "CAPTURE"
+
+
+@case("reconstruct", "--config capture not a path")
+def _(kit, d):
+    (d / "c.yaml").write_text("capture: 12\n")
+    return ["--config", str(d / "c.yaml"), "--out", str(d / "scene")], "capture"
+
+
+@case("reconstruct", "--config out-of-range texture")
+def _(kit, d):
+    import yaml
+
+    (d / "c.yaml").write_text(yaml.safe_dump({"capture": str(kit.capture), "texture": 3}))
+    return ["--config", str(d / "c.yaml"), "--out", str(d / "scene")], "--texture"
+
+
 # intrinsic -----------------------------------------------------------------------------------
 
 
@@ -989,42 +1076,6 @@ def _(kit, d):
 @case("intrinsic", "mask zero-byte")
 def _(kit, d):
     return _intrinsic(_photo(kit, d), d, "--mask", str(zero_bytes(d / "mask.png"))), "mask.png"
-
-
-def _register_config_cases(command: str, argv: Callable[[Kit, Path], list[str]], key: str, number: str) -> None:
-    """Config cases: unknown key, wrong type, malformed YAML, a missing/unreadable --config.
-    `key` is a real integer key of the command's config, `number` a float key."""
-    configs = {
-        "unknown key": (["--set", "no_such_key=1"], "no_such_key"),
-        "unknown nested key": (["--set", f"{key}.deeper=1"], key),
-        "wrong type (text for an integer)": (["--set", f"{key}=many"], key),
-        "wrong type (list for a number)": (["--set", f"{number}=[1,2]"], number),
-        "override without =": (["--set", key], key),
-        "unparsable value": (["--set", f"{number}=[1,"], number),
-    }
-    for name, (extra, token) in configs.items():
-        @case(command, f"config {name}")
-        def _(kit, d, extra=extra, token=token):
-            return [*argv(kit, d), *extra], token
-
-    files = {
-        "malformed YAML": "iterations: [1, 2\n  bad: : :\n",
-        "YAML list, not a mapping": "- 1\n- 2\n",
-        "unknown key in file": "no_such_key: 3\n",
-        "python object tag": "iterations: !!python/object/apply:os.system ['echo hi']\n",
-        "binary garbage": "\x00\x01\x02\xff",
-    }
-    for name, text in files.items():
-        @case(command, f"--config {name}")
-        def _(kit, d, text=text):
-            path = d / "my config.yaml"
-            path.write_text(text, errors="surrogateescape") if "\x00" not in text else path.write_bytes(
-                text.encode("latin-1"))
-            return [*argv(kit, d), "--config", str(path)], "my config.yaml"
-
-    @case(command, "--config missing")
-    def _(kit, d):
-        return [*argv(kit, d), "--config", str(d / "none.yaml")], "none.yaml"
 
 
 _register_config_cases("intrinsic", lambda kit, d: [str(_photo(kit, d)), "--out", str(d / "out")],
@@ -1556,7 +1607,7 @@ FAULTS = [
           lambda kit, out: [str(kit.sequence), "--levels", "1", "--out", str(out / "lights.jsonl")]),
     Fault("render", "disk full at the second image",
           lambda kit, out: ["--mesh", str(kit.mesh), "--cameras", str(kit.cameras), "--light", str(kit.light),
-                            "--out", str(out), "--quality", "draft"], nth=2),
+                            "--out", str(out), "--quality", "draft", "--force"], nth=2),
     Fault("intrinsic", "disk full at the third file",
           lambda kit, out: [str(kit.views_exr), "--out", str(out), "--set", "iterations=2"], nth=3),
     Fault("relight", "disk full at the first image",
