@@ -97,8 +97,11 @@ class Materials:
         for key, value in (("albedo", self.albedo), ("weights", self.weights), ("alphas", self.alphas)):
             if not np.isfinite(value).all() or (value < 0).any():
                 raise UserError(f"{name}: {key} must be finite and ≥ 0")
-        if (self.alphas <= 0).any() or (self.alphas > 1).any():
-            raise UserError(f"{name}: basis α must lie in (0, 1], got {self.alphas.tolist()}")
+        from relight.brdf.microfacet import ALPHA_RANGE  # what the renderer takes (a run is rendered)
+
+        low, high = ALPHA_RANGE
+        if (self.alphas < low).any() or (self.alphas > high).any():
+            raise UserError(f"{name}: basis α must lie in [{low:g}, {high:g}], got {self.alphas.tolist()}")
 
 
 def save_materials(path: str | Path, materials: Materials) -> None:

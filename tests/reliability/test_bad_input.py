@@ -119,4 +119,7 @@ def test_names_with_spaces_and_non_ascii_work(kit, tmp_path):
     assert main(["fit-light", str(sky), "--levels", "1", "--out", str(here / "sortie é" / "lumière.json")]) == 0
     assert main(["render", "--mesh", str(mesh), "--cameras", str(cameras), "--light", str(here / "sortie é" / "lumière.json"),
                  "--out", str(here / "rendus ñ"), "--quality", "draft"]) == 0
-    assert sorted(p.name for p in (here / "rendus ñ").iterdir()) == ["v00.exr", "v01.exr"]
+    assert sorted(p.name for p in (here / "rendus ñ").iterdir()) == ["config.yaml", "v00.exr", "v01.exr"]
+    # the saved config names them too, and replays
+    assert main(["render", "--config", str(here / "rendus ñ" / "config.yaml"), "--out", str(here / "encore ø")]) == 0
+    assert (here / "encore ø" / "v01.exr").read_bytes() == (here / "rendus ñ" / "v01.exr").read_bytes()
