@@ -29,7 +29,7 @@ def _cameras(n: int, size: int, elevation: float, prefix: str):
     return synthetic.orbit_cameras(n, size, elevation, prefix)
 
 
-def make_inputs(root: Path) -> dict[str, Path]:
+def make_inputs(root: Path) -> None:
     import numpy as np
     import torch
 
@@ -58,7 +58,6 @@ def make_inputs(root: Path) -> dict[str, Path]:
     shots = synthetic.render_views(small, truth, fit.fit(torch.from_numpy(sky), levels=3), capture_cameras, "default")
     synthetic.write_capture(root / "capture", small, capture_cameras, shots)
     envmap.write(root / "photo.exr", np.asarray(shots[0][0], np.float32))
-    return {"root": root}
 
 
 def commands(root: Path) -> dict[str, tuple[list[str], str]]:
@@ -82,7 +81,9 @@ def commands(root: Path) -> dict[str, tuple[list[str], str]]:
 
 
 def measure(argv: list[str], env: dict) -> tuple[int, float, float, str]:
-    """(exit status, peak RSS in GiB, wall s, last stderr line) of `relight ARGV` in a child."""
+    """(exit status, peak RSS in GiB, wall s, last stderr line) of `relight ARGV` in a child.
+    The child's high-water mark counts its pages from before the exec too, so this process
+    stays small (no torch: the inputs are made in a child of their own)."""
     start = time.perf_counter()
     proc = subprocess.Popen([sys.executable, "-m", "relight.cli", *argv], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, env=env, text=True)
@@ -97,7 +98,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", default="", help="comma-separated commands (default: all)")
     parser.add_argument("--out", default="experiments/results")
+    parser.add_argument("--make-inputs", metavar="DIR", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.make_inputs:
+        make_inputs(Path(args.make_inputs))
+        return
     from relight import memory
 
     env = {**os.environ, "RELIGHT_THREADS": "1"}
@@ -105,7 +110,7 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        make_inputs(root)
+        subprocess.run([sys.executable, __file__, "--make-inputs", str(root)], check=True, env=env)
         for name, (argv, size) in commands(root).items():
             if args.only and name not in args.only.split(","):
                 continue

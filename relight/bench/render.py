@@ -284,7 +284,8 @@ def end_to_end(args: argparse.Namespace) -> dict:
     from relight.geometry.cameras import Camera, write_colmap
     from relight.geometry.mesh import load_mesh
     from relight.lighting import envmap, fit
-    from relight.render import cli as render_cli
+    from relight.render import job as render_job
+    from relight.render.lights import FIT_LEVELS
     from relight.render import scene as sc
 
     torch.set_num_threads(args.threads)
@@ -310,7 +311,7 @@ def end_to_end(args: argparse.Namespace) -> dict:
         further, fit_s = [], []
         for name in [m for m in args.e2e_further.split(",") if m]:
             t = time.perf_counter()
-            light = fit.fit(torch.from_numpy(envmap.read(data / "hdri" / f"{name}.hdr")), levels=render_cli.FIT_LEVELS)
+            light = fit.fit(torch.from_numpy(envmap.read(data / "hdri" / f"{name}.hdr")), levels=FIT_LEVELS)
             fit_s.append(time.perf_counter() - t)
             fit.save(tmp / f"{name}.json", light)
             further.append(str(tmp / f"{name}.json"))
@@ -318,11 +319,11 @@ def end_to_end(args: argparse.Namespace) -> dict:
             m = MATERIALS[material]
 
             def call(lights, out, m=m):
-                cfg = render_cli.RenderConfig(mesh=mesh_path, light=[Path(p) for p in lights], cameras=tmp / "sparse",
+                cfg = render_job.RenderConfig(mesh=mesh_path, light=[Path(p) for p in lights], cameras=tmp / "sparse",
                                               albedo=tuple(m["albedo"]), specular=m["specular"], alpha=m["alpha"],
                                               device="cpu")
                 t = time.perf_counter()
-                result = render_cli.render(cfg, out)
+                result = render_job.render(cfg, out)
                 return result, time.perf_counter() - t
 
             first, first_s = call([str(map_path)], tmp / material / "first")
@@ -377,7 +378,7 @@ def end_to_end(args: argparse.Namespace) -> dict:
         f"Machine: {mach['cpu']}, {mach['cores']} cores, torch threads {args.threads} (Embree and Mitsuba use their "
         f"own thread pools), GPU: {mach['gpu'] or 'none'}; load average {load_start[0]:.1f} at the start, "
         f"{load_end[0]:.1f} at the end (other jobs share the cores: every time is wall clock under that load). "
-        f"Mesh {args.e2e_mesh}, map {args.e2e_map} (fitted by `relight render` on load, {render_cli.FIT_LEVELS} levels), "
+        f"Mesh {args.e2e_mesh}, map {args.e2e_map} (fitted by `relight render` on load, {FIT_LEVELS} levels), "
         f"one {args.size}² view; `relight render` defaults (visibility auto, quality default). Errors: relative RMSE "
         f"against Mitsuba at {args.e2e_ref_spp} spp over the hit pixels eroded by 1. Further lights: "
         f"{', '.join(m for m in args.e2e_further.split(',') if m)} as light.json (fit per map "

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -151,7 +152,7 @@ def test_scene_given_on_the_command_line_clears_the_files_mesh(tmp_path):
     config.save(render_cli.RenderConfig(mesh=tmp_path / "m.obj", light=[tmp_path / "l.json"]), tmp_path / "c.yaml")
     args = parser.parse_args(["--config", str(tmp_path / "c.yaml"), "--scene", "s", "--out", "o"])
     cfg = render_cli.config_from_args(args)
-    assert cfg.scene == render_cli.Path("s") and cfg.mesh is None and cfg.light == [tmp_path / "l.json"]
+    assert cfg.scene == Path("s") and cfg.mesh is None and cfg.light == [tmp_path / "l.json"]
 
 
 @pytest.mark.parametrize(
