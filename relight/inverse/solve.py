@@ -13,7 +13,9 @@ Objective (what both solvers minimise; `objective` returns each term):
 
 `ω_p = 1/(lum(I_p) + ε)²`, normalised so that Σ ω‖I‖²/P = 1: the residual is measured relative
 to the pixel's brightness (close to a log-space loss, but quadratic), so a sun's highlight does
-not outweigh the rest of the object. ḡ_k is the median over texels of their data Gram's
+not outweigh the rest of the object. Every solver also takes per-channel weights `ω [P, 3]`
+(the data term then Σ_p Σ_c ω_pc r_pc² / P): per-view white-balance gains g enter as
+observations I/g with weights ω g² (`train`, `data.exposure: rgb`). ḡ_k is the median over texels of their data Gram's
 diagonal and d̄ the light step's mean Gram diagonal, so every ρ is relative to the data: ρ = 1
 weighs a prior like one typical texel's (or lobe's) data. Groups are 3-D cells that follow the
 surface (`texel_groups`), so atlas seams and chart borders do not matter.
@@ -46,6 +48,7 @@ from torch import Tensor
 from relight.inverse.transfer import PackedTransfer
 from relight.lighting.fit import LUMINANCE
 
+PixelWeight = Float[Tensor, "P"] | Float[Tensor, "P 3"]  # ω per pixel, or per pixel and channel
 
 
 def pixel_weights(rgb: Float[Tensor, "P 3"], eps_fraction: float = 0.05) -> Float[Tensor, "P"]:
@@ -61,6 +64,12 @@ def pixel_weights(rgb: Float[Tensor, "P 3"], eps_fraction: float = 0.05) -> Floa
 
 
 # --- the light given the materials ---------------------------------------------------------------
+
+
+def channel_weight(weight: PixelWeight, c: int) -> Float[Tensor, "P"]:
+    """Channel c's pixel weights: `weight` itself when it is shared by the channels ([P]),
+    else its column c ([P, 3])."""
+    return weight if weight.ndim == 1 else weight[:, c]
 
 
 def _light_rows(d: Float[Tensor, "N n"], spec: list[Tensor], albedo: Float[Tensor, "N 3"],
@@ -84,7 +93,7 @@ def _light_priors(n: int, ridge: float, chroma: float) -> Float[Tensor, "3n 3n"]
 def light_step(
     transfer: PackedTransfer,
     rgb: Float[Tensor, "P 3"],
-    weight: Float[Tensor, "P"],
+    weight: PixelWeight,
     texel: Int[Tensor, "P"],
     albedo: Float[Tensor, "T 3"],
     weights: Float[Tensor, "T M"],
@@ -111,9 +120,9 @@ def light_step(
     d = transfer.diffuse.rows(index)[:, cols]  # [N, n]
     spec = [m.rows(index)[:, cols] for m in transfer.specular]
     t = texel[index]
-    root = weight[index].sqrt()[:, None]
     grams, rhss = [], []
     for c in range(3):
+        root = channel_weight(weight, c)[index].sqrt()[:, None]
         A = _light_rows(d, spec, albedo[t], weights[t], c) * root
         grams.append((A.T @ A).double() / len(index))
         rhss.append((A.T @ (rgb[index, c] * root[:, 0])).double() / len(index))
@@ -163,7 +172,7 @@ SCHUR_CHUNK = 2048  # texels per chunk of the reduced step's Schur complement (b
 def light_reduced_step(
     transfer: PackedTransfer,
     rgb: Float[Tensor, "P 3"],
-    weight: Float[Tensor, "P"],
+    weight: PixelWeight,
     texel: Int[Tensor, "P"],
     texels: int,
     albedo: Float[Tensor, "T 3"],
@@ -237,7 +246,7 @@ def light_reduced_step(
     weighted = []
     for c in range(3):
         R = _light_rows(d, spec, a[t], w[t], c)  # [N, n]
-        Rw = R * om[:, None]
+        Rw = R * channel_weight(om, c)[:, None]
         G[c * n : (c + 1) * n, c * n : (c + 1) * n] = R.T @ Rw
         g_mu[c * n : (c + 1) * n] = Rw.T @ r[:, c]
         weighted.append(Rw)
@@ -287,12 +296,13 @@ def texel_normal_equations(
     d: Float[Tensor, "P 3"],
     s: Float[Tensor, "M P 3"],
     rgb: Float[Tensor, "P 3"],
-    weight: Float[Tensor, "P"],
+    weight: PixelWeight,
     texel: Int[Tensor, "P"],
     texels: int,
 ) -> tuple[Float[Tensor, "T K K"], Float[Tensor, "T K"]]:
     """Per-texel Gram G_t and right-hand side b_t of the data term in x = [a (3), w (M)],
-    divided by P. The albedo block is diagonal (channels are independent)."""
+    divided by P; `weight` [P] or per channel [P, 3]. The albedo block is diagonal (channels
+    are independent)."""
     P = d.shape[0]
     M = s.shape[0]
     K = 3 + M
@@ -301,10 +311,15 @@ def texel_normal_equations(
     rows[:, [0, 1, 2], [0, 1, 2]] = d
     if M:
         rows[:, :, 3:] = s.permute(1, 2, 0)
-    w = (weight / P)[:, None, None]
     gram = torch.zeros(texels, K, K, dtype=d.dtype)
-    gram.index_add_(0, texel, (rows.transpose(1, 2) @ rows) * w)
     rhs = torch.zeros(texels, K, dtype=d.dtype)
+    if weight.ndim == 2:  # per channel: Σ_c w_c rows_cᵀ rows_c
+        w = (weight / P).to(d.dtype)[:, :, None]
+        gram.index_add_(0, texel, rows.transpose(1, 2) @ (rows * w))
+        rhs.index_add_(0, texel, (rows.transpose(1, 2) @ (rgb * w[..., 0])[:, :, None])[..., 0])
+        return gram, rhs
+    w = (weight / P)[:, None, None]
+    gram.index_add_(0, texel, (rows.transpose(1, 2) @ rows) * w)
     rhs.index_add_(0, texel, (rows.transpose(1, 2) @ rgb[:, :, None])[..., 0] * w[..., 0])
     return gram, rhs
 
@@ -395,7 +410,7 @@ def material_step(
     transfer: PackedTransfer,
     mu: Float[Tensor, "J 3"],
     rgb: Float[Tensor, "P 3"],
-    weight: Float[Tensor, "P"],
+    weight: PixelWeight,
     texel: Int[Tensor, "P"],
     texels: int,
     groups: list[Int[Tensor, "T"]],
@@ -476,8 +491,12 @@ def objective(
     """Each term of E (module notes) and their sum `loss` for the model's prediction `pred
     [P, 3]` (`PackedTransfer.radiance(mu, albedo[texel], weights[texel])`, which the caller
     keeps); differentiable in μ, albedo, w. The material prior is
-    Σ_t Σ_k ρ_k ḡ_k (x_tk − mean of x_k over t's finest group)²."""
-    data = (weight * (pred - rgb).square().sum(-1)).mean()
+    Σ_t Σ_k ρ_k ḡ_k (x_tk − mean of x_k over t's finest group)². `weight` [P] or per channel
+    [P, 3]."""
+    if weight.ndim == 2:
+        data = (weight * (pred - rgb).square()).sum(-1).mean()
+    else:
+        data = (weight * (pred - rgb).square().sum(-1)).mean()
     # the priors in float64: weights up to 1e6 on squared radiances overflow float32
     x = torch.cat([albedo, weights], 1).double()
     spread = (x - group_means(x, groups)).square()
