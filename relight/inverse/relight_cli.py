@@ -5,7 +5,9 @@ RUN is a run directory (`relight train`, DESIGN.md's contract). Each `--light` i
 (.hdr/.exr/.png, fitted on the fly with `fit-light`'s defaults: 4 HEALPix levels and peaks) or
 a light.json. Writes `DIR/NAME.exr` per image of the model (linear RGBA, alpha = coverage),
 `DIR/<light stem>/NAME.exr` with several lights, and with `--aov` also `DIR/<aov>/NAME.exr`
-(linear: albedo, specular weight, effective GGX alpha, shading normal).
+(linear: albedo, specular weight, effective GGX alpha, shading normal). A run trained with
+`data.exposure` on is rendered with the neutral gain 1 (the object under the light, not a
+training camera's exposure or white balance; the recovered gains are in RUN/run.json).
 
 Example: relight relight runs/obj --light ../shared/data/hdri/noon_grass_1k.hdr --cameras sparse/ --out relit/
 """

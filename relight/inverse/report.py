@@ -1,7 +1,8 @@
 """`report.md` of a training run: what was done and left out, the loss and training PSNR
 against time (`metrics.png`), input | reconstruction | 4 × |error| for a few training views
 (`views.png`), the recovered light as a lat-long map and the albedo atlas (`light.png`,
-`materials/albedo.png`)."""
+`materials/albedo.png`); with `data.exposure` on, the recovered per-view gains (the
+reconstruction shown is the gains × the render)."""
 
 from __future__ import annotations
 
@@ -36,6 +37,25 @@ def white_point(image: np.ndarray, mask: np.ndarray | None = None) -> float:
     return float(np.percentile(lum, 99.5)) if len(lum) else 1.0
 
 
+def _exposure_lines(exposure: dict | None) -> list[str]:
+    """The recovered per-view gains as a table (nothing when `data.exposure` is off)."""
+    if not exposure:
+        return []
+    rgb = exposure["mode"] == "rgb"
+    lines = ["", f"Exposure gains per view (`data.exposure: {exposure['mode']}`; reference: {exposure['reference']}; "
+             f"clamped to 1/{exposure['limit']:g}..{exposure['limit']:g}, views at the clamp left out"
+             + (f": {', '.join(exposure['left_out'])}" if exposure["left_out"] else "") + "):", "",
+             "| view | " + ("gain R | gain G | gain B |" if rgb else "gain |"),
+             "|---|" + ("---|---|---|" if rgb else "---|")]
+    for name, g in exposure["gains"].items():
+        if g is None:
+            cells = ["no pixels"] * (3 if rgb else 1)
+        else:
+            cells = [f"{x:.4f}" for x in (g if rgb else [g])]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def write(run: Path, summary: dict, views, obs, transfer, state, config, max_views: int = 3) -> None:
     from relight.report import plot_panels
     from relight.lighting import envmap
@@ -51,7 +71,10 @@ def write(run: Path, summary: dict, views, obs, transfer, state, config, max_vie
         plot_panels(run / "metrics.png", [("time (s)", "loss E", series_loss),
                                           ("time (s)", "training PSNR (dB)", series_psnr)])
     with torch.no_grad():
-        pred = transfer.radiance(state.mu, state.albedo[obs.texel], state.weights[obs.texel]).numpy()
+        pred = transfer.radiance(state.mu, state.albedo[obs.texel], state.weights[obs.texel])
+        if state.gain is not None:
+            pred = pred * state.gain[obs.view]
+        pred = pred.numpy()
     rows = []
     offsets = np.cumsum([0] + obs.counts)
     for v, view in enumerate(views[:max_views]):
@@ -84,6 +107,7 @@ def write(run: Path, summary: dict, views, obs, transfer, state, config, max_vie
         f"specular non-zeros, {summary['transfer'].get('bytes', 0) / 2**20:.1f} MiB, "
         f"precompute {summary['transfer'].get('precompute_s', 0):.1f} s",
         *[f"- {note}" for note in summary["notes"]],
+        *_exposure_lines(summary.get("exposure")),
         "", "Loss and training PSNR against time (alternation, then joint refinement):", "",
         "![metrics](metrics.png)", "",
         "Training views: input | reconstruction | 4 × |error| (tone-mapped at the input's 99.5th percentile):", "",

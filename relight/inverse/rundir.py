@@ -4,7 +4,9 @@
     RUN/config.yaml                 the resolved training config (absent for runs made from
                                     known materials)
     RUN/run.json                    kind ("trained" | "known"), texture resolution, the basis
-                                    α, lobe counts, summary numbers
+                                    α, lobe counts, summary numbers; with train's
+                                    `data.exposure` on, `exposure`: the per-view gains by
+                                    view name (relight.inverse.exposure.describe)
     RUN/scene/                      the scene it was trained on, a `relight.geometry.scene`
                                     folder: mesh.ply (UV atlas), sparse/ (training cameras),
                                     scene.json

@@ -16,7 +16,10 @@ Stages, each reported on stderr and in `report.md`:
 5. Rounds of the alternation (`solve.light_step` / `solve.material_step`), each from round 1
    on followed by a reduced Gauss–Newton step of the light (`solve.light_reduced_step`,
    `light.solver`), then the joint refinement (Adam on μ in log space, projected Adam on the
-   materials) of the same objective (`solve.objective`).
+   materials) of the same objective (`solve.objective`). With `data.exposure` on, each round
+   ends with the per-view gains in closed form (`exposure.view_gains`; the light absorbs
+   their common factor) and every solver sees the observations I/g with weights ω g²
+   (`exposure.effective`); the refinement holds the gains fixed.
 6. Outputs: unobserved texels filled from the nearest observed one in 3-D, `rundir.write_run`,
    `metrics.jsonl`, `report.md` with plots.
 
@@ -63,6 +66,10 @@ class DataConfig:
     texture_resolution: int = 256  # atlas for meshes that have none (a given atlas keeps its own)
     erode: int = 1  # mask erosion in pixels (silhouette pixels mix object and background)
     max_views: int = 0  # 0: all views
+    # per-view unknowns for the camera's auto-exposure / white balance (relight.inverse.exposure):
+    # "gain": one positive scale per view, "rgb": one per view and channel; the prediction of
+    # view v is g_v ⊙ render(light, materials), the views' geometric mean is the reference 1
+    exposure: Literal["off", "gain", "rgb"] = "off"
 
 
 @dataclass
@@ -476,6 +483,9 @@ class State:
     adam: dict[str, Tensor] = field(default_factory=dict)
     elapsed: float = 0.0
     damping: float = 1e-3  # the reduced light step's Levenberg–Marquardt damping (Trainer.reduced_step)
+    gain: Tensor | None = None  # [V, 3] per-view exposure gains (data.exposure; None: off)
+    outside: Tensor | None = None  # [V, 3] bool: left out at the gains' clamp (exposure.view_gains)
+    gain_damping: float = 1e-3  # the reduced gain step's Levenberg–Marquardt damping (Trainer.update_gains)
 
 
 def _psnr(pred: Tensor, rgb: Tensor) -> float:
@@ -502,6 +512,11 @@ class Trainer:
         self.rho = torch.tensor([m.prior_albedo] * 3 + [m.prior_weights] * len(m.alphas))
         self.upper = torch.tensor([m.albedo_max] * 3 + [m.weight_max] * len(m.alphas))
         self.weight = solve.pixel_weights(obs.rgb)
+        # what the solvers fit: the observations and weights, divided by / times the squared
+        # exposure gains when data.exposure is on (set_gains)
+        self.exposure = config.data.exposure
+        self.rgb, self.w = obs.rgb, self.weight
+        self.views = len(obs.counts)
         self.ridge_level = 1.0
         self.metrics_path = run / "metrics.jsonl"
         self.light_fixed = bool(config.light.fixed)
@@ -511,12 +526,72 @@ class Trainer:
         c = self.config
         with torch.no_grad():
             pred = self.transfer.radiance(s.mu, s.albedo[self.obs.texel], s.weights[self.obs.texel])
-            t = solve.objective(pred, s.mu, s.albedo, s.weights, self.obs.rgb, self.weight, self.groups[-1],
+            t = solve.objective(pred, s.mu, s.albedo, s.weights, self.rgb, self.w, self.groups[-1],
                                 self.rho * s.gbar, self.mu0, c.light.ridge, c.light.chroma, self.ridge_level)
         out = {k: float(v) for k, v in t.items()}
         if psnr:
+            if s.gain is not None:
+                pred = pred * s.gain[self.obs.view]  # the images as the cameras exposed them
             out["train_psnr"] = _psnr(pred, self.obs.rgb)
         return out
+
+    def set_gains(self, s: State) -> None:
+        """The solvers' observations and weights for the gains of `s` (`exposure.effective`)."""
+        from relight.inverse import exposure
+
+        if s.gain is None:
+            self.rgb, self.w = self.obs.rgb, self.weight
+            return
+        self.rgb, self.w = exposure.effective(self.obs.rgb, self.weight, self.obs.view, s.gain, s.outside,
+                                              self.exposure)
+
+    def update_gains(self, s: State) -> None:
+        """The per-view gains given the light and materials of `s` (`relight.inverse.exposure`):
+        in closed form, then a reduced Gauss–Newton step with the materials eliminated per
+        texel (kept when the materials solved again for it lower the objective; the damping
+        ×4 after each rejected try, ÷3 after an accepted one, as `reduced_step`), normalised to
+        a geometric mean of 1 with the light absorbing the common factor (a fixed light cannot:
+        the materials are solved again for the normalised gains instead)."""
+        from relight.inverse import exposure
+
+        def rescale(factor: Tensor) -> None:
+            self.set_gains(s)
+            if self.light_fixed:
+                self.materials(s)
+            else:
+                s.mu = s.mu * factor[None, :].to(s.mu.dtype)
+
+        with torch.no_grad():
+            d, sp = self.transfer.responses(s.mu)
+        pred = s.albedo[self.obs.texel] * d + sum((s.weights[self.obs.texel, m : m + 1] * sp[m]
+                                                   for m in range(sp.shape[0])), torch.zeros_like(d))
+        s.gain, factor, s.outside = exposure.view_gains(pred, self.obs.rgb, self.weight, self.obs.view,
+                                                        self.views, self.exposure)
+        rescale(factor)
+        if s.gbar is not None:
+            before = self.terms(s, psnr=False)["loss"]
+            with torch.no_grad():
+                d, sp = self.transfer.responses(s.mu)
+            for _ in range(LM_TRIES):
+                gain = exposure.gains_reduced_step(
+                    d, sp, s.albedo, s.weights, self.obs.rgb, self.weight, self.obs.view, self.obs.texel, s.gain,
+                    s.outside, self.exposure, self.rho * s.gbar, self.upper, s.gain_damping)
+                trial = State(s.step, s.mu, s.albedo, s.weights, s.gbar, s.peaks, s.adam, s.elapsed, s.damping,
+                              gain, s.outside, s.gain_damping)
+                self.set_gains(trial)
+                self.materials(trial)
+                after = self.terms(trial, psnr=False)["loss"]
+                log.debug("gain step: damping %.3g loss %.6g -> %.6g", s.gain_damping, before, after)
+                if after < before:
+                    s.gain, s.albedo, s.weights, s.gbar = trial.gain, trial.albedo, trial.weights, trial.gbar
+                    s.gain_damping = max(s.gain_damping / 3.0, 1e-6)
+                    break
+                s.gain_damping *= 4.0
+            valid = torch.tensor(self.obs.counts)[:, None].expand(self.views, 3) > 0
+            gain, factor, s.outside = exposure.normalise(s.gain.double().log(), valid, members=valid & ~s.outside,
+                                                         held=s.outside)
+            s.gain, factor = gain.float(), factor.float()
+            rescale(factor)
 
     def log(self, s: State, stage: str, start: float) -> dict:
         record = {"step": s.step, "time_s": round(s.elapsed + time.perf_counter() - start, 4), "stage": stage,
@@ -530,11 +605,13 @@ class Trainer:
         elapsed = s.elapsed + time.perf_counter() - start
         tensors = {"mu": s.mu, "albedo": s.albedo, "weights": s.weights, "gbar": s.gbar,
                    **{f"adam.{k}": v for k, v in s.adam.items()}}
+        if s.gain is not None:
+            tensors["exposure.gain"], tensors["exposure.outside"] = s.gain, s.outside.to(torch.uint8)
         if s.peaks is not None:
             tensors["peaks.xi"], tensors["peaks.lam"] = s.peaks
         _save_tensors(folder / f"step_{s.step:06d}.safetensors", tensors,
                       {"step": s.step, "stage": stage, "elapsed": elapsed, "ridge_level": self.ridge_level,
-                       "damping": s.damping})
+                       "damping": s.damping, **({"gain_damping": s.gain_damping} if s.gain is not None else {})})
         for old in _checkpoints(self.run)[:-2]:
             old.unlink(missing_ok=True)
 
@@ -564,7 +641,7 @@ class Trainer:
         self.mu0 = torch.cat([self.mu0, torch.zeros(len(lam_p), 3)])
 
     def materials(self, s: State) -> None:
-        x, s.gbar = solve.material_step(self.transfer, s.mu, self.obs.rgb, self.weight, self.obs.texel,
+        x, s.gbar = solve.material_step(self.transfer, s.mu, self.rgb, self.w, self.obs.texel,
                                         self.texels, self.groups, self.rho, self.upper)
         s.albedo, s.weights = x[:, :3].contiguous(), x[:, 3:].contiguous()
 
@@ -577,10 +654,11 @@ class Trainer:
         before = self.terms(s, psnr=False)["loss"]
         for _ in range(LM_TRIES):
             mu = solve.light_reduced_step(
-                self.transfer, self.obs.rgb, self.weight, self.obs.texel, self.texels, s.albedo, s.weights, s.mu,
+                self.transfer, self.rgb, self.w, self.obs.texel, self.texels, s.albedo, s.weights, s.mu,
                 self.mu0, c.light.ridge, c.light.chroma, self.rho * s.gbar, self.upper, c.light.rows, generator,
                 s.damping, self.ridge_level, self.active(it))
-            trial = State(s.step, mu, s.albedo, s.weights, s.gbar, s.peaks, s.adam, s.elapsed, s.damping)
+            trial = State(s.step, mu, s.albedo, s.weights, s.gbar, s.peaks, s.adam, s.elapsed, s.damping,
+                          s.gain, s.outside, s.gain_damping)
             self.materials(trial)
             after = self.terms(trial, psnr=False)["loss"]
             log.debug("reduced step: damping %.3g loss %.6g -> %.6g", s.damping, before, after)
@@ -601,7 +679,7 @@ class Trainer:
                 self.materials(s)
             else:
                 mu, level = solve.light_step(
-                    self.transfer, self.obs.rgb, self.weight, self.obs.texel, s.albedo, s.weights, self.mu0,
+                    self.transfer, self.rgb, self.w, self.obs.texel, s.albedo, s.weights, self.mu0,
                     c.light.ridge, c.light.chroma, c.light.rows, generator, s.mu, c.light.nnls_iterations,
                     self.active(it))
                 s.mu = mu
@@ -610,6 +688,8 @@ class Trainer:
                 self.materials(s)
                 if c.light.solver == "reduced" and it > 0:
                     self.reduced_step(s, it, generator)
+            if self.exposure != "off":
+                self.update_gains(s)
             s.step = it + 1
             record = self.log(s, "alternation", start)
             progress(s.step, record)
@@ -618,7 +698,8 @@ class Trainer:
         return s
 
     def refine(self, s: State, start: float, progress) -> State:
-        """Joint Adam on log μ (relative steps) and projected Adam on albedo and weights."""
+        """Joint Adam on log μ (relative steps) and projected Adam on albedo and weights (the
+        exposure gains, if any, held at the alternation's)."""
         c = self.config
         total = c.iterations + c.refine.steps
         # the log-space parametrisation is fixed when refinement starts (and kept for --resume)
@@ -637,7 +718,7 @@ class Trainer:
             mu = scale * leaves["log_mu"].exp()
             texel = self.obs.texel
             pred = self.transfer.radiance(mu, leaves["albedo"][texel], leaves["weights"][texel])
-            terms = solve.objective(pred, mu, leaves["albedo"], leaves["weights"], self.obs.rgb, self.weight,
+            terms = solve.objective(pred, mu, leaves["albedo"], leaves["weights"], self.rgb, self.w,
                                     self.groups[-1], self.rho * s.gbar, self.mu0, c.light.ridge, c.light.chroma,
                                     self.ridge_level)
             terms["loss"].backward()
@@ -833,6 +914,13 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
         if "peaks.xi" in tensors:
             state.peaks = (tensors["peaks.xi"], tensors["peaks.lam"])
             trainer.extend(*state.peaks)
+        if config.data.exposure != "off" and "exposure.gain" in tensors:
+            state.gain, state.outside = tensors["exposure.gain"], tensors["exposure.outside"].bool()
+            if state.gain.shape != (len(views), 3):
+                raise UserError(f"{checkpoints[-1]}: checkpoint's exposure gains do not match this capture")
+            trainer.set_gains(state)
+        elif config.data.exposure != "off":
+            notes.append("exposure: the checkpoint holds no gains; they start at 1")
         if state.albedo.shape != (T, 3) or state.mu.shape != trainer.mu0.shape:
             raise UserError(f"{checkpoints[-1]}: checkpoint does not match this capture and config")
         lines = trainer.metrics_path.read_text().splitlines() if trainer.metrics_path.is_file() else []
@@ -841,6 +929,7 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
         notes.append(f"resumed from step {state.step}")
         trainer.ridge_level = float(meta.get("ridge_level", 1.0))
         state.damping = float(meta.get("damping", state.damping))
+        state.gain_damping = float(meta.get("gain_damping", state.gain_damping))
     else:
         trainer.metrics_path.unlink(missing_ok=True)
     total = config.iterations + config.refine.steps
@@ -895,8 +984,19 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
         "pixels": len(obs.rgb), "texels": T, "observed_texels": int(observed.sum()), "lobes": len(lam),
         "light_lobes_nonzero": int(keep.sum()), "transfer": transfer.report, "notes": notes,
     }
+    if config.data.exposure != "off":
+        from relight.inverse import exposure
+
+        gain = state.gain if state.gain is not None else torch.ones(len(views), 3)
+        outside = state.outside if state.outside is not None else torch.zeros(len(views), 3, dtype=torch.bool)
+        summary["exposure"] = exposure.describe(gain, outside, [v.camera.name for v in views], obs.counts,
+                                                config.data.exposure)
+        if summary["exposure"]["left_out"]:
+            notes.append(f"exposure: left out at the gain clamp (1/{exposure.GAIN_LIMIT:g}..{exposure.GAIN_LIMIT:g}): "
+                         + ", ".join(summary["exposure"]["left_out"]))
     write_run(run, mesh, [v.camera for v in views], light, materials, kind="trained",
               info={**{k: summary[k] for k in ("steps", "loss", "train_psnr", "time_s", "notes")},
+                    **({"exposure": summary["exposure"]} if "exposure" in summary else {}),
                     "visibility": "off" if V is None else ("shared" if config.visibility == "auto" else config.visibility)})
     from relight.inverse import report
 
