@@ -101,10 +101,19 @@ def write_folder(out: str | os.PathLike, files: dict[str, object]) -> list[str]:
     staging = Path(tempfile.mkdtemp(dir=out, prefix=".staging-"))
     try:
         for name, content in files.items():
-            if isinstance(content, str):
-                (staging / name).write_text(content)
-            else:
-                envmap.write(staging / name, content)
+            try:
+                if isinstance(content, str):
+                    (staging / name).write_text(content)
+                else:
+                    envmap.write(staging / name, content)
+            except UserError as error:  # name the output the user asked for, not the staging copy
+                raise UserError(str(error).replace(str(staging / name), str(out / name))) from None
+            except OSError as error:
+                from relight.files import WRITE_ERRNOS
+
+                if error.errno not in WRITE_ERRNOS:
+                    raise
+                raise UserError(f"{out / name}: cannot write ({error.strerror or error})") from None
         for name in files:
             os.replace(staging / name, out / name)
     finally:

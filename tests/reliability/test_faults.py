@@ -19,6 +19,7 @@ def test_disk_full_gives_the_clear_error_and_keeps_the_previous_outputs(kit, fau
     outcome = rel.run_fault(fault, kit, kit.root)
     assert outcome.injected, "the fault was never reached"
     assert outcome.survived, outcome
+    assert ".staging-" not in outcome.lines[-1], "the message names a staging copy, not the output"
 
 
 def test_disk_full_really_fires(kit, tmp_path):
