@@ -5,7 +5,8 @@ the thesis's inverse-problem size. Writes experiments/results/memory.{md,json}.
 The inputs are made here: the demo pebble with a 256² atlas, the procedural sky fitted on 4
 HEALPix levels (1020 lobes), known procedural materials written as a run, two 256² views; a
 10-view 128² capture of the same pebble for `train` (default config but 5 iterations, as the
-demo); an orbit clip for `reconstruct` (the synthetic capture of `bench reconstruct`).
+demo); for `reconstruct`, 24 handheld photos of 480×360 of an object on a textured floor
+before a textured backdrop (`relight.geometry.synthetic`, as `bench reconstruct`).
 
 Usage: python experiments/peak_rss.py [--only train,relight] [--out experiments/results]
 """
@@ -59,6 +60,12 @@ def make_inputs(root: Path) -> None:
     synthetic.write_capture(root / "capture", small, capture_cameras, shots)
     envmap.write(root / "photo.exr", np.asarray(shots[0][0], np.float32))
 
+    from relight.geometry import synthetic as scenes
+
+    obj, background = scenes.object_on_floor()
+    handheld = scenes.handheld(24, width=480, height=360, focal=1.25 * 360)
+    scenes.write_cluttered_capture(root / "photos", obj, background, handheld, step=5, samples=2)
+
 
 def commands(root: Path) -> dict[str, tuple[list[str], str]]:
     r = str(root)
@@ -75,8 +82,8 @@ def commands(root: Path) -> dict[str, tuple[list[str], str]]:
         "intrinsic": (["intrinsic", f"{r}/photo.exr", "--out", f"{r}/out/intrinsic"], "one 128² view"),
         "train": (["train", f"{r}/capture", "--out", f"{r}/out/train", "--set", "iterations=5"],
                   "10 views of 128², default config, 5 iterations"),
-        "reconstruct": (["reconstruct", f"{r}/capture", "--out", f"{r}/out/scene"],
-                        "the 10-view 128² capture (its mesh given)"),
+        "reconstruct": (["reconstruct", f"{r}/photos", "--out", f"{r}/out/scene"],
+                        "24 photos of 480×360, no masks, no mesh: SfM, auto masks, hull, atlas"),
     }
 
 
