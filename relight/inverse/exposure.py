@@ -111,9 +111,6 @@ def view_gains(
     return gain.float(), factor.float(), outside
 
 
-SCHUR_CHUNK = 2048  # texels per chunk of the coupling (bounds the reduced step's memory)
-
-
 def gains_reduced_step(
     d: Float[Tensor, "P 3"],
     s: Float[Tensor, "M P 3"],
@@ -180,6 +177,8 @@ def gains_reduced_step(
     S = torch.diag(G)
     # the coupling C_t [K, n]: Σ over the texel's pixels of (ω g ∂m/∂x)ᵀ (∂m/∂g) / P
     couple = jac * g  # [P, 3]
+    from relight.inverse.solve import SCHUR_CHUNK  # the light's reduced step's chunk: one knob
+
     for t0 in range(0, T, SCHUR_CHUNK):
         t1 = min(T, t0 + SCHUR_CHUNK)
         sel = torch.nonzero((texel >= t0) & (texel < t1)).flatten()
