@@ -101,12 +101,14 @@ def export_estimate(pixels: int, largest_view: int, lobes: int, alphas: int) -> 
     """The large tensors of `relight export` (`relight.export.transfer.view_transfer` of every
     camera, kept for the graph): D [N, J] and S [M, N, J] per view, the renderer's transfers of
     the reference relight and the packed [3, N, J] (`pixels`: covered pixels over all views),
-    and the float64 packing of the largest view."""
+    and the float64 packing and the precompute's working set of the largest view."""
     return Estimate("export", [
         Part("transfers", pixels * lobes * (5 + 2 * alphas) * FLOAT32,
              "covered pixels of all views × lobes × (5 + 2α) × 4 B", "--levels (or give fewer or smaller --cameras)"),
         Part("packing", largest_view * lobes * 8 * (4 + alphas), "covered pixels of a view × lobes × (4 + α) × 8 B",
              "--levels (or give smaller --cameras)"),
+        Part("precompute", largest_view * lobes * FLOAT32 * PRECOMPUTE_TEMPORARIES,
+             "covered pixels of a view × lobes × 24 B", "--levels (or give smaller --cameras)"),
     ])
 
 
