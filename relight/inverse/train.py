@@ -36,7 +36,7 @@ import logging
 import math
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -576,8 +576,7 @@ class Trainer:
                 gain = exposure.gains_reduced_step(
                     d, sp, s.albedo, s.weights, self.obs.rgb, self.weight, self.obs.view, self.obs.texel, s.gain,
                     s.outside, self.exposure, self.rho * s.gbar, self.upper, s.gain_damping)
-                trial = State(s.step, s.mu, s.albedo, s.weights, s.gbar, s.peaks, s.adam, s.elapsed, s.damping,
-                              gain, s.outside, s.gain_damping)
+                trial = replace(s, gain=gain)
                 self.set_gains(trial)
                 self.materials(trial)
                 after = self.terms(trial, psnr=False)["loss"]
@@ -657,8 +656,7 @@ class Trainer:
                 self.transfer, self.rgb, self.w, self.obs.texel, self.texels, s.albedo, s.weights, s.mu,
                 self.mu0, c.light.ridge, c.light.chroma, self.rho * s.gbar, self.upper, c.light.rows, generator,
                 s.damping, self.ridge_level, self.active(it))
-            trial = State(s.step, mu, s.albedo, s.weights, s.gbar, s.peaks, s.adam, s.elapsed, s.damping,
-                          s.gain, s.outside, s.gain_damping)
+            trial = replace(s, mu=mu)
             self.materials(trial)
             after = self.terms(trial, psnr=False)["loss"]
             log.debug("reduced step: damping %.3g loss %.6g -> %.6g", s.damping, before, after)
