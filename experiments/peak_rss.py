@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -101,17 +100,45 @@ def measure(argv: list[str], env: dict) -> tuple[int, float, float, str]:
     return os.waitstatus_to_exitcode(status), usage.ru_maxrss / 2**20, wall, last
 
 
+def write(result: dict, out: Path) -> None:
+    """memory.{json,md} in `out` from the measured rows, with the thesis-size estimate and the
+    machine header (taken now: torch is imported only after the children are done)."""
+    from relight import memory
+    from relight.report import machine_line, write_results
+
+    thesis = memory.train_estimate(texels=900_000, lobes=1020, views=5, pixels_per_view=960 * 540, alphas=3,
+                                   coverage=1 / 3)
+    result = {**result, "thesis_estimate_gib": round(thesis.total / 2**30, 1),
+              "thesis_parts_gib": {p.name: round(p.bytes / 2**30, 2) for p in thesis.parts},
+              "available_gib": round(memory.available_bytes() / 2**30, 1)}
+    result["header"] = machine_line(load=result["load_after"], load_start=result["load_before"], threads=1)
+    lines = ["# Peak memory of each command (experiments/peak_rss.py)", "",
+             f"{result['header']}. One process per command (its high-water RSS from `wait4`).", "",
+             "| command | size | peak RSS | wall | exit |", "|---|---|---:|---:|---:|"]
+    lines += [f"| `{r['command']}` | {r['size']} | {r['peak_rss_gib']:.2f} GiB | {r['wall_s']:.0f} s | {r['status']} |"
+              for r in result["rows"]]
+    parts = ", ".join(f"{k} {v} GiB" for k, v in result["thesis_parts_gib"].items())
+    lines += ["", f"Thesis size (5 × 960 × 540 views, a third of each on the object, 900k texels, 1020 lobes, 3 basis "
+              f"α): `relight.memory.train_estimate` gives {result['thesis_estimate_gib']} GiB ({parts}); "
+              f"{result['available_gib']} GiB was available here, so `train` stops before it allocates "
+              "(`check_fits`: 80 % of it).", ""]
+    write_results(out, "memory", result, "\n".join(lines))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", default="", help="comma-separated commands (default: all)")
     parser.add_argument("--out", default="experiments/results")
+    parser.add_argument("--rewrite", action="store_true", help="only rewrite memory.md from memory.json's rows")
     parser.add_argument("--make-inputs", metavar="DIR", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.make_inputs:
         make_inputs(Path(args.make_inputs))
         return
-    from relight import memory
-
+    if args.rewrite:
+        old = json.loads((Path(args.out) / "memory.json").read_text())
+        write({k: old[k] for k in ("rows", "load_before", "load_after")}, Path(args.out))
+        return
     env = {**os.environ, "RELIGHT_THREADS": "1"}
     load = os.getloadavg()
     rows = []
@@ -126,28 +153,7 @@ def main() -> None:
                          "wall_s": round(wall, 1), "note": "" if code == 0 else last})
             print(f"{name:12s} {size:45s} exit {code}  {rss:6.2f} GiB  {wall:7.1f} s  {rows[-1]['note']}",
                   file=sys.stderr)
-    thesis = memory.train_estimate(texels=900_000, lobes=1020, views=5, pixels_per_view=960 * 540, coverage=0.5)
-    result = {
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
-        "load_before": load, "load_after": os.getloadavg(), "rows": rows,
-        "thesis_estimate_gib": round(thesis.total / 2**30, 1),
-        "thesis_parts_gib": {p.name: round(p.bytes / 2**30, 2) for p in thesis.parts},
-        "available_gib": round(memory.available_bytes() / 2**30, 1),
-    }
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "memory.json").write_text(json.dumps(result, indent=2) + "\n")
-    lines = ["# Peak memory of each command (experiments/peak_rss.py)", "",
-             f"Machine: {result['machine']}; load {load[0]:.1f} before, {result['load_after'][0]:.1f} after; "
-             "one process per command, 1 torch thread.", "",
-             "| command | size | peak RSS | wall | exit |", "|---|---|---:|---:|---:|"]
-    lines += [f"| `{r['command']}` | {r['size']} | {r['peak_rss_gib']:.2f} GiB | {r['wall_s']:.0f} s | {r['status']} |"
-              for r in rows]
-    lines += ["", f"Thesis size (5 × 960 × 540 views, half of each on the object, 900k texels, 1020 lobes): "
-              f"`relight.memory.train_estimate` gives {result['thesis_estimate_gib']} GiB "
-              f"({', '.join(f'{k} {v} GiB' for k, v in result['thesis_parts_gib'].items())}); "
-              f"{result['available_gib']} GiB was available here.", ""]
-    (out / "memory.md").write_text("\n".join(lines))
+    write({"rows": rows, "load_before": load, "load_after": os.getloadavg()}, Path(args.out))
 
 
 if __name__ == "__main__":
