@@ -25,6 +25,7 @@ from relight.errors import UserError
 FLOAT32 = 4
 CSR_ENTRY = 2 * (FLOAT32 + 4)  # value + int32 column index, kept with its transpose (inverse.transfer)
 PRECOMPUTE_TEMPORARIES = 6  # dense [P, J] float32 arrays alive at once in shading.precompute
+LIGHT_ROW_COPIES = 3  # [rows, 3J] float64 arrays alive at once in the light steps (measured peak)
 
 
 def healpix_lobes(levels: int) -> int:
@@ -56,17 +57,20 @@ class Estimate:
 
 
 def train_estimate(texels: int, lobes: int, views: int, pixels_per_view: int, alphas: int = 3,
-                   coverage: float = 1.0, density: float = 1.0) -> Estimate:
+                   coverage: float = 1.0, density: float = 1.0, light_rows: int = 65536) -> Estimate:
     """The large tensors of `relight train` (relight.inverse): the per-texel visibility table
     [texels, lobes] float32, the packed transfer of every observed pixel (a diffuse and one
     specular matrix per basis α, [pixels, lobes]: dense float32 above a quarter of non-zeros,
     else CSR with its transpose, `relight.inverse.transfer.TransferMatrix`), the precompute's
-    dense working set for one view and the observations.
+    dense working set for one view, the observations, and the light steps' rows: `light_rows`
+    sampled pixels (`light.rows`) × lobes × 3 channels in float64, about three copies alive in
+    the reduced step (counted from the peak measured at the default size,
+    experiments/results/memory.md: this term was missing and the estimate was 8× low).
 
     `coverage`: fraction of each view's pixels on the object; `density`: fraction of
     (pixel, lobe) pairs the renderer keeps (1 = none culled, the bound)."""
     for name, value in (("texels", texels), ("lobes", lobes), ("views", views), ("pixels_per_view", pixels_per_view),
-                        ("alphas", alphas)):
+                        ("alphas", alphas), ("light_rows", light_rows)):
         if value < 0:
             raise ValueError(f"{name} must be ≥ 0, got {value}")
     observed = int(views * pixels_per_view * coverage)
@@ -80,6 +84,8 @@ def train_estimate(texels: int, lobes: int, views: int, pixels_per_view: int, al
         Part("precompute", per_view * lobes * FLOAT32 * PRECOMPUTE_TEMPORARIES, "pixels of a view × lobes × 24 B",
              "data.image_scale or light.levels"),
         Part("observations", observed * 3 * FLOAT32 * 4, "views × pixels × 48 B", "data.image_scale or data.max_views"),
+        Part("light rows", min(light_rows, observed) * lobes * 3 * 8 * LIGHT_ROW_COPIES,
+             "light.rows × lobes × 72 B", "light.rows or light.levels"),
     ])
 
 

@@ -827,7 +827,7 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
              else memory.healpix_lobes(config.light.levels) + PEAK_CANDIDATES * config.light.peaks)
     memory.check_fits(memory.train_estimate(
         texels=len(samples.texel), lobes=lobes, views=len(views), pixels_per_view=len(obs.rgb) // max(len(views), 1),
-        alphas=len(config.material.alphas)))
+        alphas=len(config.material.alphas), light_rows=config.light.rows))
 
     t0 = time.perf_counter()
     fixed = None
