@@ -315,7 +315,7 @@ def test_evaluate_on_a_plan_does_no_host_sync(monkeypatch, preset):
     """The per-step path (materials change, the plan stays): `evaluate(..., validate=False)`
     never reads a tensor back on the host; the α check is at the boundary (`plan`, or
     `evaluate`'s default), where a bad α is a ValueError."""
-    surface, (xi, lam, mu) = _points(), _light()
+    surface, (xi, lam, _) = _points(), _light()
     p = shading.plan(surface, xi, lam, quality=preset)
     step = dataclasses.replace(surface, alpha=(surface.alpha * 0.9).requires_grad_(True))
     with monkeypatch.context() as m:
