@@ -95,25 +95,19 @@ def write_folder(out: str | os.PathLike, files: dict[str, object]) -> list[str]:
     """
     from relight.lighting import envmap
 
-    from relight.files import make_dir
+    from relight.files import atomic_write_text, make_dir
 
     out = make_dir(out)
     staging = Path(tempfile.mkdtemp(dir=out, prefix=".staging-"))
     try:
         for name, content in files.items():
-            try:
+            try:  # both writers turn a full disk or a refused write into a UserError naming the file
                 if isinstance(content, str):
-                    (staging / name).write_text(content)
+                    atomic_write_text(staging / name, content)
                 else:
                     envmap.write(staging / name, content)
             except UserError as error:  # name the output the user asked for, not the staging copy
                 raise UserError(str(error).replace(str(staging / name), str(out / name))) from None
-            except OSError as error:
-                from relight.files import WRITE_ERRNOS
-
-                if error.errno not in WRITE_ERRNOS:
-                    raise
-                raise UserError(f"{out / name}: cannot write ({error.strerror or error})") from None
         for name in files:
             os.replace(staging / name, out / name)
     finally:
