@@ -569,23 +569,17 @@ class Trainer:
                                                         self.views, self.exposure)
         rescale(factor)
         if s.gbar is not None:
-            before = self.terms(s, psnr=False)["loss"]
             with torch.no_grad():
                 d, sp = self.transfer.responses(s.mu)
-            for _ in range(LM_TRIES):
-                gain = exposure.gains_reduced_step(
+
+            def propose(damping: float) -> State:
+                trial = replace(s, gain=exposure.gains_reduced_step(
                     d, sp, s.albedo, s.weights, self.obs.rgb, self.weight, self.obs.view, self.obs.texel, s.gain,
-                    s.outside, self.exposure, self.rho * s.gbar, self.upper, s.gain_damping)
-                trial = replace(s, gain=gain)
+                    s.outside, self.exposure, self.rho * s.gbar, self.upper, damping))
                 self.set_gains(trial)
-                self.materials(trial)
-                after = self.terms(trial, psnr=False)["loss"]
-                log.debug("gain step: damping %.3g loss %.6g -> %.6g", s.gain_damping, before, after)
-                if after < before:
-                    s.gain, s.albedo, s.weights, s.gbar = trial.gain, trial.albedo, trial.weights, trial.gbar
-                    s.gain_damping = max(s.gain_damping / 3.0, 1e-6)
-                    break
-                s.gain_damping *= 4.0
+                return trial
+
+            self.damped_step(s, "gain", "gain_damping", propose)
             valid = torch.tensor(self.obs.counts)[:, None].expand(self.views, 3) > 0
             gain, factor, s.outside = exposure.normalise(s.gain.double().log(), valid, members=valid & ~s.outside,
                                                          held=s.outside)
@@ -650,21 +644,33 @@ class Trainer:
         with 4× the damping (at most `LM_TRIES` times, else the state is kept), an accepted
         one divides it by 3."""
         c = self.config
-        before = self.terms(s, psnr=False)["loss"]
-        for _ in range(LM_TRIES):
-            mu = solve.light_reduced_step(
+
+        def propose(damping: float) -> State:
+            return replace(s, mu=solve.light_reduced_step(
                 self.transfer, self.rgb, self.w, self.obs.texel, self.texels, s.albedo, s.weights, s.mu,
                 self.mu0, c.light.ridge, c.light.chroma, self.rho * s.gbar, self.upper, c.light.rows, generator,
-                s.damping, self.ridge_level, self.active(it))
-            trial = replace(s, mu=mu)
+                damping, self.ridge_level, self.active(it)))
+
+        self.damped_step(s, "mu", "damping", propose)
+
+    def damped_step(self, s: State, unknown: str, damping: str, propose) -> None:
+        """Levenberg–Marquardt around a reduced step: `propose(damping)` gives a trial state with
+        a new `unknown` (the light `mu` or the exposure `gain`), whose materials are solved
+        again; the first trial that lowers the objective is taken (with the materials) and the
+        damping field `damping` of `s` divided by 3, each rejected one multiplies it by 4, at
+        most `LM_TRIES` tries (else `s` is kept)."""
+        before = self.terms(s, psnr=False)["loss"]
+        for _ in range(LM_TRIES):
+            trial = propose(getattr(s, damping))
             self.materials(trial)
             after = self.terms(trial, psnr=False)["loss"]
-            log.debug("reduced step: damping %.3g loss %.6g -> %.6g", s.damping, before, after)
+            log.debug("%s step: damping %.3g loss %.6g -> %.6g", unknown, getattr(s, damping), before, after)
             if after < before:
-                s.mu, s.albedo, s.weights, s.gbar = trial.mu, trial.albedo, trial.weights, trial.gbar
-                s.damping = max(s.damping / 3.0, 1e-6)
+                for name in (unknown, "albedo", "weights", "gbar"):
+                    setattr(s, name, getattr(trial, name))
+                setattr(s, damping, max(getattr(s, damping) / 3.0, 1e-6))
                 return
-            s.damping *= 4.0
+            setattr(s, damping, getattr(s, damping) * 4.0)
 
     def alternate(self, s: State, start: float, progress) -> State:
         c = self.config
