@@ -34,7 +34,7 @@ import dataclasses
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from relight.cli import add_json_flag
+    from relight.cli import add_force_flag, add_json_flag
     from relight.config import add_config_arguments
     from relight.geometry.reconstruct import ReconstructOptions
 
@@ -43,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="capture folder (images/, optional masks/, sparse/, mesh.{ply,obj}) or a video file "
                              "(required unless the --config names one)")
     parser.add_argument("--out", required=True, help="scene folder to create")
-    parser.add_argument("--force", action="store_true", help="replace --out if it exists")
+    add_force_flag(parser, "replace --out if it exists")
     parser.add_argument("--mesh", help="use this mesh (registered to the cameras) instead of building one")
     parser.add_argument("--masks", metavar="auto|given|none|FOLDER",
                         help="object masks: auto = the capture's masks/ if any, else made from the cameras and "

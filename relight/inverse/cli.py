@@ -16,14 +16,14 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from relight.cli import add_json_flag
+    from relight.cli import add_force_flag, add_json_flag
     from relight.config import add_config_arguments
 
     parser.add_argument("capture", help="capture folder (images/, masks/, sparse/, mesh.{ply,obj})")
     parser.add_argument("--out", required=True, help="run directory to write")
     parser.add_argument("--scene", help="a relight reconstruct scene folder to train on")
     parser.add_argument("--resume", action="store_true", help="continue from the run's newest checkpoint")
-    parser.add_argument("--force", action="store_true", help="start again in an existing run directory")
+    add_force_flag(parser, "start again in an existing run directory")
     add_config_arguments(parser)
     add_json_flag(parser)
 
