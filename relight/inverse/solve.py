@@ -66,6 +66,9 @@ def pixel_weights(rgb: Float[Tensor, "P 3"], eps_fraction: float = 0.05) -> Floa
 # --- the light given the materials ---------------------------------------------------------------
 
 
+ROW_CHUNK = 8192  # pixel rows per chunk of the light steps' [rows, lobes] design rows (bounds their memory)
+
+
 def channel_weight(weight: PixelWeight, c: int) -> Float[Tensor, "P"]:
     """Channel c's pixel weights: `weight` itself when it is shared by the channels ([P]),
     else its column c ([P, 3])."""
@@ -117,15 +120,22 @@ def light_step(
     cols = torch.arange(J) if active is None else torch.nonzero(active).flatten()
     n = len(cols)
     index = torch.randperm(P, generator=generator)[: min(rows, P)].sort().values
-    d = transfer.diffuse.rows(index)[:, cols]  # [N, n]
-    spec = [m.rows(index)[:, cols] for m in transfer.specular]
     t = texel[index]
-    grams, rhss = [], []
-    for c in range(3):
-        root = channel_weight(weight, c)[index].sqrt()[:, None]
-        A = _light_rows(d, spec, albedo[t], weights[t], c) * root
-        grams.append((A.T @ A).double() / len(index))
-        rhss.append((A.T @ (rgb[index, c] * root[:, 0])).double() / len(index))
+    grams = [torch.zeros(n, n, dtype=torch.float64) for _ in range(3)]
+    rhss = [torch.zeros(n, dtype=torch.float64) for _ in range(3)]
+    for r0 in range(0, len(index), ROW_CHUNK):  # row chunks bound the [rows, n] design rows
+        part = index[r0 : r0 + ROW_CHUNK]
+        d = transfer.diffuse.rows(part)[:, cols]  # [N, n]
+        spec = [m.rows(part)[:, cols] for m in transfer.specular]
+        tp = t[r0 : r0 + ROW_CHUNK]
+        for c in range(3):
+            root = channel_weight(weight, c)[part].sqrt()[:, None]
+            A = _light_rows(d, spec, albedo[tp], weights[tp], c) * root
+            grams[c] += (A.T @ A).double()
+            rhss[c] += (A.T @ (rgb[part, c] * root[:, 0])).double()
+        del d, spec
+    grams = [g / len(index) for g in grams]
+    rhss = [b / len(index) for b in rhss]
     level = float(sum(g.diagonal().mean() for g in grams) / 3)
     level = max(level, 1e-30)
     r, q = ridge * level, chroma * level
@@ -225,13 +235,29 @@ def light_reduced_step(
     local[take] = torch.arange(len(take))
     t = local[texel[index]]
     T = len(take)
-    d = transfer.diffuse.rows(index)[:, cols].double()  # [N, n]
-    spec = [m.rows(index)[:, cols].double() for m in transfer.specular]
+    # rows sorted by texel, so that a chunk of texels is a contiguous range of rows
+    order_rows = torch.argsort(t, stable=True)
+    index, t = index[order_rows], t[order_rows]
+    bounds = torch.searchsorted(t, torch.arange(0, T + SCHUR_CHUNK, SCHUR_CHUNK)).tolist()
+
+    def design(r0: int, r1: int) -> tuple[Tensor, list[Tensor]]:
+        part = index[r0:r1]
+        return (transfer.diffuse.rows(part)[:, cols].double(),  # [N, n]
+                [m.rows(part)[:, cols].double() for m in transfer.specular])
+
     mu_c = mu[cols].double()
     a, w = albedo[take].double(), weights[take].double()
     om = weight[index].double() / N
-    dm = d @ mu_c  # [N, 3] x-Jacobian of the albedo
-    sm = [s @ mu_c for s in spec]  # M × [N, 3] x-Jacobians of the weights
+    # the materials' Jacobians: dm [N, 3] of the albedo, sm M × [N, 3] of the weights
+    dm = torch.zeros(N, 3, dtype=torch.float64)
+    sm = [torch.zeros(N, 3, dtype=torch.float64) for _ in range(M)]
+    for r0 in range(0, N, ROW_CHUNK):
+        r1 = min(N, r0 + ROW_CHUNK)
+        d, spec = design(r0, r1)
+        dm[r0:r1] = d @ mu_c
+        for m in range(M):
+            sm[m][r0:r1] = spec[m] @ mu_c
+        del d, spec
     pred = a[t] * dm + sum((w[t, m : m + 1] * sm[m] for m in range(M)), torch.zeros_like(dm))
     r = rgb[index].double() - pred
     # which material variables move (those at a bound stay)
@@ -241,16 +267,6 @@ def light_reduced_step(
     # per texel the x-block H_t and gradient g_x (the material step's normal equations, of the residual)
     s_x = torch.stack(sm) if M else dm.new_zeros(0, N, 3)
     H, g_x = texel_normal_equations(dm, s_x, r, weight[index].double(), t, T)
-    G = torch.zeros(3 * n, 3 * n, dtype=torch.float64)
-    g_mu = torch.zeros(3 * n, dtype=torch.float64)
-    weighted = []
-    for c in range(3):
-        R = _light_rows(d, spec, a[t], w[t], c)  # [N, n]
-        Rw = R * channel_weight(om, c)[:, None]
-        G[c * n : (c + 1) * n, c * n : (c + 1) * n] = R.T @ Rw
-        g_mu[c * n : (c + 1) * n] = Rw.T @ r[:, c]
-        weighted.append(Rw)
-        del R
     # held variables: identity rows in H, no coupling, no gradient
     f2 = free[:, :, None] * free[:, None, :]
     eye_k = torch.eye(K, dtype=torch.float64)
@@ -258,24 +274,35 @@ def light_reduced_step(
     g_x = g_x * free
     H_inv = torch.stack([spd_solve(H, eye_k[k].expand(T, K)) for k in range(K)], -1)  # [T, K, K]
     H_inv = torch.nan_to_num(H_inv, nan=0.0, posinf=0.0, neginf=0.0)
-    # the Schur complement S = G − Σ_t C_tᵀ H_t⁻¹ C_t, with the coupling C_t [K, 3n] (pixel rows
-    # times their x-Jacobian: albedo c and every weight in channel c) built per chunk of texels
-    S, b = G.clone(), g_mu.clone()
+    # per chunk of texels (their rows): the light's data Gram G and gradient g_mu, and the Schur
+    # complement S = G − Σ_t C_tᵀ H_t⁻¹ C_t with the coupling C_t [K, 3n] (pixel rows times their
+    # x-Jacobian: albedo c and every weight in channel c)
+    G = torch.zeros(3 * n, 3 * n, dtype=torch.float64)
+    g_mu = torch.zeros(3 * n, dtype=torch.float64)
+    eliminated = torch.zeros(3 * n, 3 * n, dtype=torch.float64)
+    b_eliminated = torch.zeros(3 * n, dtype=torch.float64)
     jacobian = [[(c, dm[:, c])] + [(3 + m, sm[m][:, c]) for m in range(M)] for c in range(3)]
-    for t0 in range(0, T, SCHUR_CHUNK):
+    for chunk, t0 in enumerate(range(0, T, SCHUR_CHUNK)):
         t1 = min(T, t0 + SCHUR_CHUNK)
-        sel = torch.nonzero((t >= t0) & (t < t1)).flatten()
-        tc = t[sel] - t0
+        r0, r1 = bounds[chunk], bounds[chunk + 1]
+        tc = t[r0:r1] - t0
         C = torch.zeros(t1 - t0, K, 3 * n, dtype=torch.float64)
+        d, spec = design(r0, r1)
         for c in range(3):
-            Rw = weighted[c][sel]
+            R = _light_rows(d, spec, a[t[r0:r1]], w[t[r0:r1]], c)  # [Nc, n]
+            Rw = R * channel_weight(om[r0:r1], c)[:, None]
+            G[c * n : (c + 1) * n, c * n : (c + 1) * n] += R.T @ Rw
+            g_mu[c * n : (c + 1) * n] += Rw.T @ r[r0:r1, c]
             for k, jx in jacobian[c]:
-                C[:, k, c * n : (c + 1) * n].index_add_(0, tc, Rw * jx[sel][:, None])
+                C[:, k, c * n : (c + 1) * n].index_add_(0, tc, Rw * jx[r0:r1][:, None])
+            del R, Rw
+        del d, spec
         C.mul_(free[t0:t1, :, None])
         Y = H_inv[t0:t1] @ C  # [Tc, K, 3n]
-        S -= C.reshape(-1, 3 * n).T @ Y.reshape(-1, 3 * n)
-        b -= (Y.transpose(1, 2) @ g_x[t0:t1, :, None])[..., 0].sum(0)
+        eliminated += C.reshape(-1, 3 * n).T @ Y.reshape(-1, 3 * n)
+        b_eliminated += (Y.transpose(1, 2) @ g_x[t0:t1, :, None])[..., 0].sum(0)
         del C, Y
+    S, b = G - eliminated, g_mu - b_eliminated
     S = 0.5 * (S + S.T)
     # priors (as light_step) and the LM term, in μ_new = μ + Δμ
     rr, q = ridge * level, chroma * level

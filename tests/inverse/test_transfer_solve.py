@@ -151,7 +151,10 @@ def test_material_step_recovers_known_materials():
     assert torch.isfinite(gbar).all()
 
 
-def test_light_step_recovers_known_light():
+@pytest.mark.parametrize("row_chunk", [8192, 7])
+def test_light_step_recovers_known_light(row_chunk, monkeypatch):
+    """The light from exact data, its normal equations in one chunk of rows and in chunks of 7."""
+    monkeypatch.setattr(solve, "ROW_CHUNK", row_chunk)
     transfer, texel, mu, albedo, weights, rgb = _linear_problem(seed=1)
     g = torch.Generator().manual_seed(0)
     estimate, level = solve.light_step(transfer, rgb, solve.pixel_weights(rgb), texel, albedo, weights,
@@ -184,13 +187,14 @@ def test_black_images_give_zero_not_nan():
     assert torch.isfinite(x).all() and float(x.abs().max()) < 1e-6
 
 
-@pytest.mark.parametrize("chunk", [2048, 5])
-def test_reduced_light_step_is_the_joint_gauss_newton_step(chunk, monkeypatch):
+@pytest.mark.parametrize("chunk,row_chunk", [(2048, 8192), (5, 7)])
+def test_reduced_light_step_is_the_joint_gauss_newton_step(chunk, row_chunk, monkeypatch):
     """With the materials free (inside their bounds) and the step inside μ ≥ 0, the reduced
     step equals the μ part of the joint Gauss–Newton step on (albedo, weights, μ), solved
-    densely in float64 with the same ridges (the Schur complement in one chunk of texels, and
-    in chunks of 5)."""
+    densely in float64 with the same ridges (the Schur complement in one chunk of texels and
+    the Jacobians in one chunk of rows, and in chunks of 5 texels and 7 rows)."""
     monkeypatch.setattr(solve, "SCHUR_CHUNK", chunk)
+    monkeypatch.setattr(solve, "ROW_CHUNK", row_chunk)
     transfer, texel, mu, albedo, weights, rgb = _linear_problem(seed=3, texels=12, per_texel=8, lobes=6)
     g = torch.Generator().manual_seed(4)
     T, M, J = albedo.shape[0], weights.shape[1], mu.shape[0]
