@@ -25,7 +25,6 @@ from relight.errors import UserError
 FLOAT32 = 4
 CSR_ENTRY = 2 * (FLOAT32 + 4)  # value + int32 column index, kept with its transpose (inverse.transfer)
 PRECOMPUTE_TEMPORARIES = 6  # dense [P, J] float32 arrays alive at once in shading.precompute
-LIGHT_ROW_COPIES = 3  # [rows, 3J] float64 arrays alive at once in the light steps (measured peak)
 
 
 def healpix_lobes(levels: int) -> int:
@@ -57,15 +56,18 @@ class Estimate:
 
 
 def train_estimate(texels: int, lobes: int, views: int, pixels_per_view: int, alphas: int = 3,
-                   coverage: float = 1.0, density: float = 1.0, light_rows: int = 65536) -> Estimate:
+                   coverage: float = 1.0, density: float = 1.0, light_rows: int = 65536,
+                   row_chunk: int = 8192, schur_chunk: int = 2048) -> Estimate:
     """The large tensors of `relight train` (relight.inverse): the per-texel visibility table
     [texels, lobes] float32, the packed transfer of every observed pixel (a diffuse and one
     specular matrix per basis α, [pixels, lobes]: dense float32 above a quarter of non-zeros,
     else CSR with its transpose, `relight.inverse.transfer.TransferMatrix`), the precompute's
-    dense working set for one view, the observations, and the light steps' rows: `light_rows`
-    sampled pixels (`light.rows`) × lobes × 3 channels in float64, about three copies alive in
-    the reduced step (counted from the peak measured at the default size,
-    experiments/results/memory.md: this term was missing and the estimate was 8× low).
+    dense working set for one view, the observations, and the light steps' working set
+    (`relight.inverse.solve`, which builds the `light_rows` sampled rows in chunks of
+    `row_chunk` rows and the reduced step's Schur complement per chunk of `schur_chunk`
+    texels; pass its ROW_CHUNK and SCHUR_CHUNK): the [3J, 3J] float64 Grams (four alive), one
+    chunk's float64 design rows (diffuse, one per α, and two working copies) and one texel
+    chunk's coupling C and H⁻¹C [chunk, 3 + α, 3J] float64.
 
     `coverage`: fraction of each view's pixels on the object; `density`: fraction of
     (pixel, lobe) pairs the renderer keeps (1 = none culled, the bound)."""
@@ -84,9 +86,20 @@ def train_estimate(texels: int, lobes: int, views: int, pixels_per_view: int, al
         Part("precompute", per_view * lobes * FLOAT32 * PRECOMPUTE_TEMPORARIES, "pixels of a view × lobes × 24 B",
              "data.image_scale or light.levels"),
         Part("observations", observed * 3 * FLOAT32 * 4, "views × pixels × 48 B", "data.image_scale or data.max_views"),
-        Part("light rows", min(light_rows, observed) * lobes * 3 * 8 * LIGHT_ROW_COPIES,
-             "light.rows × lobes × 72 B", "light.rows or light.levels"),
+        Part("light rows", _light_step_bytes(texels, lobes, observed, alphas, light_rows, row_chunk, schur_chunk),
+             "4 × (3 lobes)² × 8 B + chunk rows × lobes × (3 + α) × 8 B + 2 × chunk texels × (3 + α) × 3 lobes × 8 B",
+             "light.levels"),
     ])
+
+
+def _light_step_bytes(texels: int, lobes: int, observed: int, alphas: int, light_rows: int,
+                      row_chunk: int, schur_chunk: int) -> int:
+    grams = 4 * (3 * lobes) ** 2 * 8
+    per_texel = max(1, math.ceil(observed / max(texels, 1)))  # a texel chunk's rows: its pixels
+    rows = min(light_rows, observed, max(row_chunk, schur_chunk * per_texel))
+    design = rows * lobes * (1 + alphas + 2) * 8
+    coupling = 2 * min(schur_chunk, texels or schur_chunk) * (3 + alphas) * 3 * lobes * 8
+    return grams + design + coupling
 
 
 def relight_estimate(texels: int, lobes: int, pixels: int, alphas: int) -> Estimate:

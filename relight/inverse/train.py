@@ -517,6 +517,7 @@ class Trainer:
         self.exposure = config.data.exposure
         self.rgb, self.w = obs.rgb, self.weight
         self.views = len(obs.counts)
+        self.phases_s: dict[str, float] = {}  # seconds per solver phase in this process (summary's phases_s)
         self.ridge_level = 1.0
         self.metrics_path = run / "metrics.jsonl"
         self.light_fixed = bool(config.light.fixed)
@@ -672,6 +673,9 @@ class Trainer:
                 return
             setattr(s, damping, getattr(s, damping) * 4.0)
 
+    def timed(self, phase: str, t0: float) -> None:
+        self.phases_s[phase] = self.phases_s.get(phase, 0.0) + time.perf_counter() - t0
+
     def alternate(self, s: State, start: float, progress) -> State:
         c = self.config
         for it in range(s.step, c.iterations):
@@ -680,8 +684,11 @@ class Trainer:
                 self.add_peaks(s)
             generator = torch.Generator().manual_seed(c.seed * 100003 + it)
             if self.light_fixed:
+                t0 = time.perf_counter()
                 self.materials(s)
+                self.timed("materials step", t0)
             else:
+                t0 = time.perf_counter()
                 mu, level = solve.light_step(
                     self.transfer, self.rgb, self.w, self.obs.texel, s.albedo, s.weights, self.mu0,
                     c.light.ridge, c.light.chroma, c.light.rows, generator, s.mu, c.light.nnls_iterations,
@@ -689,11 +696,18 @@ class Trainer:
                 s.mu = mu
                 if it == 0 or c.light.solver == "alternate":
                     self.ridge_level = level  # the reduced steps keep round 0's, so their objective stays fixed
+                self.timed("light step", t0)
+                t0 = time.perf_counter()
                 self.materials(s)
+                self.timed("materials step", t0)
                 if c.light.solver == "reduced" and it > 0:
+                    t0 = time.perf_counter()
                     self.reduced_step(s, it, generator)
+                    self.timed("reduced step (with its material solves)", t0)
             if self.exposure != "off":
+                t0 = time.perf_counter()
                 self.update_gains(s)
+                self.timed("exposure step", t0)
             s.step = it + 1
             record = self.log(s, "alternation", start)
             progress(s.step, record)
@@ -833,7 +847,8 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
              else memory.healpix_lobes(config.light.levels) + PEAK_CANDIDATES * config.light.peaks)
     memory.check_fits(memory.train_estimate(
         texels=len(samples.texel), lobes=lobes, views=len(views), pixels_per_view=len(obs.rgb) // max(len(views), 1),
-        alphas=len(config.material.alphas), light_rows=config.light.rows))
+        alphas=len(config.material.alphas), light_rows=config.light.rows,
+        row_chunk=solve.ROW_CHUNK, schur_chunk=solve.SCHUR_CHUNK))
 
     t0 = time.perf_counter()
     fixed = None
@@ -984,7 +999,7 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
         "terms": {k: v for k, v in final.items() if k not in ("loss", "train_psnr")},
         "time_s": round(state.elapsed + sum(v for k, v in stages.items() if k in ("alternation", "refine")), 3),
         "wall_s": round(time.perf_counter() - wall, 3), "peak_rss_gib": round(_peak_rss_gib(), 2),
-        "stages_s": stages, "views": len(views),
+        "stages_s": stages, "phases_s": {k: round(v, 3) for k, v in trainer.phases_s.items()}, "views": len(views),
         "pixels": len(obs.rgb), "texels": T, "observed_texels": int(observed.sum()), "lobes": len(lam),
         "light_lobes_nonzero": int(keep.sum()), "transfer": transfer.report, "notes": notes,
     }

@@ -65,14 +65,34 @@ def _transpose(crow: Tensor, col: Tensor, values: Tensor, shape: tuple[int, int]
 DENSE_FRACTION = 0.25  # above this fraction of non-zeros a matrix is stored dense
 
 
-def _parts_to_dense(parts: list[tuple[Tensor, Tensor, Tensor]], rows: int, columns: int) -> Tensor:
+Part = Tensor | tuple[Tensor, Tensor, Tensor]  # a block of rows: dense [n, J] float32, or CSR parts
+
+
+def _part_rows(part: Part) -> int:
+    return part.shape[0] if isinstance(part, Tensor) else len(part[0]) - 1
+
+
+def _part_nnz(part: Part) -> int:
+    return int(torch.count_nonzero(part)) if isinstance(part, Tensor) else int(part[0][-1])
+
+
+def _parts_to_dense(parts: list[Part], rows: int, columns: int) -> Tensor:
+    """The rows of `parts` stacked into one dense [rows, columns] float32; the list is emptied
+    as it is copied, so each part is freed once it is in place (the peak is the output plus
+    one part, not twice the matrix)."""
     out = torch.zeros(rows, columns)
     offset = 0
-    for crow, col, values in parts:
-        n = len(crow) - 1
-        r = torch.repeat_interleave(torch.arange(n), crow[1:] - crow[:-1]) + offset
-        out[r, col.long()] = values.float()
+    while parts:
+        part = parts.pop(0)
+        n = _part_rows(part)
+        if isinstance(part, Tensor):
+            out[offset : offset + n] = part
+        else:
+            crow, col, values = part
+            r = torch.repeat_interleave(torch.arange(n), crow[1:] - crow[:-1]) + offset
+            out[r, col.long()] = values.float()
         offset += n
+        del part
     return out
 
 
@@ -108,12 +128,17 @@ class TransferMatrix:
         return cls.from_csr(*_sorted_csr(rows, cols, values, shape), shape)
 
     @classmethod
-    def vstack(cls, parts: list[tuple[Tensor, Tensor, Tensor]], columns: int) -> TransferMatrix:
-        """The matrix whose rows are those of the CSR parts `(crow, col, values)` in order."""
-        rows = sum(len(p[0]) - 1 for p in parts)
-        nnz = sum(int(p[0][-1]) for p in parts)
+    def vstack(cls, parts: list[Part], columns: int) -> TransferMatrix:
+        """The matrix whose rows are those of `parts` in order: CSR parts `(crow, col, values)`
+        or dense `[n, columns]` float32 blocks. The list is emptied (its parts are freed as
+        they are copied)."""
+        rows = sum(_part_rows(p) for p in parts)
+        nnz = sum(_part_nnz(p) for p in parts)
         if rows and nnz > DENSE_FRACTION * rows * columns:
             return cls(dense=_parts_to_dense(parts, rows, columns))
+        parts = [cls.from_dense(p).parts() if isinstance(p, Tensor) and len(p) else p
+                 for p in [parts.pop(0) for _ in range(len(parts))]]
+        parts = [p for p in parts if not isinstance(p, Tensor)]  # an empty dense block holds no row
         crows, offset = [torch.zeros(1, dtype=torch.long)], 0
         for crow, _, _ in parts:
             crows.append(crow[1:].long() + offset)
@@ -288,6 +313,22 @@ def view_surface(mesh, camera):
     return g, surface, torch.from_numpy(g.texel.reshape(-1)[hit]).long()
 
 
+def _view_part(blocks: list[shading.Block], points: int, lobes: int) -> Part:
+    """One view's blocks `[points, lobes]`: dense float32 when the blocks keep more than
+    `DENSE_FRACTION` of the pairs (written in place: no triplets and no sort, which took a
+    quarter of `pack`'s time and 5× the matrix's memory), else CSR parts (`_view_csr`).
+    Entries below float32's smallest normal number are 0 either way."""
+    kept = sum(len(b.points) * len(b.lobes) for b in blocks)
+    if not points or kept <= DENSE_FRACTION * points * lobes:
+        return _view_csr(blocks, points, lobes)
+    out = torch.zeros(points, lobes)
+    tiny = torch.finfo(torch.float32).tiny
+    for b in blocks:
+        v = b.values.detach().float().cpu()
+        out[b.points.long().cpu()[:, None], b.lobes.long().cpu()[None, :]] = torch.where(v.abs() >= tiny, v, 0.0)
+    return out
+
+
 def _view_csr(blocks: list[shading.Block], points: int, lobes: int) -> tuple[Tensor, Tensor, Tensor]:
     """CSR parts `[points, lobes]` of one view's blocks (the blocks partition the points, so
     each (point, lobe) occurs once)."""
@@ -324,13 +365,13 @@ def pack(
                                torch.ones_like(s.normals[:, 0]))
         t = shading.precompute(flat, xi, lam, vis, quality, packed=False)
         seconds += t.report["precompute_s"]
-        diffuse.append(_view_csr(t.diffuse, P, J))
+        diffuse.append(_view_part(t.diffuse, P, J))
         for m, a in enumerate(alphas):
             glossy = shading.Surface(s.normals, s.view, torch.zeros_like(s.normals[:, :1]),
                                      torch.ones_like(s.normals[:, :1]), torch.full_like(s.normals[:, 0], float(a)))
             t = shading.precompute(glossy, xi, lam, vis, quality, packed=False)
             seconds += t.report["precompute_s"]
-            specular[m].append(_view_csr(t.specular, P, J))
+            specular[m].append(_view_part(t.specular, P, J))
         del t
         offset += P
         if progress is not None:
