@@ -25,6 +25,9 @@ from pathlib import Path
 
 WIDTH, HEIGHT, VIEWS, RESOLUTION = 960, 540, 5, 1280
 ALPHAS = (0.08, 0.2, 0.5)
+# train's guard (`relight.memory.check_fits`) counts the transfer at full density and the
+# visibility the pebble skips: the measured peak, not the bound, is what this experiment is for
+MEMORY_LIMIT = "22G"
 THESIS = {"lighting step": 10.2, "materials step": 7.0, "BRDF weights": 180.8, "one iteration": 201.0,
           "full optimisation": 29 * 60.0, "relight one view": 0.022}
 
@@ -78,7 +81,7 @@ def train(work: Path, iterations: int) -> dict:
             "--set", f"material.alphas=[{', '.join(map(str, ALPHAS))}]"]
     start = time.perf_counter()
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=None, text=True,
-                            env={**os.environ, "RELIGHT_THREADS": "1"})
+                            env={**os.environ, "RELIGHT_THREADS": "1", "RELIGHT_MEMORY_LIMIT": MEMORY_LIMIT})
     out = proc.stdout.read()
     _, status, usage = os.wait4(proc.pid, 0)
     code = os.waitstatus_to_exitcode(status)
