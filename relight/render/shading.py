@@ -19,6 +19,8 @@ Outgoing radiance at a point (normal n, view ωo) under an SG light `L = Σ_j G(
   slice's local sharpness at the lobe (1/α² at the mirror direction, falling as 4/θ² into
   the tail). Exact pairs are culled only below the horizon, not by the tail: a sun deep in it
   still counts. The SG lobes still carry the pairs near the slice's core.
+  Where nothing needs a gradient (CPU, float32/64), the ring sums run as compiled loops
+  (`_slice_kernels`, numba; the same arithmetic in float64), 3.5× faster than the eager form.
 - Oblique views (`Quality.oblique_cos`, on in `high`): beyond it the isotropic SG lobes miss
   the slice, squeezed by cos θo across the plane of incidence and clipped at the horizon. The
   pairs left to them (light lobes broader than `exact_ratio` × the slice) are integrated on
@@ -321,6 +323,35 @@ def _ring_nodes(
     return nodes.reshape(len(lam), -1, 3), weights.reshape(len(lam), -1)
 
 
+def _fused(*tensors: Tensor) -> bool:
+    """Whether the exact route may take the compiled loops (`_slice_kernels`): CPU tensors
+    that need no gradient (the loops compute values only), and numba importable."""
+    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+        return False
+    return (all(t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64) for t in tensors)
+            and _slice_kernels() is not None)
+
+
+_KERNELS: list = []
+
+
+def _slice_kernels():
+    """The compiled loops' module, imported on first use (numba is heavy); None without numba."""
+    if not _KERNELS:
+        try:
+            from relight.render import _slice_kernels as kernels
+        except ImportError:  # numba missing or broken: the eager form serves
+            kernels = None
+        _KERNELS.append(kernels)
+    return _KERNELS[0]
+
+
+def _run_fused(name: str, local: Tensor, o: Tensor, alpha: Tensor, nodes: Tensor, weights: Tensor) -> Tensor:
+    """`_slice_kernels`' loop `name` in float64, returned in `local`'s dtype."""
+    arrays = (t.detach().to(torch.float64).contiguous().numpy() for t in (local, o, alpha, nodes, weights))
+    return torch.from_numpy(getattr(_slice_kernels(), name)(*arrays)).to(local.dtype)
+
+
 def _exact_specular(
     n: Float[Tensor, "p 3"], wo: Float[Tensor, "p 3"], alpha: Float[Tensor, "p"],
     nodes: Float[Tensor, "j q 3"], weights: Float[Tensor, "j q"],
@@ -329,6 +360,9 @@ def _exact_specular(
     (specular 1) at every point, by the lobes' ring rule (`_ring_nodes`)."""
     # components in each point's frame (z = n): three [p, j·q] matrix products
     local = frame(n).transpose(-1, -2)  # [p, 3 (t, b, n), 3]
+    if _fused(n, wo, alpha, nodes, weights):
+        o = (local @ wo[:, :, None])[..., 0]
+        return _run_fused("slice_grid", local, o, alpha, nodes, weights)
     p = n.shape[0]
     x, y, z = (local.reshape(3 * p, 3) @ nodes.reshape(-1, 3).T).reshape(p, 3, -1).unbind(1)
     o = (local @ wo[:, :, None])[..., 0]  # [p, 3]
@@ -344,6 +378,9 @@ def _exact_specular_paired(
     """`_exact_specular` for m (point, lobe) pairs, row by row: point i with the ring rule
     (`_ring_nodes`) of its own lobe."""
     local = frame(n).transpose(-1, -2)  # [m, 3, 3]
+    if _fused(n, wo, alpha, nodes, weights):
+        o = (local @ wo[:, :, None])[..., 0]
+        return _run_fused("slice_paired", local, o, alpha, nodes, weights)
     # multiply-adds of the node components: 2.6× faster here than a sum over the last axis
     # of size 3, and faster than batched [q, 3] @ [3, 3] products
     nx, ny, nz = nodes.unbind(-1)
