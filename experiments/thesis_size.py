@@ -119,19 +119,54 @@ def relight_one_view(work: Path) -> dict:
             "pixels": int((r.alpha > 0).sum()), "transfer_gib": round(r.transfer.nbytes() / 2**30, 2)}
 
 
+def export_one_view(work: Path) -> dict:
+    """The app's relighter for the same held-out view (`relight export`, clustered PCA 256 × 16):
+    the median frame time of onnxruntime on 1 thread over 20 frames after 3 warm-up, and the
+    compression's error against the uncompressed relight (relighter.json)."""
+    import statistics
+
+    import numpy as np
+
+    from relight.export.player import Player
+    from relight.geometry.cameras import write_colmap
+    from relight.render import scene as sc
+
+    sparse, out = work / "test_sparse", work / "export"
+    write_colmap(cameras(1, "test_", 0.5), sparse)
+    argv = [sys.executable, "-m", "relight.cli", "export", str(work / "run"), "--cameras", str(sparse), "--out", str(out),
+            "--clusters", "256", "--rank", "16", "--visibility", "off", "--no-nnls-check", "--force", "--json"]
+    start = time.perf_counter()
+    done = subprocess.run(argv, capture_output=True, text=True, env={**os.environ, "RELIGHT_THREADS": "1"})
+    if done.returncode != 0:
+        return {"status": done.returncode, "error": done.stderr.strip().splitlines()[-1:]}
+    export_s = time.perf_counter() - start
+    player = Player(out / "relighter.onnx", threads=1)
+    env = sc.demo_sky(player.he, sun_elevation_deg=8.0, sun_azimuth_deg=200.0)[:, : player.we].astype(np.float32)
+    env = np.ascontiguousarray(np.broadcast_to(env, (player.he, player.we, 3)))
+    times = []
+    for i in range(23):
+        t0 = time.perf_counter()
+        player.run(env)
+        if i >= 3:
+            times.append(time.perf_counter() - t0)
+    info = player.info.get("compression", {})
+    return {"status": 0, "export_s": round(export_s, 1), "frame_s": round(statistics.median(times), 4),
+            "rank_rel_rmse": info.get("rank_rel_rmse_max"), "parity_rel_rmse": player.info.get("parity_rel_rmse_max")}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--work", default="thesis_size_work")
     parser.add_argument("--out", default="experiments/results")
     parser.add_argument("--iterations", type=int, default=6)
-    parser.add_argument("--step", choices=["capture", "relight"], help=argparse.SUPPRESS)
+    parser.add_argument("--step", choices=["capture", "relight", "export"], help=argparse.SUPPRESS)
     args = parser.parse_args()
     work = Path(args.work)
     if args.step == "capture":
         make_capture(work)
         return
-    if args.step == "relight":
-        print(json.dumps(relight_one_view(work)))
+    if args.step in ("relight", "export"):
+        print(json.dumps((relight_one_view if args.step == "relight" else export_one_view)(work)))
         return
     work.mkdir(parents=True, exist_ok=True)
     load = os.getloadavg()
@@ -144,6 +179,9 @@ def main() -> None:
         done = subprocess.run([sys.executable, __file__, "--work", str(work), "--step", "relight"],
                               capture_output=True, text=True, check=True)
         result["relight"] = json.loads(done.stdout)
+        done = subprocess.run([sys.executable, __file__, "--work", str(work), "--step", "export"],
+                              capture_output=True, text=True, check=True)
+        result["export"] = json.loads(done.stdout)
     result["load_before"], result["load_after"] = load, os.getloadavg()
     write(result, Path(args.out))
 
@@ -178,12 +216,22 @@ def write(result: dict, out: Path) -> None:
                 lines.append(f"| {name} (once) | {stages[name]:.1f} | |")
         lines += [f"| full optimisation (all stages) | {sum(stages.values()):.0f} | {THESIS['full optimisation']:.0f} |",
                   f"| relight one {WIDTH} × {HEIGHT} view after the plan | {result['relight']['relight_s']:.3f} | "
-                  f"{THESIS['relight one view']} |", "",
+                  f"{THESIS['relight one view']} |"]
+        e = result.get("export", {})
+        if e.get("status") == 0:
+            lines.append(f"| the same view, exported relighter (onnxruntime, CPCA 256 × 16) | {e['frame_s']:.3f} | "
+                         f"{THESIS['relight one view']} |")
+        lines += ["",
                   f"Plan of that view: {result['relight']['plan_s']} s, {result['relight']['pixels']} pixels, "
                   f"transfer {result['relight']['transfer_gib']} GiB. The thesis's BRDF weights are its basis "
                   "materials' α by gradient; ours is the reduced Gauss–Newton light step, the nearest "
                   "counterpart in cost.", "",
                   f"Thesis phases: {', '.join(f'{k} {v} s' for k, v in THESIS.items())}.", ""]
+        if e.get("status") == 0:
+            lines += [f"Exported relighter: `relight export` took {e['export_s']} s; compression error {e['rank_rel_rmse']} "
+                      f"(relative RMSE against the uncompressed relight), onnxruntime parity {e['parity_rel_rmse']}.", ""]
+        elif e:
+            lines += [f"Exported relighter: failed ({e}).", ""]
     write_results(out, "thesis_size", result, "\n".join(lines))
 
 
