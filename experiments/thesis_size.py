@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import subprocess
 import sys
@@ -35,22 +34,9 @@ THESIS = {"lighting step": 10.2, "materials step": 7.0, "BRDF weights": 180.8, "
 def cameras(count: int, prefix: str, offset: float = 0.0, distance: float = 5.5):
     """`count` 960 × 540 cameras on an orbit, 40° horizontal field of view; at `distance` the
     pebble covers about a third of each frame."""
-    import numpy as np
+    from relight.inverse.synthetic import orbit_cameras
 
-    from relight.geometry.cameras import Camera
-
-    focal = 0.5 * WIDTH / math.tan(math.radians(20.0))
-    K = np.array([[focal, 0.0, WIDTH / 2], [0.0, focal, HEIGHT / 2], [0.0, 0.0, 1.0]])
-    out = []
-    for i in range(count):
-        az, el = 2 * math.pi * (i + offset) / count, math.radians((25.0, -5.0)[i % 2])
-        centre = distance * np.array([math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az)])
-        forward = -centre / np.linalg.norm(centre)
-        right = np.cross(forward, [0.0, 1.0, 0.0])
-        right /= np.linalg.norm(right)
-        R = np.stack([right, np.cross(forward, right), forward])
-        out.append(Camera(f"{prefix}{i:02d}.png", WIDTH, HEIGHT, K, R, -R @ centre))
-    return out
+    return orbit_cameras(count, WIDTH, offset, prefix, elevations=(25.0, -5.0), distance=distance, height=HEIGHT)
 
 
 def make_capture(work: Path) -> None:

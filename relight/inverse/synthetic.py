@@ -57,15 +57,17 @@ def procedural_materials(
 
 
 def orbit_cameras(count: int, size: int, offset: float = 0.0, prefix: str = "view_",
-                  elevations: tuple[float, float] = (30.0, -5.0), distance: float = 3.2):
-    """`count` square cameras of `size`² around the origin, 40° field of view, azimuths
-    2π(i + offset)/count, elevations alternating between the two `elevations` (degrees)."""
+                  elevations: tuple[float, float] = (30.0, -5.0), distance: float = 3.2, height: int | None = None):
+    """`count` cameras of `size` × `height` pixels (default square) around the origin, 40°
+    horizontal field of view, azimuths 2π(i + offset)/count, elevations alternating between the
+    two `elevations` (degrees)."""
     import math
 
     from relight.geometry.cameras import Camera
 
+    height = size if height is None else height
     focal = 0.5 * size / math.tan(math.radians(20.0))
-    K = np.array([[focal, 0.0, size / 2], [0.0, focal, size / 2], [0.0, 0.0, 1.0]])
+    K = np.array([[focal, 0.0, size / 2], [0.0, focal, height / 2], [0.0, 0.0, 1.0]])
     out = []
     for i in range(count):
         az = 2 * math.pi * (i + offset) / count
@@ -75,7 +77,7 @@ def orbit_cameras(count: int, size: int, offset: float = 0.0, prefix: str = "vie
         right = np.cross(forward, [0.0, 1.0, 0.0])
         right /= np.linalg.norm(right)
         R = np.stack([right, np.cross(forward, right), forward])
-        out.append(Camera(f"{prefix}{i:02d}.png", size, size, K, R, -R @ centre))
+        out.append(Camera(f"{prefix}{i:02d}.png", size, height, K, R, -R @ centre))
     return out
 
 
