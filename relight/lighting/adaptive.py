@@ -62,6 +62,18 @@ FREE_STEPS = 30
 FREE_LR = 0.02
 
 
+BASE_FRACTION = 0.75
+REFINE_LEVELS = 2
+
+
+def base_level(budget: int) -> int:
+    """The finest level whose complete grid takes at most BASE_FRACTION of `budget` (≥ 0)."""
+    level = 0
+    while 12 * 4 ** (level + 1) <= BASE_FRACTION * budget:
+        level += 1
+    return level
+
+
 def _level_lam(level: int, c: float) -> float:
     return c / healpix.angular_spacing(healpix.nside_for_level(level)) ** 2
 
@@ -75,13 +87,13 @@ def _cell_of(level: int, dirs: Tensor) -> Tensor:
 class _Tree:
     """The lobe set: (level, NESTED index) pairs, their axes and sharpness."""
 
-    def __init__(self, start_level: int, c: float):
+    def __init__(self, start_level: int, c: float, coarse: bool = True):
         self.c = c
         self.level: list[int] = []
         self.index: list[int] = []
         self.has_children: list[bool] = []
         self.members: dict[tuple[int, int], int] = {}
-        for level in range(start_level + 1):
+        for level in range(0 if coarse else start_level, start_level + 1):
             for p in range(healpix.npix(healpix.nside_for_level(level))):
                 self._add(level, p)
 
@@ -174,8 +186,9 @@ def fit_adaptive(
     tolerance: float | None = None,
     peaks: str = "auto",
     halo: bool = True,
-    start_level: int = 1,
-    max_level: int = 4,
+    start_level: int | None = 1,
+    max_level: int | None = 4,
+    coarse: bool = True,
     c: float = SHARPNESS_C,
     blur: float = F.FIT_BLUR,
     spectral_weight: float = F.SPECTRAL_WEIGHT,
@@ -189,10 +202,14 @@ def fit_adaptive(
     `grid_lobes`, `lobes_per_level`, `rounds`, `stopped` ("budget", "tolerance" or "levels"),
     `residual` (the tolerance's measure) and `time_s`.
     """
+    if start_level is None:
+        start_level = base_level(budget)
+    if max_level is None:
+        max_level = start_level + REFINE_LEVELS
     if not 0 <= start_level <= max_level <= 6:
         raise ValueError(f"need 0 ≤ start_level ≤ max_level ≤ 6, got {start_level}, {max_level}")
     start = time.perf_counter()
-    start_lobes = sum(12 * 4**level for level in range(start_level + 1))
+    start_lobes = sum(12 * 4**level for level in range(0 if coarse else start_level, start_level + 1))
     if budget < start_lobes:
         raise ValueError(f"budget {budget} is below the {start_lobes} lobes of levels 0..{start_level}")
     # peaks count against the budget: the brightest that fit beside the start levels
@@ -208,7 +225,7 @@ def fit_adaptive(
     energy = target64.sum(0)
     target = target64.to(torch.float32)
     spectrum = F._map_spectrum(grid, spectral_bands) if spectral_weight > 0 else None
-    tree = _Tree(start_level, c)
+    tree = _Tree(start_level, c, coarse)
     if halo:
         for p in found:
             for level in range(start_level + 1, max_level + 1):
