@@ -1,10 +1,15 @@
 """Adaptive SRBF lights: lobes where the light needs them, and free-lobe refinement.
 
-`fit_adaptive` starts from the HEALPix levels 0..`start_level` of `relight.lighting.fit` and
-refines, round by round, the lobes under the largest residual into their four HEALPix
-children (NESTED quad-tree, one level finer: λ × 4), up to `max_level`, until the lobe budget
-or the tolerance is reached, whichever comes first; a smooth map stops early, a sun map spends
-its lobes around the sun. Each round solves the fitter's objective (module notes of
+`fit_adaptive` starts from one complete HEALPix level of `relight.lighting.fit`, the finest
+whose 12·4^ℓ lobes take at most BASE_FRACTION of the budget (`base_level`: level 3, 768 lobes,
+at B = 1024), and refines, round by round, the lobes under the largest residual into their
+four HEALPix children (NESTED quad-tree, one level finer: λ × 4), up to REFINE_LEVELS below it,
+until the lobe budget or the tolerance is reached, whichever comes first; a sun map spends its
+refinement around the sun. `coarse=True` (with `start_level`) starts from all the levels
+0..`start_level` instead, the coarse-to-fine scheme that lets a smooth map stop early on the
+tolerance: at equal lobes it spends ~250 of 1024 on levels 0–2, which the GGX α = 0.1 error
+pays for (experiments/results/light_notes.md: 8 → 16 of 20 maps beat SH32 there with the
+single base level). Each round solves the fitter's objective (module notes of
 `relight.lighting.fit`: the blurred L2 `‖K ⊛ (light − map)‖²` plus the spectral term, K of
 sharpness FIT_BLUR × the finest level present) by the same Jacobi-scaled NNLS, warm-started,
 so the amplitudes stay ≥ 0.
@@ -62,8 +67,10 @@ FREE_STEPS = 30
 FREE_LR = 0.02
 
 
+# the base level's share of the budget, and how many levels below it the refinement may go
+# (at B = 1024 a second refined level was never reached, and its fit grid costs 3×)
 BASE_FRACTION = 0.75
-REFINE_LEVELS = 2
+REFINE_LEVELS = 1
 
 
 def base_level(budget: int) -> int:
@@ -186,9 +193,9 @@ def fit_adaptive(
     tolerance: float | None = None,
     peaks: str = "auto",
     halo: bool = True,
-    start_level: int | None = 1,
-    max_level: int | None = 4,
-    coarse: bool = True,
+    start_level: int | None = None,
+    max_level: int | None = None,
+    coarse: bool = False,
     c: float = SHARPNESS_C,
     blur: float = F.FIT_BLUR,
     spectral_weight: float = F.SPECTRAL_WEIGHT,
@@ -198,20 +205,24 @@ def fit_adaptive(
 ) -> Light:
     """Fit an adaptive SRBF light (module notes) with at most `budget` lobes (peaks included).
 
-    `image` is `[H, W, 3]` linear radiance; the light is float64, its `meta` reports
-    `grid_lobes`, `lobes_per_level`, `rounds`, `stopped` ("budget", "tolerance" or "levels"),
-    `residual` (the tolerance's measure) and `time_s`.
+    `image` is `[H, W, 3]` linear radiance. The fit starts from the complete level
+    `start_level` (None: `base_level(budget)`), with the coarser levels too when `coarse`, and
+    refines up to `max_level` (None: `start_level + REFINE_LEVELS`, at most 6). The light is
+    float64, its `meta` reports `grid_lobes`, `lobes_per_level`, `rounds`, `stopped` ("budget",
+    "tolerance" or "levels"), `residual` (the tolerance's measure) and `time_s`.
     """
     if start_level is None:
         start_level = base_level(budget)
     if max_level is None:
-        max_level = start_level + REFINE_LEVELS
+        max_level = min(start_level + REFINE_LEVELS, 6)
     if not 0 <= start_level <= max_level <= 6:
         raise ValueError(f"need 0 ≤ start_level ≤ max_level ≤ 6, got {start_level}, {max_level}")
     start = time.perf_counter()
-    start_lobes = sum(12 * 4**level for level in range(0 if coarse else start_level, start_level + 1))
+    first_level = 0 if coarse else start_level
+    start_lobes = sum(12 * 4**level for level in range(first_level, start_level + 1))
     if budget < start_lobes:
-        raise ValueError(f"budget {budget} is below the {start_lobes} lobes of levels 0..{start_level}")
+        levels = f"levels 0..{start_level}" if coarse else f"level {start_level}"
+        raise ValueError(f"budget {budget} is below the {start_lobes} lobes of {levels}")
     # peaks count against the budget: the brightest that fit beside the start levels
     found, residual_map = F.detect_peaks(
         image, peaks, finest_level=3, max_peaks=min(F.MAX_PEAKS, budget - start_lobes)
@@ -311,7 +322,7 @@ def fit_adaptive(
     per_level = {str(level): tree.level.count(level) for level in sorted(set(tree.level))}
     light.meta = {
         "adaptive": True, "budget": budget, "tolerance": tolerance, "start_level": start_level,
-        "max_level": max_level, "sharpness_c": c, "fit_blur": blur, "spectral_weight": spectral_weight,
+        "coarse": coarse, "max_level": max_level, "sharpness_c": c, "fit_blur": blur, "spectral_weight": spectral_weight,
         "spectral_bands": spectral_bands, "grid_lobes": grid_lobes, "lobes_per_level": per_level,
         "rounds": rounds, "stopped": stopped, "residual": rel, "halo": halo,
         "energy_scale": scale.tolist(), "peaks_mode": peaks,

@@ -12,8 +12,8 @@ map, diffuse irradiance and GGX-prefiltered (α = 0.1, 0.3) relative errors over
 
 By default the light is the fixed HEALPix grid of `--levels` (1020 lobes) plus peak lobes, a
 fit of about a second. `--budget B` (and/or `--tolerance`) fits an adaptive light instead
-(`relight.lighting.adaptive`: lobes refined into levels 4, 5, … where the residual is, up to B
-lobes; the JSON reports the lobes per level), and `--free-lobes STEPS` then optimises the kept
+(`relight.lighting.adaptive`: one complete HEALPix level chosen from B, its lobes refined one
+level finer where the residual is, up to B lobes; the JSON reports the lobes per level), and `--free-lobes STEPS` then optimises the kept
 lobes' axes and sharpness too; both take seconds to tens of seconds. The reported errors are
 measured on a grid of `--error-grid` columns (256; `relight bench light` uses 512).
 
@@ -68,10 +68,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--tolerance", type=float, default=None,
         help="adaptive light: stop refining once the relative residual is below this (with or "
-        "without --budget; alone, the budget is 4096)",
+        "without --budget; alone, the budget is 4096 and the fit starts from levels 0–1, so a "
+        "smooth map stops early)",
     )
     parser.add_argument(
-        "--max-level", type=int, default=4, help="adaptive light: finest HEALPix level (default 4)"
+        "--max-level", type=int, default=None,
+        help="adaptive light: finest HEALPix level (default: one below the budget's base level; "
+        "4 with --tolerance alone)",
     )
     parser.add_argument(
         "--free-lobes", type=int, default=0, metavar="STEPS",
@@ -118,7 +121,7 @@ def run(args: argparse.Namespace) -> dict:
         raise UserError(f"--budget: must be ≥ 60 lobes (levels 0–1), got {args.budget}")
     if args.tolerance is not None and not args.tolerance > 0:
         raise UserError(f"--tolerance: must be > 0, got {args.tolerance}")
-    if not 1 <= args.max_level <= 6:
+    if args.max_level is not None and not 1 <= args.max_level <= 6:
         raise UserError(f"--max-level: must be in 1..6, got {args.max_level}")
     if args.free_lobes < 0:
         raise UserError(f"--free-lobes: must be ≥ 0 steps, got {args.free_lobes}")
@@ -135,9 +138,13 @@ def run(args: argparse.Namespace) -> dict:
         from relight.lighting import adaptive
 
         try:
+            # --tolerance alone: coarse to fine from levels 0–1, so a smooth map stops early;
+            # with --budget: from the budget's base level (relight.lighting.adaptive)
+            coarse = args.budget is None
             light = adaptive.fit_adaptive(
                 image, budget=args.budget or 4096, tolerance=args.tolerance, peaks=args.peaks,
-                max_level=args.max_level,
+                start_level=1 if coarse else None, coarse=coarse,
+                max_level=args.max_level if args.max_level is not None or not coarse else 4,
             )
         except ValueError as error:
             raise UserError(f"--budget: {error}") from None

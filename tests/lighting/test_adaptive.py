@@ -32,7 +32,7 @@ def _bright_spot_map(h=64, w=128):
 
 def test_budget_is_kept_and_lobes_go_where_the_residual_is():
     image = _bright_spot_map()
-    light = adaptive.fit_adaptive(image, budget=400, peaks="off", start_level=1, max_level=4)
+    light = adaptive.fit_adaptive(image, budget=400, peaks="off", start_level=1, max_level=4, coarse=True)
     assert len(light) <= 400 and light.meta["stopped"] == "budget"
     assert (light.amplitudes >= 0).all()
     finest = light.sharpness > 1500.0  # level 4: λ ≈ 1963
@@ -57,17 +57,18 @@ def test_a_smooth_map_stops_early_on_the_tolerance():
     dirs = envmap.directions(32, 64).to(F64)
     smooth = (1.0 + 0.3 * dirs[..., 1:2]).expand(32, 64, 3).clone()
     # positive lobes on a grid ripple at its spacing: ~18 % relative L2 at levels 0–1
-    light = adaptive.fit_adaptive(smooth, budget=1000, tolerance=0.2, peaks="off", max_level=3)
+    light = adaptive.fit_adaptive(smooth, budget=1000, tolerance=0.2, peaks="off", start_level=1, max_level=3, coarse=True)
     assert light.meta["stopped"] == "tolerance" and light.meta["residual"] <= 0.2
     assert len(light) == 60
-    detailed = adaptive.fit_adaptive(_bright_spot_map(32, 64), budget=1000, tolerance=0.2, peaks="off", max_level=3)
+    detailed = adaptive.fit_adaptive(
+        _bright_spot_map(32, 64), budget=1000, tolerance=0.2, peaks="off", start_level=1, max_level=3, coarse=True)
     assert len(detailed) > 60
 
 
 def test_full_refinement_reproduces_the_fixed_grid_fit():
     torch.manual_seed(0)
     image = _bright_spot_map() + 0.2 * torch.rand(64, 128, 3, dtype=F64)
-    light = adaptive.fit_adaptive(image, budget=252, peaks="off", start_level=1, max_level=2)
+    light = adaptive.fit_adaptive(image, budget=252, peaks="off", start_level=1, max_level=2, coarse=True)
     assert light.meta["lobes_per_level"] == {"0": 12, "1": 48, "2": 192}
     fixed = fit.fit(image, levels=3, peaks="off")
     ref = fit.metric_grid(image)
@@ -84,7 +85,7 @@ def test_halo_capture_puts_fine_lobes_around_a_peak():
     # a compact sun on top of its glow
     dirs = envmap.directions(h, w)
     image[(dirs @ sun) > math.cos(0.012)] += 5e4
-    light = adaptive.fit_adaptive(image, budget=400, peaks="on", halo=True, max_level=4)
+    light = adaptive.fit_adaptive(image, budget=400, peaks="on", halo=True, start_level=1, max_level=4, coarse=True)
     assert len(light.meta["peaks"]) == 1
     level4 = light.sharpness[: light.meta["grid_lobes"]] > 1000  # level 4: λ ≈ 1963
     assert int(level4.sum()) >= 9  # the peak's cell and its 8 neighbours at least
@@ -94,7 +95,9 @@ def test_halo_capture_puts_fine_lobes_around_a_peak():
 
 def test_budget_below_the_start_levels_is_refused():
     with pytest.raises(ValueError, match="budget"):
-        adaptive.fit_adaptive(_bright_spot_map(32, 64), budget=50, peaks="off")
+        adaptive.fit_adaptive(_bright_spot_map(32, 64), budget=50, peaks="off", start_level=1, coarse=True)
+    with pytest.raises(ValueError, match="budget"):
+        adaptive.fit_adaptive(_bright_spot_map(32, 64), budget=150, peaks="off", start_level=2)
 
 
 # --- free lobes ----------------------------------------------------------------------------------
@@ -125,7 +128,7 @@ def test_free_lobes_move_towards_off_grid_truth_and_lower_the_objective():
     truth_axes = normalize(torch.tensor([[0.31, 0.72, 0.2], [-0.5, 0.1, 0.7]], dtype=F64))
     image = _lobe_map(h, w, truth_axes, torch.tensor([60.0, 25.0], dtype=F64),
                       [torch.tensor([1.0, 0.8, 0.6], dtype=F64), torch.tensor([0.5, 0.6, 0.9], dtype=F64)], base=(0.0, 0.0, 0.0))
-    base = adaptive.fit_adaptive(image, budget=60, peaks="off", start_level=1, max_level=1)
+    base = adaptive.fit_adaptive(image, budget=60, peaks="off", start_level=1, max_level=1, coarse=True)
     free = adaptive.refine_free(base, image, steps=40, lr=0.03, grid_rows=64, spectral_weight=0.0)
     first, last = free.meta["objective"]
     assert last < first
@@ -156,7 +159,93 @@ def test_peaks_beyond_the_budget_are_left_out_brightest_kept():
     image = torch.full((64, 128, 3), 0.5, dtype=F64)
     image[20, 40] = 1e6
     image[44, 90] = 3e5
-    light = adaptive.fit_adaptive(image, budget=61, peaks="on", max_level=2)
+    light = adaptive.fit_adaptive(image, budget=61, peaks="on", start_level=1, max_level=2, coarse=True)
     assert len(light) == 61 and len(light.meta["peaks"]) == 1
     assert light.meta["peaks"][0]["energy"][0] == pytest.approx(
         max(p.energy[0] for p in fit.detect_peaks(image, "on")[0]).item(), rel=1e-12)
+
+
+# --- the base level (one complete fine level chosen from the budget) -----------------------------
+
+
+def _random_lobes_map(h, w, n, lam, seed, base=0.05):
+    g = torch.Generator().manual_seed(seed)
+    axes = normalize(torch.randn(n, 3, generator=g, dtype=F64))
+    amps = torch.rand(n, 3, generator=g, dtype=F64)
+    dirs = envmap.directions(h, w).to(F64)
+    return torch.exp(lam * (dirs @ axes.T - 1.0)) @ amps + base
+
+
+@pytest.mark.parametrize("budget", [12, 47, 64, 100, 256, 1000, 1024, 3000, 4096, 50000])
+def test_base_level_is_the_finest_complete_level_within_its_share(budget):
+    level = adaptive.base_level(budget)
+    assert level == 0 or 12 * 4**level <= adaptive.BASE_FRACTION * budget
+    assert 12 * 4 ** (level + 1) > adaptive.BASE_FRACTION * budget
+
+
+def test_default_fit_starts_from_the_base_level_and_refines_one_level():
+    image = _random_lobes_map(64, 128, 100, 150.0, seed=3)
+    light = adaptive.fit_adaptive(image, budget=64, peaks="off")
+    # level 1 complete (48 ≤ 0.75 · 64), the rest of the budget one level finer, nothing coarser
+    assert light.meta["lobes_per_level"] == {"1": 48, "2": 16}
+    assert light.meta["start_level"] == 1 and light.meta["max_level"] == 2 and not light.meta["coarse"]
+    assert (light.amplitudes >= 0).all()
+
+
+def test_base_level_beats_coarse_levels_at_equal_lobes_on_detail_everywhere():
+    # detail finer than level 1 all over the sphere: the coarse scheme spends 12 of its 64
+    # lobes on level 0 and has 4 left for level 2; the base-level fit puts 16 there
+    image = _random_lobes_map(64, 128, 100, 150.0, seed=3)
+    ref = fit.metric_grid(image)
+
+    def error(light):
+        return fit.errors(ref, fit.render_map(light, *ref.shape[:2]), n_directions=64)
+
+    base = error(adaptive.fit_adaptive(image, budget=64, peaks="off"))
+    coarse = error(adaptive.fit_adaptive(image, budget=64, peaks="off", start_level=1, max_level=2, coarse=True))
+    assert base["glossy_rel_err_0.1"] < coarse["glossy_rel_err_0.1"]
+    assert base["glossy_rel_err_0.3"] < coarse["glossy_rel_err_0.3"]
+
+
+def test_a_light_on_the_base_level_grid_is_recovered():
+    # the map is exactly a non-negative sum of level-2 lobes (a third of them off): the fit's
+    # objective (blurred L2 + spectral term) has its minimum there
+    axes, lam = adaptive._Tree(2, fit.SHARPNESS_C, coarse=False).lobes()
+    g = torch.Generator().manual_seed(3)
+    amps = torch.rand(192, 3, generator=g, dtype=F64) * (torch.rand(192, 1, generator=g, dtype=F64) > 0.3)
+    dirs = envmap.directions(64, 128).to(F64)
+    image = torch.exp(lam * (dirs @ axes.T - 1.0)) @ amps
+    light = adaptive.fit_adaptive(image, budget=192, peaks="off", start_level=2)
+    assert light.meta["lobes_per_level"] == {"2": 192}
+    torch.testing.assert_close(light.axes, axes)
+    assert float((light.amplitudes - amps).abs().max()) < 0.01 * float(amps.max())
+    assert (light.amplitudes >= 0).all()
+
+
+def test_stiff_maps_give_finite_non_negative_lights_and_free_lobe_gradients():
+    # a black hemisphere, a one-pixel source 1e7 brighter than the sky (huge sharpness) and a
+    # nearly constant glow (tiny sharpness): the base-level fit and the free lobes stay finite
+    h, w = 64, 128
+    dirs = envmap.directions(h, w).to(F64)
+    image = (0.02 * (1.0 + 1e-3 * dirs[..., :1])).expand(h, w, 3).clone()
+    image[dirs[..., 1] < 0] = 0.0
+    image[10, 30] = 2e5
+    light = adaptive.fit_adaptive(image, budget=80, peaks="on")
+    assert len(light.meta["peaks"]) == 1 and light.sharpness[-1] > 1e3  # one pixel of ~1e-3 sr
+    assert torch.isfinite(light.amplitudes).all() and (light.amplitudes >= 0).all()
+    energy = (image * envmap.solid_angles(h, w)[..., None]).sum((0, 1))
+    carried = sg.integral(light.sharpness[:, None], light.amplitudes).sum(0)
+    torch.testing.assert_close(carried, energy, rtol=1e-6, atol=0.0)
+    free = adaptive.refine_free(light, image, steps=3, grid_rows=32)
+    assert torch.isfinite(free.axes).all() and torch.isfinite(free.sharpness).all()
+    assert (free.amplitudes >= 0).all() and all(math.isfinite(v) for v in free.meta["objective"])
+    # the variable-projection gradient itself, at huge and tiny sharpness
+    for scale in (1e-6, 1e6):
+        v = light.axes[:20].clone().requires_grad_(True)
+        log_l = (light.sharpness[:20] * scale).log().clone().requires_grad_(True)
+        normal, rhs = adaptive._free_objective_parts(
+            v / v.norm(dim=-1, keepdim=True), log_l.exp(), 100.0, 16, 32,
+            torch.rand(512, 3, dtype=F64), None, 0.0, 8)
+        a = torch.rand(20, 3, dtype=F64)
+        (0.5 * (a * (normal @ a)).sum() - (a * rhs).sum()).backward()
+        assert torch.isfinite(v.grad).all() and torch.isfinite(log_l.grad).all()
