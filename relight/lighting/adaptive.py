@@ -11,7 +11,8 @@ tolerance: at equal lobes it spends ~250 of 1024 on levels 0–2, which the GGX 
 pays for (experiments/results/light_notes.md: 8 → 16 of 20 maps beat SH32 there with the
 single base level). Each round solves the fitter's objective (module notes of
 `relight.lighting.fit`: the blurred L2 `‖K ⊛ (light − map)‖²` plus the spectral term, K of
-sharpness FIT_BLUR × the finest level present) by the same Jacobi-scaled NNLS, warm-started,
+sharpness FIT_BLUR × the finest level present, the spectral term weighted SPECTRAL_WEIGHT, 3×
+the fixed grid's) by the same Jacobi-scaled NNLS, warm-started,
 so the amplitudes stay ≥ 0.
 
 - Refinement score of a leaf lobe k (one without children, below `max_level`), from the
@@ -66,6 +67,11 @@ ROUND_ITERATIONS = 200
 FREE_STEPS = 30
 FREE_LR = 0.02
 
+
+# the spectral term's weight for adaptive fits: 3× the fixed grid's F.SPECTRAL_WEIGHT (on the
+# base level at B = 1024, 100 → 300 took the GGX α = 0.1 wins over SH32 from 16 to 18 of the 20
+# shared maps, α = 0.3 stayed at 17; light_notes.md)
+SPECTRAL_WEIGHT = 300.0
 
 # the base level's share of the budget, and how many levels below it the refinement may go
 # (at B = 1024 a second refined level was never reached, and its fit grid costs 3×)
@@ -198,7 +204,7 @@ def fit_adaptive(
     coarse: bool = False,
     c: float = SHARPNESS_C,
     blur: float = F.FIT_BLUR,
-    spectral_weight: float = F.SPECTRAL_WEIGHT,
+    spectral_weight: float = SPECTRAL_WEIGHT,
     spectral_bands: int = F.SPECTRAL_BANDS,
     iterations: int = F.NNLS_ITERATIONS,
     conserve_energy: bool = True,
@@ -384,7 +390,7 @@ def refine_free(
     steps: int = FREE_STEPS,
     lr: float = FREE_LR,
     blur: float = F.FIT_BLUR,
-    spectral_weight: float = F.SPECTRAL_WEIGHT,
+    spectral_weight: float | None = None,
     spectral_bands: int = F.SPECTRAL_BANDS,
     grid_rows: int = 128,
     conserve_energy: bool = True,
@@ -394,12 +400,15 @@ def refine_free(
     and log-sharpness with NNLS amplitudes; peak lobes (after `meta["grid_lobes"]`) are kept
     as they are and their energy stays out of the map. `grid_rows` sets the fit grid. Lobes
     with zero amplitude are dropped; `keep` keeps at most that many, those carrying the most
-    energy (luminance), so a free light can be sized to a float budget.
+    energy (luminance), so a free light can be sized to a float budget. `spectral_weight`
+    None: the weight the light was fitted with (`meta["spectral_weight"]`).
 
     Returns a light whose `meta` has `free_lobes` (count), `free_steps`, `objective`
     (first and last value) and `time_s` added. float64 throughout.
     """
     start = time.perf_counter()
+    if spectral_weight is None:
+        spectral_weight = float(light.meta.get("spectral_weight", F.SPECTRAL_WEIGHT))
     grid_lobes = int(light.meta.get("grid_lobes", len(light)))
     peaks_light = Light(light.axes[grid_lobes:], light.sharpness[grid_lobes:], light.amplitudes[grid_lobes:])
     # the map less the peaks' energy, as the fit saw it: render the peaks and subtract
