@@ -1,12 +1,18 @@
 """Adaptive SRBF lights: lobes where the light needs them, and free-lobe refinement.
 
-`fit_adaptive` starts from the HEALPix levels 0..`start_level` of `relight.lighting.fit` and
-refines, round by round, the lobes under the largest residual into their four HEALPix
-children (NESTED quad-tree, one level finer: λ × 4), up to `max_level`, until the lobe budget
-or the tolerance is reached, whichever comes first; a smooth map stops early, a sun map spends
-its lobes around the sun. Each round solves the fitter's objective (module notes of
+`fit_adaptive` starts from one complete HEALPix level of `relight.lighting.fit`, the finest
+whose 12·4^ℓ lobes take at most BASE_FRACTION of the budget (`base_level`: level 3, 768 lobes,
+at B = 1024), and refines, round by round, the lobes under the largest residual into their
+four HEALPix children (NESTED quad-tree, one level finer: λ × 4), up to REFINE_LEVELS below it,
+until the lobe budget or the tolerance is reached, whichever comes first; a sun map spends its
+refinement around the sun. `coarse=True` (with `start_level`) starts from all the levels
+0..`start_level` instead, the coarse-to-fine scheme that lets a smooth map stop early on the
+tolerance: at equal lobes it spends ~250 of 1024 on levels 0–2, which the GGX α = 0.1 error
+pays for (experiments/results/light_notes.md: 8 → 16 of 20 maps beat SH32 there with the
+single base level). Each round solves the fitter's objective (module notes of
 `relight.lighting.fit`: the blurred L2 `‖K ⊛ (light − map)‖²` plus the spectral term, K of
-sharpness FIT_BLUR × the finest level present) by the same Jacobi-scaled NNLS, warm-started,
+sharpness FIT_BLUR × the finest level present, the spectral term weighted SPECTRAL_WEIGHT, 3×
+the fixed grid's) by the same Jacobi-scaled NNLS, warm-started,
 so the amplitudes stay ≥ 0.
 
 - Refinement score of a leaf lobe k (one without children, below `max_level`), from the
@@ -62,6 +68,25 @@ FREE_STEPS = 30
 FREE_LR = 0.02
 
 
+# the spectral term's weight for adaptive fits: 3× the fixed grid's F.SPECTRAL_WEIGHT (on the
+# base level at B = 1024, 100 → 300 took the GGX α = 0.1 wins over SH32 from 16 to 18 of the 20
+# shared maps, α = 0.3 stayed at 17; light_notes.md)
+SPECTRAL_WEIGHT = 300.0
+
+# the base level's share of the budget, and how many levels below it the refinement may go
+# (at B = 1024 a second refined level was never reached, and its fit grid costs 3×)
+BASE_FRACTION = 0.75
+REFINE_LEVELS = 1
+
+
+def base_level(budget: int) -> int:
+    """The finest level whose complete grid takes at most BASE_FRACTION of `budget` (≥ 0)."""
+    level = 0
+    while 12 * 4 ** (level + 1) <= BASE_FRACTION * budget:
+        level += 1
+    return level
+
+
 def _level_lam(level: int, c: float) -> float:
     return c / healpix.angular_spacing(healpix.nside_for_level(level)) ** 2
 
@@ -75,13 +100,13 @@ def _cell_of(level: int, dirs: Tensor) -> Tensor:
 class _Tree:
     """The lobe set: (level, NESTED index) pairs, their axes and sharpness."""
 
-    def __init__(self, start_level: int, c: float):
+    def __init__(self, start_level: int, c: float, coarse: bool = True):
         self.c = c
         self.level: list[int] = []
         self.index: list[int] = []
         self.has_children: list[bool] = []
         self.members: dict[tuple[int, int], int] = {}
-        for level in range(start_level + 1):
+        for level in range(0 if coarse else start_level, start_level + 1):
             for p in range(healpix.npix(healpix.nside_for_level(level))):
                 self._add(level, p)
 
@@ -174,27 +199,36 @@ def fit_adaptive(
     tolerance: float | None = None,
     peaks: str = "auto",
     halo: bool = True,
-    start_level: int = 1,
-    max_level: int = 4,
+    start_level: int | None = None,
+    max_level: int | None = None,
+    coarse: bool = False,
     c: float = SHARPNESS_C,
     blur: float = F.FIT_BLUR,
-    spectral_weight: float = F.SPECTRAL_WEIGHT,
+    spectral_weight: float = SPECTRAL_WEIGHT,
     spectral_bands: int = F.SPECTRAL_BANDS,
     iterations: int = F.NNLS_ITERATIONS,
     conserve_energy: bool = True,
 ) -> Light:
     """Fit an adaptive SRBF light (module notes) with at most `budget` lobes (peaks included).
 
-    `image` is `[H, W, 3]` linear radiance; the light is float64, its `meta` reports
-    `grid_lobes`, `lobes_per_level`, `rounds`, `stopped` ("budget", "tolerance" or "levels"),
-    `residual` (the tolerance's measure) and `time_s`.
+    `image` is `[H, W, 3]` linear radiance. The fit starts from the complete level
+    `start_level` (None: `base_level(budget)`), with the coarser levels too when `coarse`, and
+    refines up to `max_level` (None: `start_level + REFINE_LEVELS`, at most 6). The light is
+    float64, its `meta` reports `grid_lobes`, `lobes_per_level`, `rounds`, `stopped` ("budget",
+    "tolerance" or "levels"), `residual` (the tolerance's measure) and `time_s`.
     """
+    if start_level is None:
+        start_level = base_level(budget)
+    if max_level is None:
+        max_level = min(start_level + REFINE_LEVELS, 6)
     if not 0 <= start_level <= max_level <= 6:
         raise ValueError(f"need 0 ≤ start_level ≤ max_level ≤ 6, got {start_level}, {max_level}")
     start = time.perf_counter()
-    start_lobes = sum(12 * 4**level for level in range(start_level + 1))
+    first_level = 0 if coarse else start_level
+    start_lobes = sum(12 * 4**level for level in range(first_level, start_level + 1))
     if budget < start_lobes:
-        raise ValueError(f"budget {budget} is below the {start_lobes} lobes of levels 0..{start_level}")
+        levels = f"levels 0..{start_level}" if coarse else f"level {start_level}"
+        raise ValueError(f"budget {budget} is below the {start_lobes} lobes of {levels}")
     # peaks count against the budget: the brightest that fit beside the start levels
     found, residual_map = F.detect_peaks(
         image, peaks, finest_level=3, max_peaks=min(F.MAX_PEAKS, budget - start_lobes)
@@ -208,7 +242,7 @@ def fit_adaptive(
     energy = target64.sum(0)
     target = target64.to(torch.float32)
     spectrum = F._map_spectrum(grid, spectral_bands) if spectral_weight > 0 else None
-    tree = _Tree(start_level, c)
+    tree = _Tree(start_level, c, coarse)
     if halo:
         for p in found:
             for level in range(start_level + 1, max_level + 1):
@@ -294,7 +328,7 @@ def fit_adaptive(
     per_level = {str(level): tree.level.count(level) for level in sorted(set(tree.level))}
     light.meta = {
         "adaptive": True, "budget": budget, "tolerance": tolerance, "start_level": start_level,
-        "max_level": max_level, "sharpness_c": c, "fit_blur": blur, "spectral_weight": spectral_weight,
+        "coarse": coarse, "max_level": max_level, "sharpness_c": c, "fit_blur": blur, "spectral_weight": spectral_weight,
         "spectral_bands": spectral_bands, "grid_lobes": grid_lobes, "lobes_per_level": per_level,
         "rounds": rounds, "stopped": stopped, "residual": rel, "halo": halo,
         "energy_scale": scale.tolist(), "peaks_mode": peaks,
@@ -356,7 +390,7 @@ def refine_free(
     steps: int = FREE_STEPS,
     lr: float = FREE_LR,
     blur: float = F.FIT_BLUR,
-    spectral_weight: float = F.SPECTRAL_WEIGHT,
+    spectral_weight: float | None = None,
     spectral_bands: int = F.SPECTRAL_BANDS,
     grid_rows: int = 128,
     conserve_energy: bool = True,
@@ -366,12 +400,15 @@ def refine_free(
     and log-sharpness with NNLS amplitudes; peak lobes (after `meta["grid_lobes"]`) are kept
     as they are and their energy stays out of the map. `grid_rows` sets the fit grid. Lobes
     with zero amplitude are dropped; `keep` keeps at most that many, those carrying the most
-    energy (luminance), so a free light can be sized to a float budget.
+    energy (luminance), so a free light can be sized to a float budget. `spectral_weight`
+    None: the weight the light was fitted with (`meta["spectral_weight"]`).
 
     Returns a light whose `meta` has `free_lobes` (count), `free_steps`, `objective`
     (first and last value) and `time_s` added. float64 throughout.
     """
     start = time.perf_counter()
+    if spectral_weight is None:
+        spectral_weight = float(light.meta.get("spectral_weight", F.SPECTRAL_WEIGHT))
     grid_lobes = int(light.meta.get("grid_lobes", len(light)))
     peaks_light = Light(light.axes[grid_lobes:], light.sharpness[grid_lobes:], light.amplitudes[grid_lobes:])
     # the map less the peaks' energy, as the fit saw it: render the peaks and subtract
