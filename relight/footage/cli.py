@@ -42,6 +42,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="relight as Ray tasks: auto starts a local cluster, ADDRESS joins one (needs relight[ray])")
     parser.add_argument("--quality", choices=("draft", "default", "high"), default="default",
                         help="SG renderer tolerances (default: %(default)s)")
+    parser.add_argument("--renderer", default="fast",
+                        help="fast (per-light tables, a G-buffer and gathers per frame) or per-pixel (the renderer's "
+                             "transfer per frame, the reference; runs with per-texel visibility always take it) "
+                             "(default: %(default)s)")
     parser.add_argument("--floor", type=float, default=0.05, help="ratio floor, × the render's mean (default: %(default)s)")
     parser.add_argument("--max-ratio", type=float, default=8.0, help="ratio clamp (default: %(default)s)")
     parser.add_argument("--edge", type=float, default=None, help="soft mask edge in pixels (default: min(H, W) / 270, ≥ 1)")
@@ -59,7 +63,7 @@ def run(args: argparse.Namespace) -> dict:
 
     refuse_existing(args.out, args.force)
 
-    options = Options(args.mode, args.background, args.floor, args.max_ratio, args.edge, args.quality)
+    options = Options(args.mode, args.background, args.floor, args.max_ratio, args.edge, args.quality, args.renderer)
     job = Job(args.run, args.input, args.light or args.light_video, args.out, args.cameras, options, args.workers,
               args.ray, args.smooth, args.min_inliers, keep_work=args.keep_work, light_video=args.light_video is not None)
     return footage(job)

@@ -49,6 +49,7 @@ from relight.footage.shade import Options
 log = logging.getLogger(__name__)
 
 MODES = ("ratio", "replace")
+RENDERERS = ("fast", "per-pixel")
 BACKGROUNDS = ("keep", "env")
 FIT_LEVELS = 4  # an HDR --light is fitted with fit-light's defaults
 CHUNK = 4  # frames per Ray task
@@ -151,6 +152,8 @@ def check(job: Job) -> None:
     o = job.options
     if o.mode not in MODES:
         raise UserError(f"--mode: expected one of {', '.join(MODES)}, got {o.mode!r}")
+    if o.renderer not in RENDERERS:
+        raise UserError(f"--renderer: expected one of {', '.join(RENDERERS)}, got {o.renderer!r}")
     if o.background not in BACKGROUNDS:
         raise UserError(f"--background: expected one of {', '.join(BACKGROUNDS)}, got {o.background!r}")
     if job.workers < 1:
@@ -279,13 +282,50 @@ def register_all(run, source: fio.Source, work: Path, job: Job) -> list[Pose]:
 @dataclass
 class Context:
     """What every worker needs: the run, the new lights and their maps (one, or one per frame
-    of a light video: frame k takes light k mod their count), the options, LDR or not."""
+    of a light video: frame k takes light k mod their count), the options, LDR or not; `key`
+    names the job (the fast renderer's tables are cached per process under it)."""
 
     run: object
     lights: list
     envs: list[np.ndarray]
     options: Options
     ldr: bool
+    key: str = ""
+
+
+# the fast renderer of the light last used in this process: (job key, light index) → renderer;
+# frames come in order, so a light video rebuilds it once per light frame
+_RENDERER: dict = {}
+
+
+def uses_fast(ctx: Context) -> bool:
+    """Whether frames are rendered by `footage.fast` (asked for, and the run has no per-texel
+    visibility: `fast.supported`)."""
+    from relight.footage import fast
+
+    return ctx.options.renderer == "fast" and fast.supported(ctx.run)
+
+
+def render_frame(ctx: Context, k: int, camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(old, new) linear renders `[H, W, 3]` of frame k's camera under the recovered and frame
+    k's new light, and the coverage `[H, W]` bool."""
+    index = k % len(ctx.lights)
+    light = ctx.lights[index]
+    if uses_fast(ctx):
+        from relight.footage import fast
+
+        # the job's key, not the objects: a Ray task unpickles a new context per chunk
+        key = (ctx.key or id(ctx.run), index)
+        if key not in _RENDERER:
+            _RENDERER.clear()
+            _RENDERER[key] = fast.FrameRenderer(ctx.run, [ctx.run.light, light], ctx.options.quality)
+        (old, new), alpha = _RENDERER[key].render(camera)
+        return old, new, alpha > 0
+    from relight.inverse.relighting import render_run
+
+    rendered = render_run(ctx.run, [camera], [ctx.run.light, light], quality=ctx.options.quality)[0]
+    old, new = rendered.images
+    return old, new, rendered.alpha > 0
 
 
 def relight_frame(ctx: Context, k: int, image: np.ndarray, camera) -> dict:
@@ -294,14 +334,12 @@ def relight_frame(ctx: Context, k: int, image: np.ndarray, camera) -> dict:
     import torch
 
     from relight.footage import shade
-    from relight.inverse.relighting import render_run
 
     torch.set_num_threads(1)
-    light, env = ctx.lights[k % len(ctx.lights)], ctx.envs[k % len(ctx.envs)]
-    rendered = render_run(ctx.run, [camera], [ctx.run.light, light], quality=ctx.options.quality)[0]
-    old, new = rendered.images
+    old, new, coverage = render_frame(ctx, k, camera)
+    env = ctx.envs[k % len(ctx.envs)]
     env_view = shade.background_env(env, camera) if ctx.options.background == "env" else None
-    r = shade.combine(image, old, new, rendered.alpha > 0, ctx.ldr, ctx.options, env_view)
+    r = shade.combine(image, old, new, coverage, ctx.ldr, ctx.options, env_view)
     out = fio.srgb_encode(r.image) if ctx.ldr else r.image
     return {"frame": k, "out": out, "coverage": r.coverage.astype(np.uint8), "exposure": np.float64(r.k)}
 
@@ -479,7 +517,8 @@ def footage(job: Job) -> dict:
     cameras = [Camera(name, w, h, K, p.R, p.t) if p.ok else None for name, p, K in zip(source.names, poses, Ks)]
 
     t0 = time.perf_counter()
-    ctx = Context(run, lights, envs, job.options, source.ldr)
+    ctx = Context(run, lights, envs, job.options, source.ldr,
+                  hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest())
     # finished frames only: NNNNN.npz (a kill may leave an atomic write's hidden temporary)
     done = {int(p.stem) for p in (work / "frames").glob("*.npz") if p.stem.isdigit()}
     todo = [k for k in range(len(source.names)) if k not in done]
@@ -531,6 +570,7 @@ def footage(job: Job) -> dict:
         "mode": job.options.mode,
         "lights": len(lights),
         "background": job.options.background,
+        "renderer": "fast" if uses_fast(ctx) else "per-pixel",
         "workers": job.workers,
         "ray": job.ray,
         "time_s": total,

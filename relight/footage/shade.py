@@ -1,5 +1,8 @@
 """Relight one registered frame: the run's object rendered from the frame's pose under the
-recovered light (`old`) and the new light (`new`) by `relighting.render_run`, then
+recovered light (`old`) and the new light (`new`) — by `footage.fast` (`renderer="fast"`, the
+default: per-light tables built once, a G-buffer and gathers per frame) or by
+`relighting.render_run` (`"per-pixel"`: the renderer's transfer per frame; also what a run
+with per-texel visibility takes) — then
 
 - `ratio`: out = frame × R, R = (new + ε) / (old + ε), clamped to [0, `max_ratio`], so the
   footage's own texture, fine geometry and noise survive and only the shading changes;
@@ -44,6 +47,7 @@ class Options:
     max_ratio: float = 8.0
     edge: float | None = None  # soft-edge width in pixels; None: max(1, min(H, W) / 270)
     quality: str = "default"
+    renderer: str = "fast"  # fast (`footage.fast`, per-light tables) | per-pixel (`relighting.render_run`)
 
 
 @dataclass

@@ -92,6 +92,56 @@ def cast(mesh: AtlasMesh, cameras: list[Camera], caster=None) -> list[GBuffer]:
     return out
 
 
+@dataclass
+class Hits:
+    """The hit pixels of one view, compactly (what `cast` starts from, for callers that need
+    only these): `pixel [N]` row-major indices (ascending), `face [N]` int64, Embree's
+    barycentrics `bary [N, 2]` float32."""
+
+    pixel: Int[np.ndarray, "N"]
+    face: Int[np.ndarray, "N"]
+    bary: Float[np.ndarray, "N 2"]
+
+
+_DIRECTIONS: dict = {}
+
+
+def _camera_directions(camera: Camera) -> np.ndarray:
+    """Unit ray directions through the pixel centres in camera axes, [H, W, 3] float32; kept
+    for the last few intrinsics (a clip's frames share one K)."""
+    key = (camera.width, camera.height, np.asarray(camera.K, np.float64).tobytes())
+    if key not in _DIRECTIONS:
+        u, v = np.meshgrid(np.arange(camera.width) + 0.5, np.arange(camera.height) + 0.5)
+        d = np.stack([u, v, np.ones_like(u)], axis=-1) @ np.linalg.inv(camera.K).T
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        if len(_DIRECTIONS) >= 4:
+            _DIRECTIONS.pop(next(iter(_DIRECTIONS)))
+        _DIRECTIONS[key] = d.astype(np.float32)
+    return _DIRECTIONS[key]
+
+
+def primary_hits(mesh: AtlasMesh, camera: Camera, caster) -> Hits:
+    """The hit pixels of `camera` on `mesh` (`caster`: its `rays.RayCaster`), the same rays as
+    `cast` (pixel centres) in float32: only the pixels inside the box the mesh's vertices
+    project to are cast (all of them when a vertex lies behind the camera)."""
+    h, w = camera.height, camera.width
+    x = mesh.vertices @ camera.R.T + camera.t
+    rows, cols = slice(0, h), slice(0, w)
+    if (x[:, 2] > 0).all():
+        p = x[:, :2] / x[:, 2:3] @ camera.K[:2, :2].T + camera.K[:2, 2]
+        c0, r0 = np.floor(p.min(0)).astype(np.int64) - 1
+        c1, r1 = np.ceil(p.max(0)).astype(np.int64) + 1
+        rows, cols = slice(int(np.clip(r0, 0, h)), int(np.clip(r1, 0, h))), slice(int(np.clip(c0, 0, w)), int(np.clip(c1, 0, w)))
+    box = _camera_directions(camera)[rows, cols]
+    bh, bw = box.shape[:2]
+    if bh == 0 or bw == 0:
+        return Hits(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2), np.float32))
+    world = box.reshape(-1, 3) @ camera.R.astype(np.float32)  # Rᵀ·d per pixel
+    index, face, bary = caster.intersect_from(camera.center, world)
+    pixel = (index // bw + rows.start) * w + (index % bw + cols.start)
+    return Hits(pixel, face, bary)
+
+
 def _camera_arrays(camera: Camera) -> dict:
     return {"name": np.array(camera.name), "size": np.array([camera.width, camera.height]),
             "K": camera.K, "R": camera.R, "t": camera.t}

@@ -101,6 +101,24 @@ class RayCaster:
             bary[start:stop, 1] = np.where(hit, res["v"], 0.0)
         return Hits(t=t, face=face, bary=bary)
 
+    def intersect_from(self, origin, directions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Closest hits of rays from one point `origin [3]` along unit float32 `directions
+        [N, 3]` (not normalised again, no float64 copies: primary rays of a camera):
+        (hit indices [n] int64, face [n] int64, barycentrics (u, v) [n, 2] float32)."""
+        d = np.ascontiguousarray(directions, dtype=np.float32).reshape(-1, 3)
+        index, face, bary = [], [], []
+        for start in range(0, len(d), CHUNK):
+            chunk = d[start:start + CHUNK]
+            o = np.ascontiguousarray(np.broadcast_to(np.asarray(origin, np.float32), chunk.shape))
+            res = self._scene.run(o, chunk, output=1)
+            hit = np.flatnonzero(res["primID"] >= 0)
+            index.append(hit + start)
+            face.append(res["primID"][hit].astype(np.int64))
+            bary.append(np.stack([res["u"][hit], res["v"][hit]], -1).astype(np.float32))
+        if not index:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2), np.float32)
+        return np.concatenate(index), np.concatenate(face), np.concatenate(bary)
+
     def occluded(self, origins, directions, t_max=None, unit: bool = False) -> np.ndarray:
         """bool [N]: whether anything lies on the ray before t_max (default: infinity).
 

@@ -79,17 +79,24 @@ def test_relit_frames_match_truth(tiny_footage, tmp_path, capsys, mode):
     assert not (tmp_path / ".relit.work").exists()
 
 
-def test_exr_frames_stay_linear(tiny_footage, tmp_path):
+# the fast renderer's own error against the per-pixel one (footage.fast, measured in
+# experiments/results/footage_speed.md: ≤ 1.3 % on this scene), on top of the floor's bias
+FAST_RTOL = 0.03
+
+
+@pytest.mark.parametrize("renderer", ["per-pixel", "fast"])
+def test_exr_frames_stay_linear(tiny_footage, tmp_path, renderer):
     from relight.lighting import envmap
 
     f = tiny_footage
     # the model is exact here: ratio × frame = new × exposure but for the floor ε, which biases
     # a pixel by ε·(old − new)/(old + ε); with a tiny floor the result is the truth (to the
     # renderer's own 1e-3 between plans made for other light unions)
-    for floor, rtol in ((1e-5, 1e-3), (0.05, 0.08)):
+    extra = 0.0 if renderer == "per-pixel" else FAST_RTOL
+    for floor, rtol in ((1e-5, 1e-3 + extra), (0.05, 0.08 + extra)):
         out = tmp_path / f"relit_exr_{floor}"
         assert _cli(f.run, "--input", f.exr_frames, "--light", f.new_light, "--out", out, "--cameras", f.cameras,
-                    "--floor", floor) == 0
+                    "--floor", floor, "--renderer", renderer) == 0
         for k, (truth, mask) in enumerate(zip(f.truth, f.masks)):
             got = envmap.read_image(out / f"{k:05d}.exr")
             inner = shade.soft_mask(mask, 1.0) > 0.999

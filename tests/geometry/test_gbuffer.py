@@ -142,3 +142,27 @@ def test_load_rejects_other_files(scene, tmp_path):
     np.savez(tmp_path / "x.npz", a=np.zeros(3))
     with pytest.raises(UserError, match="x.npz"):
         gbuffer.load(mesh, tmp_path / "x.npz")
+
+
+def test_primary_hits_match_cast(scene):
+    """The box-limited float32 cast finds the same pixels and faces as `cast` (barycentrics
+    to float32 rounding), for a framed view, a view with vertices behind the camera (the whole
+    image is cast) and one looking away (no hits)."""
+    from relight.geometry.cameras import Camera
+    from relight.geometry.rays import RayCaster
+
+    mesh, cameras = scene[0], scene[1]
+    caster = RayCaster(mesh.vertices, mesh.faces)
+    base = cameras[0]
+    inside = Camera("inside", base.width, base.height, base.K, base.R, base.R @ -mesh.vertices.mean(0))
+    away = Camera("away", base.width, base.height, base.K, np.diag([-1.0, 1.0, -1.0]) @ base.R, base.t * [-1, 1, -1])
+    seen = 0
+    for camera in [*cameras[:3], inside, away]:
+        g = gbuffer.cast(mesh, [camera], caster)[0]
+        h = gbuffer.primary_hits(mesh, camera, caster)
+        pixels = np.flatnonzero(g.hit.ravel())
+        assert np.array_equal(h.pixel, pixels), camera.name
+        assert np.array_equal(h.face, g.face.ravel()[pixels])
+        np.testing.assert_allclose(h.bary, g.bary.reshape(-1, 2)[pixels], atol=2e-3)
+        seen += len(pixels)
+    assert seen > 0 and len(gbuffer.primary_hits(mesh, away, caster).pixel) == 0

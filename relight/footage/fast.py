@@ -1,0 +1,387 @@
+"""Fast relighting of registered frames: the run's object under fixed SG lights for any
+camera, without a per-frame transfer. The object, its materials and the lights do not change
+between frames, only the camera; so everything that does not depend on the view is computed
+once per light (`FrameRenderer(run, lights)`), and a frame (`render(camera)`) costs a G-buffer
+and a few gathers and closed forms per pixel. The per-pixel path it replaces,
+`relighting.render_run`, builds the renderer's packed transfer for every frame's pixels.
+
+- Primary hits: `gbuffer.primary_hits` (the same rays as `gbuffer.cast`, only inside the box
+  the mesh projects to, float32) → shading normal, view direction and texel (nearest, in
+  float64 as `gbuffer.assemble`: the materials are per texel, looked up as the per-pixel path
+  does) per covered pixel.
+- Bright lobes: the few lobes that carry ≥ `BRIGHT_SHARE` of a light's energy (a sun, a
+  lamp; at most `BRIGHT_MAX`) are evaluated per pixel exactly as the renderer does: the
+  clamped-cosine integral for the diffuse term (when sharper than the diffuse table
+  resolves), and for the specular term the renderer's per-pair rule — its exact-GGX route
+  (ring rule) where the lobe is ≥ `exact_ratio` × sharper than the slice at it, else the SG
+  products of the slice's lobes clipped at the horizon. Left to tables, a bright compact lobe
+  is where the errors were largest (the exact route's GGX tail and core are what SG lobes miss).
+- Diffuse, the rest of the light: irradiance/π as a function of the normal, the renderer's
+  clamped-cosine integral on a 64 × 128 lat-long grid of normals, bilinear, × the texel's
+  albedo, kept where the pixel's normal faces the camera (the one-sided BRDF). Chosen over the
+  texel-space pass (`albedo · D μ` per texel sample, gathered nearest): the per-pixel path
+  shades every pixel with its own interpolated normal, which a texel value cannot follow — a
+  texel spans ~7 pixels at 960 × 540 — while the normal-indexed table can (errors in
+  experiments/results/footage_speed.md). A run with per-texel visibility needs the texel
+  pass and per-lobe visibility in the specular term: such runs take the per-pixel path
+  (`supported`).
+- Specular, the rest of the light, per pixel: the slice of each basis α as the quality
+  preset's SG lobes (b_k, λ_k, μ_k) (`brdf.CookTorrance.to_sg`, as the renderer), the light
+  prefiltered once: `F(b, λ) = Σ_j μ_j ∫ G(ω; b, λ) G_j(ω) dω` on lat-long grids of b at
+  sharpness levels λ_l = λ_0 · √2^l (`Prefiltered`; a level's grid spacing is `GRID_FRACTION`
+  of its kernel's width 1/√λ_l). A lobe reads F bilinearly on the two levels around its λ and
+  interpolates log F linearly in log λ (exact for a light lobe much broader than the kernel,
+  where F ∝ 1/λ); × the fraction of the lobe above the horizon (`sg.hemisphere_integral` of
+  the lobe alone), × the ratio of the exact slice's directional albedo to the SG lobes' at
+  the pixel's n·ωo (tabulated per α: the renderer's exact route gives broad light the GGX
+  tail the lobes miss, 1–4 % of the albedo). Radiance = Σ_m w_m Σ_k μ_k · clip_k · ratio ·
+  F(b_k, λ_k). Chosen over per-texel view-direction samples: the slice of α = 0.12 is ~5°
+  wide, so tabulating the view per texel needs thousands of samples per texel (a precompute
+  of many frames), while F has two directions and a sharpness for the whole object.
+
+The measured error and speed against the per-pixel path are in
+experiments/results/footage_speed.md. Tensors are float32 on CPU (the footage workers'
+device); `render` returns numpy arrays.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from jaxtyping import Float
+from torch import Tensor
+
+# grid spacing of a prefiltered level, as a fraction of its kernel's width 1/√λ
+GRID_FRACTION = 0.5
+LEVEL_RATIO = math.sqrt(2.0)  # ρ: sharpness ratio of consecutive levels
+MAX_ROWS = 256
+MIN_ROWS = 8
+BUILD_CHUNK = 1 << 20  # direction × lobe pairs per step of the table builds
+CULL_EXPONENT = 25.0  # pairs below e^{-25} ≈ 1e-11 of their peak are left out of the table
+ALBEDO_NODES = 64  # n·ωo nodes of the directional-albedo ratio
+ALBEDO_SIDE = 32  # its exact albedo: 32² visible-normal samples
+IRRADIANCE_ROWS = 64  # the diffuse table's lat-long grid: 64 × 128 normals
+# lobes with ≥ BRIGHT_SHARE of a light's energy (at most BRIGHT_MAX) are evaluated per pixel
+BRIGHT_SHARE = 0.02
+BRIGHT_MAX = 8
+# bright lobes narrower than two of its cells (1/√λ < 2π/64) are evaluated per pixel instead
+DIFFUSE_SHARP = (IRRADIANCE_ROWS / (2 * math.pi)) ** 2
+
+
+def supported(run) -> bool:
+    """Whether the fast path renders `run` (it has no per-texel visibility; module notes)."""
+    return run.info.get("visibility", "off") == "off"
+
+
+@dataclass
+class Prefiltered:
+    """F(b, λ) of one or more lights (module notes): `values [N, 3L]` float32 (the L lights'
+    RGB side by side) over all levels' grid cells, level l's cells from `offset[l]`, its grid
+    `rows[l] × 2 rows[l]` (cell centres, v down from +Y as `envmap`), sharpness `lam[l]`."""
+
+    values: Float[Tensor, "N C"]
+    lam: np.ndarray
+    rows: np.ndarray
+    offset: np.ndarray
+
+    def lookup(self, b: Float[Tensor, "P 3"], lam: Float[Tensor, "P"]) -> Float[Tensor, "P C"]:
+        """F at unit axes `b [P, 3]` and sharpness `lam [P]` (clamped to the levels' range)."""
+        t = torch.log(lam.clamp_min(1e-30) / float(self.lam[0])) / math.log(LEVEL_RATIO)
+        t = t.clamp(0.0, len(self.lam) - 1.0)
+        l0 = t.floor().long().clamp_max(len(self.lam) - 2)
+        f = (t - l0).unsqueeze(-1)
+        rows, offset = torch.from_numpy(self.rows), torch.from_numpy(self.offset)
+        lo, hi = (bilinear(self.values, offset[level], rows[level], b) for level in (l0, l0 + 1))
+        tiny = torch.finfo(b.dtype).tiny
+        return torch.exp(torch.log(lo.clamp_min(tiny)) * (1 - f) + torch.log(hi.clamp_min(tiny)) * f) * (lo > 0)
+
+
+def bilinear(values: Float[Tensor, "N C"], offset: Tensor, rows: Tensor, d: Float[Tensor, "P 3"]) -> Float[Tensor, "P C"]:
+    """Bilinear lookup of lat-long grids stored flat in `values` (a grid of `rows [P]` ×
+    2 `rows` cell centres from `offset [P]`, per point) at unit directions `d [P, 3]` (the
+    `envmap` mapping; columns wrap, rows clamp at the poles)."""
+    v = torch.acos(d[:, 1].clamp(-1.0, 1.0)) / math.pi
+    u = torch.remainder(torch.atan2(d[:, 0], -d[:, 2]) / (2 * math.pi), 1.0)
+    rows = rows.to(d.dtype)
+    cols = 2 * rows
+    y = (v * rows - 0.5).clamp_min(0.0)
+    y0 = y.floor().clamp_max(rows - 1)
+    fy = (y - y0).clamp(0.0, 1.0)
+    y1 = (y0 + 1).clamp_max(rows - 1)
+    x = u * cols - 0.5
+    x0 = x.floor()
+    fx = x - x0
+    x0 = torch.remainder(x0, cols)
+    x1 = torch.remainder(x0 + 1, cols)
+    idx = torch.stack([y0 * cols + x0, y0 * cols + x1, y1 * cols + x0, y1 * cols + x1], -1).long() + offset[..., None]
+    w = torch.stack([(1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx], -1)
+    return (values[idx] * w[..., None]).sum(1)
+
+
+def _kernel(lam: float, b: Tensor, lam_j: Tensor, xi: Tensor) -> Tensor:
+    """∫ G(ω; b, λ) G(ω; ξ_j, λ_j) dω = 2π e^{r − λ − λ_j} (1 − e^{−2r}) / r, r = ‖λb + λ_j ξ_j‖
+    (`sg.inner_product` for unit amplitudes), broadcast over b `[..., 3]`, λ_j, ξ_j."""
+    r = (lam * b + lam_j[..., None] * xi).norm(dim=-1).clamp_min(1e-12)
+    return 2 * math.pi * torch.exp(r - lam - lam_j) * (-torch.expm1(-2 * r)) / r
+
+
+def grid_directions(rows: int) -> Float[Tensor, "N 3"]:
+    """Unit directions of the cell centres of a `rows × 2 rows` lat-long grid, row-major,
+    float64 (the `envmap` mapping)."""
+    v = (torch.arange(rows, dtype=torch.float64) + 0.5) / rows
+    u = (torch.arange(2 * rows, dtype=torch.float64) + 0.5) / (2 * rows)
+    theta, phi = torch.meshgrid(v * math.pi, u * 2 * math.pi, indexing="ij")
+    d = torch.stack([torch.sin(theta) * torch.sin(phi), torch.cos(theta), -torch.sin(theta) * torch.cos(phi)], -1)
+    return d.reshape(-1, 3)
+
+
+def prefilter(xi: Float[Tensor, "J 3"], lam_j: Float[Tensor, "J"], mu: Float[Tensor, "J C"],
+              lam_range: tuple[float, float]) -> Prefiltered:
+    """F(b, λ) of the SG light (unit axes `xi`, sharpness `lam_j`, amplitudes `mu [J, C]`,
+    several lights' RGB side by side in C) on levels covering `lam_range` (module notes);
+    float64 sums, stored float32."""
+    lo, hi = lam_range
+    count = max(2, int(math.ceil(math.log(max(hi / lo, 1.0 + 1e-9)) / math.log(LEVEL_RATIO))) + 1)
+    lams = lo * LEVEL_RATIO ** np.arange(count)
+    rows = np.clip(np.ceil(math.pi * np.sqrt(lams) / GRID_FRACTION), MIN_ROWS, MAX_ROWS).astype(np.int64)
+    offset = np.concatenate([[0], np.cumsum(2 * rows * rows)[:-1]])
+    xi, lam_j, mu = xi.double(), lam_j.double(), mu.double()
+    tables = []
+    for lam, r in zip(lams, rows):
+        d = grid_directions(int(r))
+        values = torch.zeros(len(d), mu.shape[1], dtype=torch.float64)
+        # a pair counts where its kernel e^{r − λ − λ_j} ≥ e^{−CULL_EXPONENT}: there
+        # λλ_j/(λ + λ_j)·(1 − b·ξ_j) ≤ CULL_EXPONENT (the exponent's bound, as shading's culling)
+        lam_eff = lam * lam_j / (lam + lam_j)
+        cos_min = 1.0 - CULL_EXPONENT / lam_eff
+        # lobes that reach more than a tenth of the sphere are summed densely, the others pair by pair
+        broad = cos_min < 0.8
+        step = max(1, BUILD_CHUNK // max(len(lam_j), 1))
+        for s in range(0, len(d), step):
+            block = d[s:s + step]
+            values[s:s + step] = _kernel(lam, block[:, None], lam_j[broad][None], xi[broad][None]) @ mu[broad]
+            i, j = torch.nonzero(block @ xi[~broad].T >= cos_min[~broad][None]).unbind(1)
+            values[s:s + step].index_add_(0, i, _kernel(lam, block[i], lam_j[~broad][j], xi[~broad][j])[:, None]
+                                          * mu[~broad][j])
+        tables.append(values)
+    return Prefiltered(torch.cat(tables).float(), lams, rows, offset)
+
+
+def bright_lobes(lam: Float[Tensor, "J"], amplitudes: list[Float[Tensor, "J 3"]]) -> Tensor:
+    """Mask `[J]` of the lobes carrying at least `BRIGHT_SHARE` of some light's energy
+    (luminance of ∫G), at most `BRIGHT_MAX` of them, brightest first."""
+    from relight.colour import LUMINANCE
+    from relight.sphere import sg
+
+    lum = torch.tensor(LUMINANCE, dtype=torch.float64)
+    share = torch.stack([sg.integral(lam.double(), a.double() @ lum) for a in amplitudes])
+    share = (share / share.sum(1, keepdim=True).clamp_min(1e-300)).amax(0)
+    mask = torch.zeros(len(lam), dtype=torch.bool)
+    order = torch.argsort(share, descending=True)[:BRIGHT_MAX]
+    mask[order[share[order] >= BRIGHT_SHARE]] = True
+    return mask
+
+
+@dataclass
+class Specular:
+    """One basis α's specular tables: the albedo ratio over n·ωo `albedo_ratio [ALBEDO_NODES]`
+    and the prefiltered light less its bright lobes, `table`."""
+
+    albedo_ratio: Tensor
+    table: Prefiltered
+
+
+@dataclass
+class View:
+    """One camera's covered pixels: `pixel [P]` row-major ids, shading `normal [P, 3]`, unit
+    `view [P, 3]` towards the eye, `texel [P]` atlas ids (nearest), `front [P]` bool."""
+
+    pixel: np.ndarray
+    normal: Tensor
+    view: Tensor
+    texel: Tensor
+    front: Tensor
+
+
+class FrameRenderer:
+    """The run's object under fixed lights for any camera (module notes).
+
+    `FrameRenderer(run, lights, quality)`: the per-light work (diffuse table, prefiltered
+    specular, the sharp lobes' ring rules) is done here; `render(camera)` then returns per
+    light a linear `[H, W, 3]` float32 image and the coverage `[H, W]` float32, like
+    `relighting.render_run`."""
+
+    def __init__(self, run, lights, quality: str = "default"):
+        from relight.brdf import DEFAULT_SPECULAR
+        from relight.geometry.rays import RayCaster
+        from relight.render import shading
+        from relight.sphere import sg
+
+        if not supported(run):
+            raise ValueError("fast path: the run has per-texel visibility (use relighting.render_run)")
+        t0 = time.perf_counter()
+        self.run, self.lights = run, list(lights)
+        self.quality = shading.PRESETS[quality]
+        self.ggx = DEFAULT_SPECULAR
+        mesh = run.scene.mesh
+        self.mesh = mesh
+        self.caster = RayCaster(mesh.vertices, mesh.faces)
+        self.faces = torch.from_numpy(np.asarray(mesh.faces, np.int64))
+        self.vertices = torch.from_numpy(np.asarray(mesh.vertices, np.float32))
+        self.normals = torch.from_numpy(np.asarray(mesh.normals, np.float32))
+        self.uv = torch.from_numpy(np.asarray(mesh.uv, np.float64))
+        albedo, weights = (torch.from_numpy(a).float() for a in run.materials.flat())
+        self.albedo, self.weights = albedo, weights  # [R², 3], [R², M] by texel id
+        self.alphas = [float(a) for a in run.materials.alphas]
+        xi, lam, amplitudes, _ = shading.lobe_union([(lt.axes, lt.sharpness, lt.amplitudes) for lt in self.lights],
+                                                    self.quality.energy_tol)
+        xi = xi / xi.norm(dim=-1, keepdim=True)
+        mu = torch.cat(amplitudes, 1)  # [J, 3L]
+        # the bright lobes (`bright_lobes`) are evaluated per pixel as the renderer does; the
+        # rest of the light goes into tables
+        bright = bright_lobes(lam, amplitudes)
+        # diffuse: irradiance / π as a function of the normal (the renderer's clamped-cosine
+        # integral) tabulated; bright lobes narrower than the table resolves per pixel
+        fine = bright & (lam >= DIFFUSE_SHARP)
+        d = grid_directions(IRRADIANCE_ROWS)
+        E = torch.zeros(len(d), mu.shape[1], dtype=torch.float64)
+        step = max(1, BUILD_CHUNK // max(len(lam), 1))
+        one = torch.ones((), dtype=torch.float64)
+        for s in range(0, len(d), step):
+            E[s:s + step] = (sg.clamped_cosine_integral(xi[~fine][None], lam[~fine][None], one, d[s:s + step, None])
+                             @ mu[~fine]) / math.pi
+        self.irradiance = E.float()
+        self.diffuse_lobes = (xi[fine].float(), lam[fine].float(), mu[fine].float() / math.pi)
+        self.diffuse_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        # specular: the bright lobes per pixel by the renderer's rule (SG products, or its exact
+        # route where the lobe is ≥ exact_ratio × sharper than the slice there), the rest
+        # prefiltered, with the ratio of the exact slice's directional albedo to the SG lobes'
+        # over n·ωo, per basis α
+        self.bright = (xi[bright].float(), lam[bright].float(), mu[bright].float())
+        self.bright_reach = shading._reach(lam[bright], self.quality.cull_tol).float()
+        self.bright_coarse = shading._ring_nodes(xi[bright].float(), lam[bright].float(), shading.EXACT_COARSE)
+        self.bright_fine = shading._ring_nodes(xi[bright].float(), lam[bright].float(), shading.EXACT_FINE)
+        c = (torch.arange(ALBEDO_NODES, dtype=torch.float64) + 0.5) / ALBEDO_NODES
+        nn = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64).expand(len(c), 3)
+        wo = torch.stack([torch.sqrt(1 - c * c), torch.zeros_like(c), c], -1)
+        self.specular = []
+        for alpha in self.alphas:
+            b, lk, mk = self._lobes(nn, wo, alpha)
+            lobes = (mk * sg.hemisphere_integral(b, lk, torch.ones_like(lk), nn[:, None].expand_as(b))).sum(-1)
+            exact = shading._slice_specular(nn, wo, torch.full_like(c, alpha), nn[:1], torch.zeros(1, dtype=torch.float64),
+                                            ALBEDO_SIDE)[:, 0]
+            table = prefilter(xi[~bright], lam[~bright], mu[~bright], (float(lk.min()), float(lk.max())))
+            self.specular.append(Specular((exact / lobes.clamp_min(1e-30)).float(), table))
+        self.specular_s = time.perf_counter() - t0
+
+    def _lobes(self, n: Tensor, wo: Tensor, alpha: float):
+        one = torch.ones(len(n), 1, dtype=n.dtype)
+        xi, lam, mu = self.ggx.to_sg(n, wo, {"specular": one, "alpha": torch.full((len(n),), alpha, dtype=n.dtype)},
+                                     self.quality.brdf_lobes, validate=False)
+        return xi, lam, mu[..., 0]
+
+    def view(self, camera) -> View:
+        """The covered pixels of `camera` with their shading data (`View`)."""
+        from relight.geometry import gbuffer
+
+        hits = gbuffer.primary_hits(self.mesh, camera, self.caster)
+        face = self.faces[torch.from_numpy(hits.face)]  # [P, 3]
+        bary = torch.from_numpy(hits.bary)
+        w = torch.stack([1 - bary[:, 0] - bary[:, 1], bary[:, 0], bary[:, 1]], -1)[..., None]  # [P, 3, 1]
+        position = (self.vertices[face] * w).sum(1)
+        normal = (self.normals[face] * w).sum(1)
+        normal = normal / normal.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        # the texel of the uv in float64, as `gbuffer.assemble` (float32 can cross a texel edge)
+        uv = (self.uv[face] * w.double()).sum(1)
+        r = self.mesh.resolution
+        texel = (uv[:, 1] * r).long().clamp(0, r - 1) * r + (uv[:, 0] * r).long().clamp(0, r - 1)
+        view = torch.from_numpy(np.asarray(camera.center, np.float32))[None] - position
+        view = view / view.norm(dim=-1, keepdim=True)
+        return View(hits.pixel, normal, view, texel, (normal * view).sum(-1) > 0)
+
+    def _bright_specular(self, n: Tensor, wo: Tensor, alpha: float, b: Tensor, lam: Tensor, mu: Tensor) -> Tensor:
+        """Unit-amplitude specular responses `[p, j]` of the bright lobes at the points (normals
+        `n`, views `wo`, their SG slice lobes b, λ, μ `[p, K, …]`) by the renderer's per-pair
+        rule (`shading.plan`/`evaluate`): the exact slice on the lobe's ring rule (fine below
+        EXACT_FINE_RATIO) where the lobe is ≥ exact_ratio × sharper than the slice at it and
+        not below the horizon, else the SG products clipped at the horizon."""
+        from relight.brdf import microfacet as mf
+        from relight.render import shading
+        from relight.sphere import sg
+
+        xi, lj, _ = self.bright
+        p, K = lam.shape
+        zero = torch.zeros(())
+        S = torch.zeros(p, len(lj))
+        for k in range(K):
+            p_xi, p_lam, p_log_mu = sg.log_product(b[:, k, None], lam[:, k, None], torch.log(mu[:, k, None].clamp_min(1e-38)),
+                                                   xi[None], lj[None], zero)
+            S = S + sg.hemisphere_integral(p_xi, p_lam, p_log_mu.exp(), n[:, None])
+        alphas = torch.full((p,), alpha)
+        ratio = shading._sharpness_ratio(xi.double(), lj.double(), mf.reflect(wo, n).double(), alphas.double()).float()
+        above = torch.acos((n @ xi.T).clamp(-1, 1)) <= 0.5 * math.pi + self.bright_reach[None]
+        use = (ratio >= self.quality.exact_ratio) & above
+        if use.any():
+            rows = torch.nonzero(use.any(1)).flatten()
+            exact = shading._exact_specular(n[rows], wo[rows], alphas[rows], *self.bright_coarse)
+            fine = torch.nonzero(use[rows] & (ratio[rows] < shading.EXACT_FINE_RATIO))
+            if len(fine):
+                i, j = rows[fine[:, 0]], fine[:, 1]
+                nodes, weights = self.bright_fine
+                exact[fine[:, 0], j] = shading._exact_specular_paired(n[i], wo[i], alphas[i], nodes[j], weights[j])
+            S[rows] = torch.where(use[rows], exact, S[rows])
+        return S
+
+    def radiance(self, v: View) -> Float[Tensor, "P C"]:
+        """Radiance of the view's pixels under every light: `[P, 3L]`."""
+        from relight.sphere import sg
+
+        P = len(v.texel)
+        E = bilinear(self.irradiance, torch.zeros(P, dtype=torch.long), torch.full((P,), IRRADIANCE_ROWS), v.normal)
+        xi, lam, mu = self.diffuse_lobes
+        if len(lam):
+            E = E + sg.clamped_cosine_integral(xi[None], lam[None], torch.ones(()), v.normal[:, None]) @ mu
+        out = E * (self.albedo[v.texel].repeat(1, len(self.lights)) * v.front[:, None])
+        weights = self.weights[v.texel]
+        for m, (alpha, spec_m) in enumerate(zip(self.alphas, self.specular)):
+            w = weights[:, m]
+            on = torch.nonzero((w > 0) & v.front).flatten()
+            if not len(on):
+                continue
+            n, wo = v.normal[on], v.view[on]
+            b, lam, mu = self._lobes(n, wo, alpha)
+            K = lam.shape[1]
+            hemi = sg.hemisphere_integral(b, lam, torch.ones_like(lam), n[:, None].expand(-1, K, 3))
+            full = sg.integral(lam, torch.ones_like(lam))
+            # the albedo ratio at n·ωo, linear between the nodes at (i + ½)/ALBEDO_NODES
+            x = ((n * wo).sum(-1) * ALBEDO_NODES - 0.5).clamp(0.0, ALBEDO_NODES - 1.0)
+            i0 = x.floor().long().clamp_max(ALBEDO_NODES - 2)
+            ratio = spec_m.albedo_ratio
+            ratio = torch.lerp(ratio[i0], ratio[i0 + 1], x - i0)
+            scale = mu * hemi / full.clamp_min(1e-30) * ratio[:, None]  # [p, K]
+            F = spec_m.table.lookup(b.reshape(-1, 3), lam.reshape(-1)).reshape(len(on), K, -1)
+            spec = (scale[..., None] * F).sum(1)
+            if len(self.bright[1]):
+                spec = spec + self._bright_specular(n, wo, alpha, b, lam, mu) @ self.bright[2]
+            out.index_add_(0, on, w[on, None] * spec)
+        return out
+
+    def render(self, camera) -> tuple[list[np.ndarray], np.ndarray]:
+        """(per light a linear `[H, W, 3]` float32 image, coverage `[H, W]` float32)."""
+        v = self.view(camera)
+        with torch.no_grad():
+            rgb = self.radiance(v).numpy()
+        hw = camera.height * camera.width
+        images = []
+        for i in range(len(self.lights)):
+            image = np.zeros((hw, 3), np.float32)
+            image[v.pixel] = rgb[:, 3 * i:3 * i + 3]
+            images.append(image.reshape(camera.height, camera.width, 3))
+        alpha = np.zeros(hw, np.float32)
+        alpha[v.pixel] = 1.0
+        return images, alpha.reshape(camera.height, camera.width)
