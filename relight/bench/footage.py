@@ -11,8 +11,8 @@ encoded H.264 8-bit (CRF 18) as a camera would give it; the truth is the same cl
 `--maps` (HDR maps of ../shared/data/hdri, the demo sky turned by 120° when absent).
 
 Rows: `relight footage` end to end (pycolmap registration, ratio, first map); then the
-registered poses drive `ratio` and `replace` under every map (the same functions,
-`footage.shade`, one render plan per frame for all lights), scored per frame with
+registered poses drive `ratio` and `replace` under every map (the same functions:
+`footage.fast`'s renderer for all lights, built once, and `footage.shade`), scored per frame with
 `inverse.metrics.relit_scores` (Stanford-ORB's scale-aligned PSNR-H; the truth clipped to
 [0, 1] as an 8-bit output must be) over the object's mask, beside the unrelit input; flicker
 as `footage.pipeline` defines it; pose error against the true poses; frames/s of
@@ -177,24 +177,33 @@ def run(args: argparse.Namespace) -> dict:
     scores = {f"{mode}/{name}": [] for name, _ in maps for mode in ("ratio", "replace", "input")}
     flick = {key: [] for key in scores}
     previous = {}
-    plan_times = []
+    plan_times, fast_times = [], []
+    from relight.footage.fast import FrameRenderer
+
+    t0 = time.perf_counter()
+    renderer = FrameRenderer(run_dir, [run_dir.light] + [lt for _, lt in maps], args.quality)
+    fast_build_s = time.perf_counter() - t0
     for k, frame in source.frames():
         truth_images, mask = views[k]
         if k not in est:
             previous.clear()
             continue
+        if len(plan_times) < 2:  # the per-pixel path, for the speed line
+            t0 = time.perf_counter()
+            render_run(run_dir, [est[k]], [run_dir.light] + [lt for _, lt in maps], quality=args.quality)
+            plan_times.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        rendered = render_run(run_dir, [est[k]], [run_dir.light] + [lt for _, lt in maps], quality=args.quality)[0]
-        plan_times.append(time.perf_counter() - t0)
-        old = rendered.images[0]
-        coverage = rendered.alpha > 0
+        images, alpha = renderer.render(est[k])
+        fast_times.append(time.perf_counter() - t0)
+        old = images[0]
+        coverage = alpha > 0
         for j, (name, _) in enumerate(maps):
             truth = np.minimum(exposure * truth_images[j + 1], 1.0)
             for mode in ("ratio", "replace", "input"):
                 if mode == "input":
                     image = fio.srgb_encode(frame)
                 else:
-                    relit = shade.combine(frame, old, rendered.images[j + 1], coverage, True,
+                    relit = shade.combine(frame, old, images[j + 1], coverage, True,
                                           shade.Options(mode=mode, quality=args.quality))
                     image = fio.srgb_encode(relit.image)
                 key = f"{mode}/{name}"
@@ -257,6 +266,8 @@ def run(args: argparse.Namespace) -> dict:
                                            "flicker_output", "flicker_relight")},
         "relit": rows,
         "render_plan_s_per_frame": float(np.median(plan_times)) if plan_times else None,
+        "fast_render_s_per_frame": float(np.median(fast_times)) if fast_times else None,
+        "fast_build_s": fast_build_s,
         "speed": speed,
         "time_s": time.perf_counter() - wall,
     }
@@ -301,14 +312,16 @@ def run(args: argparse.Namespace) -> dict:
               f"End to end ({args.frames} frames, registration + ratio + H.264): {_f(e['time_s'], '.1f')} s = "
               f"{_f(e['frames_per_s'])} frames/s; registration {_f(e['poses_s'], '.1f')} s, relight "
               f"{_f(e['relight_s'], '.1f')} s ({_f(e['relight_frames_per_s'])} frames/s), output "
-              f"{_f(e['output_s'], '.1f')} s. The render plan (G-buffer + packed transfer for the frame's pose, "
-              f"`relighting.render_run`) takes {_f(result['render_plan_s_per_frame'])} s per frame at "
-              f"{width}×{height} with {1 + len(maps)} lights.", "",
+              f"{_f(e['output_s'], '.1f')} s. Rendering a frame under {1 + len(maps)} lights at {width}×{height}: "
+              f"{_f(result['fast_render_s_per_frame'], '.3f')} s by `footage.fast` (what `relight footage` uses; its "
+              f"tables built once in {_f(fast_build_s, '.1f')} s), {_f(result['render_plan_s_per_frame'])} s by the "
+              f"per-pixel path (G-buffer + packed transfer for the frame's pose, `relighting.render_run`, median of "
+              f"{len(plan_times)} frames). At 960 × 540: experiments/results/footage_speed.md.", "",
               f"| relight of {args.speed_frames} frames (known poses) | time (s) | frames/s |", "|---|---|---|"]
     for label, s in speed.items():
         lines.append(f"| {label} | {_f(s['relight_s'], '.1f')} | {_f(s['frames_per_s'], '.3f')} |")
-    lines += ["", "The Ray rows include starting the local cluster and its workers' imports (seconds), which "
-              "a few frames cannot amortise; the per-frame cost is the render plan either way.", ""]
+    lines += ["", "The Ray rows include starting the local cluster and its workers' imports (seconds), and each "
+              "worker building the fast path's tables once, which a few frames cannot amortise.", ""]
     written = write_results(args.out, "footage", result, "\n".join(lines) + "\n")
     tmp.cleanup()
     result["files"] = written

@@ -4,7 +4,9 @@ Each frame of CLIP (a video, or a folder of PNG/JPEG/EXR frames) is located agai
 (pycolmap: SIFT matches against renders of the run's training views, absolute pose with
 LO-RANSAC and refinement, poses smoothed over time), or takes its pose from --cameras (a
 COLMAP model whose image stems are the frame names; a video's frames are 00000, 00001, …).
-The run's object is rendered from that pose under the recovered and the new light;
+The run's object is rendered from that pose under the recovered and the new light (`--renderer
+fast`: tables built once per light, a G-buffer and lookups per frame; `per-pixel`: the
+renderer's transfer per frame, the reference);
 `--mode ratio` multiplies the frame by new / recovered (a floored, clamped ratio, soft mask
 edges: the footage's own detail survives), `--mode replace` writes the render at the frame's
 exposure. LDR footage is sRGB-decoded, relit in linear and encoded back; EXR frames stay

@@ -9,10 +9,9 @@ and a few gathers and closed forms per pixel. The per-pixel path it replaces,
   the mesh projects to, float32) → shading normal, view direction and texel (nearest, in
   float64 as `gbuffer.assemble`: the materials are per texel, looked up as the per-pixel path
   does) per covered pixel.
-- Bright lobes: the few lobes that carry ≥ `BRIGHT_SHARE` of a light's energy (a sun, a
-  lamp; at most `BRIGHT_MAX`) are evaluated per pixel exactly as the renderer does: the
-  clamped-cosine integral for the diffuse term (when sharper than the diffuse table
-  resolves), and for the specular term the renderer's per-pair rule — its exact-GGX route
+- Bright lobes: the few compact lobes (narrower than ~11°) that carry ≥ `BRIGHT_SHARE` of a
+  light's energy (a sun, a lamp; at most `BRIGHT_MAX`) are evaluated per pixel exactly as the
+  renderer does: the clamped-cosine integral for the diffuse term, and for the specular term the renderer's per-pair rule — its exact-GGX route
   (ring rule) where the lobe is ≥ `exact_ratio` × sharper than the slice at it, else the SG
   products of the slice's lobes clipped at the horizon. Left to tables, a bright compact lobe
   is where the errors were largest (the exact route's GGX tail and core are what SG lobes miss).
@@ -39,6 +38,11 @@ and a few gathers and closed forms per pixel. The per-pixel path it replaces,
   wide, so tabulating the view per texel needs thousands of samples per texel (a precompute
   of many frames), while F has two directions and a sharpness for the whole object.
 
+- Shading rate (`rate`, default 1): with 2, the unit specular response of a 2 × 2 block of
+  the image is computed once, at its first covered pixel, for the block's pixels whose normal
+  is within `RATE_ANGLE` of that pixel's (the others shade themselves); materials stay per
+  pixel. A speed knob, measured beside the default.
+
 The measured error and speed against the per-pixel path are in
 experiments/results/footage_speed.md. Tensors are float32 on CPU (the footage workers'
 device); `render` returns numpy arrays.
@@ -58,18 +62,22 @@ from torch import Tensor
 # grid spacing of a prefiltered level, as a fraction of its kernel's width 1/√λ
 GRID_FRACTION = 0.5
 LEVEL_RATIO = math.sqrt(2.0)  # ρ: sharpness ratio of consecutive levels
-MAX_ROWS = 256
+MAX_ROWS = 192
 MIN_ROWS = 8
 BUILD_CHUNK = 1 << 20  # direction × lobe pairs per step of the table builds
+LOG_FLOOR = 1e-30  # F below this is stored as this (its log)
 CULL_EXPONENT = 25.0  # pairs below e^{-25} ≈ 1e-11 of their peak are left out of the table
-ALBEDO_NODES = 64  # n·ωo nodes of the directional-albedo ratio
-ALBEDO_SIDE = 32  # its exact albedo: 32² visible-normal samples
+SLICE_NODES = 256  # n·ωo nodes of the slice's lobes and the directional-albedo ratio
+ALBEDO_SIDE = 32  # the exact directional albedo: 32² visible-normal samples
 IRRADIANCE_ROWS = 64  # the diffuse table's lat-long grid: 64 × 128 normals
-# lobes with ≥ BRIGHT_SHARE of a light's energy (at most BRIGHT_MAX) are evaluated per pixel
+# compact lobes — narrower than two cells of the diffuse table, 1/√λ < 2π/64 (~11°) — with
+# ≥ BRIGHT_SHARE of a light's energy (at most BRIGHT_MAX of them) are evaluated per pixel
+BRIGHT_SHARPNESS = (IRRADIANCE_ROWS / (2 * math.pi)) ** 2
 BRIGHT_SHARE = 0.02
-BRIGHT_MAX = 8
-# bright lobes narrower than two of its cells (1/√λ < 2π/64) are evaluated per pixel instead
-DIFFUSE_SHARP = (IRRADIANCE_ROWS / (2 * math.pi)) ** 2
+BRIGHT_MAX = 4
+# with a shading rate > 1, a block's pixels share a specular response if their normals are
+# within this many degrees of the block's first pixel's
+RATE_ANGLE = 0.5
 
 
 def supported(run) -> bool:
@@ -79,25 +87,48 @@ def supported(run) -> bool:
 
 @dataclass
 class Prefiltered:
-    """F(b, λ) of one or more lights (module notes): `values [N, 3L]` float32 (the L lights'
-    RGB side by side) over all levels' grid cells, level l's cells from `offset[l]`, its grid
-    `rows[l] × 2 rows[l]` (cell centres, v down from +Y as `envmap`), sharpness `lam[l]`."""
+    """F(b, λ) of one or more lights (module notes) at sharpness levels `lam [D]`: `volume
+    [1, C, D, H, W + 2]` float32 (C: the lights' RGB side by side), each level resampled onto
+    the finest level's `H × W` lat-long grid of cell centres (W = 2H, v down from +Y as
+    `envmap`, one column of wrap on each side), holding log F, so that one trilinear
+    `grid_sample` reads F bilinearly in direction and log-linearly in log λ."""
 
-    values: Float[Tensor, "N C"]
+    volume: Float[Tensor, "1 C D H W2"]
     lam: np.ndarray
-    rows: np.ndarray
-    offset: np.ndarray
+
+    def level(self, lam: Tensor) -> Tensor:
+        """The fractional level index of sharpness `lam` (clamped to the levels' range)."""
+        t = torch.log(lam.clamp_min(1e-30) / float(self.lam[0])) / math.log(LEVEL_RATIO)
+        return t.clamp(0.0, len(self.lam) - 1.0)
 
     def lookup(self, b: Float[Tensor, "P 3"], lam: Float[Tensor, "P"]) -> Float[Tensor, "P C"]:
         """F at unit axes `b [P, 3]` and sharpness `lam [P]` (clamped to the levels' range)."""
-        t = torch.log(lam.clamp_min(1e-30) / float(self.lam[0])) / math.log(LEVEL_RATIO)
-        t = t.clamp(0.0, len(self.lam) - 1.0)
-        l0 = t.floor().long().clamp_max(len(self.lam) - 2)
-        f = (t - l0).unsqueeze(-1)
-        rows, offset = torch.from_numpy(self.rows), torch.from_numpy(self.offset)
-        lo, hi = (bilinear(self.values, offset[level], rows[level], b) for level in (l0, l0 + 1))
-        tiny = torch.finfo(b.dtype).tiny
-        return torch.exp(torch.log(lo.clamp_min(tiny)) * (1 - f) + torch.log(hi.clamp_min(tiny)) * f) * (lo > 0)
+        return self.lookup_level(b, self.level(lam))
+
+    def lookup_level(self, b: Float[Tensor, "P 3"], t: Float[Tensor, "P"]) -> Float[Tensor, "P C"]:
+        """F at unit axes `b [P, 3]` and fractional level indices `t [P]` (`level`)."""
+        D = self.volume.shape[2]
+        return lat_long_sample(self.volume, b, t * (2.0 / (D - 1)) - 1.0).exp()
+
+
+def lat_long_sample(texture: Tensor, d: Float[Tensor, "P 3"], z: Tensor | None = None) -> Float[Tensor, "P C"]:
+    """Bilinear lookup of a lat-long `texture [1, C, H, W + 2]` of cell centres (the `envmap`
+    mapping, W = 2H, one column of wrap on each side) at unit directions `d [P, 3]`; with `z
+    [P]` in [−1, 1], trilinear in a stack of such maps `[1, C, D, H, W + 2]` (z = ∓1: the first
+    and last). One `grid_sample`; rows clamp at the poles."""
+    H, W2 = texture.shape[-2:]
+    W = W2 - 2
+    v = torch.acos(d[:, 1].clamp(-1.0, 1.0)) / math.pi
+    u = torch.remainder(torch.atan2(d[:, 0], -d[:, 2]) / (2 * math.pi), 1.0)
+    # align_corners: −1 and 1 are the centres of the first and last cells on each axis
+    x = (u * W + 0.5) * (2.0 / (W2 - 1)) - 1.0
+    y = (v * H - 0.5) * (2.0 / (H - 1)) - 1.0
+    if z is None:
+        grid = torch.stack([x, y], -1).view(1, 1, -1, 2)
+    else:
+        grid = torch.stack([x, y, z], -1).view(1, 1, 1, -1, 3)
+    out = torch.nn.functional.grid_sample(texture, grid, mode="bilinear", padding_mode="border", align_corners=True)
+    return out.view(texture.shape[1], -1).T
 
 
 def bilinear(values: Float[Tensor, "N C"], offset: Tensor, rows: Tensor, d: Float[Tensor, "P 3"]) -> Float[Tensor, "P C"]:
@@ -148,7 +179,6 @@ def prefilter(xi: Float[Tensor, "J 3"], lam_j: Float[Tensor, "J"], mu: Float[Ten
     count = max(2, int(math.ceil(math.log(max(hi / lo, 1.0 + 1e-9)) / math.log(LEVEL_RATIO))) + 1)
     lams = lo * LEVEL_RATIO ** np.arange(count)
     rows = np.clip(np.ceil(math.pi * np.sqrt(lams) / GRID_FRACTION), MIN_ROWS, MAX_ROWS).astype(np.int64)
-    offset = np.concatenate([[0], np.cumsum(2 * rows * rows)[:-1]])
     xi, lam_j, mu = xi.double(), lam_j.double(), mu.double()
     tables = []
     for lam, r in zip(lams, rows):
@@ -168,12 +198,22 @@ def prefilter(xi: Float[Tensor, "J 3"], lam_j: Float[Tensor, "J"], mu: Float[Ten
             values[s:s + step].index_add_(0, i, _kernel(lam, block[i], lam_j[~broad][j], xi[~broad][j])[:, None]
                                           * mu[~broad][j])
         tables.append(values)
-    return Prefiltered(torch.cat(tables).float(), lams, rows, offset)
+    # every level on the finest grid (bilinear on its own), as log F with a floor
+    H = int(rows.max())
+    top = grid_directions(H).float()
+    levels = []
+    for values, r in zip(tables, rows):
+        f = bilinear(values.float(), torch.zeros(len(top), dtype=torch.long), torch.full((len(top),), int(r)), top)
+        levels.append(torch.log(f.clamp_min(LOG_FLOOR)).T.reshape(-1, H, 2 * H))
+    volume = torch.stack(levels, 1)  # [C, D, H, W]
+    volume = torch.cat([volume[..., -1:], volume, volume[..., :1]], -1)
+    return Prefiltered(volume[None].contiguous(), lams)
 
 
 def bright_lobes(lam: Float[Tensor, "J"], amplitudes: list[Float[Tensor, "J 3"]]) -> Tensor:
-    """Mask `[J]` of the lobes carrying at least `BRIGHT_SHARE` of some light's energy
-    (luminance of ∫G), at most `BRIGHT_MAX` of them, brightest first."""
+    """Mask `[J]` of the compact lobes (λ ≥ `BRIGHT_SHARPNESS`) carrying at least
+    `BRIGHT_SHARE` of some light's energy (luminance of ∫G), at most `BRIGHT_MAX` of them,
+    brightest first."""
     from relight.colour import LUMINANCE
     from relight.sphere import sg
 
@@ -181,6 +221,7 @@ def bright_lobes(lam: Float[Tensor, "J"], amplitudes: list[Float[Tensor, "J 3"]]
     share = torch.stack([sg.integral(lam.double(), a.double() @ lum) for a in amplitudes])
     share = (share / share.sum(1, keepdim=True).clamp_min(1e-300)).amax(0)
     mask = torch.zeros(len(lam), dtype=torch.bool)
+    share = torch.where(lam >= BRIGHT_SHARPNESS, share, torch.zeros_like(share))
     order = torch.argsort(share, descending=True)[:BRIGHT_MAX]
     mask[order[share[order] >= BRIGHT_SHARE]] = True
     return mask
@@ -188,18 +229,29 @@ def bright_lobes(lam: Float[Tensor, "J"], amplitudes: list[Float[Tensor, "J 3"]]
 
 @dataclass
 class Specular:
-    """One basis α's specular tables: the albedo ratio over n·ωo `albedo_ratio [ALBEDO_NODES]`
-    and the prefiltered light less its bright lobes, `table`."""
+    """One basis α's specular tables: the prefiltered light less its bright lobes, `table`,
+    and over the nodes c_i = (i + ½)/SLICE_NODES of n·ωo, `slice [SLICE_NODES, 6, K]`: the
+    slice's SG lobes (`to_sg`: at angle a from n towards the mirror side, cos a and sin a,
+    sharpness λ, amplitude μ), each lobe's level coordinate in `table` and its weight
+    μ · (its fraction above the horizon) · (the albedo ratio) (module notes)."""
 
-    albedo_ratio: Tensor
     table: Prefiltered
+    slice: Float[Tensor, "N 6 K"]  # cos, sin, lam, mu, level, scale
+
+    def at(self, c: Float[Tensor, "P"]) -> Float[Tensor, "P 6 K"]:
+        """The slice's rows at n·ωo = `c [P]`, linear between the nodes."""
+        x = (c * SLICE_NODES - 0.5).clamp(0.0, SLICE_NODES - 1.0)
+        i0 = x.floor().long().clamp_max(SLICE_NODES - 2)
+        return torch.lerp(self.slice[i0], self.slice[i0 + 1], (x - i0)[:, None, None])
 
 
 @dataclass
 class View:
     """One camera's covered pixels: `pixel [P]` row-major ids, shading `normal [P, 3]`, unit
-    `view [P, 3]` towards the eye, `texel [P]` atlas ids (nearest), `front [P]` bool."""
+    `view [P, 3]` towards the eye, `texel [P]` atlas ids (nearest), `front [P]` bool; the
+    image `width`."""
 
+    width: int
     pixel: np.ndarray
     normal: Tensor
     view: Tensor
@@ -210,12 +262,13 @@ class View:
 class FrameRenderer:
     """The run's object under fixed lights for any camera (module notes).
 
-    `FrameRenderer(run, lights, quality)`: the per-light work (diffuse table, prefiltered
-    specular, the sharp lobes' ring rules) is done here; `render(camera)` then returns per
+    `FrameRenderer(run, lights, quality, lobes)`: the per-light work (diffuse table,
+    prefiltered specular, the bright lobes' ring rules) is done here, for the quality
+    preset's tolerances and `lobes` SG lobes per slice (default: the preset's); `render(camera)` then returns per
     light a linear `[H, W, 3]` float32 image and the coverage `[H, W]` float32, like
     `relighting.render_run`."""
 
-    def __init__(self, run, lights, quality: str = "default"):
+    def __init__(self, run, lights, quality: str = "default", lobes: int | None = None, rate: int = 1):
         from relight.brdf import DEFAULT_SPECULAR
         from relight.geometry.rays import RayCaster
         from relight.render import shading
@@ -226,14 +279,19 @@ class FrameRenderer:
         t0 = time.perf_counter()
         self.run, self.lights = run, list(lights)
         self.quality = shading.PRESETS[quality]
+        self.lobes = lobes or self.quality.brdf_lobes  # SG lobes per slice (the preset's by default)
+        self.rate = rate  # the specular shading rate: one response per rate × rate block (`_representatives`)
         self.ggx = DEFAULT_SPECULAR
         mesh = run.scene.mesh
         self.mesh = mesh
         self.caster = RayCaster(mesh.vertices, mesh.faces)
-        self.faces = torch.from_numpy(np.asarray(mesh.faces, np.int64))
-        self.vertices = torch.from_numpy(np.asarray(mesh.vertices, np.float32))
-        self.normals = torch.from_numpy(np.asarray(mesh.normals, np.float32))
-        self.uv = torch.from_numpy(np.asarray(mesh.uv, np.float64))
+        faces = np.asarray(mesh.faces, np.int64)
+        # per face: position and normal at the first corner and the two edges from it (one
+        # gather per pixel), and the corners' uv in float64
+        attr = np.concatenate([mesh.vertices, mesh.normals], 1)[faces]  # [F, 3, 6]
+        self.corners = torch.from_numpy(np.concatenate([attr[:, 0], attr[:, 1] - attr[:, 0], attr[:, 2] - attr[:, 0]],
+                                                       1).astype(np.float32))
+        self.uv_corners = torch.from_numpy(np.asarray(mesh.uv, np.float64)[faces])
         albedo, weights = (torch.from_numpy(a).float() for a in run.materials.flat())
         self.albedo, self.weights = albedo, weights  # [R², 3], [R², M] by texel id
         self.alphas = [float(a) for a in run.materials.alphas]
@@ -245,8 +303,8 @@ class FrameRenderer:
         # rest of the light goes into tables
         bright = bright_lobes(lam, amplitudes)
         # diffuse: irradiance / π as a function of the normal (the renderer's clamped-cosine
-        # integral) tabulated; bright lobes narrower than the table resolves per pixel
-        fine = bright & (lam >= DIFFUSE_SHARP)
+        # integral) tabulated, but for the bright lobes (narrower than the table resolves)
+        fine = bright
         d = grid_directions(IRRADIANCE_ROWS)
         E = torch.zeros(len(d), mu.shape[1], dtype=torch.float64)
         step = max(1, BUILD_CHUNK // max(len(lam), 1))
@@ -254,7 +312,9 @@ class FrameRenderer:
         for s in range(0, len(d), step):
             E[s:s + step] = (sg.clamped_cosine_integral(xi[~fine][None], lam[~fine][None], one, d[s:s + step, None])
                              @ mu[~fine]) / math.pi
-        self.irradiance = E.float()
+        rows = IRRADIANCE_ROWS
+        E = E.float().T.reshape(1, -1, rows, 2 * rows)
+        self.irradiance = torch.cat([E[..., -1:], E, E[..., :1]], -1).contiguous()  # one column of wrap each side
         self.diffuse_lobes = (xi[fine].float(), lam[fine].float(), mu[fine].float() / math.pi)
         self.diffuse_s = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -263,26 +323,31 @@ class FrameRenderer:
         # prefiltered, with the ratio of the exact slice's directional albedo to the SG lobes'
         # over n·ωo, per basis α
         self.bright = (xi[bright].float(), lam[bright].float(), mu[bright].float())
-        self.bright_reach = shading._reach(lam[bright], self.quality.cull_tol).float()
-        self.bright_coarse = shading._ring_nodes(xi[bright].float(), lam[bright].float(), shading.EXACT_COARSE)
-        self.bright_fine = shading._ring_nodes(xi[bright].float(), lam[bright].float(), shading.EXACT_FINE)
-        c = (torch.arange(ALBEDO_NODES, dtype=torch.float64) + 0.5) / ALBEDO_NODES
+        if bright.any():
+            self.bright_coarse = shading._ring_nodes(xi[bright].float(), lam[bright].float(), shading.EXACT_COARSE)
+            self.bright_fine = shading._ring_nodes(xi[bright].float(), lam[bright].float(), shading.EXACT_FINE)
+        # the slice's lobes depend on α and n·ωo only (in the frame of n and the mirror side)
+        c = (torch.arange(SLICE_NODES, dtype=torch.float64) + 0.5) / SLICE_NODES
         nn = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64).expand(len(c), 3)
-        wo = torch.stack([torch.sqrt(1 - c * c), torch.zeros_like(c), c], -1)
+        wo = torch.stack([-torch.sqrt(1 - c * c), torch.zeros_like(c), c], -1)  # mirror side +x
         self.specular = []
         for alpha in self.alphas:
             b, lk, mk = self._lobes(nn, wo, alpha)
-            lobes = (mk * sg.hemisphere_integral(b, lk, torch.ones_like(lk), nn[:, None].expand_as(b))).sum(-1)
+            full = sg.integral(lk, torch.ones_like(lk))
+            clip = sg.hemisphere_integral(b, lk, torch.ones_like(lk), nn[:, None].expand_as(b))
+            # the albedo ratio: the exact slice's directional albedo over the SG lobes'
             exact = shading._slice_specular(nn, wo, torch.full_like(c, alpha), nn[:1], torch.zeros(1, dtype=torch.float64),
                                             ALBEDO_SIDE)[:, 0]
+            ratio = exact / (mk * clip).sum(-1).clamp_min(1e-30)
             table = prefilter(xi[~bright], lam[~bright], mu[~bright], (float(lk.min()), float(lk.max())))
-            self.specular.append(Specular((exact / lobes.clamp_min(1e-30)).float(), table))
+            rows = [b[..., 2], b[..., 0], lk, mk, table.level(lk), mk * clip / full * ratio[:, None]]
+            self.specular.append(Specular(table, torch.stack(rows, 1).float()))
         self.specular_s = time.perf_counter() - t0
 
     def _lobes(self, n: Tensor, wo: Tensor, alpha: float):
         one = torch.ones(len(n), 1, dtype=n.dtype)
         xi, lam, mu = self.ggx.to_sg(n, wo, {"specular": one, "alpha": torch.full((len(n),), alpha, dtype=n.dtype)},
-                                     self.quality.brdf_lobes, validate=False)
+                                     self.lobes, validate=False)
         return xi, lam, mu[..., 0]
 
     def view(self, camera) -> View:
@@ -290,44 +355,55 @@ class FrameRenderer:
         from relight.geometry import gbuffer
 
         hits = gbuffer.primary_hits(self.mesh, camera, self.caster)
-        face = self.faces[torch.from_numpy(hits.face)]  # [P, 3]
+        f = torch.from_numpy(hits.face)
         bary = torch.from_numpy(hits.bary)
-        w = torch.stack([1 - bary[:, 0] - bary[:, 1], bary[:, 0], bary[:, 1]], -1)[..., None]  # [P, 3, 1]
-        position = (self.vertices[face] * w).sum(1)
-        normal = (self.normals[face] * w).sum(1)
+        u, v = bary[:, :1], bary[:, 1:]
+        corner = self.corners[f]  # [P, 18]: position, normal at the first corner, then the edges
+        position = corner[:, 0:3] + u * corner[:, 6:9] + v * corner[:, 12:15]
+        normal = corner[:, 3:6] + u * corner[:, 9:12] + v * corner[:, 15:18]
         normal = normal / normal.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        # the texel of the uv in float64, as `gbuffer.assemble` (float32 can cross a texel edge)
-        uv = (self.uv[face] * w.double()).sum(1)
+        # the texel of the uv in float64 and in the form of `gbuffer.assemble` (float32 can
+        # cross a texel edge, and then take another texel's material than the per-pixel path)
+        tri = self.uv_corners[f]  # [P, 3, 2]
+        u, v = u.double(), v.double()
+        uv = (1.0 - u - v) * tri[:, 0] + u * tri[:, 1] + v * tri[:, 2]
         r = self.mesh.resolution
         texel = (uv[:, 1] * r).long().clamp(0, r - 1) * r + (uv[:, 0] * r).long().clamp(0, r - 1)
         view = torch.from_numpy(np.asarray(camera.center, np.float32))[None] - position
         view = view / view.norm(dim=-1, keepdim=True)
-        return View(hits.pixel, normal, view, texel, (normal * view).sum(-1) > 0)
+        return View(camera.width, hits.pixel, normal, view, texel, (normal * view).sum(-1) > 0)
 
     def _bright_specular(self, n: Tensor, wo: Tensor, alpha: float, b: Tensor, lam: Tensor, mu: Tensor) -> Tensor:
         """Unit-amplitude specular responses `[p, j]` of the bright lobes at the points (normals
         `n`, views `wo`, their SG slice lobes b, λ, μ `[p, K, …]`) by the renderer's per-pair
         rule (`shading.plan`/`evaluate`): the exact slice on the lobe's ring rule (fine below
-        EXACT_FINE_RATIO) where the lobe is ≥ exact_ratio × sharper than the slice at it and
-        not below the horizon, else the SG products clipped at the horizon."""
+        EXACT_FINE_RATIO) where the lobe is ≥ exact_ratio × sharper than the slice at it, else
+        the SG products clipped at the horizon. (The renderer also sends a pair to the SG
+        products when its lobe lies wholly below the horizon, beyond the culling tolerance:
+        both routes give ~0 there.)"""
         from relight.brdf import microfacet as mf
         from relight.render import shading
         from relight.sphere import sg
 
         xi, lj, _ = self.bright
         p, K = lam.shape
-        zero = torch.zeros(())
-        S = torch.zeros(p, len(lj))
-        for k in range(K):
-            p_xi, p_lam, p_log_mu = sg.log_product(b[:, k, None], lam[:, k, None], torch.log(mu[:, k, None].clamp_min(1e-38)),
-                                                   xi[None], lj[None], zero)
-            S = S + sg.hemisphere_integral(p_xi, p_lam, p_log_mu.exp(), n[:, None])
         alphas = torch.full((p,), alpha)
+        core = 1.0 / alpha ** 2
+        if bool((lj >= shading.EXACT_FINE_RATIO * core).all()):
+            # the ratio is ≥ λ_j/core everywhere (the slice is sharpest at its core): all coarse
+            return shading._exact_specular(n, wo, alphas, *self.bright_coarse)
         ratio = shading._sharpness_ratio(xi.double(), lj.double(), mf.reflect(wo, n).double(), alphas.double()).float()
-        above = torch.acos((n @ xi.T).clamp(-1, 1)) <= 0.5 * math.pi + self.bright_reach[None]
-        use = (ratio >= self.quality.exact_ratio) & above
-        if use.any():
-            rows = torch.nonzero(use.any(1)).flatten()
+        use = ratio >= self.quality.exact_ratio
+        S = torch.zeros(p, len(lj))
+        rows = torch.nonzero(~use.all(1)).flatten()
+        if len(rows):
+            zero = torch.zeros(())
+            for k in range(K):
+                p_xi, p_lam, p_log_mu = sg.log_product(b[rows, k, None], lam[rows, k, None],
+                                                       torch.log(mu[rows, k, None].clamp_min(1e-38)), xi[None], lj[None], zero)
+                S[rows] += sg.hemisphere_integral(p_xi, p_lam, p_log_mu.exp(), n[rows, None])
+        rows = torch.nonzero(use.any(1)).flatten()
+        if len(rows):
             exact = shading._exact_specular(n[rows], wo[rows], alphas[rows], *self.bright_coarse)
             fine = torch.nonzero(use[rows] & (ratio[rows] < shading.EXACT_FINE_RATIO))
             if len(fine):
@@ -337,37 +413,52 @@ class FrameRenderer:
             S[rows] = torch.where(use[rows], exact, S[rows])
         return S
 
+    def _representatives(self, v: View, on: Tensor) -> tuple[Tensor, Tensor]:
+        """For the pixels `on [p]` (indices into the view): the pixels whose unit specular
+        response is computed, `shaded [s]`, and for each pixel of `on` its index into them
+        (`back [p]`): the first pixel of each `rate × rate` block of the image shades the block's
+        pixels whose normal is within `RATE_ANGLE` of its own; the others shade themselves."""
+        r = self.rate
+        px = torch.from_numpy(v.pixel)[on]
+        block = (px // v.width // r) * (v.width // r + 1) + (px % v.width) // r
+        _, inverse = torch.unique(block, return_inverse=True)
+        position = torch.arange(len(on))
+        first = torch.full((int(inverse.max()) + 1,), len(on)).scatter_reduce(0, inverse, position, "amin")[inverse]
+        n = v.normal[on]
+        agree = (n * n[first]).sum(-1) >= math.cos(math.radians(RATE_ANGLE))
+        shaded, back = torch.unique(torch.where(agree, first, position), return_inverse=True)
+        return on[shaded], back
+
     def radiance(self, v: View) -> Float[Tensor, "P C"]:
         """Radiance of the view's pixels under every light: `[P, 3L]`."""
         from relight.sphere import sg
 
-        P = len(v.texel)
-        E = bilinear(self.irradiance, torch.zeros(P, dtype=torch.long), torch.full((P,), IRRADIANCE_ROWS), v.normal)
+        E = lat_long_sample(self.irradiance, v.normal)
         xi, lam, mu = self.diffuse_lobes
         if len(lam):
             E = E + sg.clamped_cosine_integral(xi[None], lam[None], torch.ones(()), v.normal[:, None]) @ mu
-        out = E * (self.albedo[v.texel].repeat(1, len(self.lights)) * v.front[:, None])
+        P = len(v.texel)
+        out = (E.view(P, -1, 3) * (self.albedo[v.texel] * v.front[:, None])[:, None]).view(P, -1)
         weights = self.weights[v.texel]
         for m, (alpha, spec_m) in enumerate(zip(self.alphas, self.specular)):
             w = weights[:, m]
             on = torch.nonzero((w > 0) & v.front).flatten()
             if not len(on):
                 continue
-            n, wo = v.normal[on], v.view[on]
-            b, lam, mu = self._lobes(n, wo, alpha)
-            K = lam.shape[1]
-            hemi = sg.hemisphere_integral(b, lam, torch.ones_like(lam), n[:, None].expand(-1, K, 3))
-            full = sg.integral(lam, torch.ones_like(lam))
-            # the albedo ratio at n·ωo, linear between the nodes at (i + ½)/ALBEDO_NODES
-            x = ((n * wo).sum(-1) * ALBEDO_NODES - 0.5).clamp(0.0, ALBEDO_NODES - 1.0)
-            i0 = x.floor().long().clamp_max(ALBEDO_NODES - 2)
-            ratio = spec_m.albedo_ratio
-            ratio = torch.lerp(ratio[i0], ratio[i0 + 1], x - i0)
-            scale = mu * hemi / full.clamp_min(1e-30) * ratio[:, None]  # [p, K]
-            F = spec_m.table.lookup(b.reshape(-1, 3), lam.reshape(-1)).reshape(len(on), K, -1)
+            shaded, back = self._representatives(v, on) if self.rate > 1 else (on, None)
+            n, wo = v.normal[shaded], v.view[shaded]
+            c = (n * wo).sum(-1)
+            cos, sin, lam, mu, level, scale = spec_m.at(c).unbind(1)  # [p, K] each
+            side = c[:, None] * n - wo  # towards the mirror direction, in the tangent plane
+            side = side / side.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+            b = cos[..., None] * n[:, None] + sin[..., None] * side[:, None]  # [p, K, 3]
+            K = b.shape[1]
+            F = spec_m.table.lookup_level(b.reshape(-1, 3), level.reshape(-1)).reshape(len(shaded), K, -1)
             spec = (scale[..., None] * F).sum(1)
             if len(self.bright[1]):
                 spec = spec + self._bright_specular(n, wo, alpha, b, lam, mu) @ self.bright[2]
+            if back is not None:
+                spec = spec[back]
             out.index_add_(0, on, w[on, None] * spec)
         return out
 

@@ -136,7 +136,10 @@ def primary_hits(mesh: AtlasMesh, camera: Camera, caster) -> Hits:
     bh, bw = box.shape[:2]
     if bh == 0 or bw == 0:
         return Hits(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2), np.float32))
-    world = box.reshape(-1, 3) @ camera.R.astype(np.float32)  # Rᵀ·d per pixel
+    import torch
+
+    # Rᵀ·d per pixel (torch: numpy's float32 [N, 3] @ [3, 3] is ~10× slower here)
+    world = (torch.from_numpy(np.ascontiguousarray(box)).reshape(-1, 3) @ torch.from_numpy(camera.R.astype(np.float32))).numpy()
     index, face, bary = caster.intersect_from(camera.center, world)
     pixel = (index // bw + rows.start) * w + (index % bw + cols.start)
     return Hits(pixel, face, bary)
