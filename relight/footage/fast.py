@@ -11,9 +11,10 @@ and a few gathers and closed forms per pixel. The per-pixel path it replaces,
   does) per covered pixel.
 - Bright lobes: the few compact lobes (narrower than ~11°) that carry ≥ `BRIGHT_SHARE` of a
   light's energy (a sun, a lamp; at most `BRIGHT_MAX`) are evaluated per pixel exactly as the
-  renderer does: the clamped-cosine integral for the diffuse term, and for the specular term the renderer's per-pair rule — its exact-GGX route
-  (ring rule) where the lobe is ≥ `exact_ratio` × sharper than the slice at it, else the SG
-  products of the slice's lobes clipped at the horizon. Left to tables, a bright compact lobe
+  renderer does: the clamped-cosine integral for the diffuse term, and for the specular term
+  the renderer's per-pair rule — its exact-GGX route (ring rule) where the lobe is
+  ≥ `exact_ratio` × sharper than the slice at it, else the SG products of the slice's lobes
+  clipped at the horizon. Left to tables, a bright compact lobe
   is where the errors were largest (the exact route's GGX tail and core are what SG lobes miss).
 - Diffuse, the rest of the light: irradiance/π as a function of the normal, the renderer's
   clamped-cosine integral on a 64 × 128 lat-long grid of normals, bilinear, × the texel's
@@ -28,16 +29,16 @@ and a few gathers and closed forms per pixel. The per-pixel path it replaces,
   preset's SG lobes (b_k, λ_k, μ_k) (`brdf.CookTorrance.to_sg`, as the renderer), the light
   prefiltered once: `F(b, λ) = Σ_j μ_j ∫ G(ω; b, λ) G_j(ω) dω` on lat-long grids of b at
   sharpness levels λ_l = λ_0 · √2^l (`Prefiltered`; a level's grid spacing is `GRID_FRACTION`
-  of its kernel's width 1/√λ_l). A lobe reads F bilinearly on the two levels around its λ and
-  interpolates log F linearly in log λ (exact for a light lobe much broader than the kernel,
-  where F ∝ 1/λ); × the fraction of the lobe above the horizon (`sg.hemisphere_integral` of
+  of its kernel's width 1/√λ_l), stored as log F on one stack of grids. A lobe reads it by one
+  trilinear `grid_sample`: bilinear in direction, linear in log λ between the two levels
+  around its λ (exact for a light lobe much broader than the kernel, where F ∝ 1/λ); the
+  lobes' angles, sharpness and weights depend on α and n·ωo only and are tabulated over n·ωo; × the fraction of the lobe above the horizon (`sg.hemisphere_integral` of
   the lobe alone), × the ratio of the exact slice's directional albedo to the SG lobes' at
   the pixel's n·ωo (tabulated per α: the renderer's exact route gives broad light the GGX
   tail the lobes miss, 1–4 % of the albedo). Radiance = Σ_m w_m Σ_k μ_k · clip_k · ratio ·
   F(b_k, λ_k). Chosen over per-texel view-direction samples: the slice of α = 0.12 is ~5°
   wide, so tabulating the view per texel needs thousands of samples per texel (a precompute
   of many frames), while F has two directions and a sharpness for the whole object.
-
 - Shading rate (`rate`, default 1): with 2, the unit specular response of a 2 × 2 block of
   the image is computed once, at its first covered pixel, for the block's pixels whose normal
   is within `RATE_ANGLE` of that pixel's (the others shade themselves); materials stay per
