@@ -4,7 +4,9 @@ Each frame of CLIP (a video, or a folder of PNG/JPEG/EXR frames) is located agai
 (pycolmap: SIFT matches against renders of the run's training views, absolute pose with
 LO-RANSAC and refinement, poses smoothed over time), or takes its pose from --cameras (a
 COLMAP model whose image stems are the frame names; a video's frames are 00000, 00001, …).
-The run's object is rendered from that pose under the recovered and the new light;
+The run's object is rendered from that pose under the recovered and the new light (`--renderer
+fast`: tables built once per light, a G-buffer and lookups per frame; `per-pixel`: the
+renderer's transfer per frame, the reference);
 `--mode ratio` multiplies the frame by new / recovered (a floored, clamped ratio, soft mask
 edges: the footage's own detail survives), `--mode replace` writes the render at the frame's
 exposure. LDR footage is sRGB-decoded, relit in linear and encoded back; EXR frames stay
@@ -42,6 +44,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="relight as Ray tasks: auto starts a local cluster, ADDRESS joins one (needs relight[ray])")
     parser.add_argument("--quality", choices=("draft", "default", "high"), default="default",
                         help="SG renderer tolerances (default: %(default)s)")
+    parser.add_argument("--renderer", default="fast",
+                        help="fast (per-light tables, a G-buffer and gathers per frame) or per-pixel (the renderer's "
+                             "transfer per frame, the reference; runs with per-texel visibility always take it) "
+                             "(default: %(default)s)")
     parser.add_argument("--floor", type=float, default=0.05, help="ratio floor, × the render's mean (default: %(default)s)")
     parser.add_argument("--max-ratio", type=float, default=8.0, help="ratio clamp (default: %(default)s)")
     parser.add_argument("--edge", type=float, default=None, help="soft mask edge in pixels (default: min(H, W) / 270, ≥ 1)")
@@ -59,7 +65,7 @@ def run(args: argparse.Namespace) -> dict:
 
     refuse_existing(args.out, args.force)
 
-    options = Options(args.mode, args.background, args.floor, args.max_ratio, args.edge, args.quality)
+    options = Options(args.mode, args.background, args.floor, args.max_ratio, args.edge, args.quality, args.renderer)
     job = Job(args.run, args.input, args.light or args.light_video, args.out, args.cameras, options, args.workers,
               args.ray, args.smooth, args.min_inliers, keep_work=args.keep_work, light_video=args.light_video is not None)
     return footage(job)
