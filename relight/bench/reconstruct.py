@@ -14,14 +14,20 @@ given`: masked SIFT, as before). Each run is scored against the given data at th
   silhouette against the given masks per view;
 - wall time per stage (`stage_times` of the run), the load average before and after.
 
-A third run (`synthetic`) has full truth: the ray-cast object on a textured floor before a
-textured backdrop (relight.geometry.synthetic), 40 frames on a handheld-like path at 480×360,
-encoded as an H.264 clip and given to `relight reconstruct` as a video (no masks; with a motion-blurred frame and a pause of two
-repeated frames inserted, which the frame selection must drop): mask IoU
-against the true masks, camera errors against the true cameras, the mesh's silhouette IoU, and
-how far the visual hull is from the true surface (it is an outer bound: the distance of its
-surface samples to the true surface is its excess), in object radii. (The issue's Mitsuba-rendered
-version of this run is not done: the ray caster renders a Lambertian object under one light.)
+A third run (`synthetic`) has full truth: a shared mesh (`--synthetic-mesh`, default the
+Stanford bunny, placed where `synthetic.object_on_floor`'s brick-and-ball stands) with a solid
+texture on a textured floor inside a textured backdrop, lit by a shared HDR map
+(`--synthetic-map`, its sun turned to 55° of elevation), rendered by Mitsuba 3 (`scalar_rgb`,
+`--synthetic-spp` samples per pixel, direct light; `geometry.mitsuba_capture`), 40 frames on a
+handheld-like path at 480×360, encoded as an H.264 clip and given to `relight reconstruct` as a
+video (no masks; with a motion-blurred frame and a pause of two repeated frames inserted, which
+the frame selection must drop): mask IoU against the true masks (ray cast from the same meshes
+and cameras), camera errors against the true cameras, the mesh's silhouette IoU, and how far
+the visual hull is from the true surface (it is an outer bound: the distance of its surface
+samples to the true surface is its excess), in object radii. The render time is reported
+beside the run's stages. `--synthetic-renderer raycast` renders the earlier clip instead: the
+brick-and-ball ray cast by the project's Embree caster (`synthetic.write_cluttered_capture`:
+Lambertian, one directional light).
 
 Writes experiments/results/reconstruct.{md,json}.
 """
@@ -50,6 +56,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "full truth) (default: %(default)s)")
     parser.add_argument("--frames", type=int, default=40, help="synthetic run: frames of the clip (default: %(default)s)")
     parser.add_argument("--size", default="480x360", help="synthetic run: WIDTHxHEIGHT of the clip (default: %(default)s)")
+    parser.add_argument("--synthetic-renderer", choices=("mitsuba", "raycast"), default="mitsuba",
+                        help="synthetic run: Mitsuba 3 (a shared mesh under an HDR map) or the project's ray caster "
+                             "(the brick-and-ball, one light) (default: %(default)s)")
+    parser.add_argument("--synthetic-mesh", default="stanford-bunny",
+                        help="synthetic run, mitsuba: mesh of ../shared/data/mesh (default: %(default)s)")
+    parser.add_argument("--synthetic-map", default="noon_grass_1k",
+                        help="synthetic run, mitsuba: map of ../shared/data/hdri (default: %(default)s)")
+    parser.add_argument("--synthetic-spp", type=int, default=16,
+                        help="synthetic run, mitsuba: samples per pixel (default: %(default)s)")
     parser.add_argument("--name", default="reconstruct", help="results file name (default: %(default)s)")
     parser.add_argument("--threads", type=int, default=2, help="CPU threads for pycolmap and the hull (default: %(default)s)")
     parser.add_argument("--keep", default=None, help="keep the scenes in this folder (default: a temporary one)")
@@ -138,8 +153,10 @@ def _silhouette_iou(vertices, faces, cameras, masks: dict[str, np.ndarray]) -> d
     return out
 
 
-def _synthetic(base: Path, frames: int, size: tuple[int, int], threads: int, extra: list[str], keep: Path | None) -> dict:
-    """The synthetic clip run (module notes): render, encode, reconstruct, score."""
+def _synthetic(base: Path, frames: int, size: tuple[int, int], threads: int, extra: list[str], keep: Path | None,
+               renderer: dict | None = None) -> dict:
+    """The synthetic clip run (module notes): render, encode, reconstruct, score. `renderer`:
+    {"name": "mitsuba", "mesh": path, "map": path, "spp": int} (default) or {"name": "raycast"}."""
     import dataclasses
 
     import cv2
@@ -150,11 +167,31 @@ def _synthetic(base: Path, frames: int, size: tuple[int, int], threads: int, ext
     from relight.geometry import camera_formats, synthetic, video
     from relight.geometry.scene import Scene
 
-    obj, background = synthetic.object_on_floor()
+    from relight.files import shared_data
+
+    renderer = renderer or {"name": "mitsuba"}
     width, height = size
     truth_cameras = synthetic.handheld(frames, width=width, height=height, focal=1.25 * height)
-    truth, _, _, _ = synthetic.write_cluttered_capture(base / "render", obj, background, truth_cameras,
-                                                       step=max(5, width // 100), samples=2 if width <= 640 else 1)
+    step, samples = max(5, width // 100), 2 if width <= 640 else 1
+    start = time.perf_counter()
+    if renderer["name"] == "raycast":
+        obj, background = synthetic.object_on_floor()
+        truth, _, _, _ = synthetic.write_cluttered_capture(base / "render", obj, background, truth_cameras,
+                                                           step=step, samples=samples)
+        render = {"renderer": "raycast", "object": "brick-and-ball", "render_s": time.perf_counter() - start}
+    else:
+        from relight.geometry import mitsuba_capture
+
+        mesh = Path(renderer.get("mesh") or shared_data("mesh", "stanford-bunny.obj"))
+        light = Path(renderer.get("map") or shared_data("hdri", "noon_grass_1k.hdr"))
+        for path in (mesh, light):
+            if not path.is_file():
+                raise UserError(f"{path}: not found (the shared data is not here?)")
+        obj, background = mitsuba_capture.mesh_on_floor(mesh)
+        truth, _, _, _, render = mitsuba_capture.write_capture(
+            base / "render", obj, background, truth_cameras, light, spp=renderer.get("spp", 16), step=step,
+            samples=samples)
+        render = {**render, "object": mesh.stem, "wall_s": time.perf_counter() - start}
     # The clip: the views in order, plus a motion-blurred copy of one (a whip) and two repeats of
     # another (a pause), which the frame selection must drop; `source[k]`: the view of clip frame k.
     images = [cv2.imread(str(base / "render" / "images" / c.name)) for c in truth_cameras]
@@ -210,7 +247,7 @@ def _synthetic(base: Path, frames: int, size: tuple[int, int], threads: int, ext
         "hull_to_object_radii": {"mean": float(excess.mean()), "p95": float(np.percentile(excess, 95)),
                                  "max": float(excess.max())},
     }
-    return {"wall_s": wall, "load_before": list(load), "load_after": list(os.getloadavg()),
+    return {"wall_s": wall, "load_before": list(load), "load_after": list(os.getloadavg()), "render": render,
             "stage_times": summary["stage_times"], "metrics": metrics, "views": frames,
             "summary": {k: v for k, v in summary.items() if k not in ("stage_times", "options")}}
 
@@ -235,6 +272,8 @@ def run(args: argparse.Namespace) -> dict:
 
     width, height = parse_size(args.size, "--size")
     size = (width + width % 2, height + height % 2)  # H.264 yuv420p: even sizes
+    if args.synthetic_spp < 1:
+        raise UserError(f"--synthetic-spp: expected ≥ 1, got {args.synthetic_spp}")
     runs = [r for r in args.runs.split(",") if r]
     if not runs or set(runs) - {"hidden", "given", "synthetic"}:
         raise UserError(f"--runs: expected hidden, given and/or synthetic, got {args.runs!r}")
@@ -249,7 +288,11 @@ def run(args: argparse.Namespace) -> dict:
     try:
         for name in runs:
             if name == "synthetic":
-                result["runs"][name] = _synthetic(base / "synthetic", args.frames, size, args.threads, extra, keep)
+                renderer = {"name": args.synthetic_renderer, "spp": args.synthetic_spp,
+                            "mesh": shared_data("mesh", f"{args.synthetic_mesh}.obj"),
+                            "map": shared_data("hdri", f"{args.synthetic_map}.hdr")}
+                result["runs"][name] = _synthetic(base / "synthetic", args.frames, size, args.threads, extra, keep,
+                                                  renderer)
                 continue
             capture = base / f"capture-{name}"
             names = _downscale(src, capture, args.scale, args.views, with_masks=name == "given")
@@ -282,6 +325,13 @@ LABELS = {"hidden": "DTU, masks hidden", "given": "DTU, masks given", "synthetic
 def _markdown(result: dict, header: str) -> str:
     runs = result["runs"]
     w, h = result["image_size"]
+    render = runs.get("synthetic", {}).get("render", {"renderer": "raycast"})
+    if render["renderer"] == "mitsuba":
+        rendered = (f"the {render['object']} mesh with a solid texture on a textured floor inside a textured backdrop, "
+                    f"rendered by Mitsuba 3 ({render['variant']}, {render['spp']} spp, direct light from "
+                    f"{render['envmap']}; render {render['render_s']:.0f} s wall, {render['render_cpu_s']:.0f} s CPU)")
+    else:
+        rendered = "a ray-cast brick-and-ball on a textured floor before a textured backdrop (Lambertian, one light)"
     lines = [
         "# `relight reconstruct`: DTU scan 37 with its masks hidden vs given, and a synthetic clip",
         "",
@@ -291,8 +341,8 @@ def _markdown(result: dict, header: str) -> str:
         ((f"DTU: {result['views']} views downscaled by {result['scale']} to {w}×{h}; scores against the capture's "
           "given masks and calibration at that scale. " if {"hidden", "given"} & set(runs) else "") +
          f"Synthetic: {result['frames']} frames "
-         f"({'×'.join(map(str, result.get('size', (480, 360))))}, H.264) of a "
-         "ray-cast object on a textured floor before a textured backdrop, handheld path, read as a video at 10 "
+         f"({'×'.join(map(str, result.get('size', (480, 360))))}, H.264) of {rendered}, handheld path, "
+         "read as a video at 10 "
          "frames/s; scores against the true masks and cameras. Camera errors after a Umeyama similarity on the "
          "centres, centre errors in object radii (DTU: the unit-sphere frame); mesh IoU: the scene mesh seen by "
          "the reference cameras against the reference masks."),
@@ -308,11 +358,14 @@ def _markdown(result: dict, header: str) -> str:
             f"({m['max_rotation_deg']:.3f}) | {100 * m['median_center_error_radii']:.3f} | "
             f"{m['mesh_iou_mean']:.4f} ({m['mesh_iou_min']:.4f}) | {r['wall_s']:.0f} | "
             f"{r['load_before'][0]:.1f} → {r['load_after'][0]:.1f} |")
-    stages = list(dict.fromkeys(k for r in runs.values() for k in r["stage_times"]))
+    # the synthetic run's render (by the bench, before `relight reconstruct`) as a first column
+    times = {name: ({"render (bench)": r["render"]["render_s"]} if "render" in r else {}) | r["stage_times"]
+             for name, r in runs.items()}
+    stages = list(dict.fromkeys(k for t in times.values() for k in t))
     lines += ["", "Wall time per stage (s):", "",
               "| run | " + " | ".join(stages) + " |", "|---|" + "---|" * len(stages)]
-    for name, r in runs.items():
-        lines.append(f"| {LABELS[name]} | " + " | ".join(f"{r['stage_times'][s]:.1f}" if s in r["stage_times"] else "–"
+    for name in runs:
+        lines.append(f"| {LABELS[name]} | " + " | ".join(f"{times[name][s]:.1f}" if s in times[name] else "–"
                                                         for s in stages) + " |")
     lines.append("")
     for name in ("hidden", "synthetic"):
@@ -334,6 +387,9 @@ def _markdown(result: dict, header: str) -> str:
                    f"The hull is an outer bound: the scene mesh (moved by the camera similarity) lies "
                    f"{100 * e['mean']:.2f} % of the object radius from the true surface on average (95th "
                    f"percentile {100 * e['p95']:.2f} %, max {100 * e['max']:.2f} %). A visual hull keeps what no "
-                   "silhouette carves away: concavities such as the ring where the ball sits on the brick, and, "
+                   "silhouette carves away: concavities (" + ("such as the ring where the ball sits on the brick"
+                                                               if render["renderer"] == "raycast" else
+                                                               "such as the hollows between the bunny's ears, "
+                                                               "back and feet") + "), and, "
                    "with every camera above the floor, a wedge under the object's base."), ""]
     return "\n".join(lines)

@@ -108,6 +108,37 @@ def write_cluttered_capture(folder, obj, background, cameras, step: int = 5, sam
     return truth, np.concatenate(points), observations, np.concatenate(flags)
 
 
+def capture_truth(obj, background, cameras, step: int = 5, samples: int = 2):
+    """The truth of a capture of `obj` before `background` (trimeshes) by `cameras`, ray cast
+    as `write_cluttered_capture` does, whatever rendered the images: (true masks {name: bool
+    [H, W]}: at least half of the `samples` × `samples` rays of the pixel hit the object first,
+    points [N, 3] seen on the surfaces every `step` pixels, observations {name: (xy [M, 2]
+    COLMAP pixels, point index [M])}, object flag per point [N])."""
+    import trimesh
+
+    from relight.geometry.rays import RayCaster
+
+    both = trimesh.util.concatenate([obj, background])
+    caster = RayCaster(both.vertices, both.faces)
+    n_obj = len(obj.faces)
+    truth, points, flags, observations = {}, [], [], {}
+    for cam in cameras:
+        origins, directions = cam.scaled(float(samples)).pixel_rays()
+        hits = caster.intersect(origins.reshape(-1, 3), directions.reshape(-1, 3))
+        on_obj = hits.hit & (hits.face < n_obj)
+        truth[cam.name] = on_obj.reshape(cam.height, samples, cam.width, samples).mean((1, 3)) >= 0.5
+        o, d = cam.pixel_rays()
+        o, d = o[::step, ::step].reshape(-1, 3), d[::step, ::step].reshape(-1, 3)
+        h = caster.intersect(o, d)
+        v, u = np.mgrid[0:cam.height:step, 0:cam.width:step]
+        xy = np.stack([u.ravel() + 0.5, v.ravel() + 0.5], 1)[h.hit]
+        start = sum(len(q) for q in points)
+        points.append(o[h.hit] + h.t[h.hit, None] * d[h.hit])
+        flags.append(h.face[h.hit] < n_obj)
+        observations[cam.name] = (xy, start + np.arange(len(xy)))
+    return truth, np.concatenate(points), observations, np.concatenate(flags)
+
+
 def handheld(count: int, arc_deg: float = 150.0, radius: float = 2.6, width: int = 320, height: int = 240,
              focal: float = 300.0, seed: int = 0) -> list[Camera]:
     """`count` cameras on a handheld-like path around the origin: an arc of `arc_deg`° of
