@@ -1,7 +1,9 @@
 """Synthetic object-centric captures: a textured object on a textured floor before a textured
 backdrop, seen on a handheld-like camera path, ray cast (Embree) with a directional light. The
 truth (masks, cameras, surface points and which of them are the object's) comes with the
-images, for the reconstruction benchmark and the geometry tests."""
+images, for the reconstruction benchmark and the geometry tests. `geometry.mitsuba_capture`
+renders a shared mesh in the same setting with Mitsuba 3 and takes its truth from
+`capture_truth`."""
 
 from __future__ import annotations
 
