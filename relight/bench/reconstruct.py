@@ -319,6 +319,9 @@ def run(args: argparse.Namespace) -> dict:
     return result
 
 
+# what a visual hull of each synthetic object keeps that the object has not (the report's hull note)
+HULL_EXAMPLES = {"brick-and-ball": "such as the ring where the ball sits on the brick",
+                 "stanford-bunny": "such as the hollows between the bunny's ears, back and feet"}
 LABELS = {"hidden": "DTU, masks hidden", "given": "DTU, masks given", "synthetic": "synthetic clip, no masks"}
 
 
@@ -387,9 +390,8 @@ def _markdown(result: dict, header: str) -> str:
                    f"The hull is an outer bound: the scene mesh (moved by the camera similarity) lies "
                    f"{100 * e['mean']:.2f} % of the object radius from the true surface on average (95th "
                    f"percentile {100 * e['p95']:.2f} %, max {100 * e['max']:.2f} %). A visual hull keeps what no "
-                   "silhouette carves away: concavities (" + ("such as the ring where the ball sits on the brick"
-                                                               if render["renderer"] == "raycast" else
-                                                               "such as the hollows between the bunny's ears, "
-                                                               "back and feet") + "), and, "
+                   "silhouette carves away: concavities (" + HULL_EXAMPLES.get(
+                       "brick-and-ball" if render["renderer"] == "raycast" else render["object"], "of the object")
+                   + "), and, "
                    "with every camera above the floor, a wedge under the object's base."), ""]
     return "\n".join(lines)
