@@ -143,6 +143,11 @@ def test_mesh_stands_where_the_brick_and_ball_stands(tmp_path):
     band = background.vertices[97:]
     np.testing.assert_allclose(np.linalg.norm(band, axis=1), mc.BACKDROP_RADIUS)
     assert np.degrees(np.arcsin(band[:, 1] / mc.BACKDROP_RADIUS)).max() == pytest.approx(mc.BACKDROP_ELEVATION_DEG[1])
+    # no view of the benchmark's handheld path sees out through the opening above the backdrop
+    caster = RayCaster(background.vertices, background.faces)
+    for cam in synthetic.handheld(40, width=480, height=360, focal=1.25 * 360):
+        origins, directions = cam.pixel_rays(scale=0.1)
+        assert caster.occluded(origins.reshape(-1, 3), directions.reshape(-1, 3)).all(), cam.name
 
 
 def test_tiny_capture_layout_and_truth(tmp_path):
