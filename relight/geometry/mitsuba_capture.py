@@ -33,6 +33,10 @@ Scene (`mesh_on_floor`, `write_capture`), in the world frame of `synthetic.objec
 - film: box filter over the pixel, `multijitter` sampler; linear RGB × one exposure for all
   views (set on the first view: its 99.5th percentile of luminance at 0.9), sRGB, 8-bit PNG.
 
+Cost (the benchmark's clip: 40 views 480×360, 16 spp, the 70k-face bunny under noon_grass, 2
+shared cores at load ≈ 5): 403 s wall, 156 s process CPU (6–16 s a view), textures baked in
+7 s; an idle 2-core machine should take about 80–160 s.
+
 Camera convention (`sensor`): an OpenCV/COLMAP camera (x right, y down, z forward,
 x_c = R·X + t, pixel centres at +0.5) is Mitsuba's `perspective` sensor with
 to_world = [Rᵀ·diag(−1, −1, 1) | centre] (Mitsuba's camera looks along +z with x left and
