@@ -1,7 +1,9 @@
 """Synthetic object-centric captures: a textured object on a textured floor before a textured
 backdrop, seen on a handheld-like camera path, ray cast (Embree) with a directional light. The
 truth (masks, cameras, surface points and which of them are the object's) comes with the
-images, for the reconstruction benchmark and the geometry tests."""
+images, for the reconstruction benchmark and the geometry tests. `geometry.mitsuba_capture`
+renders a shared mesh in the same setting with Mitsuba 3 and takes its truth from
+`capture_truth`."""
 
 from __future__ import annotations
 
@@ -96,6 +98,37 @@ def write_cluttered_capture(folder, obj, background, cameras, step: int = 5, sam
         cv2.imwrite(str(folder / "images" / cam.name), (255 * np.clip(image, 0, 1)).round().astype(np.uint8))
         truth[cam.name] = on_obj.reshape(cam.height, samples, cam.width, samples).mean((1, 3)) >= 0.5
         # sparse "features": the surface points at every step-th pixel, observed by this view
+        o, d = cam.pixel_rays()
+        o, d = o[::step, ::step].reshape(-1, 3), d[::step, ::step].reshape(-1, 3)
+        h = caster.intersect(o, d)
+        v, u = np.mgrid[0:cam.height:step, 0:cam.width:step]
+        xy = np.stack([u.ravel() + 0.5, v.ravel() + 0.5], 1)[h.hit]
+        start = sum(len(q) for q in points)
+        points.append(o[h.hit] + h.t[h.hit, None] * d[h.hit])
+        flags.append(h.face[h.hit] < n_obj)
+        observations[cam.name] = (xy, start + np.arange(len(xy)))
+    return truth, np.concatenate(points), observations, np.concatenate(flags)
+
+
+def capture_truth(obj, background, cameras, step: int = 5, samples: int = 2):
+    """The truth of a capture of `obj` before `background` (trimeshes) by `cameras`, ray cast
+    as `write_cluttered_capture` does, whatever rendered the images: (true masks {name: bool
+    [H, W]}: at least half of the `samples` × `samples` rays of the pixel hit the object first,
+    points [N, 3] seen on the surfaces every `step` pixels, observations {name: (xy [M, 2]
+    COLMAP pixels, point index [M])}, object flag per point [N])."""
+    import trimesh
+
+    from relight.geometry.rays import RayCaster
+
+    both = trimesh.util.concatenate([obj, background])
+    caster = RayCaster(both.vertices, both.faces)
+    n_obj = len(obj.faces)
+    truth, points, flags, observations = {}, [], [], {}
+    for cam in cameras:
+        origins, directions = cam.scaled(float(samples)).pixel_rays()
+        hits = caster.intersect(origins.reshape(-1, 3), directions.reshape(-1, 3))
+        on_obj = hits.hit & (hits.face < n_obj)
+        truth[cam.name] = on_obj.reshape(cam.height, samples, cam.width, samples).mean((1, 3)) >= 0.5
         o, d = cam.pixel_rays()
         o, d = o[::step, ::step].reshape(-1, 3), d[::step, ::step].reshape(-1, 3)
         h = caster.intersect(o, d)
