@@ -146,6 +146,8 @@ def main() -> None:
     parser.add_argument("--work", default="thesis_size_work")
     parser.add_argument("--out", default="experiments/results")
     parser.add_argument("--iterations", type=int, default=6)
+    parser.add_argument("--note", default="", help="a line for the results file (e.g. what an earlier attempt measured)")
+    parser.add_argument("--no-relight", action="store_true", help="train only: leave out the relight and export steps")
     parser.add_argument("--step", choices=["capture", "relight", "export"], help=argparse.SUPPRESS)
     args = parser.parse_args()
     work = Path(args.work)
@@ -162,7 +164,7 @@ def main() -> None:
     capture = json.loads((work / "capture.json").read_text())
     print(f"capture: {capture}", file=sys.stderr)
     result = {"capture": capture, "train": train(work, args.iterations)}
-    if result["train"]["status"] == 0:
+    if result["train"]["status"] == 0 and not args.no_relight:
         done = subprocess.run([sys.executable, __file__, "--work", str(work), "--step", "relight"],
                               capture_output=True, text=True, check=True)
         result["relight"] = json.loads(done.stdout)
@@ -170,6 +172,7 @@ def main() -> None:
                               capture_output=True, text=True, check=True)
         result["export"] = json.loads(done.stdout)
     result["load_before"], result["load_after"] = load, os.getloadavg()
+    result["note"] = args.note
     write(result, Path(args.out))
 
 
@@ -202,23 +205,27 @@ def write(result: dict, out: Path) -> None:
             if name in stages:
                 lines.append(f"| {name} (once) | {stages[name]:.1f} | |")
         lines += [f"| full optimisation (all stages) | {sum(stages.values()):.0f} | {THESIS['full optimisation']:.0f} |",
-                  f"| relight one {WIDTH} × {HEIGHT} view after the plan | {result['relight']['relight_s']:.3f} | "
-                  f"{THESIS['relight one view']} |"]
+                  ]
+        r = result.get("relight")
+        if r:
+            lines.append(f"| relight one {WIDTH} × {HEIGHT} view after the plan | {r['relight_s']:.3f} | "
+                         f"{THESIS['relight one view']} |")
         e = result.get("export", {})
         if e.get("status") == 0:
             lines.append(f"| the same view, exported relighter (onnxruntime, CPCA 256 × 16) | {e['frame_s']:.3f} | "
                          f"{THESIS['relight one view']} |")
-        lines += ["",
-                  f"Plan of that view: {result['relight']['plan_s']} s, {result['relight']['pixels']} pixels, "
-                  f"transfer {result['relight']['transfer_gib']} GiB. The thesis's BRDF weights are its basis "
-                  "materials' α by gradient; ours is the reduced Gauss–Newton light step, the nearest "
-                  "counterpart in cost.", "",
+        lines += ["", (f"Plan of that view: {r['plan_s']} s, {r['pixels']} pixels, transfer {r['transfer_gib']} GiB. "
+                       if r else "Relighting a held-out view: not run (`--no-relight`). ")
+                  + "The thesis's BRDF weights are its basis materials' α by gradient; ours is the reduced "
+                  "Gauss–Newton light step, the nearest counterpart in cost.", "",
                   f"Thesis phases: {', '.join(f'{k} {v} s' for k, v in THESIS.items())}.", ""]
         if e.get("status") == 0:
             lines += [f"Exported relighter: `relight export` took {e['export_s']} s; compression error {e['rank_rel_rmse']} "
                       f"(relative RMSE against the uncompressed relight), onnxruntime parity {e['parity_rel_rmse']}.", ""]
         elif e:
             lines += [f"Exported relighter: failed ({e}).", ""]
+    if result.get("note"):
+        lines += [result["note"], ""]
     write_results(out, "thesis_size", result, "\n".join(lines))
 
 

@@ -57,7 +57,7 @@ class Estimate:
 
 def train_estimate(texels: int, lobes: int, views: int, pixels_per_view: int, alphas: int = 3,
                    coverage: float = 1.0, density: float = 1.0, light_rows: int = 65536,
-                   row_chunk: int = 8192, schur_chunk: int = 2048) -> Estimate:
+                   row_chunk: int = 8192, schur_chunk: int = 2048, appends: bool = False) -> Estimate:
     """The large tensors of `relight train` (relight.inverse): the per-texel visibility table
     [texels, lobes] float32, the packed transfer of every observed pixel (a diffuse and one
     specular matrix per basis α, [pixels, lobes]: dense float32 above a quarter of non-zeros,
@@ -67,7 +67,9 @@ def train_estimate(texels: int, lobes: int, views: int, pixels_per_view: int, al
     `row_chunk` rows and the reduced step's Schur complement per chunk of `schur_chunk`
     texels; pass its ROW_CHUNK and SCHUR_CHUNK): the [3J, 3J] float64 Grams (four alive), one
     chunk's float64 design rows (diffuse, one per α, and two working copies) and one texel
-    chunk's coupling C and H⁻¹C [chunk, 3 + α, 3J] float64.
+    chunk's coupling C and H⁻¹C [chunk, 3 + α, 3J] float64. `appends`: lobes are appended to the
+    transfer during training (the peak lobes, `PackedTransfer.append`), which copies one of
+    its 1 + α matrices at a time.
 
     `coverage`: fraction of each view's pixels on the object; `density`: fraction of
     (pixel, lobe) pairs the renderer keeps (1 = none culled, the bound)."""
@@ -83,6 +85,8 @@ def train_estimate(texels: int, lobes: int, views: int, pixels_per_view: int, al
         Part("transfer", int(observed * lobes * (1 + alphas) * min(FLOAT32, CSR_ENTRY * density)),
              "views × pixels × lobes × (1 + α) × min(4 B, 16 B × density)",
              "light.levels, data.image_scale, data.max_views or material.alphas"),
+        Part("append copy", int(observed * lobes * min(FLOAT32, CSR_ENTRY * density)) if appends else 0,
+             "views × pixels × lobes × min(4 B, 16 B × density), with peak lobes", "light.peaks=0 or light.levels"),
         Part("precompute", per_view * lobes * FLOAT32 * PRECOMPUTE_TEMPORARIES, "pixels of a view × lobes × 24 B",
              "data.image_scale or light.levels"),
         Part("observations", observed * 3 * FLOAT32 * 4, "views × pixels × 48 B", "data.image_scale or data.max_views"),

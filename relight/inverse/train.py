@@ -630,7 +630,7 @@ class Trainer:
         if not len(lam_p):
             return
         extra = self.columns(xi_p.float(), lam_p.float())
-        self.transfer = self.transfer.append(extra)
+        self.transfer.append(extra)  # in place: one matrix's copy at a time
         self.xi, self.lam = torch.cat([self.xi, xi_p.to(self.xi.dtype)]), torch.cat([self.lam, lam_p.to(self.lam.dtype)])
         self.mu0 = torch.cat([self.mu0, torch.zeros(len(lam_p), 3)])
 
@@ -848,7 +848,8 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
     memory.check_fits(memory.train_estimate(
         texels=len(samples.texel), lobes=lobes, views=len(views), pixels_per_view=len(obs.rgb) // max(len(views), 1),
         alphas=len(config.material.alphas), light_rows=config.light.rows,
-        row_chunk=solve.ROW_CHUNK, schur_chunk=solve.SCHUR_CHUNK))
+        row_chunk=solve.ROW_CHUNK, schur_chunk=solve.SCHUR_CHUNK,
+        appends=bool(config.light.peaks) and config.light.basis != "haar" and not config.light.fixed))
 
     t0 = time.perf_counter()
     fixed = None

@@ -267,7 +267,11 @@ class PackedTransfer:
         return self.diffuse.nbytes() + sum(m.nbytes() for m in self.specular)
 
     def append(self, other: PackedTransfer) -> PackedTransfer:
-        """The transfer with `other`'s lobes (same points) appended as columns J..J+J'."""
+        """Append `other`'s lobes (same points) as columns J..J+J', in place (returns self).
+
+        One matrix at a time, each old one released before the next is built: the peak is the
+        transfer plus one matrix's copy, not two transfers (at the thesis's size the transfer
+        is 10.8 GiB, and a second copy did not fit)."""
         if other.points != self.points or len(other.specular) != len(self.specular):
             raise ValueError("append: transfers of different points or basis α")
 
@@ -286,12 +290,13 @@ class PackedTransfer:
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            out = PackedTransfer(hstack(self.diffuse, other.diffuse),
-                                 [hstack(x, y) for x, y in zip(self.specular, other.specular, strict=True)])
-        out.report = {**self.report, "lobes": out.lobes, "bytes": out.nbytes(), "diffuse_nnz": out.diffuse.nnz,
-                      "specular_nnz": sum(m.nnz for m in out.specular),
-                      "precompute_s": self.report.get("precompute_s", 0) + other.report.get("precompute_s", 0)}
-        return out
+            self.diffuse = hstack(self.diffuse, other.diffuse)
+            for m, extra in enumerate(other.specular):
+                self.specular[m] = hstack(self.specular[m], extra)
+        self.report = {**self.report, "lobes": self.lobes, "bytes": self.nbytes(), "diffuse_nnz": self.diffuse.nnz,
+                       "specular_nnz": sum(m.nnz for m in self.specular),
+                       "precompute_s": self.report.get("precompute_s", 0) + other.report.get("precompute_s", 0)}
+        return self
 
 
 def view_surface(mesh, camera):

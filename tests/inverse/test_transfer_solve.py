@@ -47,7 +47,9 @@ def test_pack_stacks_surfaces_and_append_adds_columns(storage):
     parts = [pack([s], xi, lam, [0.3]).radiance(mu, s.albedo, s.specular) for s in (a, b)]
     albedo, spec = torch.cat([a.albedo, b.albedo]), torch.cat([a.specular, b.specular])
     assert torch.allclose(whole.radiance(mu, albedo, spec), torch.cat(parts), rtol=1e-6, atol=1e-7)
-    left = pack([a, b], xi[:12], lam[:12], [0.3]).append(pack([a, b], xi[12:], lam[12:], [0.3]))
+    left = pack([a, b], xi[:12], lam[:12], [0.3])
+    assert left.append(pack([a, b], xi[12:], lam[12:], [0.3])) is left  # in place
+    assert left.lobes == 20 and left.report["lobes"] == 20
     assert torch.allclose(left.radiance(mu, albedo, spec), whole.radiance(mu, albedo, spec), rtol=1e-6, atol=1e-7)
 
 
