@@ -25,9 +25,9 @@ from pathlib import Path
 WIDTH, HEIGHT, VIEWS, RESOLUTION = 960, 540, 5, 1280
 ALPHAS = (0.08, 0.2, 0.5)
 # train's guard (`relight.memory.check_fits`) counts the transfer at full density and the
-# visibility the pebble skips (19.2 GiB at this size; 80 % of the limit is allowed): the measured
+# visibility the pebble skips (21.9 GiB at this size; 80 % of the limit is allowed): the measured
 # peak, not the bound, is what this experiment is for
-MEMORY_LIMIT = "26G"
+MEMORY_LIMIT = "30G"
 THESIS = {"lighting step": 10.2, "materials step": 7.0, "BRDF weights": 180.8, "one iteration": 201.0,
           "full optimisation": 29 * 60.0, "relight one view": 0.022}
 
