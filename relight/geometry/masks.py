@@ -11,7 +11,10 @@ and the structure-from-motion points around that focus are the object's. The ste
 2. `seed_labels` per view: GrabCut labels from the projected object points (certain object),
    their convex hull (probably object), a margin around it (probably background), everything
    beyond (the frame border included, except where the object reaches it) and the pixels where
-   the view observed a background point (certain background).
+   the view observed a background point (certain background); with a supporting plane, the
+   pixels whose ray meets the plane before it could reach the object's volume (the points'
+   convex hull down to the plane, grown by 10 % of the radius) are certain background too:
+   floor, the object's cast shadow on it included, whatever GrabCut's colours say.
 3. `grabcut` (OpenCV's GrabCut: colour models + graph cut, no learned weights) per view at a
    working resolution.
 4. Agreement across views: a visual hull of the per-view masks in which a point may lie
@@ -43,6 +46,7 @@ __all__ = [
     "MaskOptions",
     "ObjectPoints",
     "find_object",
+    "floor_before_object",
     "grabcut",
     "make_masks",
     "observations_from_model",
@@ -75,7 +79,9 @@ class MaskOptions:
     longer image side; hull_resolution: voxels along the object for the cross-view hull;
     tolerance: fraction of the views whose mask a point of that hull may lie outside;
     min_views: fraction of the views that must see a point of the hull; refine: run GrabCut
-    again inside the agreed silhouette (else the mask is round one's inside it)."""
+    again inside the agreed silhouette (else the mask is round one's inside it); floor: with a
+    supporting plane, the pixels whose ray meets it before the object's (grown) hull are
+    background seeds (`floor_before_object`), floor_dilation: that growth, in object radii."""
 
     work_size: int = 640
     iterations: int = 5
@@ -85,6 +91,8 @@ class MaskOptions:
     min_views: float = 0.25
     refine: bool = False
     threads: int = 2
+    floor: bool = True
+    floor_dilation: float = 0.1
 
 
 def orbit_focus(cameras: list[Camera]) -> tuple[np.ndarray, float]:
@@ -240,6 +248,41 @@ def seed_labels(shape: tuple[int, int], object_xy: np.ndarray, background_xy: np
     return labels
 
 
+def floor_before_object(camera: Camera, object_points: np.ndarray, support: tuple[np.ndarray, float],
+                        dilation: float) -> Bool[np.ndarray, "H W"]:
+    """bool [H, W]: the pixels of `camera` that see the supporting plane `support` (n, d) before
+    they could reach the object: the ray from the camera meets the plane, and the segment up to
+    that hit misses the object's volume — the convex hull of `object_points` and their feet on
+    the plane, grown by `dilation` (world units). Such pixels are floor (a cast shadow
+    included), whatever their colour; rays through the object pass its hull first."""
+    from scipy.spatial import ConvexHull
+
+    n, d = support
+    pts = np.asarray(object_points, np.float64).reshape(-1, 3)
+    feet = pts - (pts @ n - d)[:, None] * n
+    equations = ConvexHull(np.concatenate([pts, feet])).equations  # a·x + b ≤ 0 inside
+    a, b = equations[:, :3], equations[:, 3] - dilation
+    origins, directions = camera.pixel_rays()
+    o, v = origins.reshape(-1, 3), directions.reshape(-1, 3)
+    dn = v @ n
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_floor = np.where(dn < 0, (d - o @ n) / dn, np.inf)
+    floor = np.isfinite(t_floor) & (t_floor > 0)
+    out = np.zeros(len(o), bool)
+    for start in range(0, len(o), 65536):  # clip each segment [0, t_floor] by the hull's half-spaces
+        sl = slice(start, start + 65536)
+        num = -(o[sl] @ a.T + b)  # a·(o + t v) + b ≤ 0  ⇔  t (a·v) ≤ num
+        den = v[sl] @ a.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = num / den
+        enter = np.where(den < 0, t, -np.inf).max(1)
+        leave = np.where(den > 0, t, np.inf).min(1)
+        never = ((den == 0) & (num < 0)).any(1)
+        hits = ~never & (np.maximum(enter, 0.0) <= np.minimum(leave, t_floor[sl]))
+        out[sl] = floor[sl] & ~hits
+    return out.reshape(camera.height, camera.width)
+
+
 def grabcut(image: np.ndarray, labels: np.ndarray, iterations: int = 5) -> np.ndarray:
     """OpenCV GrabCut from `labels` (cv2.GC_*, [H, W]) on `image` (uint8 BGR [H, W, 3]):
     bool [H, W] object mask. Labels without any background (or object) are returned as their
@@ -356,6 +399,9 @@ def make_masks(cameras: list[Camera], points: Float[np.ndarray, "N 3"],
             xy, idx = observations[small.name]
             background_xy = (xy[far[idx]] * np.array([small.width / cameras[i].width, small.height / cameras[i].height])) - 0.5
         labels = seed_labels((small.height, small.width), object_xy, background_xy, options.margin)
+        if obj.support is not None and options.floor:  # floor seen before the object: background
+            labels[floor_before_object(small, object_points, obj.support, options.floor_dilation * obj.radius)
+                   & (labels != cv2.GC_FGD)] = cv2.GC_BGD
         first.append(grabcut(images[small.name], labels, options.iterations))
         if (i + 1) % 10 == 0 or i + 1 == len(work):
             say(f"grabcut round 1: {i + 1}/{len(work)} views")

@@ -67,11 +67,13 @@ def object_on_floor():
     return obj, trimesh.util.concatenate([floor, sky])
 
 
-def write_cluttered_capture(folder, obj, background, cameras, step: int = 5, samples: int = 2):
+def write_cluttered_capture(folder, obj, background, cameras, step: int = 5, samples: int = 2,
+                            shadow: float | None = None, light=(0.3, 0.8, 0.5)):
     """A capture of `obj` before a textured `background` (floor and walls of other colours),
     no masks/. Returns (true masks {name: bool [H, W]}, points [N, 3] seen on the surfaces
     every `step` pixels, observations {name: (xy [M, 2] COLMAP pixels, point index [M])},
-    object flag per point [N])."""
+    object flag per point [N]). `shadow`: the object casts a hard shadow on the background
+    (seen from `light`, a direction), which it darkens to this fraction; None: no shadows."""
     import cv2
     import trimesh
 
@@ -82,7 +84,8 @@ def write_cluttered_capture(folder, obj, background, cameras, step: int = 5, sam
     both = trimesh.util.concatenate([obj, background])
     caster = RayCaster(both.vertices, both.faces)
     n_obj = len(obj.faces)
-    light = np.array([0.3, 0.8, 0.5]) / np.linalg.norm([0.3, 0.8, 0.5])
+    light = np.asarray(light, np.float64) / np.linalg.norm(light)
+    obj_caster = RayCaster(obj.vertices, obj.faces) if shadow is not None else None
     truth, points, flags, observations = {}, [], [], {}
     for cam in cameras:
         fine = cam.scaled(float(samples))  # samples × samples rays per pixel
@@ -94,6 +97,12 @@ def write_cluttered_capture(folder, obj, background, cameras, step: int = 5, sam
         shade = 0.35 + 0.65 * np.abs(both.face_normals[face] @ light)
         colour = solid_texture(p, seed=0) * shade[:, None]
         backdrop = solid_texture(0.6 * p, seed=7) * np.array([1.0, 0.75, 0.45]) * (0.5 + 0.5 * shade[:, None])
+        if obj_caster is not None:  # background points the object hides from the light
+            lit = hits.hit & ~on_obj
+            dark = np.zeros(len(p), bool)
+            dark[lit] = obj_caster.occluded(p[lit] + 1e-4 * light, np.broadcast_to(light, (int(lit.sum()), 3)).copy(),
+                                            unit=True)
+            backdrop = np.where(dark[:, None], shadow * backdrop, backdrop)
         image = np.where(on_obj[:, None], colour, backdrop).reshape(cam.height, samples, cam.width, samples, 3).mean((1, 3))
         cv2.imwrite(str(folder / "images" / cam.name), (255 * np.clip(image, 0, 1)).round().astype(np.uint8))
         truth[cam.name] = on_obj.reshape(cam.height, samples, cam.width, samples).mean((1, 3)) >= 0.5

@@ -206,3 +206,87 @@ def test_masks_from_a_folder_rerun_in_place(cluttered, auto_scene, tmp_path, cap
     assert main(["reconstruct", str(root), "--out", str(tmp_path / "x"), "--masks", str(tmp_path / "nowhere")]) == 2
     assert "--masks: expected auto, given, none or a masks folder" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def _cast_shadow(obj, background, cameras, light):
+    """Per view, bool [H, W]: the pixels that see the floor where `obj` hides it from `light`."""
+    import trimesh
+
+    from relight.geometry.rays import RayCaster
+
+    both = trimesh.util.concatenate([obj, background])
+    caster, blocker = RayCaster(both.vertices, both.faces), RayCaster(obj.vertices, obj.faces)
+    out = {}
+    for cam in cameras:
+        o, d = (x.reshape(-1, 3) for x in cam.pixel_rays())
+        hits = caster.intersect(o, d)
+        p = o + hits.t[:, None] * d
+        floor = hits.hit & (hits.face >= len(obj.faces)) & (np.abs(p[:, 1] + 0.25) < 0.02)
+        dark = np.zeros(len(p), bool)
+        dark[floor] = blocker.occluded(p[floor] + 1e-4 * light, np.tile(light, (int(floor.sum()), 1)), unit=True)
+        out[cam.name] = dark.reshape(cam.height, cam.width)
+    return out
+
+
+def test_floor_seen_before_the_object_is_background(cluttered):
+    """The pixels `floor_before_object` calls floor are none of the object's, and most of the
+    floor's, the object's cast shadow included."""
+    _, cameras, truth, points, _, _ = cluttered
+    found = masks.find_object(cameras, points)
+    obj, background = scenes.object_on_floor()
+    light = np.array([0.6, 0.5, 0.3]) / np.linalg.norm([0.6, 0.5, 0.3])  # 40° up: a long shadow
+    shadow = _cast_shadow(obj, background, cameras, light)
+    seen = hidden = 0
+    for cam in cameras:
+        floor = masks.floor_before_object(cam, points[found.inside], found.support, 0.1 * found.radius)
+        assert not (floor & truth[cam.name]).any()
+        seen += (floor & shadow[cam.name]).sum()
+        hidden += shadow[cam.name].sum()
+    assert hidden > 1000
+    assert seen > 0.7 * hidden  # the rest lies behind the object, or beside it within the hull's growth
+
+
+def test_the_cast_shadow_is_kept_out_of_the_masks(cluttered):
+    """GrabCut keeps a hard cast shadow as object when its colours fit (it does on rendered
+    captures); every view agrees, so the cross-view hull keeps it too. The floor seen before the
+    object is certain background, which GrabCut never relabels: the shadow stays out."""
+    root, cameras, truth, points, observations, _ = cluttered
+    import cv2
+
+    obj, background = scenes.object_on_floor()
+    light = np.array([0.6, 0.5, 0.3]) / np.linalg.norm([0.6, 0.5, 0.3])
+    shadow = _cast_shadow(obj, background, cameras, light)
+    from relight.geometry.rays import RayCaster
+
+    # a hard shadow has no texture to match: structure from motion finds no points in it
+    dark = RayCaster(obj.vertices, obj.faces).occluded(points + 1e-4 * light, np.tile(light, (len(points), 1)), unit=True)
+    dark &= np.abs(points[:, 1] + 0.25) < 0.02
+    observations = {name: (xy[~dark[i]], i[~dark[i]]) for name, (xy, i) in observations.items()}
+    real, calls = masks.grabcut, {"n": 0}
+
+    def shadow_keeping(image, labels, iterations=5):  # round one, view by view, in camera order
+        mask = real(image, labels, iterations)
+        name = cameras[calls["n"] % len(cameras)].name
+        calls["n"] += 1
+        return mask | (shadow[name] & (labels != cv2.GC_BGD))  # GrabCut keeps certain labels
+
+    def run(floor):
+        calls["n"] = 0
+        masks.grabcut = shadow_keeping
+        try:
+            return masks.make_masks(cameras, points, observations, lambda n: masks.read_image(root / "images" / n),
+                                    masks.MaskOptions(threads=1, floor=floor))
+        finally:
+            masks.grabcut = real
+
+    def shadow_kept(result):
+        return sum((result.masks[c.name] & shadow[c.name]).sum() for c in cameras) / sum(shadow[c.name].sum() for c in cameras)
+
+    without = run(False)
+    assert shadow_kept(without) > 0.25  # the failure this guards against
+    result = run(True)
+    # what stays lies behind the object or beside it within the hull's growth (10 % of its radius)
+    assert shadow_kept(result) < 0.65 * shadow_kept(without)
+    scores = [iou(result.masks[cam.name], truth[cam.name]) for cam in cameras]
+    assert min(scores) > 0.85 and np.mean(scores) > 0.9, scores
+    assert np.mean(scores) > np.mean([iou(without.masks[c.name], truth[c.name]) for c in cameras])
