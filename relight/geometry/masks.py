@@ -249,12 +249,13 @@ def seed_labels(shape: tuple[int, int], object_xy: np.ndarray, background_xy: np
 
 
 def floor_before_object(camera: Camera, object_points: np.ndarray, support: tuple[np.ndarray, float],
-                        dilation: float) -> Bool[np.ndarray, "H W"]:
+                        dilation: float, where: np.ndarray | None = None) -> Bool[np.ndarray, "H W"]:
     """bool [H, W]: the pixels of `camera` that see the supporting plane `support` (n, d) before
     they could reach the object: the ray from the camera meets the plane, and the segment up to
     that hit misses the object's volume — the convex hull of `object_points` and their feet on
     the plane, grown by `dilation` (world units). Such pixels are floor (a cast shadow
-    included), whatever their colour; rays through the object pass its hull first."""
+    included), whatever their colour; rays through the object pass its hull first. `where`
+    (bool [H, W]): test only those pixels (the others come back False)."""
     from scipy.spatial import ConvexHull
 
     n, d = support
@@ -264,6 +265,8 @@ def floor_before_object(camera: Camera, object_points: np.ndarray, support: tupl
     a, b = equations[:, :3], equations[:, 3] - dilation
     origins, directions = camera.pixel_rays()
     o, v = origins.reshape(-1, 3), directions.reshape(-1, 3)
+    pick = np.flatnonzero(np.ones(len(o), bool) if where is None else np.asarray(where, bool).ravel())
+    o, v = o[pick], v[pick]
     dn = v @ n
     with np.errstate(divide="ignore", invalid="ignore"):
         t_floor = np.where(dn < 0, (d - o @ n) / dn, np.inf)
@@ -280,7 +283,9 @@ def floor_before_object(camera: Camera, object_points: np.ndarray, support: tupl
         never = ((den == 0) & (num < 0)).any(1)
         hits = ~never & (np.maximum(enter, 0.0) <= np.minimum(leave, t_floor[sl]))
         out[sl] = floor[sl] & ~hits
-    return out.reshape(camera.height, camera.width)
+    full = np.zeros(camera.height * camera.width, bool)
+    full[pick] = out
+    return full.reshape(camera.height, camera.width)
 
 
 def grabcut(image: np.ndarray, labels: np.ndarray, iterations: int = 5) -> np.ndarray:
@@ -400,8 +405,9 @@ def make_masks(cameras: list[Camera], points: Float[np.ndarray, "N 3"],
             background_xy = (xy[far[idx]] * np.array([small.width / cameras[i].width, small.height / cameras[i].height])) - 0.5
         labels = seed_labels((small.height, small.width), object_xy, background_xy, options.margin)
         if obj.support is not None and options.floor:  # floor seen before the object: background
-            labels[floor_before_object(small, object_points, obj.support, options.floor_dilation * obj.radius)
-                   & (labels != cv2.GC_FGD)] = cv2.GC_BGD
+            open_ = (labels == cv2.GC_PR_FGD) | (labels == cv2.GC_PR_BGD)  # the rest is certain already
+            labels[floor_before_object(small, object_points, obj.support, options.floor_dilation * obj.radius,
+                                       where=open_)] = cv2.GC_BGD
         first.append(grabcut(images[small.name], labels, options.iterations))
         if (i + 1) % 10 == 0 or i + 1 == len(work):
             say(f"grabcut round 1: {i + 1}/{len(work)} views")
