@@ -114,7 +114,7 @@ def export_one_view(work: Path) -> dict:
 
     import numpy as np
 
-    from relight.export.player import Player
+    from relight.export.player import Relighter
     from relight.geometry.cameras import write_colmap
     from relight.render import scene as sc
 
@@ -127,7 +127,7 @@ def export_one_view(work: Path) -> dict:
     if done.returncode != 0:
         return {"status": done.returncode, "error": done.stderr.strip().splitlines()[-1:]}
     export_s = time.perf_counter() - start
-    player = Player(out / "relighter.onnx", threads=1)
+    player = Relighter(out / "relighter.onnx", threads=1)
     env = sc.demo_sky(player.he, sun_elevation_deg=8.0, sun_azimuth_deg=200.0)[:, : player.we].astype(np.float32)
     env = np.ascontiguousarray(np.broadcast_to(env, (player.he, player.we, 3)))
     times = []
