@@ -106,17 +106,22 @@ def write_cluttered_capture(folder, obj, background, cameras, step: int = 5, sam
         image = np.where(on_obj[:, None], colour, backdrop).reshape(cam.height, samples, cam.width, samples, 3).mean((1, 3))
         cv2.imwrite(str(folder / "images" / cam.name), (255 * np.clip(image, 0, 1)).round().astype(np.uint8))
         truth[cam.name] = on_obj.reshape(cam.height, samples, cam.width, samples).mean((1, 3)) >= 0.5
-        # sparse "features": the surface points at every step-th pixel, observed by this view
-        o, d = cam.pixel_rays()
-        o, d = o[::step, ::step].reshape(-1, 3), d[::step, ::step].reshape(-1, 3)
-        h = caster.intersect(o, d)
-        v, u = np.mgrid[0:cam.height:step, 0:cam.width:step]
-        xy = np.stack([u.ravel() + 0.5, v.ravel() + 0.5], 1)[h.hit]
-        start = sum(len(q) for q in points)
-        points.append(o[h.hit] + h.t[h.hit, None] * d[h.hit])
-        flags.append(h.face[h.hit] < n_obj)
-        observations[cam.name] = (xy, start + np.arange(len(xy)))
+        _sparse_features(caster, cam, step, n_obj, points, flags, observations)
     return truth, np.concatenate(points), observations, np.concatenate(flags)
+
+
+def _sparse_features(caster, cam, step: int, n_obj: int, points: list, flags: list, observations: dict) -> None:
+    """Sparse "features" of one view: the surface points at every `step`-th pixel, appended to
+    `points` (with their object flag: face id < `n_obj`) and recorded as observed by `cam`."""
+    o, d = cam.pixel_rays()
+    o, d = o[::step, ::step].reshape(-1, 3), d[::step, ::step].reshape(-1, 3)
+    h = caster.intersect(o, d)
+    v, u = np.mgrid[0:cam.height:step, 0:cam.width:step]
+    xy = np.stack([u.ravel() + 0.5, v.ravel() + 0.5], 1)[h.hit]
+    start = sum(len(q) for q in points)
+    points.append(o[h.hit] + h.t[h.hit, None] * d[h.hit])
+    flags.append(h.face[h.hit] < n_obj)
+    observations[cam.name] = (xy, start + np.arange(len(xy)))
 
 
 def capture_truth(obj, background, cameras, step: int = 5, samples: int = 2):
@@ -138,15 +143,7 @@ def capture_truth(obj, background, cameras, step: int = 5, samples: int = 2):
         hits = caster.intersect(origins.reshape(-1, 3), directions.reshape(-1, 3))
         on_obj = hits.hit & (hits.face < n_obj)
         truth[cam.name] = on_obj.reshape(cam.height, samples, cam.width, samples).mean((1, 3)) >= 0.5
-        o, d = cam.pixel_rays()
-        o, d = o[::step, ::step].reshape(-1, 3), d[::step, ::step].reshape(-1, 3)
-        h = caster.intersect(o, d)
-        v, u = np.mgrid[0:cam.height:step, 0:cam.width:step]
-        xy = np.stack([u.ravel() + 0.5, v.ravel() + 0.5], 1)[h.hit]
-        start = sum(len(q) for q in points)
-        points.append(o[h.hit] + h.t[h.hit, None] * d[h.hit])
-        flags.append(h.face[h.hit] < n_obj)
-        observations[cam.name] = (xy, start + np.arange(len(xy)))
+        _sparse_features(caster, cam, step, n_obj, points, flags, observations)
     return truth, np.concatenate(points), observations, np.concatenate(flags)
 
 
