@@ -36,6 +36,7 @@ import logging
 import math
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
@@ -673,8 +674,12 @@ class Trainer:
                 return
             setattr(s, damping, getattr(s, damping) * 4.0)
 
-    def timed(self, phase: str, t0: float) -> None:
-        self.phases_s[phase] = self.phases_s.get(phase, 0.0) + time.perf_counter() - t0
+    @contextmanager
+    def phase(self, name: str):
+        """Adds the seconds of the block it wraps to `phases_s[name]`."""
+        t0 = time.perf_counter()
+        yield
+        self.phases_s[name] = self.phases_s.get(name, 0.0) + time.perf_counter() - t0
 
     def alternate(self, s: State, start: float, progress) -> State:
         c = self.config
@@ -684,30 +689,25 @@ class Trainer:
                 self.add_peaks(s)
             generator = torch.Generator().manual_seed(c.seed * 100003 + it)
             if self.light_fixed:
-                t0 = time.perf_counter()
-                self.materials(s)
-                self.timed("materials step", t0)
+                with self.phase("materials step"):
+                    self.materials(s)
             else:
-                t0 = time.perf_counter()
-                mu, level = solve.light_step(
-                    self.transfer, self.rgb, self.w, self.obs.texel, s.albedo, s.weights, self.mu0,
-                    c.light.ridge, c.light.chroma, c.light.rows, generator, s.mu, c.light.nnls_iterations,
-                    self.active(it))
+                with self.phase("light step"):
+                    mu, level = solve.light_step(
+                        self.transfer, self.rgb, self.w, self.obs.texel, s.albedo, s.weights, self.mu0,
+                        c.light.ridge, c.light.chroma, c.light.rows, generator, s.mu, c.light.nnls_iterations,
+                        self.active(it))
                 s.mu = mu
                 if it == 0 or c.light.solver == "alternate":
                     self.ridge_level = level  # the reduced steps keep round 0's, so their objective stays fixed
-                self.timed("light step", t0)
-                t0 = time.perf_counter()
-                self.materials(s)
-                self.timed("materials step", t0)
+                with self.phase("materials step"):
+                    self.materials(s)
                 if c.light.solver == "reduced" and it > 0:
-                    t0 = time.perf_counter()
-                    self.reduced_step(s, it, generator)
-                    self.timed("reduced step (with its material solves)", t0)
+                    with self.phase("reduced step (with its material solves)"):
+                        self.reduced_step(s, it, generator)
             if self.exposure != "off":
-                t0 = time.perf_counter()
-                self.update_gains(s)
-                self.timed("exposure step", t0)
+                with self.phase("exposure step"):
+                    self.update_gains(s)
             s.step = it + 1
             record = self.log(s, "alternation", start)
             progress(s.step, record)

@@ -136,9 +136,15 @@ class TransferMatrix:
         nnz = sum(_part_nnz(p) for p in parts)
         if rows and nnz > DENSE_FRACTION * rows * columns:
             return cls(dense=_parts_to_dense(parts, rows, columns))
-        parts = [cls.from_dense(p).parts() if isinstance(p, Tensor) and len(p) else p
-                 for p in [parts.pop(0) for _ in range(len(parts))]]
-        parts = [p for p in parts if not isinstance(p, Tensor)]  # an empty dense block holds no row
+        csr = []
+        while parts:  # dense blocks (a view kept dense in a sparse total) as CSR, each freed as it goes
+            part = parts.pop(0)
+            if isinstance(part, Tensor):
+                if not len(part):
+                    continue  # an empty dense block holds no row
+                part = cls.from_dense(part).parts()
+            csr.append(part)
+        parts = csr
         crows, offset = [torch.zeros(1, dtype=torch.long)], 0
         for crow, _, _ in parts:
             crows.append(crow[1:].long() + offset)

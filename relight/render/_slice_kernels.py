@@ -47,20 +47,20 @@ def _ring_sum(local, i, o0, o1, o2, a2, nodes, weights, j):
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _view_scale(o0, o1, o2, a2):
-    """G1(ωo) / (4 n·ωo), 0 below the horizon."""
-    if o2 <= 0.0:
-        return 0.0
-    g1 = 2.0 * o2 / (o2 + math.sqrt(o2 * o2 + a2 * (o0 * o0 + o1 * o1)))
-    return g1 / (4.0 * o2)
+def _view(o, alpha, i):
+    """Point i's view (o0, o1, o2), α², and G1(ωo) / (4 n·ωo) (0 below the horizon)."""
+    a2 = float(alpha[i]) * float(alpha[i])
+    o0, o1, o2 = o[i, 0], o[i, 1], o[i, 2]
+    scale = 0.0
+    if o2 > 0.0:
+        scale = 2.0 * o2 / (o2 + math.sqrt(o2 * o2 + a2 * (o0 * o0 + o1 * o1))) / (4.0 * o2)
+    return o0, o1, o2, a2, scale
 
 
 @numba.njit(cache=True, nogil=True)
 def _grid(local, o, alpha, nodes, weights, out):
     for i in range(local.shape[0]):
-        a2 = float(alpha[i]) * float(alpha[i])
-        o0, o1, o2 = o[i, 0], o[i, 1], o[i, 2]
-        scale = _view_scale(o0, o1, o2, a2)
+        o0, o1, o2, a2, scale = _view(o, alpha, i)
         for j in range(nodes.shape[0]):
             out[i, j] = 0.0 if scale == 0.0 else scale * _ring_sum(local, i, o0, o1, o2, a2, nodes, weights, j)
 
@@ -68,9 +68,7 @@ def _grid(local, o, alpha, nodes, weights, out):
 @numba.njit(cache=True, nogil=True)
 def _paired(local, o, alpha, nodes, weights, out):
     for m in range(local.shape[0]):
-        a2 = float(alpha[m]) * float(alpha[m])
-        o0, o1, o2 = o[m, 0], o[m, 1], o[m, 2]
-        scale = _view_scale(o0, o1, o2, a2)
+        o0, o1, o2, a2, scale = _view(o, alpha, m)
         out[m] = 0.0 if scale == 0.0 else scale * _ring_sum(local, m, o0, o1, o2, a2, nodes, weights, m)
 
 

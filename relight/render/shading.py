@@ -360,12 +360,11 @@ def _exact_specular(
     (specular 1) at every point, by the lobes' ring rule (`_ring_nodes`)."""
     # components in each point's frame (z = n): three [p, j·q] matrix products
     local = frame(n).transpose(-1, -2)  # [p, 3 (t, b, n), 3]
+    o = (local @ wo[:, :, None])[..., 0]  # [p, 3]
     if _fused(n, wo, alpha, nodes, weights):
-        o = (local @ wo[:, :, None])[..., 0]
         return _run_fused("slice_grid", local, o, alpha, nodes, weights)
     p = n.shape[0]
     x, y, z = (local.reshape(3 * p, 3) @ nodes.reshape(-1, 3).T).reshape(p, 3, -1).unbind(1)
-    o = (local @ wo[:, :, None])[..., 0]  # [p, 3]
     f = mf.ggx_cosine_slice((x, y, z), tuple(o[:, k, None] for k in range(3)), alpha[:, None])
     # the sum over a rule's few nodes as a matrix-vector product: 3× faster than sum(-1)
     return (f.reshape(p, *weights.shape) * weights) @ torch.ones(weights.shape[1], dtype=f.dtype, device=f.device)
@@ -378,14 +377,13 @@ def _exact_specular_paired(
     """`_exact_specular` for m (point, lobe) pairs, row by row: point i with the ring rule
     (`_ring_nodes`) of its own lobe."""
     local = frame(n).transpose(-1, -2)  # [m, 3, 3]
+    o = (local @ wo[:, :, None])[..., 0]
     if _fused(n, wo, alpha, nodes, weights):
-        o = (local @ wo[:, :, None])[..., 0]
         return _run_fused("slice_paired", local, o, alpha, nodes, weights)
     # multiply-adds of the node components: 2.6× faster here than a sum over the last axis
     # of size 3, and faster than batched [q, 3] @ [3, 3] products
     nx, ny, nz = nodes.unbind(-1)
     x, y, z = (nx * local[:, k, 0, None] + ny * local[:, k, 1, None] + nz * local[:, k, 2, None] for k in range(3))
-    o = (local @ wo[:, :, None])[..., 0]
     f = mf.ggx_cosine_slice((x, y, z), tuple(o[:, k, None] for k in range(3)), alpha[:, None])
     return (f * weights).sum(-1)
 
