@@ -57,7 +57,8 @@ class Estimate:
 
 def train_estimate(texels: int, lobes: int, views: int, pixels_per_view: int, alphas: int = 3,
                    coverage: float = 1.0, density: float = 1.0, light_rows: int = 65536,
-                   row_chunk: int = 8192, schur_chunk: int = 2048, appends: bool = False) -> Estimate:
+                   row_chunk: int = 8192, schur_chunk: int = 2048, appends: bool = False,
+                   visibility: bool = True) -> Estimate:
     """The large tensors of `relight train` (relight.inverse): the per-texel visibility table
     [texels, lobes] float32, the packed transfer of every observed pixel (a diffuse and one
     specular matrix per basis α, [pixels, lobes]: dense float32 above a quarter of non-zeros,
@@ -69,7 +70,8 @@ def train_estimate(texels: int, lobes: int, views: int, pixels_per_view: int, al
     chunk's float64 design rows (diffuse, one per α, and two working copies) and one texel
     chunk's coupling C and H⁻¹C [chunk, 3 + α, 3J] float64. `appends`: lobes are appended to the
     transfer during training (the peak lobes, `PackedTransfer.append`), which copies one of
-    its 1 + α matrices at a time.
+    its 1 + α matrices at a time. `visibility`: the table is built (False where the mesh cannot
+    occlude itself or visibility is off, so train leaves it out).
 
     `coverage`: fraction of each view's pixels on the object; `density`: fraction of
     (pixel, lobe) pairs the renderer keeps (1 = none culled, the bound)."""
@@ -80,7 +82,7 @@ def train_estimate(texels: int, lobes: int, views: int, pixels_per_view: int, al
     observed = int(views * pixels_per_view * coverage)
     per_view = int(pixels_per_view * coverage)
     return Estimate("train", [
-        Part("visibility", texels * lobes * FLOAT32, "texels × lobes × 4 B",
+        Part("visibility", texels * lobes * FLOAT32 if visibility else 0, "texels × lobes × 4 B",
              "data.texture_resolution or light.levels"),
         Part("transfer", int(observed * lobes * (1 + alphas) * min(FLOAT32, CSR_ENTRY * density)),
              "views × pixels × lobes × (1 + α) × min(4 B, 16 B × density)",

@@ -390,26 +390,26 @@ def _occluder(mesh, samples, mode: str, test: bool):
     return occluder, ""
 
 
-def haar_visibility(mesh, samples, config: TrainConfig) -> tuple[Tensor | None, str]:
-    """V [T, J, Q] (uint8) of the Haar cells' quadrature directions at the texel samples, or
-    None when `visibility` is off or nothing occludes."""
+def haar_visibility(samples, config: TrainConfig, occluder) -> tuple[Tensor, str]:
+    """V [T, J, Q] (uint8) of the Haar cells' quadrature directions at the texel samples, cast
+    against `occluder` (`_occluder`'s, not None)."""
     from relight.inverse import haar
 
-    occluder, note = _occluder(mesh, samples, config.visibility, test=True)
-    if occluder is None:
-        return None, note
     n, q = config.light.haar_size, config.light.haar_quadrature
     V = haar.texel_cell_visibility(occluder.caster, samples, n, q)
     return V, f"visibility: shadow rays per texel ({len(samples.texel)} texels × {n * n} cells × {q * q} directions)"
 
 
-def scene_visibility(mesh, samples, xi: Tensor, lam: Tensor, mode: str, cache: Path) -> tuple[Tensor | None, str]:
-    """V [T, J] at the texel samples (None: unoccluded) and what was done, for the report."""
+def scene_visibility(mesh, samples, xi: Tensor, lam: Tensor, mode: str, cache: Path,
+                     occluder=None) -> tuple[Tensor | None, str]:
+    """V [T, J] at the texel samples (None: unoccluded) and what was done, for the report.
+    `occluder`: the mesh's, already found needed (`_occluder`), which skips the test."""
     from relight import visibility
 
-    occluder, note = _occluder(mesh, samples, mode, test=mode == "auto")
     if occluder is None:
-        return None, note
+        occluder, note = _occluder(mesh, samples, mode, test=mode == "auto")
+        if occluder is None:
+            return None, note
     method = "shared" if mode == "auto" else mode
     ids, V = visibility.texel_visibility(mesh, xi, lam, method=method, cache=cache, occluder=occluder)
     rows = np.full(mesh.resolution ** 2, -1, np.int64)
@@ -840,6 +840,11 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
     if sum(obs.saturated):
         notes.append(f"saturated: {sum(obs.saturated)} pixels left out of the loss")
     stage("observations", t0)
+    t0 = time.perf_counter()
+    haar_basis = config.light.basis == "haar"
+    # whether the mesh occludes itself is known before the visibility table is allocated, so
+    # the memory check below counts the table only where it will exist
+    occluder, vis_note = _occluder(mesh, samples, config.visibility, test=haar_basis or config.visibility == "auto")
     # stop with the knob to turn before the big allocations rather than be killed by the kernel
     from relight import memory
 
@@ -849,9 +854,9 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
         texels=len(samples.texel), lobes=lobes, views=len(views), pixels_per_view=len(obs.rgb) // max(len(views), 1),
         alphas=len(config.material.alphas), light_rows=config.light.rows,
         row_chunk=solve.ROW_CHUNK, schur_chunk=solve.SCHUR_CHUNK,
-        appends=bool(config.light.peaks) and config.light.basis != "haar" and not config.light.fixed))
+        appends=bool(config.light.peaks) and config.light.basis != "haar" and not config.light.fixed,
+        visibility=occluder is not None))
 
-    t0 = time.perf_counter()
     fixed = None
     if config.light.fixed:
         from relight.render.lights import load_light
@@ -867,10 +872,12 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
         notes.append(f"light: Haar basis, piecewise constant on a {n}×{n} lat-long grid ({n * n} coefficients)")
     else:
         xi, lam = light_basis(config.light.levels)
-    if config.light.basis == "haar":
-        V, vis_note = haar_visibility(mesh, samples, config)
+    if occluder is None:
+        V = None
+    elif haar_basis:
+        V, vis_note = haar_visibility(samples, config, occluder)
     else:
-        V, vis_note = scene_visibility(mesh, samples, xi, lam, config.visibility, run / "cache")
+        V, vis_note = scene_visibility(mesh, samples, xi, lam, config.visibility, run / "cache", occluder)
     notes.append(vis_note)
     stage("visibility", t0)
 
@@ -896,7 +903,7 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
         """The packed transfer of every training pixel for the lobes (xi_c, lam_c)."""
         V_c = V
         if V is not None and len(lam_c) != V.shape[1]:
-            V_c, _ = scene_visibility(mesh, samples, xi_c, lam_c, config.visibility, run / "cache")
+            V_c, _ = scene_visibility(mesh, samples, xi_c, lam_c, config.visibility, run / "cache", occluder)
         vis = [None if V_c is None else V_c[obs.texel[sl]] for sl in slices]
         return pack(surfaces, xi_c.float(), lam_c.float(), list(config.material.alphas), vis, config.quality,
                     progress=progress)

@@ -54,6 +54,23 @@ def test_train_writes_the_run_directory(tiny_capture, tmp_path, capsys):
     assert "visibility: left out" in " ".join(summary["notes"])  # a convex pebble occludes nothing
 
 
+def test_memory_check_leaves_out_the_visibility_of_an_unoccluded_mesh(tiny_capture, tmp_path, monkeypatch):
+    """The convex pebble needs no visibility table: the memory check before the big allocations
+    must not charge for one (it refused runs that fit), yet still counts the transfer."""
+    from relight import memory
+
+    seen = []
+    check = memory.check_fits
+    monkeypatch.setattr(memory, "check_fits", lambda estimate, *a, **k: (seen.append(estimate), check(estimate, *a, **k)))
+    capture, _, _, _ = tiny_capture
+    assert _train(capture, tmp_path / "run", "iterations=1", "refine.steps=0") == 0
+    parts = {p.name: p.bytes for p in seen[0].parts}
+    assert seen[0].what == "train" and parts["visibility"] == 0 and parts["transfer"] > 0
+    assert _train(capture, tmp_path / "run_vis", "iterations=1", "refine.steps=0", "visibility=rays") == 0
+    parts = {p.name: p.bytes for p in seen[-1].parts}
+    assert parts["visibility"] > 0  # asked for: the table is built and counted
+
+
 def test_known_light_recovers_albedo(tiny_capture, tmp_path):
     """With the true light fixed (the oracle's light), the materials step recovers the albedo."""
     capture, truth, _, _ = tiny_capture

@@ -60,6 +60,13 @@ def test_the_largest_part_decides_the_knob():
         memory.check_fits(estimate, available=8 << 30)
 
 
+def test_a_run_without_visibility_is_not_charged_for_it():
+    with_table = memory.train_estimate(texels=4096 ** 2, lobes=1020, views=1, pixels_per_view=100)
+    without = memory.train_estimate(texels=4096 ** 2, lobes=1020, views=1, pixels_per_view=100, visibility=False)
+    assert with_table.total - without.total == 4096 ** 2 * 1020 * 4
+    memory.check_fits(without, available=8 << 30)  # the 64 GiB table was all of it
+
+
 def test_available_memory_and_its_override(monkeypatch):
     monkeypatch.delenv("RELIGHT_MEMORY_LIMIT", raising=False)
     assert 0 < memory.available_bytes() < 1 << 50
