@@ -1,7 +1,8 @@
 """Frames/s of `relight footage`'s relighting at 960 × 540 after registration: the per-pixel
 path (`relighting.render_run`, the renderer's transfer per frame) against the fast one
-(`footage.fast.FrameRenderer`, tables per light), on the same run and frames, and the error of
-fast against per-pixel.
+(`footage.fast.FrameRenderer`, tables per light: its compiled loop, `render`, and the eager
+torch form it replaced, `render_reference` in float32), on the same run and frames, and the
+error of fast against per-pixel.
 
 Scene: `relight bench footage`'s (the procedural pebble, 128² atlas, 200 patches, basis α 0.12
 / 0.35, the demo sky with a soft sun as the capture light; the new light noon_grass_1k from
@@ -11,15 +12,18 @@ the per-pixel render under the capture light at the bench's exposure (99th perce
 8-bit sRGB as a camera gives it.
 
 Rows: per-frame render time of each path (old and new light in one call, as `footage` asks),
-the whole relight step of a frame (`pipeline.relight_frame`: render, ratio, soft mask,
-exposure, sRGB), `footage` end to end over a folder of frames with `--cameras` (its
-`relight_frames_per_s`); the fast path's build (once per light: per light frame of a light
+wall and CPU (`time.process_time`: the machine is shared); the split of a frame's relight
+step (G-buffer, shading, ratio / soft mask / exposure, sRGB encode, PNG read + decode, the
+stored result); `footage` end to end over a folder of `--pipeline-frames` frames with
+`--cameras`, 1 and 2 worker processes (its `relight_frames_per_s`, and the workers' CPU
+seconds); the fast path's build (once per light and process: per light frame of a light
 video) and the light-video rate it implies; the error of fast against per-pixel — the renders
 (per light, over the coverage, relative to the mean), and the 8-bit ratio/replace outputs;
-the SG lobes per slice (1 vs the preset's 3) as the accuracy/speed knob; the diffuse
-alternative (texel-space pass gathered nearest) against the per-pixel diffuse.
+the SG lobes per slice (1 vs the preset's 3) as the accuracy/speed knob; the compiled loop
+against the eager float64 form; the diffuse alternative (texel-space pass gathered nearest)
+against the per-pixel diffuse. Ray's rows are measured when Ray is installed.
 
-    .venv/bin/python experiments/footage_speed.py [--fast-frames 12] [--old-frames 2] [--levels 2]
+    .venv/bin/python experiments/footage_speed.py [--fast-frames 12] [--old-frames 2] [--pipeline-frames 48]
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import argparse
 import copy
 import math
 import os
+import resource
 import sys
 import tempfile
 import time
@@ -77,13 +82,28 @@ def _texel_diffuse(run, light, camera):
 DECISIONS = [
     "## Decisions",
     "",
+    "- One compiled loop per frame (`footage._kernels.shade`, numba, one thread): per covered pixel the "
+    "interpolated normal, position and texel, the diffuse table, per basis α the slice's lobes and the prefiltered "
+    "light, and the bright lobes by the renderer's rule, in float64 from float32 tables; it replaced ~100 eager "
+    "torch operations over the covered pixels (memory-bound), which stay as `render_reference`, the tests' oracle "
+    "(the compiled frame against it in float64 above). What is left of a frame is mostly memory: a table lookup "
+    "(8 corners × 6 channels of tables of up to 29 MB, then one exp per channel) is ~100 ns, six per pixel; "
+    "atan2/acos by a polynomial (4e-8 rad) took the trigonometry from 40 to 16 ns a lookup. `prange` was not "
+    "used: the footage runs one worker process per core.",
+    "- The relight step after the render (`shade.combine`: ratio, soft mask, exposure; and the sRGB encode) is one "
+    "float32 pass each (`_kernels.blend`, the same arithmetic as the numpy form, tested against it) and an exact "
+    "8-bit encode by thresholds (`frames.encode_thresholds`: the first float32 of each code under the formula, "
+    "tested at every threshold and its neighbours); 8-bit decoding is a 256-entry table of the formula's values.",
+    "- The specular shading rate (one response per 2 × 2 block of agreeing normals) was removed with the eager "
+    "render: it saved 1.5× of the eager chain at a 9 % 99th-percentile error on the new light, and the loop "
+    "leaves it little to save.",
     "- Diffuse: irradiance/π over the normal (a 64 × 128 table of the renderer's clamped-cosine integral, "
     "bilinear) × the texel's albedo, not the texel-space pass `albedo · D μ` gathered nearest: the per-pixel path "
     "shades each pixel with its own interpolated normal and a texel spans several pixels at 960 × 540, so the texel "
     "pass is off by the normal's change inside a texel (largest at a sun's terminator; table above). The texel pass "
     "would carry per-texel visibility; runs with visibility take the per-pixel path instead (`fast.supported`).",
     "- Specular: the light prefiltered by the slice's own SG lobes, F(b, λ) on lat-long grids over √2-spaced "
-    "sharpness levels (one trilinear `grid_sample` of log F per lobe), × each lobe's horizon clip × the ratio of "
+    "sharpness levels (trilinear in log F per lobe), × each lobe's horizon clip × the ratio of "
     "the exact slice's directional albedo to the lobes' at n·ωo (without it the table path was 1–4 % low in development runs: the "
     "renderer's exact route gives broad light the GGX tail the SG lobes miss). Chosen over per-texel view samples, "
     "which need thousands of view directions per texel for the 5°-wide slice of α = 0.12.",
@@ -92,21 +112,8 @@ DECISIONS = [
     "products): in the tables such a lobe was the largest error (in a development run, 17 % mean on a sky whose sun "
     "the fit put into one λ = 205 lobe; per pixel 0.1 %; tests/footage/test_fast.py renders such a sun).",
     "- Per light, not per frame: the tables take the build time above, once per light (the recovered and the new "
-    "one together); a light video rebuilds them per light frame, which then dominates (the light-video rate above).",
-    "",
-    "## What is left",
-    "",
-    "- The issue's target is ≥ 5 frames/s at 960 × 540 (aim 30): not reached. The fast path renders a frame in "
-    "~0.5 CPU s (≈ 2 frames/s on an idle core, ≈ 4 with `--workers 2` on both cores before the ratio/encode step's "
-    "~0.25 s), against ~140 s for the per-pixel path; under this machine's load the wall clock is about twice the "
-    "CPU time. Per frame it is a G-buffer (Embree, ~300 k primary rays on one thread) and ~100 elementwise torch "
-    "operations over the ~230 k covered pixels, a few ms each.",
-    "- Measured and not taken as the default: one SG lobe per slice (1.5× faster, errors ×3) and a specular "
-    "shading rate of 2 (1.5× faster, but the sun's highlight flanks move: new-light 99th percentile 9 %). Next: "
-    "fuse the per-pixel chain into one compiled kernel or an onnxruntime graph (the elementwise chain is memory-bound "
-    "in eager torch), and a rasterised G-buffer in place of one ray per pixel.",
-    "- Runs with per-texel visibility take the per-pixel path: the fast path needs per-lobe visibility in its "
-    "specular tables (a texel-space diffuse pass would carry it for the diffuse term).",
+    "one together) and per worker process; a light video rebuilds them per light frame, which then dominates (the "
+    "light-video rate above).",
     "",
 ]
 
@@ -117,56 +124,87 @@ def markdown(r: dict) -> list[str]:
 
     w, h = r["size"]
     name = next(k for k in r["lights"] if k != "capture")
+    default = "3 SG lobes (default)"
 
     def err(row):
         return f"{100 * row['mean']:.2f} % | {100 * row['p99']:.1f} % | {100 * row['max']:.0f} %"
 
+    v = r["variants"]
+    pp = r["per_pixel_render_s"]
+    step = r["relight_step_s"]
     lines = [
         f"# relight footage: relighting speed at {w} × {h}",
         "",
-        f"{machine_line(r['machine'], r['load_average'][1], r['load_average'][0], threads=1)} (shared machine: other jobs ran beside this one).",
+        f"{machine_line(r['machine'], r['load_average'][1], r['load_average'][0], threads=1)} (shared machine: other "
+        "jobs ran beside this one; CPU seconds are this process's `time.process_time`, which their load inflates less "
+        "than the wall clock).",
         "",
         f"Run: `relight bench footage`'s scene (the procedural pebble, 128² atlas, 200 patches, basis α 0.12 / 0.35), "
         f"lights of {r['lights']['capture']} (capture, the demo sky) and {r['lights'][name]} lobes ({name}, {r['light_levels']} HEALPix levels"
         f" and peaks); frames on the bench's clip path at {w} × {h} with their poses given, "
         f"{r['covered_pixels']} covered pixels in the first. Per-pixel: `relighting.render_run` (the packed "
         "transfer of the frame's pixels, then one product per light). Fast: `footage.fast.FrameRenderer` (module notes: "
-        "tables per light, bright lobes per pixel by the renderer's rule). Both render the recovered and the new light "
-        "in one call, as `relight footage` does; medians over the frames.",
+        "tables per light, bright lobes per pixel by the renderer's rule), by its compiled loop (`render`) and by the "
+        "eager torch form it replaced (`render_reference` in float32: the fast path before the loop). All render the "
+        "recovered and the new light in one call, as `relight footage` does; medians over the frames.",
         "",
         "## Frames/s",
         "",
-        "| | per-pixel | fast | speed-up |",
-        "|---|---|---|---|",
-        f"| render of a frame (s) | {np.median(r['per_pixel_render_s']):.1f} | {np.median(r['fast_render_s']):.2f} | "
-        f"{np.median(r['per_pixel_render_s']) / np.median(r['fast_render_s']):.0f}× |",
-        f"| relight step of a frame (`pipeline.relight_frame`: render, ratio, soft mask, exposure, sRGB) (s) | "
-        f"{r['relight_step_s']['per-pixel']:.1f} | {r['relight_step_s']['fast']:.2f} | {r['relight_step_s']['per-pixel'] / r['relight_step_s']['fast']:.0f}× |",
-        f"| `relight footage --cameras` relight stage, frames/s ({r['pipeline']['per-pixel']['frames']} / "
-        f"{r['pipeline']['fast']['frames']} frames) | {r['pipeline']['per-pixel']['relight_frames_per_s']:.3f} | "
-        f"{r['pipeline']['fast']['relight_frames_per_s']:.2f} | "
-        f"{r['pipeline']['fast']['relight_frames_per_s'] / r['pipeline']['per-pixel']['relight_frames_per_s']:.0f}× |",
+        "| | per-pixel | fast, eager torch (before) | fast, compiled | compiled vs eager |",
+        "|---|---|---|---|---|",
+        f"| render of a frame, wall (s) | {np.median(pp):.1f} | {v['eager torch, 3 SG lobes (before)']['render_s']:.3f} | "
+        f"{v[default]['render_s']:.3f} | {v['eager torch, 3 SG lobes (before)']['render_s'] / v[default]['render_s']:.1f}× |",
+        f"| render of a frame, CPU (s) | - | {v['eager torch, 3 SG lobes (before)']['render_cpu_s']:.3f} | "
+        f"{v[default]['render_cpu_s']:.3f} | {v['eager torch, 3 SG lobes (before)']['render_cpu_s'] / v[default]['render_cpu_s']:.1f}× |",
+        f"| relight step of a frame (`pipeline.relight_frame`: render, ratio, soft mask, exposure, sRGB), wall / CPU (s) | "
+        f"≈ {np.median(pp):.0f} (the render + the same steps) | - | {step['wall_s']:.3f} / {step['cpu_s']:.3f} | |",
         "",
-        f"Build of the fast path's tables (once per light, old + new together): "
+        f"Build of the fast path's tables (once per light and worker process, old + new together): "
         f"{r['build']['total_s']:.1f} s (diffuse {r['build']['diffuse_s']:.1f} s, specular {r['build']['specular_s']:.1f} s; "
-        f"{r['build']['bright_lobes']} bright lobe(s) per pixel). A light video rebuilds them per light frame: "
-        f"{r['light_video_frames_per_s']:.2f} frames/s when every frame has its own light (build + render). The "
-        "per-pixel rows of the relight step and of `relight footage` are one frame each (~2 min a frame).",
+        f"{r['build']['bright_lobes']} bright lobe(s) per pixel); the loop's first call in a process loads its "
+        f"compiled code from numba's cache ({r['first_call_s']:.1f} s here). A light video rebuilds the tables per light frame: "
+        f"{r['light_video_frames_per_s']:.2f} frames/s when every frame has its own light (build + render).",
+        "",
+        "## Split of a frame's relight step (compiled path, first frames, medians)",
+        "",
+        "| part | wall (s) | CPU (s) |",
+        "|---|---|---|",
+        *[f"| {part} | {row['wall_s']:.4f} | {row['cpu_s']:.4f} |" for part, row in r["split"].items()],
+        "",
+        "G-buffer: `gbuffer.primary_hits` (Embree, the rays of the mesh's screen box, one thread); shading: the rest "
+        "of `FrameRenderer.render` (the loop, and the images' allocation); decode: what `relight footage` does per "
+        "input frame before the relight step (PNG read, sRGB decode); store: its per-frame result file.",
+        "",
+        f"## `relight footage --cameras`, {r['pipeline_frames']} frames of {w} × {h}, relight stage",
+        "",
+        "| engine | relight stage (s) | frames/s | first result after (s) | frames/s after it | CPU s per frame |",
+        "|---|---|---|---|---|---|",
+        *[f"| {label} | {row['relight_s']:.1f} | {row['relight_frames_per_s']:.2f} | {row['first_s']:.1f} | "
+          f"{row['steady_frames_per_s']:.2f} | {row['cpu_s_per_frame']:.3f} |"
+          for label, row in r["pipeline"].items()],
+        "",
+        "Every worker process builds the tables once (the build above, beside the other's) and loads the "
+        "compiled loop before its first frame; the stage includes both. After it: (frames − workers) / (stage − first "
+        "result's time), the rate once every worker has its tables. CPU s per frame: this process's and its finished "
+        "children's (`getrusage`) over the run, builds included. " + (r["ray_note"] or ""),
         "",
         "## Error of fast against per-pixel (first "
-        f"{len(r['per_pixel_render_s'])} frames)",
+        f"{len(pp)} frames)",
         "",
         "Renders: per covered pixel, max over channels of |fast − per-pixel| / (per-pixel mean over the coverage); "
         "the fast path's knobs beside its default (render time per frame, median; build once per light).",
         "",
         "| fast path | render (s) | frames/s | CPU s per frame | build (s) | light | mean | 99th percentile | max |",
         "|---|---|---|---|---|---|---|---|---|",
-        *[f"| {label} | {v['render_s']:.2f} | {1 / v['render_s']:.2f} | {v.get('render_cpu_s', float('nan')):.2f} | "
-          f"{v['build_s']:.1f} | {k} | {err(v[k])} |"
-          for label, v in r['variants'].items() for k in v if k not in ("render_s", "render_cpu_s", "build_s")],
+        *[f"| {label} | {row['render_s']:.3f} | {1 / row['render_s']:.2f} | {row['render_cpu_s']:.3f} | "
+          f"{row['build_s']:.1f} | {k} | {err(row[k])} |"
+          for label, row in v.items() for k in row if k not in ("render_s", "render_cpu_s", "build_s")],
         "",
-        "CPU s per frame: this process's CPU time (`time.process_time`), which the other jobs' load does not "
-        "inflate as it does the wall clock; 1 / it is the rate on an idle core.",
+        "The compiled loop against the eager form in float64 on the same tables (all covered pixels of the first "
+        "frames, relative to the mean): "
+        + ", ".join(f"{k} max {row['max']:.1e}, mean {row['mean']:.1e}" for k, row in r["compiled_vs_float64"].items())
+        + "; against the eager float32 form (before): "
+        + ", ".join(f"{k} max {row['max']:.1e}" for k, row in r["compiled_vs_float32"].items()) + ".",
         "",
         "The relit 8-bit output (the footage frame is the per-pixel render under the capture light at the bench's "
         "exposure, sRGB-encoded), fast against per-pixel, over the coverage:",
@@ -180,18 +218,31 @@ def markdown(r: dict) -> list[str]:
         "",
         "| diffuse | mean | 99th percentile | max |",
         "|---|---|---|---|",
-        *[f"| {k} | {err(v)} |" for k, v in r['diffuse_alternatives'].items()],
+        *[f"| {k} | {err(row)} |" for k, row in r['diffuse_alternatives'].items()],
         "",
     ]
+    return lines + DECISIONS + r.get("left", [])
 
-    return lines + DECISIONS
+
+def _timed(f, *args):
+    t0, c0 = time.perf_counter(), time.process_time()
+    out = f(*args)
+    return out, time.perf_counter() - t0, time.process_time() - c0
+
+
+def _children_cpu() -> float:
+    u = resource.getrusage(resource.RUSAGE_CHILDREN)
+    s = resource.getrusage(resource.RUSAGE_SELF)
+    return u.ru_utime + u.ru_stime + s.ru_utime + s.ru_stime
 
 
 def main() -> None:
     from relight.bench.footage import _lights, _look_at, _spherical
+    from relight.files import atomic_savez
     from relight.footage import fast, shade
     from relight.footage import frames as fio
     from relight.footage.pipeline import Context, Job, footage, relight_frame
+    from relight.geometry import gbuffer
     from relight.geometry.atlas import parametrize
     from relight.geometry.cameras import write_colmap
     from relight.inverse import synthetic
@@ -204,6 +255,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--fast-frames", type=int, default=12)
     parser.add_argument("--old-frames", type=int, default=2)
+    parser.add_argument("--pipeline-frames", type=int, default=48)
     parser.add_argument("--levels", type=int, default=2, help="HEALPix levels of the lights (the bench's: 2)")
     parser.add_argument("--size", default="960x540")
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results"))
@@ -232,43 +284,60 @@ def main() -> None:
     write_run(work / "run", am, train, capture, materials)
     run = Run.load(work / "run")
     name, new = _lights(["noon_grass_1k"], args.levels)[0]
-    frames = max(args.fast_frames, args.old_frames)
+    frames = max(args.fast_frames, args.old_frames, args.pipeline_frames)
     clip = [_look_at(f"{k:05d}.png", _spherical(10.0 + 120.0 * k / max(frames - 1, 1),
                                                 12.0 + 4.0 * math.sin(2 * math.pi * k / max(frames - 1, 1)), 2.6),
                      width, height) for k in range(frames)]
     lights = [run.light, new]
     log = lambda *a: print(*a, file=sys.stderr, flush=True)  # noqa: E731
 
-    # the fast path's build, and its renders: the default and the two knobs
-    variants = {"3 SG lobes (default)": {}, "1 SG lobe (--quality draft's count)": {"lobes": 1},
-                "3 SG lobes, specular shading rate 2": {"rate": 2}, "1 SG lobe, shading rate 2": {"lobes": 1, "rate": 2}}
+    # the fast path's build, and its renders: compiled (the default and one lobe), eager (before)
+    default, before = "3 SG lobes (default)", "eager torch, 3 SG lobes (before)"
+    variants = {default: {}, "1 SG lobe (--quality draft's count)": {"lobes": 1}}
     renderers, builds = {}, {}
     for label, kwargs in variants.items():
         t0 = time.perf_counter()
         renderers[label] = fast.FrameRenderer(run, lights, **kwargs)
         builds[label] = time.perf_counter() - t0
-    renderer = renderers["3 SG lobes (default)"]
-    build = {"total_s": builds["3 SG lobes (default)"], "diffuse_s": renderer.diffuse_s,
+    renderer = renderers[default]
+    _, first_call_s, _ = _timed(renderer.render, clip[0])
+    for r in renderers.values():
+        r.render(clip[0])
+    build = {"total_s": builds[default], "diffuse_s": renderer.diffuse_s,
              "specular_s": renderer.specular_s, "lobes": int(sum(len(lt) for lt in lights)),
              "bright_lobes": int(len(renderer.bright[1]))}
     log("build", build)
-    times = {label: [] for label in variants}
-    cpu = {label: [] for label in variants}  # this process's CPU seconds: what the load does not inflate
+    renders = {**{label: r.render for label, r in renderers.items()},
+               before: lambda camera: renderer.render_reference(camera, torch.float32)}
+    builds[before] = builds[default]
+    times = {label: [] for label in renders}
+    cpu = {label: [] for label in renders}
     fast_out = {}
     for k, camera in enumerate(clip[:args.fast_frames]):
-        for label, r in renderers.items():
-            t0, c0 = time.perf_counter(), time.process_time()
-            out = r.render(camera)
-            times[label].append(time.perf_counter() - t0)
-            cpu[label].append(time.process_time() - c0)
-            if k < args.old_frames or label == "3 SG lobes (default)":
+        for label, render in renders.items():
+            out, wall, c = _timed(render, camera)
+            times[label].append(wall)
+            cpu[label].append(c)
+            if k < args.old_frames or label == default:
                 fast_out[(k, label)] = out
-    fast_s = times["3 SG lobes (default)"]
-    log("fast render s", times)
+    fast_s = times[default]
+    log("fast render s", {k: np.median(t) for k, t in times.items()})
+
+    # the compiled loop against the eager float64 form
+    vs64, vs32 = {0: [], 1: []}, {0: [], 1: []}
+    for k, camera in enumerate(clip[:args.old_frames]):
+        want, alpha = renderer.render_reference(camera, torch.float64)
+        covered = alpha > 0
+        for i in (0, 1):
+            vs64[i].append(_render_error(fast_out[(k, default)][0][i], want[i], covered))
+            vs32[i].append(_render_error(fast_out[(k, default)][0][i], fast_out[(k, before)][0][i], covered))
+    light_names = {0: "capture light", 1: name}
+    compiled_vs_float64 = {light_names[i]: _stats(np.concatenate(e)) for i, e in vs64.items()}
+    compiled_vs_float32 = {light_names[i]: _stats(np.concatenate(e)) for i, e in vs32.items()}
 
     # the per-pixel path on the first frames, and the errors
     old_s, outputs = [], {"ratio": [], "replace": []}
-    errors = {label: {0: [], 1: []} for label in variants}
+    errors = {label: {0: [], 1: []} for label in renders}
     exposure = None
     for k, camera in enumerate(clip[:args.old_frames]):
         t0 = time.perf_counter()
@@ -276,9 +345,9 @@ def main() -> None:
         old_s.append(time.perf_counter() - t0)
         log("old render s", old_s[-1])
         covered = ref.alpha > 0
-        images, alpha = fast_out[(k, "3 SG lobes (default)")]
+        images, alpha = fast_out[(k, default)]
         assert np.array_equal(alpha > 0, covered), "the fast path's coverage differs"
-        for label in variants:
+        for label in renders:
             for i in (0, 1):
                 errors[label][i].append(_render_error(fast_out[(k, label)][0][i], ref.images[i], covered))
         if exposure is None:
@@ -303,48 +372,83 @@ def main() -> None:
     variant_rows = {label: {"render_s": float(np.median(times[label])), "render_cpu_s": float(np.median(cpu[label])),
                             "build_s": builds[label],
                             "capture light (old)": _stats(np.concatenate(errors[label][0])),
-                            f"{name} (new)": _stats(np.concatenate(errors[label][1]))} for label in variants}
+                            f"{name} (new)": _stats(np.concatenate(errors[label][1]))} for label in renders}
     output_rows = {mode: {key: float(np.mean([r[key] for r in rows])) for key in rows[0]} for mode, rows in outputs.items()}
     diffuse_rows = {key: _stats(v) for key, v in diffuse.items()}
 
-    # the whole relight step of a frame, and `footage` end to end with the poses given
-    frame0 = fio.srgb_decode(fio.srgb_encode(exposure * fast_out[(0, "3 SG lobes (default)")][0][0]))
-    step = {}
-    for renderer_name, count in (("fast", args.fast_frames), ("per-pixel", 1)):
-        ctx = Context(run, [new], [None], shade.Options(renderer=renderer_name), True, f"speed-{renderer_name}")
-        times = []
-        for k in range(count):
-            t0 = time.perf_counter()
-            relight_frame(ctx, k, frame0, clip[k])
-            times.append(time.perf_counter() - t0)
-        step[renderer_name] = float(np.median(times[1:] if len(times) > 2 else times))
-        log("relight_frame", renderer_name, times)
+    # the relight step of a frame and its split, on the frames as `footage` reads them
+    folder = work / "frames"
+    for k in range(args.pipeline_frames):
+        fio.write_frame(folder / f"{k:05d}.png", fio.srgb_encode(exposure * renderer.render(clip[k])[0][0]))
+    ctx = Context(run, [new], [None], shade.Options(), True, "speed")
+    source = fio.open_source(folder)
+    relight_frame(ctx, 0, next(source.frames())[1], clip[0])  # the context's tables, built once
+    parts = {p: {"wall_s": [], "cpu_s": []} for p in
+             ("decode (PNG read, sRGB decode)", "G-buffer (Embree primary rays)", "shading (compiled loop)",
+              "ratio, soft mask, exposure (`shade.combine`)", "sRGB encode", "store (the frame's result .npz)",
+              "relight step (`relight_frame`, all of the above but decode and store)")}
+
+    def add(part, wall, c):
+        parts[part]["wall_s"].append(wall)
+        parts[part]["cpu_s"].append(c)
+
+    frames_iter = source.frames()
+    count = min(args.fast_frames, args.pipeline_frames)
+    for k in range(count):
+        (_, image), wall, c = _timed(next, frames_iter)
+        add("decode (PNG read, sRGB decode)", wall, c)
+        camera = clip[k]
+        _, wall_h, c_h = _timed(gbuffer.primary_hits, renderer.mesh, camera, renderer.caster)
+        (imgs, alpha), wall, c = _timed(renderer.render, camera)
+        add("G-buffer (Embree primary rays)", wall_h, c_h)
+        add("shading (compiled loop)", max(wall - wall_h, 0.0), max(c - c_h, 0.0))
+        r_, wall, c = _timed(shade.combine, image, imgs[0], imgs[1], alpha > 0, True, shade.Options())
+        add("ratio, soft mask, exposure (`shade.combine`)", wall, c)
+        out, wall, c = _timed(fio.srgb_encode, r_.image)
+        add("sRGB encode", wall, c)
+        _, wall, c = _timed(lambda: atomic_savez(work / "step.npz", out=out, coverage=r_.coverage.astype(np.uint8)))
+        add("store (the frame's result .npz)", wall, c)
+        _, wall, c = _timed(relight_frame, ctx, k, image, camera)
+        add("relight step (`relight_frame`, all of the above but decode and store)", wall, c)
+    split = {p: {key: float(np.median(v)) for key, v in row.items()} for p, row in parts.items()}
+    step = split["relight step (`relight_frame`, all of the above but decode and store)"]
+    log("split", split)
+
+    # `footage` end to end with the poses given: 1 and 2 worker processes (and Ray's, if installed)
     fit.save(work / "new.json", new)
-    write_colmap(clip, work / "cameras")
+    write_colmap(clip[:args.pipeline_frames], work / "cameras")
+    engines = [("1 process", 1, None), ("2 worker processes", 2, None)]
+    try:
+        import ray  # noqa: F401
+
+        engines += [("Ray, 1 worker", 1, "auto"), ("Ray, 2 workers", 2, "auto")]
+        ray_note = "Ray started a local cluster per run (included)."
+    except ImportError:
+        ray_note = "Ray was not installed here: its rows were not measured."
     pipeline = {}
-    for renderer_name, count in (("fast", args.fast_frames), ("per-pixel", 1)):
-        folder = work / f"frames_{count}"
-        if not folder.exists():
-            for k in range(count):
-                fio.write_frame(folder / f"{k:05d}.png", fio.srgb_encode(exposure * fast_out[(k, "3 SG lobes (default)")][0][0]))
-        result = footage(Job(str(work / "run"), str(folder), str(work / "new.json"), str(work / f"out_{renderer_name}"),
-                             str(work / "cameras"), shade.Options(renderer=renderer_name), progress=False))
-        pipeline[renderer_name] = {"frames": count, "relight_s": result["relight_s"],
-                                   "relight_frames_per_s": result["relight_frames_per_s"], "renderer": result["renderer"]}
-        log("pipeline", renderer_name, pipeline[renderer_name])
+    for label, workers, ray_address in engines:
+        c0 = _children_cpu()
+        result = footage(Job(str(work / "run"), str(folder), str(work / "new.json"), str(work / f"out_{workers}_{ray_address}"),
+                             str(work / "cameras"), shade.Options(), workers=workers, ray=ray_address, progress=False))
+        n, first = args.pipeline_frames, result["relight_first_s"]
+        pipeline[label] = {"frames": n, "relight_s": result["relight_s"], "first_s": first,
+                           "relight_frames_per_s": result["relight_frames_per_s"], "renderer": result["renderer"],
+                           "steady_frames_per_s": (n - workers) / max(result["relight_s"] - first, 1e-9),
+                           "cpu_s_per_frame": (_children_cpu() - c0) / n}
+        log("pipeline", label, pipeline[label])
 
     load_end = os.getloadavg()
     info = machine()
-    fps = {"fast render": 1.0 / float(np.median(fast_s)), "per-pixel render": 1.0 / float(np.median(old_s)),
-           "fast relight step": 1.0 / step["fast"], "per-pixel relight step": 1.0 / step["per-pixel"]}
     light_video_fps = 1.0 / (build["total_s"] + float(np.median(fast_s)))
     result = {
         "machine": info, "load_average": [list(load_start), list(load_end)], "size": [width, height],
         "light_levels": args.levels, "lights": {"capture": len(run.light), name: len(new)},
-        "covered_pixels": int((fast_out[(0, "3 SG lobes (default)")][1] > 0).sum()),
-        "build": build, "fast_render_s": fast_s, "per_pixel_render_s": old_s, "variants": variant_rows,
-        "relight_step_s": step, "pipeline": pipeline, "frames_per_s": fps, "light_video_frames_per_s": light_video_fps,
-        "output_error_8bit": output_rows,
+        "covered_pixels": int((fast_out[(0, default)][1] > 0).sum()),
+        "build": build, "first_call_s": first_call_s, "fast_render_s": fast_s, "per_pixel_render_s": old_s,
+        "variants": variant_rows, "relight_step_s": step, "split": split, "pipeline": pipeline,
+        "pipeline_frames": args.pipeline_frames, "ray_note": ray_note,
+        "light_video_frames_per_s": light_video_fps, "output_error_8bit": output_rows,
+        "compiled_vs_float64": compiled_vs_float64, "compiled_vs_float32": compiled_vs_float32,
         "diffuse_alternatives": diffuse_rows,
     }
     lines = markdown(result)

@@ -39,13 +39,13 @@ and a few gathers and closed forms per pixel. The per-pixel path it replaces,
   F(b_k, λ_k). Chosen over per-texel view-direction samples: the slice of α = 0.12 is ~5°
   wide, so tabulating the view per texel needs thousands of samples per texel (a precompute
   of many frames), while F has two directions and a sharpness for the whole object.
-- Shading rate (`rate`, default 1): with 2, the unit specular response of a 2 × 2 block of
-  the image is computed once, at its first covered pixel, for the block's pixels whose normal
-  is within `RATE_ANGLE` of that pixel's (the others shade themselves); materials stay per
-  pixel. A speed knob, measured beside the default.
+- A frame (`render`) is one compiled loop over the covered pixels (`footage._kernels`: the
+  geometry, the tables and the bright lobes per pixel, float64 arithmetic on float32 tables);
+  `view` + `radiance`, the same formulas as eager torch in any float dtype, are its reference
+  (`render_reference`, the tests' oracle in float64).
 
 The measured error and speed against the per-pixel path are in
-experiments/results/footage_speed.md. Tensors are float32 on CPU (the footage workers'
+experiments/results/footage_speed.md. Tables are float32 on CPU (the footage workers'
 device); `render` returns numpy arrays.
 """
 
@@ -76,9 +76,6 @@ IRRADIANCE_ROWS = 64  # the diffuse table's lat-long grid: 64 × 128 normals
 BRIGHT_SHARPNESS = (IRRADIANCE_ROWS / (2 * math.pi)) ** 2
 BRIGHT_SHARE = 0.02
 BRIGHT_MAX = 4
-# with a shading rate > 1, a block's pixels share a specular response if their normals are
-# within this many degrees of the block's first pixel's
-RATE_ANGLE = 0.5
 
 
 def supported(run) -> bool:
@@ -267,9 +264,9 @@ class FrameRenderer:
     prefiltered specular, the bright lobes' ring rules) is done here, for the quality
     preset's tolerances and `lobes` SG lobes per slice (default: the preset's); `render(camera)` then returns per
     light a linear `[H, W, 3]` float32 image and the coverage `[H, W]` float32, like
-    `relighting.render_run`."""
+    `relighting.render_run` (`render_reference`: the same by the eager formulas)."""
 
-    def __init__(self, run, lights, quality: str = "default", lobes: int | None = None, rate: int = 1):
+    def __init__(self, run, lights, quality: str = "default", lobes: int | None = None):
         from relight.brdf import DEFAULT_SPECULAR
         from relight.geometry.rays import RayCaster
         from relight.render import shading
@@ -281,7 +278,6 @@ class FrameRenderer:
         self.run, self.lights = run, list(lights)
         self.quality = shading.PRESETS[quality]
         self.lobes = lobes or self.quality.brdf_lobes  # SG lobes per slice (the preset's by default)
-        self.rate = rate  # the specular shading rate: one response per rate × rate block (`_representatives`)
         self.ggx = DEFAULT_SPECULAR
         mesh = run.scene.mesh
         self.mesh = mesh
@@ -344,6 +340,35 @@ class FrameRenderer:
             rows = [b[..., 2], b[..., 0], lk, mk, table.level(lk), mk * clip / full * ratio[:, None]]
             self.specular.append(Specular(table, torch.stack(rows, 1).float()))
         self.specular_s = time.perf_counter() - t0
+        self._kernel_args = self._compiled()
+
+    def _compiled(self) -> tuple:
+        """The tables as `_kernels.shade` takes them (numpy, contiguous; the per-pixel
+        layout [..., C] with the lights' channels last)."""
+        from relight.render import shading
+
+        def arr(t, dtype=np.float32):
+            return np.ascontiguousarray(t.detach().numpy().astype(dtype))
+
+        flat, meta, offset = [], [], 0
+        for spec in self.specular:
+            v = spec.table.volume[0].permute(1, 2, 3, 0)  # [D, H, W2, C]
+            flat.append(arr(v).reshape(-1))
+            meta.append([offset, *v.shape])
+            offset += v.numel()
+        d_xi, d_lam, d_mu = self.diffuse_lobes
+        s_xi, s_lam, s_mu = self.bright
+        J = len(s_lam)
+        coarse = self.bright_coarse if J else (torch.zeros(0, 1, 3), torch.zeros(0, 1))
+        fine = self.bright_fine if J else (torch.zeros(0, 1, 3), torch.zeros(0, 1))
+        return (arr(self.corners), arr(self.uv_corners, np.float64), int(self.mesh.resolution),
+                arr(self.albedo), arr(self.weights), arr(self.irradiance[0, :].permute(1, 2, 0)),
+                arr(d_xi, np.float64), arr(d_lam, np.float64), arr(d_mu, np.float64),
+                np.asarray(self.alphas, np.float64), arr(torch.stack([sp.slice for sp in self.specular])),
+                np.concatenate(flat) if flat else np.zeros(0, np.float32), np.asarray(meta, np.int64).reshape(-1, 5),
+                arr(s_xi, np.float64), arr(s_lam, np.float64), arr(s_mu, np.float64),
+                *(arr(t, np.float64) for t in (*coarse, *fine)),
+                float(self.quality.exact_ratio), float(shading.EXACT_FINE_RATIO))
 
     def _lobes(self, n: Tensor, wo: Tensor, alpha: float):
         one = torch.ones(len(n), 1, dtype=n.dtype)
@@ -351,15 +376,15 @@ class FrameRenderer:
                                      self.lobes, validate=False)
         return xi, lam, mu[..., 0]
 
-    def view(self, camera) -> View:
-        """The covered pixels of `camera` with their shading data (`View`)."""
+    def view(self, camera, dtype: torch.dtype = torch.float32) -> View:
+        """The covered pixels of `camera` with their shading data (`View`) in `dtype`."""
         from relight.geometry import gbuffer
 
         hits = gbuffer.primary_hits(self.mesh, camera, self.caster)
         f = torch.from_numpy(hits.face)
-        bary = torch.from_numpy(hits.bary)
+        bary = torch.from_numpy(hits.bary).to(dtype)
         u, v = bary[:, :1], bary[:, 1:]
-        corner = self.corners[f]  # [P, 18]: position, normal at the first corner, then the edges
+        corner = self.corners[f].to(dtype)  # [P, 18]: position, normal at the first corner, then the edges
         position = corner[:, 0:3] + u * corner[:, 6:9] + v * corner[:, 12:15]
         normal = corner[:, 3:6] + u * corner[:, 9:12] + v * corner[:, 15:18]
         normal = normal / normal.norm(dim=-1, keepdim=True).clamp_min(1e-12)
@@ -370,7 +395,7 @@ class FrameRenderer:
         uv = (1.0 - u - v) * tri[:, 0] + u * tri[:, 1] + v * tri[:, 2]
         r = self.mesh.resolution
         texel = (uv[:, 1] * r).long().clamp(0, r - 1) * r + (uv[:, 0] * r).long().clamp(0, r - 1)
-        view = torch.from_numpy(np.asarray(camera.center, np.float32))[None] - position
+        view = torch.from_numpy(np.asarray(camera.center, np.float32)).to(dtype)[None] - position
         view = view / view.norm(dim=-1, keepdim=True)
         return View(camera.width, hits.pixel, normal, view, texel, (normal * view).sum(-1) > 0)
 
@@ -386,88 +411,89 @@ class FrameRenderer:
         from relight.render import shading
         from relight.sphere import sg
 
-        xi, lj, _ = self.bright
+        xi, lj, _ = (t.to(n.dtype) for t in self.bright)
         p, K = lam.shape
-        alphas = torch.full((p,), alpha)
+        alphas = torch.full((p,), alpha, dtype=n.dtype)
         core = 1.0 / alpha ** 2
         if bool((lj >= shading.EXACT_FINE_RATIO * core).all()):
             # the ratio is ≥ λ_j/core everywhere (the slice is sharpest at its core): all coarse
-            return shading._exact_specular(n, wo, alphas, *self.bright_coarse)
-        ratio = shading._sharpness_ratio(xi.double(), lj.double(), mf.reflect(wo, n).double(), alphas.double()).float()
+            return shading._exact_specular(n, wo, alphas, *(t.to(n.dtype) for t in self.bright_coarse))
+        ratio = shading._sharpness_ratio(xi.double(), lj.double(), mf.reflect(wo, n).double(), alphas.double()).to(n.dtype)
         use = ratio >= self.quality.exact_ratio
-        S = torch.zeros(p, len(lj))
+        S = torch.zeros(p, len(lj), dtype=n.dtype)
         rows = torch.nonzero(~use.all(1)).flatten()
         if len(rows):
-            zero = torch.zeros(())
+            zero = torch.zeros((), dtype=n.dtype)
             for k in range(K):
                 p_xi, p_lam, p_log_mu = sg.log_product(b[rows, k, None], lam[rows, k, None],
                                                        torch.log(mu[rows, k, None].clamp_min(1e-38)), xi[None], lj[None], zero)
                 S[rows] += sg.hemisphere_integral(p_xi, p_lam, p_log_mu.exp(), n[rows, None])
         rows = torch.nonzero(use.any(1)).flatten()
         if len(rows):
-            exact = shading._exact_specular(n[rows], wo[rows], alphas[rows], *self.bright_coarse)
+            exact = shading._exact_specular(n[rows], wo[rows], alphas[rows], *(t.to(n.dtype) for t in self.bright_coarse))
             fine = torch.nonzero(use[rows] & (ratio[rows] < shading.EXACT_FINE_RATIO))
             if len(fine):
                 i, j = rows[fine[:, 0]], fine[:, 1]
-                nodes, weights = self.bright_fine
+                nodes, weights = (t.to(n.dtype) for t in self.bright_fine)
                 exact[fine[:, 0], j] = shading._exact_specular_paired(n[i], wo[i], alphas[i], nodes[j], weights[j])
             S[rows] = torch.where(use[rows], exact, S[rows])
         return S
 
-    def _representatives(self, v: View, on: Tensor) -> tuple[Tensor, Tensor]:
-        """For the pixels `on [p]` (indices into the view): the pixels whose unit specular
-        response is computed, `shaded [s]`, and for each pixel of `on` its index into them
-        (`back [p]`): the first pixel of each `rate × rate` block of the image shades the block's
-        pixels whose normal is within `RATE_ANGLE` of its own; the others shade themselves."""
-        r = self.rate
-        px = torch.from_numpy(v.pixel)[on]
-        block = (px // v.width // r) * (v.width // r + 1) + (px % v.width) // r
-        _, inverse = torch.unique(block, return_inverse=True)
-        position = torch.arange(len(on))
-        first = torch.full((int(inverse.max()) + 1,), len(on)).scatter_reduce(0, inverse, position, "amin")[inverse]
-        n = v.normal[on]
-        agree = (n * n[first]).sum(-1) >= math.cos(math.radians(RATE_ANGLE))
-        shaded, back = torch.unique(torch.where(agree, first, position), return_inverse=True)
-        return on[shaded], back
-
     def radiance(self, v: View) -> Float[Tensor, "P C"]:
-        """Radiance of the view's pixels under every light: `[P, 3L]`."""
+        """Radiance of the view's pixels under every light: `[P, 3L]` in the view's dtype, by
+        the eager formulas (`render`'s reference)."""
         from relight.sphere import sg
 
-        E = lat_long_sample(self.irradiance, v.normal)
-        xi, lam, mu = self.diffuse_lobes
+        dtype = v.normal.dtype
+        E = lat_long_sample(self.irradiance.to(dtype), v.normal)
+        xi, lam, mu = (t.to(dtype) for t in self.diffuse_lobes)
         if len(lam):
-            E = E + sg.clamped_cosine_integral(xi[None], lam[None], torch.ones(()), v.normal[:, None]) @ mu
+            E = E + sg.clamped_cosine_integral(xi[None], lam[None], torch.ones((), dtype=dtype), v.normal[:, None]) @ mu
         P = len(v.texel)
-        out = (E.view(P, -1, 3) * (self.albedo[v.texel] * v.front[:, None])[:, None]).view(P, -1)
-        weights = self.weights[v.texel]
+        out = (E.view(P, -1, 3) * (self.albedo.to(dtype)[v.texel] * v.front[:, None])[:, None]).view(P, -1)
+        weights = self.weights.to(dtype)[v.texel]
         for m, (alpha, spec_m) in enumerate(zip(self.alphas, self.specular)):
             w = weights[:, m]
             on = torch.nonzero((w > 0) & v.front).flatten()
             if not len(on):
                 continue
-            shaded, back = self._representatives(v, on) if self.rate > 1 else (on, None)
-            n, wo = v.normal[shaded], v.view[shaded]
+            n, wo = v.normal[on], v.view[on]
             c = (n * wo).sum(-1)
-            cos, sin, lam, mu, level, scale = spec_m.at(c).unbind(1)  # [p, K] each
+            table = Specular(Prefiltered(spec_m.table.volume.to(dtype), spec_m.table.lam), spec_m.slice.to(dtype))
+            cos, sin, lam, mu, level, scale = table.at(c).unbind(1)  # [p, K] each
             side = c[:, None] * n - wo  # towards the mirror direction, in the tangent plane
             side = side / side.norm(dim=-1, keepdim=True).clamp_min(1e-12)
             b = cos[..., None] * n[:, None] + sin[..., None] * side[:, None]  # [p, K, 3]
             K = b.shape[1]
-            F = spec_m.table.lookup_level(b.reshape(-1, 3), level.reshape(-1)).reshape(len(shaded), K, -1)
+            F = table.table.lookup_level(b.reshape(-1, 3), level.reshape(-1)).reshape(len(on), K, -1)
             spec = (scale[..., None] * F).sum(1)
             if len(self.bright[1]):
-                spec = spec + self._bright_specular(n, wo, alpha, b, lam, mu) @ self.bright[2]
-            if back is not None:
-                spec = spec[back]
+                spec = spec + self._bright_specular(n, wo, alpha, b, lam, mu) @ self.bright[2].to(dtype)
             out.index_add_(0, on, w[on, None] * spec)
         return out
 
     def render(self, camera) -> tuple[list[np.ndarray], np.ndarray]:
-        """(per light a linear `[H, W, 3]` float32 image, coverage `[H, W]` float32)."""
-        v = self.view(camera)
+        """(per light a linear `[H, W, 3]` float32 image, coverage `[H, W]` float32), by the
+        compiled loop (`_kernels.shade`)."""
+        from relight.footage import _kernels
+        from relight.geometry import gbuffer
+
+        hits = gbuffer.primary_hits(self.mesh, camera, self.caster)
+        hw = camera.height * camera.width
+        images = np.zeros((len(self.lights), hw, 3), np.float32)
+        a = self._kernel_args
+        _kernels.shade(hits.face, hits.bary, hits.pixel, *a[:3], np.asarray(camera.center, np.float64), *a[3:], images)
+        alpha = np.zeros(hw, np.float32)
+        alpha[hits.pixel] = 1.0
+        return list(images.reshape(len(self.lights), camera.height, camera.width, 3)), \
+            alpha.reshape(camera.height, camera.width)
+
+    def render_reference(self, camera, dtype: torch.dtype = torch.float64) -> tuple[list[np.ndarray], np.ndarray]:
+        """`render` by the eager formulas (`view`, `radiance`) in `dtype`: the compiled loop's
+        reference; images float32 as `render`'s."""
+        v = self.view(camera, dtype)
         with torch.no_grad():
-            rgb = self.radiance(v).numpy()
+            rgb = self.radiance(v).float().numpy()
         hw = camera.height * camera.width
         images = []
         for i in range(len(self.lights)):

@@ -24,15 +24,55 @@ FRAME_SUFFIXES = (".png", ".jpg", ".jpeg", ".exr")
 DEFAULT_FPS = fractions.Fraction(30)
 
 
+# the decoding curve at the 256 codes (float64, rounded to float32 as the formula's result is)
+_DECODE8 = srgb_to_linear(np.arange(256) / 255.0).astype(np.float32)
+_THRESHOLDS: list = []
+
+
 def srgb_decode(pixels: np.ndarray) -> np.ndarray:
-    """8/16-bit sRGB → linear float32 in [0, 1]."""
+    """8/16-bit sRGB → linear float32 in [0, 1] (8 bits: a table of the formula's values)."""
+    if pixels.dtype == np.uint8:
+        return _DECODE8[pixels]
     scale = 65535.0 if pixels.dtype == np.uint16 else 255.0
     return srgb_to_linear(pixels.astype(np.float64) / scale).astype(np.float32)
 
 
-def srgb_encode(linear: np.ndarray) -> np.ndarray:
-    """Linear → 8-bit sRGB (clipped to [0, 1] first), uint8."""
+def srgb_code(linear: np.ndarray) -> np.ndarray:
+    """Linear → 8-bit sRGB by the formula in float64: round(255 · encode(clip(x, 0, 1)))."""
     return np.round(linear_to_srgb(np.asarray(linear, np.float64)) * 255.0).astype(np.uint8)
+
+
+def encode_thresholds() -> np.ndarray:
+    """`[255]` float32: level k + 1 starts at the k-th, the smallest float32 whose `srgb_code`
+    is ≥ k + 1 (a bisection over the bit patterns of [0, 1], where the code is monotone)."""
+    if not _THRESHOLDS:
+        levels = np.arange(1, 256)
+        lo = np.zeros(255, np.int64)  # code(lo) < level
+        hi = np.full(255, np.float32(1.0).view(np.int32), np.int64)  # code(hi) ≥ level
+        while (hi - lo > 1).any():
+            mid = (lo + hi) // 2
+            up = srgb_code(mid.astype(np.int32).view(np.float32)) >= levels
+            hi, lo = np.where(up, mid, hi), np.where(up, lo, mid)
+        bits = hi.astype(np.int32)
+        # the code at the start of each bucket of 2¹⁵ bit patterns below 1.0f
+        start = np.searchsorted(bits, np.arange(np.float32(1.0).view(np.int32) >> 15) << 15, "right")
+        _THRESHOLDS.append((bits.view(np.float32), bits, start.astype(np.uint8)))
+    return _THRESHOLDS[0][0]
+
+
+def srgb_encode(linear: np.ndarray) -> np.ndarray:
+    """Linear → 8-bit sRGB (clipped to [0, 1] first), uint8: `srgb_code`'s values, for float32
+    input by the thresholds (`encode_thresholds`, exact; a compiled loop), else by the formula."""
+    linear = np.asarray(linear)
+    if linear.dtype != np.float32:
+        return srgb_code(linear)
+    from relight.footage import _kernels
+
+    encode_thresholds()
+    _, bits, start = _THRESHOLDS[0]
+    out = np.empty(linear.shape, np.uint8)
+    _kernels.encode8(np.ascontiguousarray(linear).reshape(-1).view(np.int32), bits, start, out.reshape(-1))
+    return out
 
 
 @dataclass

@@ -541,6 +541,8 @@ def footage(job: Job) -> dict:
         for result in engine.map(items()):
             _store(work / "frames" / f"{result['frame']:05d}.npz", result)
             relit_now += 1
+            if relit_now == 1:  # the tables' build and the workers' start are before it
+                times["relight_first_s"] = time.perf_counter() - t0
             bar.step()
     finally:
         engine.close()

@@ -77,12 +77,14 @@ def exposure(frame: np.ndarray, old: np.ndarray, coverage: np.ndarray, ldr: bool
     1 when nothing is left to fit."""
     from relight.inverse.metrics import erode
 
-    where = erode(coverage, 3)
-    if ldr:
-        where &= (frame < SATURATED).all(-1)
-    f, r = frame[where].astype(np.float64), old[where].astype(np.float64)
-    den = float((r * r).sum())
-    return float((f * r).sum() / den) if den > 0 else 1.0
+    from relight.footage import _kernels
+
+    num, den = _kernels.exposure_sums(_f32(frame), _f32(old), erode(coverage, 3), SATURATED if ldr else np.inf)
+    return float(num / den) if den > 0 else 1.0
+
+
+def _f32(image: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(image, np.float32)
 
 
 def background_env(env: np.ndarray, camera) -> np.ndarray:
@@ -100,23 +102,17 @@ def combine(frame: np.ndarray, old: np.ndarray, new: np.ndarray, coverage: np.nd
     """The relit frame from the frame [H, W, 3] (linear), the renders `old` / `new` [H, W, 3]
     and the coverage [H, W] bool (module notes). `env_view`: the new map through the camera,
     for `background="env"`."""
+    from relight.footage import _kernels
+
     h, w = coverage.shape
     edge = options.edge if options.edge is not None else max(1.0, min(h, w) / 270.0)
-    m = soft_mask(coverage, edge)
+    coverage = np.ascontiguousarray(coverage, bool)
+    frame, old, new = _f32(frame), _f32(old), _f32(new)
+    m = _f32(soft_mask(coverage, edge))
     k = exposure(frame, old, coverage, ldr)
-    if options.mode == "ratio":
-        if coverage.any():
-            eps = options.floor * old[coverage].astype(np.float64).mean(0)
-        else:
-            eps = np.zeros(3)
-        eps = np.maximum(eps, 1e-12).astype(np.float32)
-        relit = frame * np.clip((new + eps) / (old + eps), 0.0, options.max_ratio)
-    else:
-        relit = k * new
-    mm = m[..., None]
-    if options.background == "env" and env_view is not None:
-        c = coverage[..., None].astype(np.float32)
-        out = mm * relit + (c - mm) * frame + (1.0 - c) * (k * env_view)
-    else:
-        out = (1.0 - mm) * frame + mm * relit
-    return Relit(out.astype(np.float32), m.astype(np.float32), coverage, k)
+    eps = np.maximum(options.floor * _kernels.coverage_mean(old, coverage), 1e-12).astype(np.float32)
+    env = _f32(env_view) if options.background == "env" and env_view is not None else np.zeros((0, 0, 3), np.float32)
+    out = np.empty_like(frame)
+    # one pass over the image (float32, the arithmetic of the numpy form in the tests)
+    _kernels.blend(frame, old, new, m, coverage, eps, float(options.max_ratio), k, options.mode == "ratio", env, out)
+    return Relit(out, m, coverage, k)

@@ -135,31 +135,3 @@ def test_runs_with_visibility_take_the_per_pixel_path(glossy_run):
     assert not uses_fast(Context(run, [new], [], Options(renderer="per-pixel"), True))
     with pytest.raises(ValueError):
         fast.FrameRenderer(shadowed, [new])
-
-
-def test_shading_rate_shares_only_agreeing_normals(glossy_run, monkeypatch):
-    """With a specular shading rate of 2 a block's pixels share its first pixel's response
-    only where their normals agree: to within 0° nothing is shared (the rate-1 image exactly),
-    to within 5° the image stays near the rate-1 one."""
-    run, new, views = glossy_run
-    base = fast.FrameRenderer(run, [new])
-    shared = fast.FrameRenderer(run, [new], rate=2)
-    camera = views[1]
-    want = base.render(camera)[0][0]
-    monkeypatch.setattr(fast, "RATE_ANGLE", 0.0)
-    np.testing.assert_array_equal(shared.render(camera)[0][0], want)
-    monkeypatch.setattr(fast, "RATE_ANGLE", 5.0)
-    v = shared.view(camera)
-    on = torch.nonzero(v.front).flatten()
-    shaded, back = shared._representatives(v, on)
-    assert len(shaded) < 0.5 * len(on)
-
-    def block(index):
-        pixel = torch.from_numpy(v.pixel)[index]
-        return pixel // camera.width // 2, pixel % camera.width // 2
-
-    assert all(torch.equal(a, b) for a, b in zip(block(on), block(shaded[back])))  # a pixel's own block
-    got = shared.render(camera)[0][0]
-    covered = want.max(-1) > 0
-    rel = np.abs(got - want)[covered].max(-1) / want[covered].mean()
-    assert 0 < rel.mean() < 0.03, rel.mean()
