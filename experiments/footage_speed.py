@@ -86,10 +86,12 @@ DECISIONS = [
     "interpolated normal, position and texel, the diffuse table, per basis α the slice's lobes and the prefiltered "
     "light, and the bright lobes by the renderer's rule, in float64 from float32 tables; it replaced ~100 eager "
     "torch operations over the covered pixels (memory-bound), which stay as `render_reference`, the tests' oracle "
-    "(the compiled frame against it in float64 above). What is left of a frame is mostly memory: a table lookup "
-    "(8 corners × 6 channels of tables of up to 29 MB, then one exp per channel) is ~100 ns, six per pixel; "
-    "atan2/acos by a polynomial (4e-8 rad) took the trigonometry from 40 to 16 ns a lookup. `prange` was not "
-    "used: the footage runs one worker process per core.",
+    "(the compiled frame against it in float64 above). What is left of a frame is the specular tables' lookups, "
+    "six per pixel at ~100–160 ns each (in a micro-benchmark: coordinates 40 ns, the 8 corners × 6 channels and "
+    "their interpolation 65 ns, one exp per channel 50 ns; scattered and coherent directions cost the same, so it "
+    "is arithmetic, not cache misses, and visiting the pixels in 8–32 px tiles changed nothing); atan2/acos by a "
+    "polynomial (4e-8 rad) took the coordinates from 40 to 23 ns. `prange` was not used: the footage runs one "
+    "worker process per core.",
     "- The relight step after the render (`shade.combine`: ratio, soft mask, exposure; and the sRGB encode) is one "
     "float32 pass each (`_kernels.blend`, the same arithmetic as the numpy form, tested against it) and an exact "
     "8-bit encode by thresholds (`frames.encode_thresholds`: the first float32 of each code under the formula, "
@@ -116,6 +118,56 @@ DECISIONS = [
     "light-video rate above).",
     "",
 ]
+
+
+# The split of a frame before the compiled loops (commit f14e0db: eager torch shading, numpy
+# post-processing), the same scene and first frame, timers around each call, measured once at
+# load average 0.9–1.7 on this machine: (wall s, CPU s)
+BEFORE = {"G-buffer (Embree primary rays)": (0.059, 0.054),
+          "shading (the rest of the render: eager interpolation, tables, bright lobes)": (0.36, 0.36),
+          "ratio, soft mask, exposure (`shade.combine`)": (0.10, 0.10),
+          "sRGB encode": (0.044, 0.044), "decode (PNG read, sRGB decode)": (0.034, 0.034),
+          "relight step (`relight_frame`)": (0.53, 0.49)}
+
+
+def _left(r: dict) -> list[str]:
+    """The comparison with the split before, and what is left."""
+    split = r["split"]
+    step = r["relight_step_s"]
+    p = r["pipeline"]
+    one, two = p.get("1 process"), p.get("2 worker processes")
+    cpu_frame = sum(split[k]["cpu_s"] for k in split if not k.startswith("relight step"))
+    lines = [
+        "## Before the compiled loops",
+        "",
+        "The same split measured before this change (commit f14e0db, the first frame, load average 0.9–1.7):",
+        "",
+        "| part | wall (s) | CPU (s) |",
+        "|---|---|---|",
+        *[f"| {k} | {w:.3f} | {c:.3f} |" for k, (w, c) in BEFORE.items()],
+        "",
+        "## What is left",
+        "",
+        f"- The issue's target is ≥ 5 frames/s at 960 × 540 (aim 30). A frame now costs {cpu_frame:.2f} CPU s end to "
+        f"end ({step['cpu_s']:.2f} the relight step; before: 0.49 + 0.03 decode), i.e. {1 / cpu_frame:.1f} frames/s on "
+        f"an idle core and {2 / cpu_frame:.1f} with `--workers 2` on both cores, once the tables are built. Measured "
+        "here under the other jobs' load: "
+        + (f"{one['steady_frames_per_s']:.2f} frames/s with 1 process and {two['steady_frames_per_s']:.2f} with 2 after "
+           f"the first result ({one['relight_frames_per_s']:.2f} / {two['relight_frames_per_s']:.2f} over the whole "
+           f"stage of {r['pipeline_frames']} frames, the tables' build included)" if one and two else "-")
+        + ". 30 frames/s is not in reach of this design on these cores: the shading loop's table lookups "
+        "(six per pixel, ~100 ns each of interpolation and exp) are ~0.15 s a frame.",
+        "- Next: the G-buffer by a rasteriser (a z-buffer over the mesh's triangles in the loop, tested against "
+        "`gbuffer.cast`) instead of Embree's primary rays; the tables built once and shared by the worker processes "
+        "instead of once in each (a short clip's stage is dominated by it, and on a loaded machine the second "
+        "worker's start and build cost more than it brings); the frames passed to the workers as 8-bit instead of "
+        "decoded float32 (4× less to pickle). Decoding now runs a few frames ahead in a thread (measured above "
+        "without it: the split's decode row).",
+        "- Runs with per-texel visibility take the per-pixel path: the fast path needs per-lobe visibility in its "
+        "specular tables (a texel-space diffuse pass would carry it for the diffuse term).",
+        "",
+    ]
+    return lines
 
 
 def markdown(r: dict) -> list[str]:
@@ -221,7 +273,7 @@ def markdown(r: dict) -> list[str]:
         *[f"| {k} | {err(row)} |" for k, row in r['diffuse_alternatives'].items()],
         "",
     ]
-    return lines + DECISIONS + r.get("left", [])
+    return lines + DECISIONS + _left(r)
 
 
 def _timed(f, *args):

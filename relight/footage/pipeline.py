@@ -10,7 +10,7 @@ Stages (each frame's result is kept in a work folder beside the output, `.<OUT n
    local cluster, anything else is an address to join); the run and the lights go into Ray's
    object store once. Workers return results and this process writes each atomically, so
    the work folder never holds half a frame; a frame that has no pose is passed through
-   unchanged (and reported).
+   unchanged (and reported). Frames are decoded a few ahead in a thread.
 3. Output: the per-frame results in order → H.264 MP4 (the input's frame rate, its audio
    copied) or PNG (LDR input) / EXR (EXR input) frames, under a temporary name, then renamed.
    The work folder is removed afterwards (`keep_work` keeps it).
@@ -455,6 +455,50 @@ class _Ray:
 # --- the job ------------------------------------------------------------------------------------
 
 
+def _ahead(iterator, depth: int = 2):
+    """The items of `iterator`, produced `depth` ahead in a thread (the frames' decoding beside
+    the relighting, which releases the GIL in its compiled loops); its exceptions are raised
+    here, and closing this generator stops the thread."""
+    import queue
+    import threading
+
+    items: queue.Queue = queue.Queue(depth)
+    stop = threading.Event()
+    end = object()
+
+    def offer(entry) -> bool:
+        while not stop.is_set():
+            try:
+                items.put(entry, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce():
+        try:
+            for item in iterator:
+                if not offer((item, None)):
+                    return
+            offer((end, None))
+        except BaseException as error:  # handed to the consumer, raised there
+            offer((end, error))
+
+    thread = threading.Thread(target=produce, name="footage-decode", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item, error = items.get()
+            if error is not None:
+                raise error
+            if item is end:
+                return
+            yield item
+    finally:
+        stop.set()
+        thread.join()
+
+
 def _store(path: Path, result: dict) -> None:
     from relight.files import atomic_savez
 
@@ -527,7 +571,7 @@ def footage(job: Job) -> dict:
     relit_now = 0
 
     def items():
-        for k, image in source.frames():
+        for k, image in _ahead(source.frames()):
             if k in done:
                 continue
             if cameras[k] is None:

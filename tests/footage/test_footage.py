@@ -244,3 +244,19 @@ def test_light_video_that_is_not_a_sequence_is_a_clear_error(tiny_footage, tmp_p
     assert _cli(f.run, "--input", f.exr_frames, "--cameras", f.cameras, "--light-video", f.new_light,
                 "--out", tmp_path / "o") == 2
     assert "not a light video" in capsys.readouterr().err
+
+
+def test_frames_decoded_ahead_keep_order_and_errors():
+    from relight.footage.pipeline import _ahead
+
+    assert list(_ahead(iter(range(50)), 2)) == list(range(50))
+
+    def failing():
+        yield 1
+        raise ValueError("unreadable frame")
+
+    with pytest.raises(ValueError, match="unreadable"):
+        list(_ahead(failing()))
+    early = _ahead(iter(range(1000)), 2)
+    assert next(early) == 0
+    early.close()  # stops the thread (a join that would hang otherwise)
