@@ -320,8 +320,10 @@ def run(args: argparse.Namespace) -> dict:
               f"| relight of {args.speed_frames} frames (known poses) | time (s) | frames/s |", "|---|---|---|"]
     for label, s in speed.items():
         lines.append(f"| {label} | {_f(s['relight_s'], '.1f')} | {_f(s['frames_per_s'], '.3f')} |")
-    lines += ["", "The Ray rows include starting the local cluster and its workers' imports (seconds), and each "
-              "worker building the fast path's tables once, which a few frames cannot amortise.", ""]
+    parallel = "The Ray rows include starting the local cluster and its workers'" if any(
+        k.startswith("Ray") for k in speed) else "Ray was not installed: its rows were not measured. The 2-process row includes its workers'"
+    lines += ["", f"{parallel} start and imports (seconds), and each worker building the fast path's tables once, "
+              "which a few frames cannot amortise.", ""]
     written = write_results(args.out, "footage", result, "\n".join(lines) + "\n")
     tmp.cleanup()
     result["files"] = written
