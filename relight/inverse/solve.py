@@ -372,12 +372,48 @@ def spd_solve(A: Float[Tensor, "T K K"], b: Float[Tensor, "T K"]) -> Float[Tenso
     return torch.stack(x, -1)
 
 
+def _qp_kernels():
+    """The compiled per-texel loops (`_qp_kernels`), imported on first use (numba is heavy);
+    None without numba."""
+    global _QP_KERNELS
+    if _QP_KERNELS is False:
+        try:
+            from relight.inverse import _qp_kernels as kernels
+        except ImportError:  # numba missing or broken: the batched torch form serves
+            kernels = None
+        _QP_KERNELS = kernels
+    return _QP_KERNELS
+
+
+_QP_KERNELS = False
+
+
 def box_qp(
     gram: Float[Tensor, "T K K"], rhs: Float[Tensor, "T K"], upper: Float[Tensor, "K"],
 ) -> Float[Tensor, "T K"]:
     """argmin_{x ≥ 0} ½ xᵀGx − bᵀx for each texel exactly (G positive definite), then clipped
-    to `upper`: every one of the 2^K free sets is solved in one batched solve and the KKT point
-    kept (x_F ≥ 0, gradient ≥ 0 on the fixed variables), K ≤ 8. float64 inside."""
+    to `upper`, K ≤ 8; float64 inside, returned in `rhs`'s dtype. `box_qp_reference`'s
+    enumeration, compiled texel by texel (`_qp_kernels`) for CPU tensors when numba imports
+    (the same result to float64 rounding, ≈ 12× faster at K = 6), else that batched form.
+    Texels with a non-finite G or b get 0."""
+    T, K = rhs.shape
+    if K > 8:
+        raise ValueError(f"box_qp enumerates free sets: K ≤ 8, got {K}")
+    kernels = _qp_kernels() if gram.device.type == "cpu" and not (gram.requires_grad or rhs.requires_grad) else None
+    if kernels is None:
+        return box_qp_reference(gram, rhs, upper)
+    x = kernels.box_qp(gram.detach().double().numpy(), rhs.detach().double().numpy(),
+                       upper.detach().double().cpu().numpy())
+    return torch.from_numpy(x).to(rhs.dtype)
+
+
+def box_qp_reference(
+    gram: Float[Tensor, "T K K"], rhs: Float[Tensor, "T K"], upper: Float[Tensor, "K"],
+) -> Float[Tensor, "T K"]:
+    """`box_qp` as batched tensor operations (the test oracle of its compiled form, and its
+    fallback): every one of the 2^K free sets is solved in one batched solve (`spd_solve`) and
+    the KKT point kept (x_F ≥ 0, gradient ≥ 0 on the fixed variables; the lowest value if
+    rounding admits several), K ≤ 8. float64 inside."""
     T, K = rhs.shape
     if K > 8:
         raise ValueError(f"box_qp enumerates free sets: K ≤ 8, got {K}")
