@@ -66,8 +66,9 @@ def train_estimate(texels: int, lobes: int, views: int, pixels_per_view: int, al
     (`relight.inverse.solve`, which builds the `light_rows` sampled rows in chunks of
     `row_chunk` rows and the reduced step's Schur complement per chunk of `schur_chunk`
     texels; pass its ROW_CHUNK and SCHUR_CHUNK): the [3J, 3J] float64 Grams (four alive), one
-    chunk's float64 design rows (diffuse, one per α, and two working copies) and one texel
-    chunk's coupling C and H⁻¹C [chunk, 3 + α, 3J] float64. `appends`: lobes are appended to the
+    chunk's float64 design rows (diffuse, one per α, and two working copies) and the Schur
+    complement's per-row products of one texel chunk's rows (R per channel, Q [rows, 3J] and its
+    parts) float64. `appends`: lobes are appended to the
     transfer during training (the peak lobes, `PackedTransfer.append`), which copies one of
     its 1 + α matrices at a time.
 
@@ -91,7 +92,7 @@ def train_estimate(texels: int, lobes: int, views: int, pixels_per_view: int, al
              "data.image_scale or light.levels"),
         Part("observations", observed * 3 * FLOAT32 * 4, "views × pixels × 48 B", "data.image_scale or data.max_views"),
         Part("light rows", _light_step_bytes(texels, lobes, observed, alphas, light_rows, row_chunk, schur_chunk),
-             "4 × (3 lobes)² × 8 B + chunk rows × lobes × (3 + α) × 8 B + 2 × chunk texels × (3 + α) × 3 lobes × 8 B",
+             "4 × (3 lobes)² × 8 B + chunk rows × lobes × (3 + α) × 8 B + texel chunk rows × lobes × 8 × 8 B",
              "light.levels"),
     ])
 
@@ -102,8 +103,8 @@ def _light_step_bytes(texels: int, lobes: int, observed: int, alphas: int, light
     per_texel = max(1, math.ceil(observed / max(texels, 1)))  # a texel chunk's rows: its pixels
     rows = min(light_rows, observed, max(row_chunk, schur_chunk * per_texel))
     design = rows * lobes * (1 + alphas + 2) * 8
-    coupling = 2 * min(schur_chunk, texels or schur_chunk) * (3 + alphas) * 3 * lobes * 8
-    return grams + design + coupling
+    schur = min(light_rows, observed, schur_chunk * per_texel) * lobes * (3 + 3 + 2) * 8
+    return grams + design + schur
 
 
 def relight_estimate(texels: int, lobes: int, pixels: int, alphas: int) -> Estimate:

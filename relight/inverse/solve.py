@@ -45,7 +45,7 @@ import torch
 from jaxtyping import Float, Int
 from torch import Tensor
 
-from relight.inverse.transfer import PackedTransfer
+from relight.inverse.transfer import PackedTransfer, _csr
 from relight.lighting.fit import LUMINANCE
 
 PixelWeight = Float[Tensor, "P"] | Float[Tensor, "P 3"]  # ω per pixel, or per pixel and channel
@@ -274,39 +274,63 @@ def light_reduced_step(
     g_x = g_x * free
     H_inv = torch.stack([spd_solve(H, eye_k[k].expand(T, K)) for k in range(K)], -1)  # [T, K, K]
     H_inv = torch.nan_to_num(H_inv, nan=0.0, posinf=0.0, neginf=0.0)
-    # per chunk of texels (their rows): the light's data Gram G and gradient g_mu, and the Schur
-    # complement S = G − Σ_t C_tᵀ H_t⁻¹ C_t with the coupling C_t [K, 3n] (pixel rows times their
-    # x-Jacobian: albedo c and every weight in channel c)
-    G = torch.zeros(3 * n, 3 * n, dtype=torch.float64)
-    g_mu = torch.zeros(3 * n, dtype=torch.float64)
-    eliminated = torch.zeros(3 * n, 3 * n, dtype=torch.float64)
-    b_eliminated = torch.zeros(3 * n, dtype=torch.float64)
-    jacobian = [[(c, dm[:, c])] + [(3 + m, sm[m][:, c]) for m in range(M)] for c in range(3)]
-    for chunk, t0 in enumerate(range(0, T, SCHUR_CHUNK)):
-        t1 = min(T, t0 + SCHUR_CHUNK)
+    # per chunk of texels (their rows): the Schur complement S = G − Σ_t C_tᵀ H_t⁻¹ C_t of the
+    # light's data Gram G, and the reduced gradient b = g_μ − Σ_t C_tᵀ H_t⁻¹ g_{x,t}, with the
+    # coupling C_t [K, 3n] = Σ_{p ∈ t, c} u_pc ⊗ (R_pc in channel c's block): pixel p's design
+    # row R_pc (`_light_rows`) times u_pc [K], its weight times its x-Jacobian in channel c
+    # (albedo c and every weight; held variables 0). So C_tᵀ H_t⁻¹ C_t pairs the pixels of a
+    # texel: with W_pc,qc' = u_pcᵀ H_t⁻¹ u_qc' (p, q of the same texel), the channel blocks are
+    # S_cc' = R_cᵀ (δ_cc' Ω_c R_c − W_cc' R_c'), W_cc' [rows, rows] block-diagonal over the
+    # texels (a CSR matrix): one [n, N] × [N, n] product per block pair (six: S is symmetric).
+    # Forming C_t and CᵀH⁻¹C ([3n, K·T] × [K·T, 3n]) instead costs 8× the operations at K = 6
+    # and about one pixel a texel, and two [T, K, 3n] temporaries.
+    S = torch.zeros(3 * n, 3 * n, dtype=torch.float64)
+    b = torch.zeros(3 * n, dtype=torch.float64)
+    g_diag = torch.zeros(3 * n, dtype=torch.float64)  # G's diagonal (the LM term's scale)
+    for chunk in range(len(bounds) - 1):
         r0, r1 = bounds[chunk], bounds[chunk + 1]
-        tc = t[r0:r1] - t0
-        C = torch.zeros(t1 - t0, K, 3 * n, dtype=torch.float64)
+        if r1 == r0:
+            continue
+        tl = t[r0:r1]
+        rows_c = r1 - r0
+        # the pairs (p, q) of rows of one texel (rows are sorted by texel), row-major: W's CSR layout
+        count = torch.bincount(tl - tl[0])[tl - tl[0]]  # [Nc] the pixels of each row's texel
+        crow = torch.cat([count.new_zeros(1), count.cumsum(0)])
+        p_of = torch.repeat_interleave(torch.arange(rows_c), count)
+        q_of = torch.searchsorted(tl, tl)[p_of] + torch.arange(len(p_of)) - crow[:-1][p_of]
         d, spec = design(r0, r1)
-        for c in range(3):
-            R = _light_rows(d, spec, a[t[r0:r1]], w[t[r0:r1]], c)  # [Nc, n]
-            Rw = R * channel_weight(om[r0:r1], c)[:, None]
-            G[c * n : (c + 1) * n, c * n : (c + 1) * n] += R.T @ Rw
-            g_mu[c * n : (c + 1) * n] += Rw.T @ r[r0:r1, c]
-            for k, jx in jacobian[c]:
-                C[:, k, c * n : (c + 1) * n].index_add_(0, tc, Rw * jx[r0:r1][:, None])
-            del R, Rw
+        R = [_light_rows(d, spec, a[tl], w[tl], c) for c in range(3)]  # [Nc, n] each
         del d, spec
-        C.mul_(free[t0:t1, :, None])
-        Y = H_inv[t0:t1] @ C  # [Tc, K, 3n]
-        eliminated += C.reshape(-1, 3 * n).T @ Y.reshape(-1, 3 * n)
-        b_eliminated += (Y.transpose(1, 2) @ g_x[t0:t1, :, None])[..., 0].sum(0)
-        del C, Y
-    S, b = G - eliminated, g_mu - b_eliminated
+        u = torch.zeros(rows_c, 3, K, dtype=torch.float64)
+        for c in range(3):
+            u[:, c, c] = dm[r0:r1, c]
+            for m in range(M):
+                u[:, c, 3 + m] = sm[m][r0:r1, c]
+            om_c = channel_weight(om[r0:r1], c)
+            u[:, c] *= om_c[:, None] * free[tl]
+            Rw = R[c] * om_c[:, None]
+            b[c * n : (c + 1) * n] += Rw.T @ r[r0:r1, c]
+            g_diag[c * n : (c + 1) * n] += (R[c] * Rw).sum(0)
+            del Rw
+        v = u @ H_inv[tl].transpose(1, 2)  # [Nc, 3, K]: v_pc = H_t⁻¹ u_pc
+        W = u[p_of] @ v[q_of].transpose(1, 2)  # [pairs, 3 (c), 3 (c')]
+        beta = (v @ g_x[tl][:, :, None])[..., 0]  # [Nc, 3]: u_pcᵀ H_t⁻¹ g_{x,t}
+        for c in range(3):
+            b[c * n : (c + 1) * n] -= R[c].T @ beta[:, c]
+            Q = torch.cat([_csr(crow, q_of, W[:, c, c2].contiguous(), (rows_c, rows_c)) @ R[c2]
+                           for c2 in range(c, 3)], 1)  # blocks c' ≥ c
+            Q.neg_()
+            Q[:, :n] += R[c] * channel_weight(om[r0:r1], c)[:, None]
+            S[c * n : (c + 1) * n, c * n :] += R[c].T @ Q
+            del Q
+        del R, u, v, W
+    for c in range(3):  # the blocks below the diagonal
+        for c2 in range(c):
+            S[c * n : (c + 1) * n, c2 * n : (c2 + 1) * n] = S[c2 * n : (c2 + 1) * n, c * n : (c + 1) * n].T
     S = 0.5 * (S + S.T)
     # priors (as light_step) and the LM term, in μ_new = μ + Δμ
     rr, q = ridge * level, chroma * level
-    lm = damping * max(float(G.diagonal().mean()), 1e-30)
+    lm = damping * max(float(g_diag.mean()), 1e-30)
     gram = S + _light_priors(n, rr + lm, q)
     flat_mu = mu_c.T.reshape(-1)
     rhs = S @ flat_mu + b + rr * mu0[cols].double().T.reshape(-1) + lm * flat_mu
