@@ -503,8 +503,10 @@ def material_step(
     groups: list[Int[Tensor, "T"]],
     rho: Float[Tensor, "K"],
     upper: Float[Tensor, "K"],
+    responses: tuple[Float[Tensor, "P 3"], Float[Tensor, "M P 3"]] | None = None,
 ) -> tuple[Float[Tensor, "T K"], Float[Tensor, "K"]]:
-    """The materials x = [albedo (3), weights (M)] per texel given the light (module notes).
+    """The materials x = [albedo (3), weights (M)] per texel given the light (module notes);
+    `responses`: `transfer.responses(mu)` when the caller has them (else one pass here).
 
     1. Specular weights coarse to fine: on each level of `groups` (the whole object first) one
        weight vector per group, from the group's summed normal equations with each texel's
@@ -515,8 +517,10 @@ def material_step(
        group's weights and ρ_a ḡ_a towards the finest group's mean albedo (from step 1's
        weights). Texels without data take their group's values.
     Returns x [T, K] and ḡ [K] (`data_scale`)."""
-    with torch.no_grad():
-        d, s = transfer.responses(mu)
+    if responses is None:
+        with torch.no_grad():
+            responses = transfer.responses(mu)
+    d, s = responses
     gram, rhs = texel_normal_equations(d, s, rgb, weight, texel, texels)
     gram, rhs = gram.double(), rhs.double()
     gbar = data_scale(gram)

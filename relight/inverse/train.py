@@ -522,12 +522,26 @@ class Trainer:
         self.ridge_level = 1.0
         self.metrics_path = run / "metrics.jsonl"
         self.light_fixed = bool(config.light.fixed)
+        self._responses: tuple = (None, -1, None)  # (μ, its version, (D μ, S_m μ)): `responses`
+
+    def responses(self, mu: Tensor) -> tuple[Tensor, Tensor]:
+        """`transfer.responses(mu)` without autograd, kept for the last μ asked for (a pass
+        over the transfer each: a round's materials step, its log and the reduced step's
+        trials ask for the same μ two or three times). The key is the tensor and its version
+        counter, so an in-place change of μ, or `extend`, asks the transfer again."""
+        held, version, value = self._responses
+        if held is not mu or version != mu._version:
+            with torch.no_grad():
+                value = self.transfer.responses(mu)
+            self._responses = (mu, mu._version, value)
+        return value
 
     def terms(self, s: State, psnr: bool = True) -> dict[str, float]:
         """Each term of the objective at `s` (and the training PSNR unless `psnr` is False)."""
         c = self.config
+        d, sp = self.responses(s.mu)
         with torch.no_grad():
-            pred = self.transfer.radiance(s.mu, s.albedo[self.obs.texel], s.weights[self.obs.texel])
+            pred = self.transfer.combine(d, sp, s.albedo[self.obs.texel], s.weights[self.obs.texel])
             t = solve.objective(pred, s.mu, s.albedo, s.weights, self.rgb, self.w, self.groups[-1],
                                 self.rho * s.gbar, self.mu0, c.light.ridge, c.light.chroma, self.ridge_level)
         out = {k: float(v) for k, v in t.items()}
@@ -563,16 +577,14 @@ class Trainer:
             else:
                 s.mu = s.mu * factor[None, :].to(s.mu.dtype)
 
-        with torch.no_grad():
-            d, sp = self.transfer.responses(s.mu)
+        d, sp = self.responses(s.mu)
         pred = s.albedo[self.obs.texel] * d + sum((s.weights[self.obs.texel, m : m + 1] * sp[m]
                                                    for m in range(sp.shape[0])), torch.zeros_like(d))
         s.gain, factor, s.outside = exposure.view_gains(pred, self.obs.rgb, self.weight, self.obs.view,
                                                         self.views, self.exposure)
         rescale(factor)
         if s.gbar is not None:
-            with torch.no_grad():
-                d, sp = self.transfer.responses(s.mu)
+            d, sp = self.responses(s.mu)
 
             def propose(damping: float) -> State:
                 trial = replace(s, gain=exposure.gains_reduced_step(
@@ -632,12 +644,13 @@ class Trainer:
             return
         extra = self.columns(xi_p.float(), lam_p.float())
         self.transfer.append(extra)  # in place: one matrix's copy at a time
+        self._responses = (None, -1, None)
         self.xi, self.lam = torch.cat([self.xi, xi_p.to(self.xi.dtype)]), torch.cat([self.lam, lam_p.to(self.lam.dtype)])
         self.mu0 = torch.cat([self.mu0, torch.zeros(len(lam_p), 3)])
 
     def materials(self, s: State) -> None:
         x, s.gbar = solve.material_step(self.transfer, s.mu, self.rgb, self.w, self.obs.texel,
-                                        self.texels, self.groups, self.rho, self.upper)
+                                        self.texels, self.groups, self.rho, self.upper, self.responses(s.mu))
         s.albedo, s.weights = x[:, :3].contiguous(), x[:, 3:].contiguous()
 
     def reduced_step(self, s: State, it: int, generator: torch.Generator) -> None:

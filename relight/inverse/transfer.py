@@ -263,9 +263,15 @@ class PackedTransfer:
         return d, s
 
     def radiance(self, mu: Tensor, albedo: Float[Tensor, "P 3"], weights: Float[Tensor, "P M"]) -> Float[Tensor, "P 3"]:
-        d, s = self.responses(mu)
+        return self.combine(*self.responses(mu), albedo, weights)
+
+    @staticmethod
+    def combine(d: Float[Tensor, "P 3"], s: Float[Tensor, "M P 3"], albedo: Float[Tensor, "P 3"],
+                weights: Float[Tensor, "P M"]) -> Float[Tensor, "P 3"]:
+        """The radiance a ⊙ D μ + Σ_m w_m S_m μ from the responses (`responses`), for a caller
+        that holds them."""
         out = albedo * d
-        for m in range(len(self.specular)):
+        for m in range(s.shape[0]):
             out = out + weights[:, m : m + 1] * s[m]
         return out
 
