@@ -45,7 +45,7 @@ import torch
 from jaxtyping import Float, Int
 from torch import Tensor
 
-from relight.inverse.transfer import PackedTransfer
+from relight.inverse.transfer import PackedTransfer, _csr
 from relight.lighting.fit import LUMINANCE
 
 PixelWeight = Float[Tensor, "P"] | Float[Tensor, "P 3"]  # ω per pixel, or per pixel and channel
@@ -274,39 +274,63 @@ def light_reduced_step(
     g_x = g_x * free
     H_inv = torch.stack([spd_solve(H, eye_k[k].expand(T, K)) for k in range(K)], -1)  # [T, K, K]
     H_inv = torch.nan_to_num(H_inv, nan=0.0, posinf=0.0, neginf=0.0)
-    # per chunk of texels (their rows): the light's data Gram G and gradient g_mu, and the Schur
-    # complement S = G − Σ_t C_tᵀ H_t⁻¹ C_t with the coupling C_t [K, 3n] (pixel rows times their
-    # x-Jacobian: albedo c and every weight in channel c)
-    G = torch.zeros(3 * n, 3 * n, dtype=torch.float64)
-    g_mu = torch.zeros(3 * n, dtype=torch.float64)
-    eliminated = torch.zeros(3 * n, 3 * n, dtype=torch.float64)
-    b_eliminated = torch.zeros(3 * n, dtype=torch.float64)
-    jacobian = [[(c, dm[:, c])] + [(3 + m, sm[m][:, c]) for m in range(M)] for c in range(3)]
-    for chunk, t0 in enumerate(range(0, T, SCHUR_CHUNK)):
-        t1 = min(T, t0 + SCHUR_CHUNK)
+    # per chunk of texels (their rows): the Schur complement S = G − Σ_t C_tᵀ H_t⁻¹ C_t of the
+    # light's data Gram G, and the reduced gradient b = g_μ − Σ_t C_tᵀ H_t⁻¹ g_{x,t}, with the
+    # coupling C_t [K, 3n] = Σ_{p ∈ t, c} u_pc ⊗ (R_pc in channel c's block): pixel p's design
+    # row R_pc (`_light_rows`) times u_pc [K], its weight times its x-Jacobian in channel c
+    # (albedo c and every weight; held variables 0). So C_tᵀ H_t⁻¹ C_t pairs the pixels of a
+    # texel: with W_pc,qc' = u_pcᵀ H_t⁻¹ u_qc' (p, q of the same texel), the channel blocks are
+    # S_cc' = R_cᵀ (δ_cc' Ω_c R_c − W_cc' R_c'), W_cc' [rows, rows] block-diagonal over the
+    # texels (a CSR matrix): one [n, N] × [N, n] product per block pair (six: S is symmetric).
+    # Forming C_t and CᵀH⁻¹C ([3n, K·T] × [K·T, 3n]) instead costs 8× the operations at K = 6
+    # and about one pixel a texel, and two [T, K, 3n] temporaries.
+    S = torch.zeros(3 * n, 3 * n, dtype=torch.float64)
+    b = torch.zeros(3 * n, dtype=torch.float64)
+    g_diag = torch.zeros(3 * n, dtype=torch.float64)  # G's diagonal (the LM term's scale)
+    for chunk in range(len(bounds) - 1):
         r0, r1 = bounds[chunk], bounds[chunk + 1]
-        tc = t[r0:r1] - t0
-        C = torch.zeros(t1 - t0, K, 3 * n, dtype=torch.float64)
+        if r1 == r0:
+            continue
+        tl = t[r0:r1]
+        rows_c = r1 - r0
+        # the pairs (p, q) of rows of one texel (rows are sorted by texel), row-major: W's CSR layout
+        count = torch.bincount(tl - tl[0])[tl - tl[0]]  # [Nc] the pixels of each row's texel
+        crow = torch.cat([count.new_zeros(1), count.cumsum(0)])
+        p_of = torch.repeat_interleave(torch.arange(rows_c), count)
+        q_of = torch.searchsorted(tl, tl)[p_of] + torch.arange(len(p_of)) - crow[:-1][p_of]
         d, spec = design(r0, r1)
-        for c in range(3):
-            R = _light_rows(d, spec, a[t[r0:r1]], w[t[r0:r1]], c)  # [Nc, n]
-            Rw = R * channel_weight(om[r0:r1], c)[:, None]
-            G[c * n : (c + 1) * n, c * n : (c + 1) * n] += R.T @ Rw
-            g_mu[c * n : (c + 1) * n] += Rw.T @ r[r0:r1, c]
-            for k, jx in jacobian[c]:
-                C[:, k, c * n : (c + 1) * n].index_add_(0, tc, Rw * jx[r0:r1][:, None])
-            del R, Rw
+        R = [_light_rows(d, spec, a[tl], w[tl], c) for c in range(3)]  # [Nc, n] each
         del d, spec
-        C.mul_(free[t0:t1, :, None])
-        Y = H_inv[t0:t1] @ C  # [Tc, K, 3n]
-        eliminated += C.reshape(-1, 3 * n).T @ Y.reshape(-1, 3 * n)
-        b_eliminated += (Y.transpose(1, 2) @ g_x[t0:t1, :, None])[..., 0].sum(0)
-        del C, Y
-    S, b = G - eliminated, g_mu - b_eliminated
+        u = torch.zeros(rows_c, 3, K, dtype=torch.float64)
+        for c in range(3):
+            u[:, c, c] = dm[r0:r1, c]
+            for m in range(M):
+                u[:, c, 3 + m] = sm[m][r0:r1, c]
+            om_c = channel_weight(om[r0:r1], c)
+            u[:, c] *= om_c[:, None] * free[tl]
+            Rw = R[c] * om_c[:, None]
+            b[c * n : (c + 1) * n] += Rw.T @ r[r0:r1, c]
+            g_diag[c * n : (c + 1) * n] += (R[c] * Rw).sum(0)
+            del Rw
+        v = u @ H_inv[tl].transpose(1, 2)  # [Nc, 3, K]: v_pc = H_t⁻¹ u_pc
+        W = u[p_of] @ v[q_of].transpose(1, 2)  # [pairs, 3 (c), 3 (c')]
+        beta = (v @ g_x[tl][:, :, None])[..., 0]  # [Nc, 3]: u_pcᵀ H_t⁻¹ g_{x,t}
+        for c in range(3):
+            b[c * n : (c + 1) * n] -= R[c].T @ beta[:, c]
+            Q = torch.cat([_csr(crow, q_of, W[:, c, c2].contiguous(), (rows_c, rows_c)) @ R[c2]
+                           for c2 in range(c, 3)], 1)  # blocks c' ≥ c
+            Q.neg_()
+            Q[:, :n] += R[c] * channel_weight(om[r0:r1], c)[:, None]
+            S[c * n : (c + 1) * n, c * n :] += R[c].T @ Q
+            del Q
+        del R, u, v, W
+    for c in range(3):  # the blocks below the diagonal
+        for c2 in range(c):
+            S[c * n : (c + 1) * n, c2 * n : (c2 + 1) * n] = S[c2 * n : (c2 + 1) * n, c * n : (c + 1) * n].T
     S = 0.5 * (S + S.T)
     # priors (as light_step) and the LM term, in μ_new = μ + Δμ
     rr, q = ridge * level, chroma * level
-    lm = damping * max(float(G.diagonal().mean()), 1e-30)
+    lm = damping * max(float(g_diag.mean()), 1e-30)
     gram = S + _light_priors(n, rr + lm, q)
     flat_mu = mu_c.T.reshape(-1)
     rhs = S @ flat_mu + b + rr * mu0[cols].double().T.reshape(-1) + lm * flat_mu
@@ -372,12 +396,48 @@ def spd_solve(A: Float[Tensor, "T K K"], b: Float[Tensor, "T K"]) -> Float[Tenso
     return torch.stack(x, -1)
 
 
+def _qp_kernels():
+    """The compiled per-texel loops (`_qp_kernels`), imported on first use (numba is heavy);
+    None without numba."""
+    global _QP_KERNELS
+    if _QP_KERNELS is False:
+        try:
+            from relight.inverse import _qp_kernels as kernels
+        except ImportError:  # numba missing or broken: the batched torch form serves
+            kernels = None
+        _QP_KERNELS = kernels
+    return _QP_KERNELS
+
+
+_QP_KERNELS = False
+
+
 def box_qp(
     gram: Float[Tensor, "T K K"], rhs: Float[Tensor, "T K"], upper: Float[Tensor, "K"],
 ) -> Float[Tensor, "T K"]:
     """argmin_{x ≥ 0} ½ xᵀGx − bᵀx for each texel exactly (G positive definite), then clipped
-    to `upper`: every one of the 2^K free sets is solved in one batched solve and the KKT point
-    kept (x_F ≥ 0, gradient ≥ 0 on the fixed variables), K ≤ 8. float64 inside."""
+    to `upper`, K ≤ 8; float64 inside, returned in `rhs`'s dtype. `box_qp_reference`'s
+    enumeration, compiled texel by texel (`_qp_kernels`) for CPU tensors when numba imports
+    (the same result to float64 rounding, ≈ 12× faster at K = 6), else that batched form.
+    Texels with a non-finite G or b get 0."""
+    T, K = rhs.shape
+    if K > 8:
+        raise ValueError(f"box_qp enumerates free sets: K ≤ 8, got {K}")
+    kernels = _qp_kernels() if gram.device.type == "cpu" and not (gram.requires_grad or rhs.requires_grad) else None
+    if kernels is None:
+        return box_qp_reference(gram, rhs, upper)
+    x = kernels.box_qp(gram.detach().double().numpy(), rhs.detach().double().numpy(),
+                       upper.detach().double().cpu().numpy())
+    return torch.from_numpy(x).to(rhs.dtype)
+
+
+def box_qp_reference(
+    gram: Float[Tensor, "T K K"], rhs: Float[Tensor, "T K"], upper: Float[Tensor, "K"],
+) -> Float[Tensor, "T K"]:
+    """`box_qp` as batched tensor operations (the test oracle of its compiled form, and its
+    fallback): every one of the 2^K free sets is solved in one batched solve (`spd_solve`) and
+    the KKT point kept (x_F ≥ 0, gradient ≥ 0 on the fixed variables; the lowest value if
+    rounding admits several), K ≤ 8. float64 inside."""
     T, K = rhs.shape
     if K > 8:
         raise ValueError(f"box_qp enumerates free sets: K ≤ 8, got {K}")
@@ -443,8 +503,10 @@ def material_step(
     groups: list[Int[Tensor, "T"]],
     rho: Float[Tensor, "K"],
     upper: Float[Tensor, "K"],
+    responses: tuple[Float[Tensor, "P 3"], Float[Tensor, "M P 3"]] | None = None,
 ) -> tuple[Float[Tensor, "T K"], Float[Tensor, "K"]]:
-    """The materials x = [albedo (3), weights (M)] per texel given the light (module notes).
+    """The materials x = [albedo (3), weights (M)] per texel given the light (module notes);
+    `responses`: `transfer.responses(mu)` when the caller has them (else one pass here).
 
     1. Specular weights coarse to fine: on each level of `groups` (the whole object first) one
        weight vector per group, from the group's summed normal equations with each texel's
@@ -455,8 +517,10 @@ def material_step(
        group's weights and ρ_a ḡ_a towards the finest group's mean albedo (from step 1's
        weights). Texels without data take their group's values.
     Returns x [T, K] and ḡ [K] (`data_scale`)."""
-    with torch.no_grad():
-        d, s = transfer.responses(mu)
+    if responses is None:
+        with torch.no_grad():
+            responses = transfer.responses(mu)
+    d, s = responses
     gram, rhs = texel_normal_equations(d, s, rgb, weight, texel, texels)
     gram, rhs = gram.double(), rhs.double()
     gbar = data_scale(gram)
