@@ -388,7 +388,7 @@ def _ggx_distribution(cos: Tensor, alpha: float) -> Tensor:
 
 @functools.lru_cache(maxsize=4)
 def _gauss_legendre(nodes: int) -> tuple[Tensor, Tensor]:
-    return tuple(torch.from_numpy(a) for a in np.polynomial.legendre.leggauss(nodes))
+    return tuple(torch.from_numpy(a) for a in quadrature.gauss_legendre(nodes))
 
 
 def _legendre_spectrum(profile, bands: int, nodes: int = 256) -> Tensor:

@@ -27,6 +27,37 @@ from torch import Tensor
 from relight.sphere.directions import frame, from_spherical
 
 
+def gauss_legendre(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes (ascending) and weights `[n]` of the n-point Gauss–Legendre rule on [−1, 1], float64.
+
+    numpy's `leggauss` to ~1e-15 (tests, n ≤ 400), without its companion-matrix eigenvalues
+    (O(n³): 0.1 s of `fit-light`'s 3 s at n = 256): Newton on P_n by its three-term recurrence
+    from Tricomi's estimates `cos(π(k − ¼)/(n + ½))`, which converges quadratically within a
+    few steps; weights `2 / ((1 − x²) P_n'(x)²)`, the rule made symmetric.
+    """
+    if n < 1:
+        raise ValueError(f"gauss_legendre needs n ≥ 1 nodes, got {n}")
+    x = np.cos(math.pi * (np.arange(1, n + 1) - 0.25) / (n + 0.5))
+
+    def legendre_and_derivative(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p_prev, p = np.ones_like(x), x.copy()
+        for degree in range(2, n + 1):
+            p_prev, p = p, ((2 * degree - 1) * x * p - (degree - 1) * p_prev) / degree
+        return (p, n * (x * p - p_prev) / (x * x - 1.0)) if n > 1 else (p, np.ones_like(x))
+
+    for _ in range(100):
+        p, dp = legendre_and_derivative(x)
+        step = p / dp
+        x = x - step
+        if np.abs(step).max() <= 1e-15:
+            break
+    x = 0.5 * (x - x[::-1])  # exactly symmetric about 0
+    _, dp = legendre_and_derivative(x)
+    w = 2.0 / ((1.0 - x * x) * dp * dp)
+    w = 0.5 * (w + w[::-1])
+    return x[::-1].copy(), w[::-1].copy()
+
+
 def fibonacci(n: int, dtype: torch.dtype = torch.float64) -> tuple[Tensor, Tensor]:
     """`n` spiral points of equal weight 4π/n (z = 1 − (2i+1)/n, golden-angle azimuth)."""
     i = torch.arange(n, dtype=torch.float64)
@@ -53,7 +84,7 @@ def product_rule(
     pole = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64) if pole is None else pole
     pole = pole.to(torch.float64)
     t_max = 1.0 if hemisphere else 2.0
-    x, w = np.polynomial.legendre.leggauss(n_theta)
+    x, w = gauss_legendre(n_theta)
     s = torch.from_numpy((x + 1.0) / 2.0)  # Gauss nodes on [0, 1]
     ws = torch.from_numpy(w / 2.0)
     if lam > 0.0:

@@ -55,7 +55,7 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
-from relight.sphere import sg
+from relight.sphere import quadrature, sg
 from relight.sphere.directions import frame, normalize
 from relight.sphere.numerics import as_dtype, normalized_dist2, scaled, series_or_direct, working_dtype
 
@@ -308,7 +308,7 @@ def _graded_panels(both_ends: bool) -> np.ndarray:
 @functools.lru_cache(maxsize=None)
 def _graded_rule(n: int, both_ends: bool) -> tuple[Tensor, Tensor]:
     """Nodes and weights (float64) for ∫₀⁴ g(q) dq on `_graded_panels`."""
-    x, w = np.polynomial.legendre.leggauss(n)
+    x, w = quadrature.gauss_legendre(n)
     edges = _graded_panels(both_ends)
     lo, width = edges[:-1, None], np.diff(edges)[:, None]
     q = (lo + width * (x + 1.0) / 2.0).reshape(-1)

@@ -416,3 +416,30 @@ def test_stored_sharpness_table_is_reproduced():
     for kind, n_lobes in [("poisson", 3), ("multiquadric", 2)]:
         fitted = srbf._fit_sharpness_table(kind, n_lobes)
         torch.testing.assert_close(fitted, srbf._sharpness_table(kind, n_lobes), rtol=0, atol=2e-3)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 7, 64, 255, 256, 400])
+def test_gauss_legendre_matches_numpy_and_integrates_its_degree(n):
+    """`quadrature.gauss_legendre` against numpy's `leggauss` (companion-matrix eigenvalues),
+    its end nodes (the smallest weights) against 40-digit Newton on mpmath's P_n, and exactness
+    on x^(2n−2) (∫ = 2/(2n−1)). numpy's end weights are the less accurate (1e-12 to 6e-10)."""
+    from relight.sphere import quadrature
+
+    x, w = quadrature.gauss_legendre(n)
+    x_ref, w_ref = np.polynomial.legendre.leggauss(n)
+    assert x.dtype == np.float64 and np.all(np.diff(x) > 0)
+    np.testing.assert_allclose(x, x_ref, rtol=0, atol=2e-15)
+    np.testing.assert_allclose(w, w_ref, rtol=0, atol=5e-14)  # numpy's end weights: 3e-14 off at n = 400
+    with mp.workdps(40):
+        for i in range(min(n, 3)):
+            t = mp.mpf(x_ref[i])
+            for _ in range(6):
+                p, p1 = mp.legendre(n, t), mp.legendre(n - 1, t)
+                t -= p / (n * (t * p - p1) / (t * t - 1) if n > 1 else 1)
+            dp = n * (t * mp.legendre(n, t) - mp.legendre(n - 1, t)) / (t * t - 1) if n > 1 else mp.mpf(1)
+            assert abs(x[i] - float(t)) <= 2e-16
+            assert abs(w[i] / float(2 / ((1 - t * t) * dp * dp)) - 1) < 1e-11
+    assert abs(w.sum() - 2.0) < 1e-13
+    assert abs((w * x ** (2 * n - 2)).sum() - 2.0 / (2 * n - 1)) < 1e-13
+    with pytest.raises(ValueError):
+        quadrature.gauss_legendre(0)
