@@ -153,21 +153,17 @@ def _silhouette_iou(vertices, faces, cameras, masks: dict[str, np.ndarray]) -> d
     return out
 
 
-def _synthetic(base: Path, frames: int, size: tuple[int, int], threads: int, extra: list[str], keep: Path | None,
-               renderer: dict | None = None) -> dict:
-    """The synthetic clip run (module notes): render, encode, reconstruct, score. `renderer`:
-    {"name": "mitsuba", "mesh": path, "map": path, "spp": int} (default) or {"name": "raycast"}."""
-    import dataclasses
-
+def render_clip(base: Path, frames: int, size: tuple[int, int], renderer: dict | None = None) -> dict:
+    """The synthetic run's clip (module notes), rendered into `base`/render/ and encoded as
+    `base`/clip.mp4. `renderer`: {"name": "mitsuba", "mesh": path, "map": path, "spp": int}
+    (default) or {"name": "raycast"}. Returns {"clip": path, "truth": {view name: bool [H, W]},
+    "cameras": the true cameras (views in order), "source": the view of each clip frame,
+    "object": the object's trimesh, "render": the render's info}."""
     import cv2
-    from scipy.spatial import cKDTree
 
-    from relight.cli import main as relight
     from relight.errors import UserError
-    from relight.geometry import camera_formats, synthetic, video
-    from relight.geometry.scene import Scene
-
     from relight.files import shared_data
+    from relight.geometry import synthetic, video
 
     renderer = renderer or {"name": "mitsuba"}
     width, height = size
@@ -207,6 +203,35 @@ def _synthetic(base: Path, frames: int, size: tuple[int, int], threads: int, ext
             source += [i, i]
     clip = base / "clip.mp4"
     video.write_video(clip, clip_frames, fps=10, crf=18)
+    return {"clip": clip, "truth": truth, "cameras": truth_cameras, "source": source, "object": obj, "render": render}
+
+
+def clip_truth(clip: dict, scene_cameras) -> tuple[list, dict[str, np.ndarray]]:
+    """The true cameras and masks of the frames a scene kept (named `<clip frame index>.jpg`,
+    as `relight reconstruct` names a video's frames), from `render_clip`'s result."""
+    import dataclasses
+
+    source, cameras = clip["source"], clip["cameras"]
+    kept = [Path(c.name).stem for c in scene_cameras]
+    truth_cameras = [dataclasses.replace(cameras[source[int(k)]], name=f"{k}.jpg") for k in kept]
+    truth = {cam.name: clip["truth"][f"{source[int(Path(cam.name).stem)]:05d}.png"] for cam in truth_cameras}
+    return truth_cameras, truth
+
+
+def _synthetic(base: Path, frames: int, size: tuple[int, int], threads: int, extra: list[str], keep: Path | None,
+               renderer: dict | None = None) -> dict:
+    """The synthetic clip run (module notes): render, encode, reconstruct, score. `renderer`:
+    as `render_clip` takes it."""
+    import cv2
+    from scipy.spatial import cKDTree
+
+    from relight.cli import main as relight
+    from relight.errors import UserError
+    from relight.geometry import camera_formats
+    from relight.geometry.scene import Scene
+
+    made = render_clip(base, frames, size, renderer)
+    clip, obj, render = made["clip"], made["object"], made["render"]
     scene_dir = (keep or base) / "scene-synthetic"
     load = os.getloadavg()
     start = time.perf_counter()
@@ -217,10 +242,7 @@ def _synthetic(base: Path, frames: int, size: tuple[int, int], threads: int, ext
         raise UserError(f"reconstruct (synthetic clip) failed with status {code}")
     summary = json.loads((scene_dir / "scene.json").read_text())
     scene = Scene.load(scene_dir)
-    # frames are named by their index in the clip: <index>.jpg
-    kept = [Path(c.name).stem for c in scene.cameras]
-    truth_cameras = [dataclasses.replace(truth_cameras[source[int(k)]], name=f"{k}.jpg") for k in kept]
-    truth = {cam.name: truth[f"{source[int(Path(cam.name).stem)]:05d}.png"] for cam in truth_cameras}
+    truth_cameras, truth = clip_truth(made, scene.cameras)
     radius = float(np.linalg.norm(obj.vertices - obj.bounds.mean(0), axis=1).max())
     errors = camera_formats.pose_errors(scene.cameras, truth_cameras, align="centers")
     s, R, t = errors["scale"], np.array(errors["R"]), np.array(errors["t"])
@@ -250,6 +272,24 @@ def _synthetic(base: Path, frames: int, size: tuple[int, int], threads: int, ext
     return {"wall_s": wall, "load_before": list(load), "load_after": list(os.getloadavg()), "render": render,
             "stage_times": summary["stage_times"], "metrics": metrics, "views": frames,
             "summary": {k: v for k, v in summary.items() if k not in ("stage_times", "options")}}
+
+
+def relative_paths(value, roots: dict[str, Path]):
+    """`value` (JSON-ready: dicts, lists, strings, numbers) with every string naming a path
+    inside one of `roots` {label: folder} written relative to it as `label/rest` — the
+    bench's temporary folders (and `--keep`'s) belong to that run, not to the results."""
+    if isinstance(value, dict):
+        return {k: relative_paths(v, roots) for k, v in value.items()}
+    if isinstance(value, list):
+        return [relative_paths(v, roots) for v in value]
+    if isinstance(value, str) and os.path.isabs(value):
+        for label, root in roots.items():
+            try:
+                rest = Path(value).relative_to(root)
+            except ValueError:
+                continue
+            return str(Path(label) / rest)
+    return value
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -313,6 +353,7 @@ def run(args: argparse.Namespace) -> dict:
     finally:
         shutil.rmtree(base, ignore_errors=True)
     result["load_end"] = list(os.getloadavg())
+    result = relative_paths(result, {"TMP": base, **({"KEEP": keep.resolve()} if keep else {})})
     markdown = _markdown(result, machine_line(info, result["load_end"], load_start, threads=1))
     result["files"] = write_results(args.out, args.name, result, markdown)
     result["table"] = markdown

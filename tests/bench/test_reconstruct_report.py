@@ -35,3 +35,37 @@ def test_report_names_the_renderer_and_judges_the_targets():
     assert "ray-cast brick-and-ball" in raycast and "Mitsuba" not in raycast
     # results written before the renderer was recorded read as the ray-cast clip
     assert "ray-cast brick-and-ball" in reconstruct._markdown(_run(0.95, None), "Machine: test")
+
+
+def test_results_name_no_temporary_folder(tmp_path, monkeypatch):
+    """The scene summaries name their capture (a folder inside the bench's temporary one, or
+    --keep's); the results record such paths relative to it, never as absolute paths."""
+    import argparse
+    import json
+
+    data = tmp_path / "dtu"
+    data.mkdir()
+    (data / "cameras_sphere.npz").write_bytes(b"")
+    keep = tmp_path / "keep"
+
+    def fake_synthetic(base, frames, size, threads, extra, keep_, renderer=None):
+        run = _run(0.95, {"renderer": "raycast", "object": "brick-and-ball", "render_s": 1.0})["runs"]["synthetic"]
+        run["summary"] |= {"capture": str(keep_ / "scene-synthetic"), "frames": [str(base / "clip.mp4"), 3]}
+        return run
+
+    monkeypatch.setattr(reconstruct, "_synthetic", fake_synthetic)
+    parser = argparse.ArgumentParser()
+    reconstruct.add_arguments(parser)
+    args = parser.parse_args(["--runs", "synthetic", "--data", str(data), "--keep", str(keep)])
+    args.out = tmp_path / "results"
+    reconstruct.run(args)
+    written = (tmp_path / "results" / "reconstruct.json").read_text()
+    summary = json.loads(written)["runs"]["synthetic"]["summary"]
+    assert summary["capture"] == "KEEP/scene-synthetic" and summary["frames"] == ["TMP/synthetic/clip.mp4", 3]
+    assert str(tmp_path) not in written and "/tmp" not in written
+
+
+def test_relative_paths_leave_other_values_alone(tmp_path):
+    value = {"a": [str(tmp_path / "x" / "y"), "/elsewhere/z", "rel/p", 3.5, None], "b": {"c": str(tmp_path)}}
+    assert reconstruct.relative_paths(value, {"TMP": tmp_path}) == {
+        "a": ["TMP/x/y", "/elsewhere/z", "rel/p", 3.5, None], "b": {"c": "TMP"}}
