@@ -18,7 +18,7 @@ true area) and the time. GrabCut is seeded per view (`MaskOptions.seed`), so a v
 same masks whatever ran before it.
 
     python experiments/mask_stage.py prepare --cache CACHE --synthetic noon_grass_1k
-    python experiments/mask_stage.py masks --cache CACHE --variant "" --variant "refine=false;tolerance=0.025"
+    python experiments/mask_stage.py masks --cache CACHE --variant "" --variant "refine=false"
 """
 
 from __future__ import annotations
@@ -103,7 +103,10 @@ def overrides(text: str) -> dict:
         if key not in fields:
             sys.exit(f"--variant: unknown MaskOptions key {key!r} (known: {', '.join(fields)})")
         default = getattr(MaskOptions(), key)
-        out[key] = (value.lower() in ("1", "true", "yes")) if isinstance(default, bool) else type(default)(value)
+        if isinstance(default, bool) or default is None:  # a flag (None: decided by the scene)
+            out[key] = None if value.lower() == "none" else value.lower() in ("1", "true", "yes")
+        else:
+            out[key] = type(default)(value)
     return out
 
 

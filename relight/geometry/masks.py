@@ -16,11 +16,15 @@ and the structure-from-motion points around that focus are the object's. The ste
    convex hull down to the plane, grown by 10 % of the radius) are certain background too:
    floor, the object's cast shadow on it included, whatever GrabCut's colours say.
 3. `grabcut` (OpenCV's GrabCut: colour models + graph cut, no learned weights) per view at a
-   working resolution.
+   working resolution, its random state seeded per call (`MaskOptions.seed`).
 4. Agreement across views: a visual hull of the per-view masks in which a point may lie
    outside 10 % of them (bad views), ray cast back into every view; a pixel outside that
-   silhouette is background (the other views call that part of space empty): the mask is the
-   view's GrabCut mask inside it (`MaskOptions.refine`: GrabCut again inside it instead).
+   silhouette is background (the other views call that part of space empty). With a supporting
+   plane, GrabCut then runs again with its colour models learnt inside that silhouette
+   (`MaskOptions.refine`; else the mask is round one's inside it): on a sunlit floor round one
+   takes in the object's cast shadow, which the views agree on only in part, and the second
+   round's background model learns the shadow's colours from the floor the silhouette leaves
+   out. Without a plane (DTU scan 37) the second round cuts into the object instead.
 See `relight bench reconstruct` for how well this does on real and synthetic captures.
 
 Masks are bool [H, W] at the camera's resolution, True = object (capture folders' convention).
@@ -79,9 +83,12 @@ class MaskOptions:
     longer image side; hull_resolution: voxels along the object for the cross-view hull;
     tolerance: fraction of the views whose mask a point of that hull may lie outside;
     min_views: fraction of the views that must see a point of the hull; refine: run GrabCut
-    again inside the agreed silhouette (else the mask is round one's inside it); floor: with a
+    again inside the agreed silhouette (else the mask is round one's inside it); None: when a
+    supporting plane was found (it helps on a floor with a cast shadow and hurts on DTU scan
+    37, which has none: experiments/results/reconstruct_shadow.md); floor: with a
     supporting plane, the pixels whose ray meets it before the object's (grown) hull are
-    background seeds (`floor_before_object`), floor_dilation: that growth, in object radii."""
+    background seeds (`floor_before_object`), floor_dilation: that growth, in object radii;
+    seed: OpenCV's random state before each GrabCut (the same inputs give the same masks)."""
 
     work_size: int = 640
     iterations: int = 5
@@ -89,10 +96,11 @@ class MaskOptions:
     hull_resolution: int = 128
     tolerance: float = 0.1
     min_views: float = 0.25
-    refine: bool = False
+    refine: bool | None = None
     threads: int = 2
     floor: bool = True
     floor_dilation: float = 0.1
+    seed: int = 0
 
 
 def orbit_focus(cameras: list[Camera]) -> tuple[np.ndarray, float]:
@@ -288,15 +296,18 @@ def floor_before_object(camera: Camera, object_points: np.ndarray, support: tupl
     return full.reshape(camera.height, camera.width)
 
 
-def grabcut(image: np.ndarray, labels: np.ndarray, iterations: int = 5) -> np.ndarray:
+def grabcut(image: np.ndarray, labels: np.ndarray, iterations: int = 5, seed: int = 0) -> np.ndarray:
     """OpenCV GrabCut from `labels` (cv2.GC_*, [H, W]) on `image` (uint8 BGR [H, W, 3]):
     bool [H, W] object mask. Labels without any background (or object) are returned as their
-    probable-object part: GrabCut needs both colour models."""
+    probable-object part: GrabCut needs both colour models. OpenCV's random state (its colour
+    models' k-means start) is set from `seed` first, so the same inputs give the same mask
+    whatever ran before."""
     import cv2
 
     fg = np.isin(labels, (cv2.GC_FGD, cv2.GC_PR_FGD))
     if fg.all() or not fg.any():
         return fg
+    cv2.setRNGSeed(seed)
     mask = labels.copy()
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     cv2.grabCut(image, mask, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
@@ -408,7 +419,7 @@ def make_masks(cameras: list[Camera], points: Float[np.ndarray, "N 3"],
             open_ = (labels == cv2.GC_PR_FGD) | (labels == cv2.GC_PR_BGD)  # the rest is certain already
             labels[floor_before_object(small, object_points, obj.support, options.floor_dilation * obj.radius,
                                        where=open_)] = cv2.GC_BGD
-        first.append(grabcut(images[small.name], labels, options.iterations))
+        first.append(grabcut(images[small.name], labels, options.iterations, seed=options.seed))
         if (i + 1) % 10 == 0 or i + 1 == len(work):
             say(f"grabcut round 1: {i + 1}/{len(work)} views")
 
@@ -423,15 +434,16 @@ def make_masks(cameras: list[Camera], points: Float[np.ndarray, "N 3"],
 
     caster = RayCaster(hull.vertices, hull.faces)
     masks, areas, agree, rounds = {}, [], [], {}
+    refine = obj.support is not None if options.refine is None else options.refine
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
     for i, (cam, small) in enumerate(zip(cameras, work, strict=True)):
         sil = silhouette(caster, small)
         second = first[i] & sil
-        if options.refine:  # GrabCut again, its colour models learnt inside the agreed silhouette
+        if refine:  # GrabCut again, its colour models learnt inside the agreed silhouette
             labels = np.full(sil.shape, cv2.GC_BGD, np.uint8)
             labels[cv2.dilate(sil.astype(np.uint8), kernel) > 0] = cv2.GC_PR_BGD
             labels[second] = cv2.GC_PR_FGD
-            second = grabcut(images[small.name], labels, max(1, options.iterations // 2)) & sil
+            second = grabcut(images[small.name], labels, max(1, options.iterations // 2), seed=options.seed) & sil
         agree.append(float((second & first[i]).sum() / max(1, (second | first[i]).sum())))
         if keep_rounds:
             rounds[cam.name] = (first[i], sil, second)

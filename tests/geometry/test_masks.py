@@ -60,7 +60,7 @@ def test_cross_view_agreement_removes_what_other_views_call_background(cluttered
     calls = {"n": 0}
     real = masks.grabcut
 
-    def faulty(image, labels, iterations=5):
+    def faulty(image, labels, iterations=5, seed=0):
         mask = real(image, labels, iterations)
         calls["n"] += 1
         if calls["n"] == 1:  # round one, view 0: a false object region in a corner
@@ -91,6 +91,26 @@ def test_seed_labels():
     # GrabCut needs both colour models: all probable object comes back unchanged
     everything = np.full((10, 10), cv2.GC_PR_FGD, np.uint8)
     assert masks.grabcut(np.zeros((10, 10, 3), np.uint8), everything).all()
+
+
+def test_grabcut_is_seeded():
+    """The same image and labels give the same mask whatever set OpenCV's random state before
+    (on this image its k-means start changes the mask: 200 vs 79 object pixels)."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    palette, cells = rng.integers(0, 256, (12, 3)), rng.integers(0, 12, (12, 16))
+    image = palette[np.kron(cells, np.ones((5, 5), int))].astype(np.uint8)
+    image = np.clip(image + rng.normal(0, 20, image.shape), 0, 255).astype(np.uint8)
+    labels = np.full((60, 80), cv2.GC_BGD, np.uint8)
+    labels[10:50, 15:65] = cv2.GC_PR_BGD
+    labels[15:45, 20:60] = cv2.GC_PR_FGD
+    labels[28:32, 38:42] = cv2.GC_FGD
+    first = masks.grabcut(image, labels, 3)
+    for seed in (1, 2, 3):
+        cv2.setRNGSeed(seed)  # other work left the random state elsewhere
+        np.testing.assert_array_equal(masks.grabcut(image, labels, 3), first)
+    assert not np.array_equal(masks.grabcut(image, labels, 3, seed=1), first)  # the seed is what fixes it
 
 
 def test_find_object_needs_an_orbit():
@@ -264,8 +284,8 @@ def test_the_cast_shadow_is_kept_out_of_the_masks(cluttered):
     observations = {name: (xy[~dark[i]], i[~dark[i]]) for name, (xy, i) in observations.items()}
     real, calls = masks.grabcut, {"n": 0}
 
-    def shadow_keeping(image, labels, iterations=5):  # round one, view by view, in camera order
-        mask = real(image, labels, iterations)
+    def shadow_keeping(image, labels, iterations=5, seed=0):  # round one, view by view, in camera order
+        mask = real(image, labels, iterations, seed)
         name = cameras[calls["n"] % len(cameras)].name
         calls["n"] += 1
         return mask | (shadow[name] & (labels != cv2.GC_BGD))  # GrabCut keeps certain labels
@@ -290,3 +310,54 @@ def test_the_cast_shadow_is_kept_out_of_the_masks(cluttered):
     scores = [iou(result.masks[cam.name], truth[cam.name]) for cam in cameras]
     assert min(scores) > 0.85 and np.mean(scores) > 0.9, scores
     assert np.mean(scores) > np.mean([iou(without.masks[c.name], truth[c.name]) for c in cameras])
+
+
+@pytest.fixture(scope="module")
+def shadowed(tmp_path_factory):
+    """The cluttered capture with the object's hard cast shadow rendered (light 40° up)."""
+    root = tmp_path_factory.mktemp("shadowed")
+    obj, background = scenes.object_on_floor()
+    cameras = scenes.ring(12, width=160, height=120, focal=220.0)
+    light = (0.6, 0.5, 0.3)
+    truth, points, observations, _ = scenes.write_cluttered_capture(root, obj, background, cameras, shadow=0.3,
+                                                                    light=light)
+    shadow = _cast_shadow(obj, background, cameras, np.array(light) / np.linalg.norm(light))
+    return root, cameras, truth, points, observations, shadow
+
+
+def test_refining_inside_the_agreed_silhouette_drops_the_cast_shadow(shadowed):
+    """Round two (`MaskOptions.refine`) learns its colour models inside the silhouette the views
+    agree on, which leaves out most of the floor GrabCut took in with the shadow: its masks keep
+    less of the shadow and match the truth better; its certain background (outside the agreed
+    silhouette, grown) holds none of the object's pixels."""
+    import cv2
+
+    root, cameras, truth, points, observations, shadow = shadowed
+    real, calls = masks.grabcut, []
+
+    def recording(image, labels, iterations=5, seed=0):
+        calls.append(labels.copy())
+        return real(image, labels, iterations, seed)
+
+    def run(refine):
+        calls.clear()
+        masks.grabcut = recording
+        try:
+            return masks.make_masks(cameras, points, observations, lambda n: masks.read_image(root / "images" / n),
+                                    masks.MaskOptions(threads=1, refine=refine))
+        finally:
+            masks.grabcut = real
+
+    def kept(result):
+        return sum((result.masks[c.name] & shadow[c.name]).sum() for c in cameras) / sum(shadow[c.name].sum() for c in cameras)
+
+    def scores(result):
+        return [iou(result.masks[c.name], truth[c.name]) for c in cameras]
+
+    without = run(False)
+    result = run(True)
+    assert len(calls) == 2 * len(cameras)
+    for cam, labels in zip(cameras, calls[len(cameras):], strict=True):  # round two, in camera order
+        assert not ((labels == cv2.GC_BGD) & truth[cam.name]).any(), cam.name
+    assert kept(result) <= kept(without)
+    assert np.mean(scores(result)) >= np.mean(scores(without)) and min(scores(result)) > 0.85
