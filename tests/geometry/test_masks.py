@@ -361,3 +361,29 @@ def test_refining_inside_the_agreed_silhouette_drops_the_cast_shadow(shadowed):
         assert not ((labels == cv2.GC_BGD) & truth[cam.name]).any(), cam.name
     assert kept(result) <= kept(without)
     assert np.mean(scores(result)) >= np.mean(scores(without)) and min(scores(result)) > 0.85
+
+
+def test_refining_follows_the_supporting_plane(cluttered, monkeypatch):
+    """`MaskOptions.refine` None (the default): GrabCut runs a second round only when a
+    supporting plane was found (DTU scan 37 has none, and a second round hurts there)."""
+    import dataclasses
+
+    root, cameras, _, points, observations, _ = cluttered
+    real_grabcut, real_find = masks.grabcut, masks.find_object
+    calls = []
+
+    def counting(image, labels, iterations=5, seed=0):
+        calls.append(1)
+        return real_grabcut(image, labels, iterations, seed)
+
+    monkeypatch.setattr(masks, "grabcut", counting)
+    for plane in (True, False):
+        calls.clear()
+        monkeypatch.setattr(masks, "find_object", lambda *a, **k: (lambda o: o if plane else dataclasses.replace(
+            o, support=None))(real_find(*a, **k)))
+        result = masks.make_masks(cameras, points, observations, lambda n: masks.read_image(root / "images" / n),
+                                  masks.MaskOptions(threads=1), keep_rounds=True)
+        assert len(calls) == (2 if plane else 1) * len(cameras)
+        if not plane:  # round one's mask inside the agreed silhouette
+            for first, silhouette, mask in result.rounds.values():
+                np.testing.assert_array_equal(mask, first & silhouette)
