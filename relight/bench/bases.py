@@ -652,9 +652,6 @@ def run(args: argparse.Namespace) -> dict:
         else:  # the map's own design rows are not cached at this size: warm only the Gram
             fit.fit(torch.ones(32, 64, 3), levels=levels, peaks="off")
         setup[f"srbf_L{levels}"] = time.perf_counter() - start
-    start = time.perf_counter()
-    fit.errors(reference, reference, n_directions=DIRECTIONS)
-    setup["error_kernels"] = time.perf_counter() - start
     log.info("setup: %s", {k: round(v, 2) for k, v in setup.items()})
 
     rows = []

@@ -68,18 +68,18 @@ def test_render_map_matches_render_with_sharp_and_wide_lobes():
     assert float((got - ref).abs().max()) < 1e-6 * float(ref.abs().max())
 
 
-def test_error_kernels_match_the_float64_prefilter():
+@pytest.mark.parametrize("block", [16, 5])
+def test_error_quadrature_matches_the_float64_prefilter(block):
     torch.manual_seed(3)
     image = torch.rand(32, 64, 3, dtype=F64) ** 4
     dirs, _ = fit.quadrature.fibonacci(32)
-    rows = fit._kernels(32, 64, 32, (0.1, 0.3))
+    got = fit._filtered(image.reshape(-1, 3).float(), 32, 64, 32, (0.1, 0.3), block=block)
     for alpha in (0.1, 0.3):
         ref = fit.ggx_prefilter(image, dirs, alpha)
-        got = rows[f"glossy_{alpha:g}"].double() @ image.reshape(-1, 3)
-        torch.testing.assert_close(got, ref, rtol=2e-5, atol=0)
+        torch.testing.assert_close(got[f"glossy_{alpha:g}"], ref, rtol=2e-5, atol=0)
     w = envmap.solid_angles(32, 64).reshape(-1)
-    ref = (dirs @ envmap.directions(32, 64).reshape(-1, 3).T).clamp_min(0) * w
-    torch.testing.assert_close(rows["irradiance"].double(), ref, rtol=0, atol=1e-6 * float(ref.max()))
+    ref = ((dirs @ envmap.directions(32, 64).reshape(-1, 3).T).clamp_min(0) * w) @ image.reshape(-1, 3)
+    torch.testing.assert_close(got["irradiance"], ref, rtol=0, atol=1e-6 * float(ref.max()))
 
 
 def test_lobe_rhs_matches_the_dense_design():
