@@ -66,3 +66,20 @@ def tiny_footage(tmp_path_factory) -> Footage:
         envmap.write(root / "exr" / f"{k:05d}.exr", shot)
     return Footage(root / "run", root / "frames", root / "exr", root / "cameras", root / "new_light.json",
                    [EXPOSURE * v[0][1] for v in views], [v[1] for v in views], clip)
+
+
+@pytest.fixture
+def blend_inputs():
+    """A factory of `shade.combine`'s inputs: `make(seed, h, w, rows, cols)` gives a random
+    float32 frame in [0, 1) and old / new renders in [0, 2) zero off the coverage, which is the
+    box `rows × cols` (slices)."""
+    def make(seed: int, h: int, w: int, rows: slice, cols: slice):
+        rng = np.random.default_rng(seed)
+        coverage = np.zeros((h, w), bool)
+        coverage[rows, cols] = True
+        frame = rng.uniform(0, 1, (h, w, 3)).astype(np.float32)
+        old = rng.uniform(0, 2, (h, w, 3)).astype(np.float32) * coverage[..., None]
+        new = rng.uniform(0, 2, (h, w, 3)).astype(np.float32) * coverage[..., None]
+        return rng, frame, old, new, coverage
+
+    return make

@@ -23,14 +23,8 @@ def _read_png(path):
     return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)[..., ::-1]
 
 
-def test_combine_against_float64():
-    rng = np.random.default_rng(0)
-    h, w = 40, 50
-    coverage = np.zeros((h, w), bool)
-    coverage[5:35, 8:45] = True
-    frame = rng.uniform(0, 1, (h, w, 3)).astype(np.float32)
-    old = rng.uniform(0, 2, (h, w, 3)).astype(np.float32) * coverage[..., None]
-    new = rng.uniform(0, 2, (h, w, 3)).astype(np.float32) * coverage[..., None]
+def test_combine_against_float64(blend_inputs):
+    _, frame, old, new, coverage = blend_inputs(0, 40, 50, slice(5, 35), slice(8, 45))
     old[10, 10] = 0.0  # the recovered light leaves this pixel black: the floor keeps the ratio finite
     new[10, 11] = 1e6  # a model error: the clamp bounds the gain
     o = shade.Options(edge=2.0)

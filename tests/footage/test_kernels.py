@@ -138,18 +138,13 @@ def test_srgb_encode_is_the_formula_exactly():
 
 
 @pytest.mark.parametrize("mode,background", [("ratio", "env"), ("replace", "keep"), ("replace", "env")])
-def test_blend_against_the_numpy_form(mode, background):
+def test_blend_against_the_numpy_form(mode, background, blend_inputs):
     """`shade.combine`'s loop against its arithmetic in numpy float32 (ratio/keep: in
     tests/footage/test_footage.py)."""
     from relight.footage import shade
 
-    rng = np.random.default_rng(6)
     h, w = 30, 40
-    coverage = np.zeros((h, w), bool)
-    coverage[4:26, 6:33] = True
-    frame = rng.uniform(0, 1, (h, w, 3)).astype(np.float32)
-    old = rng.uniform(0, 2, (h, w, 3)).astype(np.float32) * coverage[..., None]
-    new = rng.uniform(0, 2, (h, w, 3)).astype(np.float32) * coverage[..., None]
+    rng, frame, old, new, coverage = blend_inputs(6, h, w, slice(4, 26), slice(6, 33))
     env = rng.uniform(0, 3, (h, w, 3)).astype(np.float32)
     o = shade.Options(mode=mode, background=background, edge=2.0)
     r = shade.combine(frame, old, new, coverage, True, o, env)

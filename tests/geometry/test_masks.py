@@ -266,6 +266,22 @@ def test_floor_seen_before_the_object_is_background(cluttered):
     assert seen > 0.7 * hidden  # the rest lies behind the object, or beside it within the hull's growth
 
 
+def _masks_with(grabcut, root, cameras, points, observations, **options):
+    """`make_masks` of the capture at `root` with `masks.grabcut` replaced by `grabcut`."""
+    real = masks.grabcut
+    masks.grabcut = grabcut
+    try:
+        return masks.make_masks(cameras, points, observations, lambda n: masks.read_image(root / "images" / n),
+                                masks.MaskOptions(threads=1, **options))
+    finally:
+        masks.grabcut = real
+
+
+def _share(result, region, cameras) -> float:
+    """The fraction of `region`'s pixels (over the views) the masks take in."""
+    return sum((result.masks[c.name] & region[c.name]).sum() for c in cameras) / sum(region[c.name].sum() for c in cameras)
+
+
 def test_the_cast_shadow_is_kept_out_of_the_masks(cluttered):
     """GrabCut keeps a hard cast shadow as object when its colours fit (it does on rendered
     captures); every view agrees, so the cross-view hull keeps it too. The floor seen before the
@@ -292,15 +308,10 @@ def test_the_cast_shadow_is_kept_out_of_the_masks(cluttered):
 
     def run(floor):
         calls["n"] = 0
-        masks.grabcut = shadow_keeping
-        try:
-            return masks.make_masks(cameras, points, observations, lambda n: masks.read_image(root / "images" / n),
-                                    masks.MaskOptions(threads=1, floor=floor))
-        finally:
-            masks.grabcut = real
+        return _masks_with(shadow_keeping, root, cameras, points, observations, floor=floor)
 
     def shadow_kept(result):
-        return sum((result.masks[c.name] & shadow[c.name]).sum() for c in cameras) / sum(shadow[c.name].sum() for c in cameras)
+        return _share(result, shadow, cameras)
 
     without = run(False)
     assert shadow_kept(without) > 0.25  # the failure this guards against
@@ -341,15 +352,10 @@ def test_refining_inside_the_agreed_silhouette_drops_the_cast_shadow(shadowed):
 
     def run(refine):
         calls.clear()
-        masks.grabcut = recording
-        try:
-            return masks.make_masks(cameras, points, observations, lambda n: masks.read_image(root / "images" / n),
-                                    masks.MaskOptions(threads=1, refine=refine))
-        finally:
-            masks.grabcut = real
+        return _masks_with(recording, root, cameras, points, observations, refine=refine)
 
     def kept(result):
-        return sum((result.masks[c.name] & shadow[c.name]).sum() for c in cameras) / sum(shadow[c.name].sum() for c in cameras)
+        return _share(result, shadow, cameras)
 
     def scores(result):
         return [iou(result.masks[c.name], truth[c.name]) for c in cameras]
