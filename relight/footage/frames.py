@@ -10,6 +10,7 @@ folder, `00000`, `00001`, … in a video (the names `--cameras` models use).
 from __future__ import annotations
 
 import fractions
+import functools
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +27,6 @@ DEFAULT_FPS = fractions.Fraction(30)
 
 # the decoding curve at the 256 codes (float64, rounded to float32 as the formula's result is)
 _DECODE8 = srgb_to_linear(np.arange(256) / 255.0).astype(np.float32)
-_THRESHOLDS: list = []
 
 
 def srgb_decode(pixels: np.ndarray) -> np.ndarray:
@@ -45,19 +45,23 @@ def srgb_code(linear: np.ndarray) -> np.ndarray:
 def encode_thresholds() -> np.ndarray:
     """`[255]` float32: level k + 1 starts at the k-th, the smallest float32 whose `srgb_code`
     is ≥ k + 1 (a bisection over the bit patterns of [0, 1], where the code is monotone)."""
-    if not _THRESHOLDS:
-        levels = np.arange(1, 256)
-        lo = np.zeros(255, np.int64)  # code(lo) < level
-        hi = np.full(255, np.float32(1.0).view(np.int32), np.int64)  # code(hi) ≥ level
-        while (hi - lo > 1).any():
-            mid = (lo + hi) // 2
-            up = srgb_code(mid.astype(np.int32).view(np.float32)) >= levels
-            hi, lo = np.where(up, mid, hi), np.where(up, lo, mid)
-        bits = hi.astype(np.int32)
-        # the code at the start of each bucket of 2¹⁵ bit patterns below 1.0f
-        start = np.searchsorted(bits, np.arange(np.float32(1.0).view(np.int32) >> 15) << 15, "right")
-        _THRESHOLDS.append((bits.view(np.float32), bits, start.astype(np.uint8)))
-    return _THRESHOLDS[0][0]
+    return _encode_table()[0].view(np.float32)
+
+
+@functools.cache
+def _encode_table() -> tuple[np.ndarray, np.ndarray]:
+    """`encode_thresholds`' bit patterns (int32) and the code at the start of each bucket of
+    2¹⁵ bit patterns below 1.0f (uint8), as `_kernels.encode8` takes them."""
+    levels = np.arange(1, 256)
+    lo = np.zeros(255, np.int64)  # code(lo) < level
+    hi = np.full(255, np.float32(1.0).view(np.int32), np.int64)  # code(hi) ≥ level
+    while (hi - lo > 1).any():
+        mid = (lo + hi) // 2
+        up = srgb_code(mid.astype(np.int32).view(np.float32)) >= levels
+        hi, lo = np.where(up, mid, hi), np.where(up, lo, mid)
+    bits = hi.astype(np.int32)
+    start = np.searchsorted(bits, np.arange(np.float32(1.0).view(np.int32) >> 15) << 15, "right")
+    return bits, start.astype(np.uint8)
 
 
 def srgb_encode(linear: np.ndarray) -> np.ndarray:
@@ -68,8 +72,7 @@ def srgb_encode(linear: np.ndarray) -> np.ndarray:
         return srgb_code(linear)
     from relight.footage import _kernels
 
-    encode_thresholds()
-    _, bits, start = _THRESHOLDS[0]
+    bits, start = _encode_table()
     out = np.empty(linear.shape, np.uint8)
     _kernels.encode8(np.ascontiguousarray(linear).reshape(-1).view(np.int32), bits, start, out.reshape(-1))
     return out

@@ -39,6 +39,7 @@ specular; a light prior that pulls against the data moves the albedo a lot (meas
 
 from __future__ import annotations
 
+import functools
 
 import numpy as np
 import torch
@@ -396,20 +397,15 @@ def spd_solve(A: Float[Tensor, "T K K"], b: Float[Tensor, "T K"]) -> Float[Tenso
     return torch.stack(x, -1)
 
 
+@functools.cache
 def _qp_kernels():
     """The compiled per-texel loops (`_qp_kernels`), imported on first use (numba is heavy);
     None without numba."""
-    global _QP_KERNELS
-    if _QP_KERNELS is False:
-        try:
-            from relight.inverse import _qp_kernels as kernels
-        except ImportError:  # numba missing or broken: the batched torch form serves
-            kernels = None
-        _QP_KERNELS = kernels
-    return _QP_KERNELS
-
-
-_QP_KERNELS = False
+    try:
+        from relight.inverse import _qp_kernels as kernels
+    except ImportError:  # numba missing or broken: the batched torch form serves
+        return None
+    return kernels
 
 
 def box_qp(

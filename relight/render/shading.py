@@ -72,6 +72,7 @@ Tensors: float32 or float64 (the sg routines keep the stable forms in both), any
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -332,18 +333,14 @@ def _fused(*tensors: Tensor) -> bool:
             and _slice_kernels() is not None)
 
 
-_KERNELS: list = []
-
-
+@functools.cache
 def _slice_kernels():
     """The compiled loops' module, imported on first use (numba is heavy); None without numba."""
-    if not _KERNELS:
-        try:
-            from relight.render import _slice_kernels as kernels
-        except ImportError:  # numba missing or broken: the eager form serves
-            kernels = None
-        _KERNELS.append(kernels)
-    return _KERNELS[0]
+    try:
+        from relight.render import _slice_kernels as kernels
+    except ImportError:  # numba missing or broken: the eager form serves
+        return None
+    return kernels
 
 
 def _run_fused(name: str, local: Tensor, o: Tensor, alpha: Tensor, nodes: Tensor, weights: Tensor) -> Tensor:
