@@ -861,13 +861,13 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
     # stop with the knob to turn before the big allocations rather than be killed by the kernel
     from relight import memory
 
-    lobes = (config.light.haar_size ** 2 if config.light.basis == "haar"
+    lobes = (config.light.haar_size ** 2 if haar_basis
              else memory.healpix_lobes(config.light.levels) + PEAK_CANDIDATES * config.light.peaks)
     memory.check_fits(memory.train_estimate(
         texels=len(samples.texel), lobes=lobes, views=len(views), pixels_per_view=len(obs.rgb) // max(len(views), 1),
         alphas=len(config.material.alphas), light_rows=config.light.rows,
         row_chunk=solve.ROW_CHUNK, schur_chunk=solve.SCHUR_CHUNK,
-        appends=bool(config.light.peaks) and config.light.basis != "haar" and not config.light.fixed,
+        appends=bool(config.light.peaks) and not haar_basis and not config.light.fixed,
         visibility=occluder is not None))
 
     fixed = None
@@ -877,7 +877,7 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
         fixed = load_light(config.light.fixed)[0]
         xi, lam = fixed.axes, fixed.sharpness
         notes.append(f"light: fixed to {config.light.fixed} ({len(lam)} lobes), not recovered")
-    elif config.light.basis == "haar":
+    elif haar_basis:
         from relight.inverse import haar
 
         n = config.light.haar_size
