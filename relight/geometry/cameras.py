@@ -42,14 +42,16 @@ class Camera:
         s = np.diag([width / self.width, height / self.height, 1.0])
         return Camera(self.name, width, height, s @ self.K, self.R, self.t)
 
+    def pixel_directions(self) -> np.ndarray:
+        """K⁻¹ [u, v, 1] through the pixel centres, in camera axes: [H, W, 3] float64, not unit."""
+        u, v = np.meshgrid(np.arange(self.width) + 0.5, np.arange(self.height) + 0.5)
+        return np.stack([u, v, np.ones_like(u)], axis=-1) @ np.linalg.inv(self.K).T
+
     def pixel_rays(self, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """World rays through the pixel centres: origins [H, W, 3] and unit directions [H, W, 3]
         for the image at `scale` × the camera's resolution."""
         cam = self if scale == 1.0 else self.scaled(scale)
-        u, v = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
-        pixels = np.stack([u, v, np.ones_like(u)], axis=-1)
-        d_cam = pixels @ np.linalg.inv(cam.K).T
-        d = d_cam @ self.R  # Rᵀ·d_cam for each pixel
+        d = cam.pixel_directions() @ self.R  # Rᵀ·d_cam for each pixel
         d /= np.linalg.norm(d, axis=-1, keepdims=True)
         return np.broadcast_to(self.center, d.shape).copy(), d
 

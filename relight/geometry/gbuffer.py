@@ -111,8 +111,7 @@ def _camera_directions(camera: Camera) -> np.ndarray:
     for the last few intrinsics (a clip's frames share one K)."""
     key = (camera.width, camera.height, np.asarray(camera.K, np.float64).tobytes())
     if key not in _DIRECTIONS:
-        u, v = np.meshgrid(np.arange(camera.width) + 0.5, np.arange(camera.height) + 0.5)
-        d = np.stack([u, v, np.ones_like(u)], axis=-1) @ np.linalg.inv(camera.K).T
+        d = camera.pixel_directions()
         d /= np.linalg.norm(d, axis=-1, keepdims=True)
         if len(_DIRECTIONS) >= 4:
             _DIRECTIONS.pop(next(iter(_DIRECTIONS)))
