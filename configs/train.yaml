@@ -22,6 +22,15 @@ data:
   # ("exposure") and report.md; `relight relight` renders with the neutral gain 1 (the object,
   # not a camera's exposure). relight/inverse/exposure.py.
   exposure: "off"
+  # Robust data term: from round 1 on, each pixel's weight is multiplied by the Cauchy factor
+  # 1 / (1 + (r / (c σ))²) of its residual r relative to its brightness (σ = 1.4826 × the
+  # median r, c = this value: 2.385 is Cauchy's 95 % efficiency under Gaussian noise; 0: plain
+  # least squares). The model shades a pixel's centre, so a pixel whose footprint mixes two
+  # albedos or two surfaces (patch borders, occlusion edges) is one it cannot explain; least
+  # squares lets such pixels bias their texels. On the
+  # Mitsuba captures (experiments/results/inverse_gap.md) it raised the held-out relit PSNR-H
+  # by about 1 dB and the albedo PSNR by about 1.5 dB.
+  robust: 2.385
 light:
   # HEALPix levels 0..levels-1 of the SRBF basis (fit-light's grid: 4 levels = 1020 lobes).
   levels: 4

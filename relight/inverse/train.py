@@ -19,7 +19,10 @@ Stages, each reported on stderr and in `report.md`:
    materials) of the same objective (`solve.objective`). With `data.exposure` on, each round
    ends with the per-view gains in closed form (`exposure.view_gains`; the light absorbs
    their common factor) and every solver sees the observations I/g with weights ω g²
-   (`exposure.effective`); the refinement holds the gains fixed.
+   (`exposure.effective`); the refinement holds the gains fixed. With `data.robust` on
+   (the default), each round from round 1 on starts by reweighting the pixels by the Cauchy
+   factor of their residuals (`Trainer.reweight`: iteratively reweighted least squares), so
+   every later step and the refinement minimise the reweighted data term.
 6. Outputs: unobserved texels filled from the nearest observed one in 3-D, `rundir.write_run`,
    `metrics.jsonl`, `report.md` with plots.
 
@@ -71,6 +74,9 @@ class DataConfig:
     # "gain": one positive scale per view, "rgb": one per view and channel; the prediction of
     # view v is g_v ⊙ render(light, materials), the views' geometric mean is the reference 1
     exposure: Literal["off", "gain", "rgb"] = "off"
+    # robust data term (Trainer.reweight): Cauchy weights 1 / (1 + (r / (c σ))²) on each pixel's
+    # relative residual r, from round 1 on, c = this value, σ = 1.4826 × the median |r|; 0: off
+    robust: float = 2.385
 
 
 @dataclass
@@ -127,6 +133,7 @@ class TrainConfig:
         need(0.05 <= self.data.image_scale <= 4, "data.image_scale", "must lie in [0.05, 4]")
         need(8 <= self.data.texture_resolution <= 8192, "data.texture_resolution", "must lie in [8, 8192]")
         need(self.data.erode >= 0 and self.data.max_views >= 0, "data.erode/max_views", "must be ≥ 0")
+        need(math.isfinite(self.data.robust) and self.data.robust >= 0, "data.robust", "must be ≥ 0 (0: off)")
         need(1 <= self.light.levels <= 6, "light.levels", "must lie in 1..6")
         need(self.light.haar_size in (2, 4, 8, 16, 32, 64), "light.haar_size", "must be a power of two in 2..64")
         need(1 <= self.light.haar_quadrature <= 8, "light.haar_quadrature", "must lie in 1..8")
@@ -487,6 +494,7 @@ class State:
     gain: Tensor | None = None  # [V, 3] per-view exposure gains (data.exposure; None: off)
     outside: Tensor | None = None  # [V, 3] bool: left out at the gains' clamp (exposure.view_gains)
     gain_damping: float = 1e-3  # the reduced gain step's Levenberg–Marquardt damping (Trainer.update_gains)
+    robust: Tensor | None = None  # [P] the robust data weights' factor (data.robust; None: all 1)
 
 
 def _psnr(pred: Tensor, rgb: Tensor) -> float:
@@ -512,7 +520,8 @@ class Trainer:
         m = config.material
         self.rho = torch.tensor([m.prior_albedo] * 3 + [m.prior_weights] * len(m.alphas))
         self.upper = torch.tensor([m.albedo_max] * 3 + [m.weight_max] * len(m.alphas))
-        self.weight = solve.pixel_weights(obs.rgb)
+        self.base_weight = solve.pixel_weights(obs.rgb)
+        self.weight = self.base_weight  # × the robust factor of the state (set_robust)
         # what the solvers fit: the observations and weights, divided by / times the squared
         # exposure gains when data.exposure is on (set_gains)
         self.exposure = config.data.exposure
@@ -550,6 +559,32 @@ class Trainer:
                 pred = pred * s.gain[self.obs.view]  # the images as the cameras exposed them
             out["train_psnr"] = _psnr(pred, self.obs.rgb)
         return out
+
+    def reweight(self, s: State) -> None:
+        """The robust factor of `s` from its residuals (iteratively reweighted least squares,
+        data.robust = c): r_p = √ω_p ‖pred_p − I_p‖ (ω: `solve.pixel_weights`, so r is relative
+        to the pixel's brightness), σ = 1.4826 × median r, factor 1 / (1 + (r / cσ)²). A pixel
+        the model cannot explain — one whose footprint mixes two albedos or two surfaces (the
+        model shades its centre), a highlight or shadow edge a little off — then pulls
+        with a bounded force instead of its squared residual. The factor is kept in the state
+        (and its checkpoints, so `--resume` continues with the same weights)."""
+        d, sp = self.responses(s.mu)
+        with torch.no_grad():
+            pred = self.transfer.combine(d, sp, s.albedo[self.obs.texel], s.weights[self.obs.texel])
+            if s.gain is not None:
+                pred = pred * s.gain[self.obs.view]
+            r = (self.base_weight.double() * (pred - self.obs.rgb).double().square().sum(-1)).sqrt()
+            sigma = 1.4826 * float(r.median())
+            if not math.isfinite(sigma) or sigma <= 0.0:
+                s.robust = None
+            else:
+                s.robust = (1.0 / (1.0 + (r / (self.config.data.robust * sigma)).square())).float()
+        self.set_robust(s)
+
+    def set_robust(self, s: State) -> None:
+        """The solvers' weights for the robust factor of `s` (and its exposure gains)."""
+        self.weight = self.base_weight if s.robust is None else self.base_weight * s.robust
+        self.set_gains(s)
 
     def set_gains(self, s: State) -> None:
         """The solvers' observations and weights for the gains of `s` (`exposure.effective`)."""
@@ -616,6 +651,8 @@ class Trainer:
             tensors["exposure.gain"], tensors["exposure.outside"] = s.gain, s.outside.to(torch.uint8)
         if s.peaks is not None:
             tensors["peaks.xi"], tensors["peaks.lam"] = s.peaks
+        if s.robust is not None:
+            tensors["robust"] = s.robust
         _save_tensors(folder / f"step_{s.step:06d}.safetensors", tensors,
                       {"step": s.step, "stage": stage, "elapsed": elapsed, "ridge_level": self.ridge_level,
                        "damping": s.damping, **({"gain_damping": s.gain_damping} if s.gain is not None else {})})
@@ -701,6 +738,8 @@ class Trainer:
                     and c.light.basis == "srbf"):
                 self.add_peaks(s)
             generator = torch.Generator().manual_seed(c.seed * 100003 + it)
+            if c.data.robust > 0 and it > 0:
+                self.reweight(s)
             if self.light_fixed:
                 with self.phase("materials step"):
                     self.materials(s)
@@ -954,6 +993,11 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
         if "peaks.xi" in tensors:
             state.peaks = (tensors["peaks.xi"], tensors["peaks.lam"])
             trainer.extend(*state.peaks)
+        if "robust" in tensors and config.data.robust > 0:
+            if tensors["robust"].shape != (len(obs.rgb),):
+                raise UserError(f"{checkpoints[-1]}: checkpoint's robust weights do not match this capture")
+            state.robust = tensors["robust"]
+            trainer.set_robust(state)
         if config.data.exposure != "off" and "exposure.gain" in tensors:
             state.gain, state.outside = tensors["exposure.gain"], tensors["exposure.outside"].bool()
             if state.gain.shape != (len(views), 3):

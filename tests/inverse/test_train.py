@@ -79,6 +79,35 @@ def test_known_light_recovers_albedo(tiny_capture, tmp_path):
     assert _albedo_psnr(out, truth) > 28.0
 
 
+def test_robust_weights_resist_pixels_the_model_cannot_explain(tiny_capture, tmp_path):
+    """A few object pixels per view far off the model (bright specks, as a pixel that mixes two
+    albedos or surfaces is for a model that shades its centre): least squares lets them bias
+    their texels, the Cauchy reweighting (data.robust) must not. Material priors off: the
+    pebble's texels are seen by a few pixels each, and the test is of the data term alone."""
+    import shutil
+
+    from relight.lighting import envmap
+
+    capture, truth, _, _ = tiny_capture
+    spoilt = tmp_path / "spoilt"
+    shutil.copytree(capture, spoilt)
+    rng = np.random.default_rng(0)
+    for path in sorted((spoilt / "images").glob("*.exr")):
+        image = envmap.read_image(path)
+        on = np.flatnonzero(image.sum(-1).reshape(-1) > 0)
+        pick = rng.choice(on, size=len(on) // 30, replace=False)
+        image.reshape(-1, 3)[pick] *= 4.0
+        envmap.write(path, image)
+    light = f"light.fixed={capture / 'truth_light.json'}"
+    priors_off = ("material.prior_albedo=0", "material.prior_weights=0")
+    scores = {}
+    for robust in (0.0, 1.0):
+        out = tmp_path / f"robust_{robust}"
+        assert _train(spoilt, out, "iterations=4", "refine.steps=0", light, f"data.robust={robust}", *priors_off) == 0
+        scores[robust] = _albedo_psnr(out, truth)
+    assert scores[1.0] > scores[0.0] + 3.0, scores
+
+
 def test_relight_cli_renders_the_run(tiny_capture, tmp_path):
     capture, _, _, _ = tiny_capture
     out = tmp_path / "run"
@@ -100,7 +129,7 @@ def test_relight_cli_renders_the_run(tiny_capture, tmp_path):
 @pytest.mark.parametrize("overrides", [
     ["material.prior_albedo=0", "material.prior_weights=0", "light.ridge=0", "light.chroma=0"],
     ["material.prior_albedo=1e6", "material.prior_weights=1e6", "light.ridge=1e6", "light.chroma=1e6"],
-    ["refine.lr=10"], ["refine.lr=1e-6"], ["material.alphas=[0.001,1.0]"],
+    ["refine.lr=10"], ["refine.lr=1e-6"], ["material.alphas=[0.001,1.0]"], ["data.robust=1e-6"], ["data.robust=1e6"],
 ])
 def test_stiff_settings_stay_finite(tiny_capture, tmp_path, overrides, capsys):
     capture, _, _, _ = tiny_capture
