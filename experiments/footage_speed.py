@@ -130,6 +130,86 @@ BEFORE = {"G-buffer (Embree primary rays)": (0.059, 0.054),
           "relight step (`relight_frame`)": (0.53, 0.49)}
 
 
+# `relight footage --cameras`, 48 frames of 960 × 540, before the tables were built once in the
+# parent (commit 8ba45ab: each worker built them and loaded the loop; float frames sent; the
+# workers spawned at the stage's start), load average 0.3 at the start, 1.5 at the end:
+# (stage s, frames/s, first result s, frames/s after it)
+BEFORE_PIPELINE = {"1 process": (13.6, 3.53, 1.6, 3.92), "2 worker processes": (12.3, 3.91, 4.0, 5.54),
+                   "Ray, 1 worker": (21.0, 2.29, 7.7, 3.53), "Ray, 2 workers": (15.1, 3.17, 7.5, 6.04)}
+
+
+def _before_pipeline_lines() -> list[str]:
+    return ["Before (commit 8ba45ab: every worker built the tables itself and loaded the loop, float32 frames sent, "
+            "the workers spawned at the stage's start; load average 0.3–1.5):", "",
+            "| engine | relight stage (s) | frames/s | first result after (s) | frames/s after it |",
+            "|---|---|---|---|---|",
+            *[f"| {k} | {a:.1f} | {b:.2f} | {c:.1f} | {d:.2f} |" for k, (a, b, c, d) in BEFORE_PIPELINE.items()], ""]
+
+
+def _f(x, spec: str) -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def _first_call_lines(r: dict) -> list[str]:
+    fc = r.get("first_call")
+    if not fc:
+        return [f"The loop's first call in this process: {r['first_call_s']:.1f} s.", ""]
+    load, compile_ = fc["cached"], fc["empty_cache"]
+    return [
+        "The compiled loop's first call in a fresh process (a subprocess: the run loaded, the tables built, then "
+        "two renders of the first frame), with numba's cache as `relight footage` finds it and with an empty cache "
+        "(`NUMBA_CACHE_DIR` a new folder: what a fresh checkout, or the first run after `footage/_kernels.py` "
+        "changed, does):",
+        "",
+        "| numba cache | first render wall / CPU (s) | second render wall / CPU (s) | cache hits / misses (`shade`) |",
+        "|---|---|---|---|",
+        *[f"| {label} | {row['first_wall_s']:.2f} / {row['first_cpu_s']:.2f} | {row['second_wall_s']:.2f} / "
+          f"{row['second_cpu_s']:.2f} | {row['hits']} / {row['misses']} |"
+          for label, row in (("present", load), ("empty", compile_))],
+        "",
+        "The 8.8 s the first measurement gave as \"the loop's first call loads its compiled code from numba's cache\" "
+        "was a compile: the cache lives beside the source (`__pycache__`, keyed by the source file's modification "
+        "time and size), and that run's checkout had none; with two workers both compiled it at once. Now "
+        "`relight footage` with workers loads (or compiles, once) every loop in its own process before the workers' "
+        "first frames (`pipeline.warm`), so they load it from the cache.",
+        "",
+    ]
+
+
+_FIRST_CALL = """
+import json, sys, time
+import torch
+torch.set_num_threads(1)
+from relight.footage import fast, _kernels
+from relight.inverse.rundir import Run
+from relight.geometry.cameras import read_colmap
+run = Run.load(sys.argv[1])
+camera = read_colmap(sys.argv[2])[0]
+renderer = fast.FrameRenderer(run, [run.light, run.light])
+out = {}
+for name in ("first", "second"):
+    t0, c0 = time.perf_counter(), time.process_time()
+    renderer.render(camera)
+    out[name + "_wall_s"], out[name + "_cpu_s"] = time.perf_counter() - t0, time.process_time() - c0
+stats = _kernels.shade.stats
+out["hits"], out["misses"] = sum(stats.cache_hits.values()), sum(stats.cache_misses.values())
+print(json.dumps(out))
+"""
+
+
+def _first_call(run_dir: Path, cameras: Path, cache_dir: str | None) -> dict:
+    """The compiled loop's first and second call in a fresh process (module `_FIRST_CALL`)."""
+    import json
+    import subprocess
+
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    if cache_dir is not None:
+        env["NUMBA_CACHE_DIR"] = cache_dir
+    done = subprocess.run([sys.executable, "-c", _FIRST_CALL, str(run_dir), str(cameras)], env=env,
+                          capture_output=True, text=True, check=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
 def _left(r: dict) -> list[str]:
     """The comparison with the split before, and what is left."""
     split = r["split"]
@@ -157,12 +237,12 @@ def _left(r: dict) -> list[str]:
            f"stage of {r['pipeline_frames']} frames, the tables' build included)" if one and two else "-")
         + ". 30 frames/s is not in reach of this design on these cores: the shading loop's table lookups "
         "(six per pixel, ~100 ns each of interpolation and exp) are ~0.15 s a frame.",
+        "- Done since: the tables built once (in `footage`'s process) and handed to the workers with the run, the "
+        "loops warmed there, the workers started before the poses, frames sent as 8-bit codes (the table above "
+        "against the one before it).",
         "- Next: the G-buffer by a rasteriser (a z-buffer over the mesh's triangles in the loop, tested against "
-        "`gbuffer.cast`) instead of Embree's primary rays; the tables built once and shared by the worker processes "
-        "instead of once in each (a short clip's stage is dominated by it, and on a loaded machine the second "
-        "worker's start and build cost more than it brings); the frames passed to the workers as 8-bit instead of "
-        "decoded float32 (4× less to pickle). Decoding now runs a few frames ahead in a thread (measured above "
-        "without it: the split's decode row).",
+        "`gbuffer.cast`) instead of Embree's primary rays. Decoding runs a few frames ahead in a thread (measured "
+        "above without it: the split's decode row).",
         "- Runs with per-texel visibility take the per-pixel path: the fast path needs per-lobe visibility in its "
         "specular tables (a texel-space diffuse pass would carry it for the diffuse term).",
         "",
@@ -211,11 +291,13 @@ def markdown(r: dict) -> list[str]:
         f"| relight step of a frame (`pipeline.relight_frame`: render, ratio, soft mask, exposure, sRGB), wall / CPU (s) | "
         f"≈ {np.median(pp):.0f} (the render + the same steps) | - | {step['wall_s']:.3f} / {step['cpu_s']:.3f} | |",
         "",
-        f"Build of the fast path's tables (once per light and worker process, old + new together): "
+        f"Build of the fast path's tables (once per light, old + new together; `relight footage` builds them in "
+        f"its own process and hands them to its workers): "
         f"{r['build']['total_s']:.1f} s (diffuse {r['build']['diffuse_s']:.1f} s, specular {r['build']['specular_s']:.1f} s; "
-        f"{r['build']['bright_lobes']} bright lobe(s) per pixel); the loop's first call in a process loads its "
-        f"compiled code from numba's cache ({r['first_call_s']:.1f} s here). A light video rebuilds the tables per light frame: "
+        f"{r['build']['bright_lobes']} bright lobe(s) per pixel). A light video rebuilds the tables per light frame: "
         f"{r['light_video_frames_per_s']:.2f} frames/s when every frame has its own light (build + render).",
+        "",
+        *_first_call_lines(r),
         "",
         "## Split of a frame's relight step (compiled path, first frames, medians)",
         "",
@@ -229,16 +311,25 @@ def markdown(r: dict) -> list[str]:
         "",
         f"## `relight footage --cameras`, {r['pipeline_frames']} frames of {w} × {h}, relight stage",
         "",
-        "| engine | relight stage (s) | frames/s | first result after (s) | frames/s after it | CPU s per frame |",
-        "|---|---|---|---|---|---|",
+        "| engine | relight stage (s) | frames/s | first result after (s) | frames/s after it | CPU s per frame | "
+        "workers' start (s) | tables (s) | whole job (s) |",
+        "|---|---|---|---|---|---|---|---|---|",
         *[f"| {label} | {row['relight_s']:.1f} | {row['relight_frames_per_s']:.2f} | {row['first_s']:.1f} | "
-          f"{row['steady_frames_per_s']:.2f} | {row['cpu_s_per_frame']:.3f} |"
+          f"{row['steady_frames_per_s']:.2f} | {row['cpu_s_per_frame']:.3f} | {_f(row.get('engine_start_s'), '.2f')} | "
+          f"{_f(row.get('tables_s'), '.2f')} | {_f(row.get('time_s'), '.1f')} |"
           for label, row in r["pipeline"].items()],
         "",
-        "Every worker process builds the tables once (the build above, beside the other's) and loads the "
-        "compiled loop before its first frame; the stage includes both. After it: (frames − workers) / (stage − first "
-        "result's time), the rate once every worker has its tables. CPU s per frame: this process's and its finished "
-        "children's (`getrusage`) over the run, builds included. " + (r["ray_note"] or ""),
+        "The workers start before the poses (here `--cameras`: read in a moment, so the stage waits for the workers' "
+        "imports); the stage is everything after the poses: the tables' build, once, in this process (the tables "
+        "column), with workers the compiled loops loaded here once (`pipeline.warm`) and the context (run + tables) "
+        "pickled once and handed over (a file a local worker reads at its first frame, one object in Ray's store), "
+        "then the frames, sent as their 8-bit codes. Workers' start: the time `footage` took to start them (they go on "
+        "importing in the background). After the first result: (frames − workers) / (stage − first result's time). "
+        "CPU s per frame: this process's and its finished children's (`getrusage`) over the run; Ray's workers are not "
+        "this process's children, so Ray's rows count this process only. Whole job: `footage`'s `time_s` (loading, "
+        "poses, stage, H.264/PNG output). " + (r["ray_note"] or ""),
+        "",
+        *_before_pipeline_lines(),
         "",
         "## Error of fast against per-pixel (first "
         f"{len(pp)} frames)",
@@ -484,10 +575,18 @@ def main() -> None:
                              str(work / "cameras"), shade.Options(), workers=workers, ray=ray_address, progress=False))
         n, first = args.pipeline_frames, result["relight_first_s"]
         pipeline[label] = {"frames": n, "relight_s": result["relight_s"], "first_s": first,
+                           "engine_start_s": result.get("engine_start_s"), "tables_s": result.get("tables_s"),
+                           "time_s": result["time_s"],
                            "relight_frames_per_s": result["relight_frames_per_s"], "renderer": result["renderer"],
                            "steady_frames_per_s": (n - workers) / max(result["relight_s"] - first, 1e-9),
                            "cpu_s_per_frame": (_children_cpu() - c0) / n}
         log("pipeline", label, pipeline[label])
+
+    # the compiled loop's first call in a fresh process: numba's cache present, and empty
+    with tempfile.TemporaryDirectory(prefix="numba-empty-") as empty:
+        first_call = {"cached": _first_call(work / "run", work / "cameras", None),
+                      "empty_cache": _first_call(work / "run", work / "cameras", empty)}
+    log("first call", first_call)
 
     load_end = os.getloadavg()
     info = machine()
@@ -496,7 +595,7 @@ def main() -> None:
         "machine": info, "load_average": [list(load_start), list(load_end)], "size": [width, height],
         "light_levels": args.levels, "lights": {"capture": len(run.light), name: len(new)},
         "covered_pixels": int((fast_out[(0, default)][1] > 0).sum()),
-        "build": build, "first_call_s": first_call_s, "fast_render_s": fast_s, "per_pixel_render_s": old_s,
+        "build": build, "first_call_s": first_call_s, "first_call": first_call, "fast_render_s": fast_s, "per_pixel_render_s": old_s,
         "variants": variant_rows, "relight_step_s": step, "split": split, "pipeline": pipeline,
         "pipeline_frames": args.pipeline_frames, "ray_note": ray_note,
         "light_video_frames_per_s": light_video_fps, "output_error_8bit": output_rows,

@@ -260,6 +260,7 @@ def run(args: argparse.Namespace) -> dict:
             "rotation_error_deg": _stats(rot_err) | {"max": float(np.max(rot_err))} if rot_err else None,
             "centre_error": _stats(centre_err) | {"max": float(np.max(centre_err))} if centre_err else None,
             "poses_s": e2e["poses_s"], "inliers_median": e2e["inliers_median"],
+            "raw_registered": e2e["registered"], "not_registered": e2e["passed_through"],
         },
         "end_to_end": {k: e2e[k] for k in ("frames_relit", "frames_passed_through", "time_s", "poses_s", "relight_s",
                                            "output_s", "frames_per_s", "relight_frames_per_s", "flicker_input",
@@ -295,6 +296,8 @@ def run(args: argparse.Namespace) -> dict:
                      f"{reg['centre_error']['max']:.4f} | {reg['inliers_median']:.0f} | {reg['poses_s']:.1f} |")
     else:
         lines.append(f"| 0/{args.frames} | - | - | - | {reg['poses_s']:.1f} |")
+    lines += ["", f"Registered before smoothing: {e2e['registered']}/{args.frames}."]
+    lines += [f"Not registered: frame {p['frame']}: {p['reason']}." for p in e2e["passed_through"]]
     lines += ["", "## Relit PSNR-H per frame (registered frames) and flicker", "",
               "| mode | map | PSNR-H mean | median | min | flicker input | output | relight change |",
               "|---|---|---|---|---|---|---|---|"]
@@ -322,7 +325,8 @@ def run(args: argparse.Namespace) -> dict:
         lines.append(f"| {label} | {_f(s['relight_s'], '.1f')} | {_f(s['frames_per_s'], '.3f')} |")
     parallel = "The Ray rows include starting the local cluster and its workers'" if any(
         k.startswith("Ray") for k in speed) else "Ray was not installed: its rows were not measured. The 2-process row includes its workers'"
-    lines += ["", f"{parallel} start and imports (seconds), and each worker building the fast path's tables once, "
+    lines += ["", f"{parallel} start and imports (seconds; started before the poses, here given, so the stage waits "
+              "for them), and the fast path's tables built once in `footage`'s process and handed to the workers, "
               "which a few frames cannot amortise.", ""]
     written = write_results(args.out, "footage", result, "\n".join(lines) + "\n")
     tmp.cleanup()

@@ -92,25 +92,38 @@ class Source:
     audio: bool = False
     files: list[Path] | None = None
 
-    def frames(self) -> Iterator[tuple[int, np.ndarray]]:
-        """(index, linear float32 [H, W, 3]) for every frame in order."""
+    def frames(self, codes: bool = False) -> Iterator[tuple[int, np.ndarray]]:
+        """(index, linear float32 [H, W, 3]) for every frame in order. With `codes`, an LDR
+        frame comes as its stored 8/16-bit sRGB codes (uint8/uint16 [H, W, 3], a quarter / half
+        of the float frame to hand to a worker); `decoded` turns it into the same float32
+        values as without."""
         if self.video:
-            yield from _decode_video(self.path, self.size)
+            yield from _decode_video(self.path, self.size, codes)
             return
         for k, file in enumerate(self.files):
-            yield k, _read_frame(file, self.size)
+            yield k, _read_frame(file, self.size, codes)
 
 
-def _read_frame(file: Path, size: tuple[int, int] | None) -> np.ndarray:
+def decoded(image: np.ndarray) -> np.ndarray:
+    """A frame of `Source.frames` (either form) as linear float32 [H, W, 3]."""
+    return image if image.dtype == np.float32 else srgb_decode(image)
+
+
+def _read_frame(file: Path, size: tuple[int, int] | None, codes: bool = False) -> np.ndarray:
     from relight.lighting import envmap
 
-    image = envmap.read_image(file)
+    if codes and file.suffix.lower() in (".png", ".jpg", ".jpeg"):
+        image = envmap.read_codes(file)
+        if image.dtype not in (np.uint8, np.uint16):  # what read_image would decode otherwise
+            image = envmap.read_image(file)
+    else:
+        image = envmap.read_image(file)
     if size is not None and image.shape[:2] != tuple(size):
         raise UserError(f"{file}: frame is {image.shape[1]}×{image.shape[0]}, the first frame {size[1]}×{size[0]}")
     return image
 
 
-def _decode_video(path: Path, size) -> Iterator[tuple[int, np.ndarray]]:
+def _decode_video(path: Path, size, codes: bool = False) -> Iterator[tuple[int, np.ndarray]]:
     import av
 
     try:
@@ -123,7 +136,7 @@ def _decode_video(path: Path, size) -> Iterator[tuple[int, np.ndarray]]:
                 pixels = frame.to_ndarray(format="rgb24")
                 if size is not None and pixels.shape[:2] != tuple(size):
                     raise UserError(f"{path}: frame {k} is {pixels.shape[1]}×{pixels.shape[0]}, expected {size[1]}×{size[0]}")
-                yield k, srgb_decode(pixels)
+                yield k, pixels if codes else srgb_decode(pixels)
         except av.error.FFmpegError as error:
             raise UserError(f"{path}: video decoding failed ({error})") from None
 

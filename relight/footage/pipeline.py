@@ -7,10 +7,16 @@ Stages (each frame's result is kept in a work folder beside the output, `.<OUT n
    smoothed over time when all are in.
 2. Relight: every frame without `frames/NNNNN.npz` is relit (`shade`), in this process, in
    `workers` local processes, or as Ray tasks over chunks of frames (`ray`: "auto" starts a
-   local cluster, anything else is an address to join); the run and the lights go into Ray's
-   object store once. Workers return results and this process writes each atomically, so
-   the work folder never holds half a frame; a frame that has no pose is passed through
-   unchanged (and reported). Frames are decoded a few ahead in a thread.
+   local cluster, anything else is an address to join). The workers are started before the
+   poses (their imports run beside registration); the fast renderer's tables are built once,
+   here (`prepare`), and the context holding them is pickled once and handed over once: a
+   file in the work folder that each local worker reads at its first frame, one object in
+   Ray's store. With workers, the compiled loops are loaded (or compiled into numba's cache)
+   here first (`warm`), so that workers never compile them side by side. Frames travel as
+   their 8-bit codes (LDR) and are decoded by the worker. Workers return results and this
+   process writes each atomically, so the work folder never holds half a frame; a frame that
+   has no pose is passed through unchanged (and reported). Frames are read a few ahead in a
+   thread.
 3. Output: the per-frame results in order → H.264 MP4 (the input's frame rate, its audio
    copied) or PNG (LDR input) / EXR (EXR input) frames, under a temporary name, then renamed.
    The work folder is removed afterwards (`keep_work` keeps it).
@@ -231,7 +237,10 @@ def _read_lines(path: Path) -> list[dict]:
 
 
 def register_all(run, source: fio.Source, work: Path, job: Job) -> list[Pose]:
-    """Raw (unsmoothed) poses of every frame, resumed from `work/poses.jsonl`."""
+    """Raw (unsmoothed) poses of every frame, resumed from `work/poses.jsonl`: the first
+    pass frame by frame (`register.register_frame`, tracking from the previous frame), then
+    the second over the frames it missed (`register.retry`, from their neighbours on both
+    sides), whose lines are rewritten marked `retried`."""
     from relight.files import atomic_savez, atomic_write_text
     from relight.footage import register
 
@@ -250,7 +259,8 @@ def register_all(run, source: fio.Source, work: Path, job: Job) -> list[Pose]:
     lines = _read_lines(path)
     atomic_write_text(path, "".join(json.dumps(line) + "\n" for line in lines))
     poses = [Pose.from_dict(line) for line in lines]
-    if len(poses) == len(source.names):
+    retried = {line["frame"] for line in lines if line.get("retried")}
+    if len(poses) == len(source.names) and all(p.ok for p in poses):
         return poses
     from relight.geometry.rays import RayCaster
     from relight.inverse.relighting import render_run
@@ -260,19 +270,35 @@ def register_all(run, source: fio.Source, work: Path, job: Job) -> list[Pose]:
     def render(camera):
         return render_run(run, [camera], [run.light], quality="draft")[0].images[0]
 
-    bar = _Progress("registration", len(source.names), job.progress)
-    bar.step(len(poses))
-    with open(path, "a") as f:
-        for k, image in source.frames():
-            if k < len(poses):
-                continue
-            pose = register.register_frame(image, K, refs, poses[-1] if poses else None, min_inliers=job.min_inliers,
-                                           render=render, caster=caster, rounds=job.refine_rounds)
-            poses.append(pose)
-            f.write(json.dumps({"frame": k, **pose.to_dict()}) + "\n")
-            f.flush()
-            bar.step()
-    bar.close()
+    if len(poses) < len(source.names):
+        bar = _Progress("registration", len(source.names), job.progress)
+        bar.step(len(poses))
+        with open(path, "a") as f:
+            for k, image in source.frames():
+                if k < len(poses):
+                    continue
+                pose = register.register_frame(image, K, refs, poses[-1] if poses else None,
+                                               min_inliers=job.min_inliers, render=render, caster=caster,
+                                               rounds=job.refine_rounds)
+                poses.append(pose)
+                f.write(json.dumps({"frame": k, **pose.to_dict()}) + "\n")
+                f.flush()
+                bar.step()
+        bar.close()
+
+    def image_of(ks):
+        wanted = set(ks)
+        return {k: image for k, image in source.frames() if k in wanted}
+
+    tried = register.retry(poses, image_of, K, render, caster, job.min_inliers, rounds=job.refine_rounds,
+                           skip=retried)
+    if tried:
+        for k, pose in tried.items():
+            poses[k] = pose
+        retried |= set(tried)
+        atomic_write_text(path, "".join(json.dumps({"frame": k, **p.to_dict(), **({"retried": True} if k in retried else {})})
+                                        + "\n" for k, p in enumerate(poses)))
+        log.info("footage: the second pass registered %d of %d frames", sum(p.ok for p in tried.values()), len(tried))
     return poses
 
 
@@ -283,7 +309,8 @@ def register_all(run, source: fio.Source, work: Path, job: Job) -> list[Pose]:
 class Context:
     """What every worker needs: the run, the new lights and their maps (one, or one per frame
     of a light video: frame k takes light k mod their count), the options, LDR or not; `key`
-    names the job (the fast renderer's tables are cached per process under it)."""
+    names the job (the fast renderer's tables are cached per process under it, unless
+    `prepare` built them into `renderers`)."""
 
     run: object
     lights: list
@@ -291,6 +318,7 @@ class Context:
     options: Options
     ldr: bool
     key: str = ""
+    renderers: dict | None = None  # light index → fast.FrameRenderer, built once (`prepare`)
 
 
 # the fast renderer of the light last used in this process: (job key, light index) → renderer;
@@ -314,12 +342,15 @@ def render_frame(ctx: Context, k: int, camera) -> tuple[np.ndarray, np.ndarray, 
     if uses_fast(ctx):
         from relight.footage import fast
 
-        # the job's key, not the objects: a Ray task unpickles a new context per chunk
-        key = (ctx.key or id(ctx.run), index)
-        if key not in _RENDERER:
-            _RENDERER.clear()
-            _RENDERER[key] = fast.FrameRenderer(ctx.run, [ctx.run.light, light], ctx.options.quality)
-        (old, new), alpha = _RENDERER[key].render(camera)
+        renderer = (ctx.renderers or {}).get(index)
+        if renderer is None:
+            # the job's key, not the objects: a worker may unpickle a new context
+            key = (ctx.key or id(ctx.run), index)
+            if key not in _RENDERER:
+                _RENDERER.clear()
+                _RENDERER[key] = fast.FrameRenderer(ctx.run, [ctx.run.light, light], ctx.options.quality)
+            renderer = _RENDERER[key]
+        (old, new), alpha = renderer.render(camera)
         return old, new, alpha > 0
     from relight.inverse.relighting import render_run
 
@@ -328,14 +359,34 @@ def render_frame(ctx: Context, k: int, camera) -> tuple[np.ndarray, np.ndarray, 
     return old, new, rendered.alpha > 0
 
 
+def prepare(ctx: Context) -> Context:
+    """`ctx` with the fast renderer's tables built (`renderers`) when one light serves every
+    frame, so that they are built once and travel with the context (a light video's are
+    built per light frame where it is relit)."""
+    if uses_fast(ctx) and len(ctx.lights) == 1 and not ctx.renderers:
+        from relight.footage import fast
+
+        ctx.renderers = {0: fast.FrameRenderer(ctx.run, [ctx.run.light, ctx.lights[0]], ctx.options.quality)}
+    return ctx
+
+
+def warm(ctx: Context, camera) -> None:
+    """Load every compiled loop a frame uses into this process (compiling it into numba's
+    cache if it is not there) by relighting a 1/16-size blank frame from `camera`."""
+    small = camera.scaled(0.25)
+    relight_frame(ctx, 0, np.zeros((small.height, small.width, 3), np.uint8 if ctx.ldr else np.float32), small)
+
+
 def relight_frame(ctx: Context, k: int, image: np.ndarray, camera) -> dict:
     """One frame's stored result: `out` (uint8 sRGB for LDR, float32 linear otherwise),
-    `coverage` uint8 [H, W], `exposure`."""
+    `coverage` uint8 [H, W], `exposure`. `image`: the frame as `Source.frames` gives it
+    (linear float32, or its sRGB codes)."""
     import torch
 
     from relight.footage import shade
 
     torch.set_num_threads(1)
+    image = fio.decoded(image)
     old, new, coverage = render_frame(ctx, k, camera)
     env = ctx.envs[k % len(ctx.envs)]
     env_view = shade.background_env(env, camera) if ctx.options.background == "env" else None
@@ -345,40 +396,78 @@ def relight_frame(ctx: Context, k: int, image: np.ndarray, camera) -> dict:
 
 
 def _passthrough(image: np.ndarray, ldr: bool, k: int) -> dict:
+    image = fio.decoded(image)
     return {"frame": k, "out": fio.srgb_encode(image) if ldr else image.astype(np.float32),
             "coverage": np.zeros(image.shape[:2], np.uint8), "exposure": np.float64("nan")}
 
 
+# a worker process's contexts by job key (one: a worker serves one job)
 _WORKER: dict = {}
 
 
-def _init_worker(ctx: Context) -> None:
+def _ready() -> None:
+    """A worker's start: the modules a frame needs imported, one torch thread."""
     import torch
 
+    import relight.footage.fast  # noqa: F401
+    import relight.footage.shade  # noqa: F401
+    import relight.geometry.gbuffer  # noqa: F401
+    import relight.inverse.rundir  # noqa: F401
+
     torch.set_num_threads(1)
-    _WORKER["ctx"] = ctx
+
+
+def _context(key: str, load) -> Context:
+    """The job's context in this worker, `load()`ed (pickled bytes) at its first frame."""
+    if key not in _WORKER:
+        import pickle
+
+        _WORKER.clear()
+        _WORKER[key] = pickle.loads(load())
+    return _WORKER[key]
 
 
 def _work(args) -> dict:
-    return relight_frame(_WORKER["ctx"], *args)
+    path, key, *item = args
+    return relight_frame(_context(key, Path(path).read_bytes), *item)
 
 
-def _chunk_task(ctx: Context, items: list) -> list[dict]:
+def _chunk_task(key: str, box: list, items: list) -> list[dict]:
+    def load():
+        import ray
+
+        return ray.get(box[0])
+
+    ctx = _context(key, load)
     return [relight_frame(ctx, *item) for item in items]
 
 
 class _Local:
-    """Frames relit here, or in `workers` spawned processes (bounded in flight)."""
+    """Frames relit here, or in `workers` spawned processes (bounded in flight), started at
+    once; `start` hands them the context."""
 
-    def __init__(self, ctx: Context, workers: int):
-        self.ctx, self.pool = ctx, None
+    def __init__(self, workers: int):
+        self.ctx, self.pool, self.path = None, None, None
         if workers > 1:
             import multiprocessing
             from concurrent.futures import ProcessPoolExecutor
 
             self.pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                            initializer=_init_worker, initargs=(ctx,))
+                                            initializer=_ready)
+            for _ in range(workers):  # the pool starts a process per task it cannot place
+                self.pool.submit(_ready)
         self.limit = 2 * workers
+
+    def start(self, ctx: Context, work: Path, total: int) -> None:
+        import pickle
+
+        from relight.files import atomic_output
+
+        self.ctx = ctx
+        if self.pool is not None:
+            self.path = work / "context.pickle"
+            with atomic_output(self.path) as tmp, open(tmp, "wb") as f:
+                pickle.dump(ctx, f, protocol=pickle.HIGHEST_PROTOCOL)
 
     def map(self, items):
         if self.pool is None:
@@ -389,7 +478,7 @@ class _Local:
 
         pending = set()
         for item in items:
-            pending.add(self.pool.submit(_work, item))
+            pending.add(self.pool.submit(_work, (str(self.path), self.ctx.key, *item)))
             if len(pending) >= self.limit:
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for f in done:
@@ -400,12 +489,16 @@ class _Local:
     def close(self):
         if self.pool is not None:
             self.pool.shutdown(cancel_futures=True)
+        if self.path is not None:
+            self.path.unlink(missing_ok=True)
 
 
 class _Ray:
-    """Frames relit as Ray tasks over chunks of `CHUNK` frames; the context put once."""
+    """Frames relit as Ray tasks over chunks of `CHUNK` frames; the workers started at once,
+    the context put once (`start`: pickled bytes, which a worker unpickles at its first chunk
+    into writable arrays, as numba's compiled loops were compiled for)."""
 
-    def __init__(self, ctx: Context, address: str, workers: int, total: int):
+    def __init__(self, address: str, workers: int):
         try:
             import ray
         except ImportError:
@@ -420,11 +513,18 @@ class _Ray:
                     ray.init(address=address, log_to_driver=False)
             except Exception as error:  # Ray raises ConnectionError, RuntimeError, ValueError…
                 raise UserError(f"--ray {address}: cannot start or join a Ray cluster ({error})") from None
-        self.ctx_ref = ray.put(ctx)
+        self.workers = workers
         self.task = ray.remote(num_cpus=1)(_chunk_task)
+        self.warming = [ray.remote(num_cpus=1)(_ready).remote() for _ in range(workers)]
         self.limit = 2 * workers
+
+    def start(self, ctx: Context, work: Path, total: int) -> None:
+        import pickle
+
+        self.key = ctx.key
+        self.box = [self.ray.put(pickle.dumps(ctx, protocol=pickle.HIGHEST_PROTOCOL))]  # in a list: not resolved
         # chunks of up to CHUNK frames, but at least two per worker so that none idles
-        self.chunk = max(1, min(CHUNK, math.ceil(total / (2 * workers))))
+        self.chunk = max(1, min(CHUNK, math.ceil(total / (2 * self.workers))))
 
     def map(self, items):
         ray = self.ray
@@ -440,11 +540,11 @@ class _Ray:
         for item in items:
             chunk.append(item)
             if len(chunk) == self.chunk:
-                pending.append(self.task.remote(self.ctx_ref, chunk))
+                pending.append(self.task.remote(self.key, self.box, chunk))
                 chunk = []
                 yield from drain(False)
         if chunk:
-            pending.append(self.task.remote(self.ctx_ref, chunk))
+            pending.append(self.task.remote(self.key, self.box, chunk))
         yield from drain(True)
 
     def close(self):
@@ -545,52 +645,64 @@ def footage(job: Job) -> dict:
     else:
         lights, envs = [single[0]], [single[1]]
     times = {"light_s": time.perf_counter() - t0}
-
-    t0 = time.perf_counter()
-    if model_poses is not None:
-        poses, Ks = model_poses
-        raw = poses
-        how = "cameras"
-    else:
-        raw = register_all(run, source, work, job)
-        poses = register.smooth(raw, job.smooth_sigma)
-        Ks = [_intrinsics(run, source.size)] * len(poses)
-        how = "pycolmap"
-    times["poses_s"] = time.perf_counter() - t0
-    h, w = source.size
-    cameras = [Camera(name, w, h, K, p.R, p.t) if p.ok else None for name, p, K in zip(source.names, poses, Ks)]
-
-    t0 = time.perf_counter()
-    ctx = Context(run, lights, envs, job.options, source.ldr,
-                  hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest())
     # finished frames only: NNNNN.npz (a kill may leave an atomic write's hidden temporary)
     done = {int(p.stem) for p in (work / "frames").glob("*.npz") if p.stem.isdigit()}
     todo = [k for k in range(len(source.names)) if k not in done]
-    bar = _Progress("relight", len(source.names), job.progress)
-    bar.step(len(done))
-    relit_now = 0
-
-    def items():
-        for k, image in _ahead(source.frames()):
-            if k in done:
-                continue
-            if cameras[k] is None:
-                _store(work / "frames" / f"{k:05d}.npz", {**_passthrough(image, source.ldr, k), "passed": True})
-                bar.step()
-                continue
-            yield k, image, cameras[k]
-
-    engine = _Ray(ctx, job.ray, job.workers, len(todo)) if job.ray else _Local(ctx, job.workers)
+    # the workers start now: their start and imports run beside the registration
+    t0 = time.perf_counter()
+    workers = job.workers if todo else 1
+    engine = _Ray(job.ray, workers) if job.ray and todo else _Local(workers)
+    times["engine_start_s"] = time.perf_counter() - t0
+    bar = None
     try:
+        t0 = time.perf_counter()
+        if model_poses is not None:
+            poses, Ks = model_poses
+            raw = poses
+            how = "cameras"
+        else:
+            raw = register_all(run, source, work, job)
+            poses = register.smooth(raw, job.smooth_sigma)
+            Ks = [_intrinsics(run, source.size)] * len(poses)
+            how = "pycolmap"
+        times["poses_s"] = time.perf_counter() - t0
+        h, w = source.size
+        cameras = [Camera(name, w, h, K, p.R, p.t) if p.ok else None for name, p, K in zip(source.names, poses, Ks)]
+
+        t0 = time.perf_counter()
+        ctx = Context(run, lights, envs, job.options, source.ldr,
+                      hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest())
+        bar = _Progress("relight", len(source.names), job.progress)
+        bar.step(len(done))
+        relit_now = 0
+        posed = [k for k in todo if cameras[k] is not None]
+        if posed:
+            prepare(ctx)
+            times["tables_s"] = time.perf_counter() - t0
+            if job.workers > 1:
+                warm(ctx, cameras[posed[0]])
+            engine.start(ctx, work, len(todo))
+
+        def items():
+            for k, image in _ahead(source.frames(codes=True)):
+                if k in done:
+                    continue
+                if cameras[k] is None:
+                    _store(work / "frames" / f"{k:05d}.npz", {**_passthrough(image, source.ldr, k), "passed": True})
+                    bar.step()
+                    continue
+                yield k, image, cameras[k]
+
         for result in engine.map(items()):
             _store(work / "frames" / f"{result['frame']:05d}.npz", result)
             relit_now += 1
-            if relit_now == 1:  # the tables' build and the workers' start are before it
+            if relit_now == 1:  # the tables' build and the context's hand-over are before it
                 times["relight_first_s"] = time.perf_counter() - t0
             bar.step()
     finally:
         engine.close()
-        bar.close()
+        if bar is not None:
+            bar.close()
     times["relight_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()

@@ -10,8 +10,12 @@ to 3-D by casting the keypoint's ray onto the run's mesh (sub-pixel exact, no tr
 needed). A frame's SIFT descriptors are matched (mutual nearest neighbours and Lowe's ratio
 test) against the `nearest` references closest to its predecessor's pose (all of them for
 the first frame and after a failure), and `pycolmap.estimate_and_refine_absolute_pose`
-(LO-RANSAC, then non-linear refinement, intrinsics fixed) gives its pose. A frame with fewer
-than `min_inliers` inliers is not registered.
+(LO-RANSAC, then non-linear refinement, intrinsics fixed) gives a hypothesis, which
+render-and-compare (`refine`) must confirm with `min_inliers` inliers against the run rendered
+from it; when it gives none or the render contradicts it, the previous frame's pose is the
+start (tracking). A second pass (`retry`) starts render-and-compare for each frame still
+missing from its registered neighbours' poses on both sides (their interpolation first).
+A frame that no start confirms is not registered.
 
 Smoothing (`smooth`): registered poses that disagree with the interpolation of their two
 temporal neighbours (an outlier RANSAC accepted) are dropped; the rest are filtered by a Gaussian
@@ -195,16 +199,12 @@ def register_frame(image: np.ndarray, K: np.ndarray, refs: References, previous:
 
     `max_error`: RANSAC's reprojection threshold (px; default 0.4 % of the image diagonal,
     ≥ 1.5). With `render(camera) -> [H, W, 3]` (the run under its recovered light) and the
-    mesh's `caster`, the pose is refined `rounds` times by render-and-compare: the frame is
-    matched against the run rendered from the current pose (nearly the same view, so many
-    more and more exact matches than against the training views), those keypoints lifted to
-    the mesh through that pose, and the pose solved again; a round that finds fewer inliers
-    than the pose it started from is discarded. When the training views give no pose, the
-    refinement starts from `previous` (tracking), and the frame registers if it succeeds.
-    With the refinement, a pose from the training views needs only `min_inliers` / 2 (≥ 6)
-    inliers: it is a hypothesis that the refinement must confirm with `min_inliers`."""
-    from relight.geometry.cameras import Camera
-
+    mesh's `caster`, the pose is verified and refined by render-and-compare (`refine`): the
+    pose from the training views first, then, if it gives none or it fails the check,
+    `previous` (tracking); the first start that the check confirms is the frame's pose, and
+    a frame that none confirms is not registered. With the refinement, a pose from the
+    training views needs only `min_inliers` / 2 (≥ 6) inliers: it is a hypothesis that the
+    refinement must confirm with `min_inliers`."""
     h, w = image.shape[:2]
     xy, d = features(image)
     views = np.arange(len(refs.centres))
@@ -224,28 +224,109 @@ def register_frame(image: np.ndarray, K: np.ndarray, refs: References, previous:
     pose = _solve(np.concatenate(p2), np.concatenate(p3), K, (h, w), coarse_min, max_error)
     if not refining:
         return pose
-    start = pose
-    if not pose.ok and previous is not None and previous.ok:
-        start = Pose(previous.R, previous.t, 0, 0)  # tracking: render-and-compare from the last pose
-    verified = None
-    for _ in range(rounds):
-        if not start.ok:
-            break
-        camera = Camera("render", w, h, K, start.R, start.t)
-        rxy, rd = features(render(camera))
-        X, hit = lift(caster, camera, rxy)
-        a, b = match(d, rd[hit])
-        refined = _solve(xy[a], X[hit][b], K, (h, w), min_inliers, max_error)
-        if not refined.ok:
-            break
-        verified = start = refined
-    if verified is not None:
+    starts = [p for p in (pose, previous) if p is not None and p.ok]
+    verified = refine(image, K, starts, render, caster, min_inliers, max_error, rounds, (xy, d))
+    if verified.ok:
         return verified
-    if pose.ok and pose.inliers >= min_inliers:
-        return pose
-    reason = pose.reason or (f"{pose.inliers} inliers against the training views and the render-and-compare "
-                             "check failed")
+    # a pose the render contradicts is not kept, however many inliers the training views gave
+    reason = pose.reason or f"{pose.inliers} inliers against the training views"
+    if starts:
+        reason += f"; render-and-compare from {' or '.join(_start_names(starts, pose))} failed ({verified.reason})"
     return Pose(None, None, pose.inliers, pose.matches, reason)
+
+
+def _start_names(starts: list[Pose], coarse: Pose) -> list[str]:
+    return ["the training views' pose" if p is coarse else "the previous frame's pose" for p in starts]
+
+
+def refine(image: np.ndarray, K: np.ndarray, starts: list[Pose], render, caster, min_inliers: int = 15,
+           max_error: float | None = None, rounds: int = 1, frame_features=None) -> Pose:
+    """Render-and-compare from each pose of `starts` in turn; the first one confirmed.
+
+    A round matches the frame's SIFT features against those of the run rendered from the
+    current pose (`render(camera) -> [H, W, 3]`; nearly the same view, so many more and more
+    exact matches than against the training views), lifts the render's keypoints to the mesh
+    through that pose (`caster`), and solves the pose again (RANSAC, `min_inliers` inliers
+    needed); `rounds` rounds from each start, a failed round ends it. A start is confirmed
+    when its first round succeeds; the pose is that of its last successful round. Not
+    registered (`ok` False, the last failure as `reason`) when no start is confirmed.
+    `frame_features`: the frame's (keypoints, descriptors) when already extracted."""
+    from relight.geometry.cameras import Camera
+
+    h, w = image.shape[:2]
+    xy, d = frame_features if frame_features is not None else features(image)
+    failure = Pose(None, None, 0, 0, "no start pose")
+    for start in starts:
+        verified = None
+        for _ in range(rounds):
+            camera = Camera("render", w, h, K, start.R, start.t)
+            rxy, rd = features(render(camera))
+            X, hit = lift(caster, camera, rxy)
+            a, b = match(d, rd[hit])
+            refined = _solve(xy[a], X[hit][b], K, (h, w), min_inliers, max_error)
+            if not refined.ok:
+                failure = refined
+                break
+            verified = start = refined
+        if verified is not None:
+            return verified
+    return Pose(None, None, failure.inliers, failure.matches, failure.reason)
+
+
+def _neighbours(poses: list[Pose], k: int, max_gap: int) -> tuple[int | None, int | None]:
+    """The nearest registered frames before and after k, within `max_gap` frames (or None)."""
+    before = next((j for j in range(k - 1, max(-1, k - 1 - max_gap), -1) if poses[j].ok), None)
+    after = next((j for j in range(k + 1, min(len(poses), k + 1 + max_gap)) if poses[j].ok), None)
+    return before, after
+
+
+def predict(poses: list[Pose], k: int, max_gap: int = 4) -> list[Pose]:
+    """Start poses for frame k from its registered neighbours within `max_gap` frames: the
+    interpolation of the nearest on each side at k's time (rotation slerp, centre linear)
+    when there are both, then the neighbours' own poses (the nearer first)."""
+    before, after = _neighbours(poses, k, max_gap)
+    out = []
+    if before is not None and after is not None:
+        f = (k - before) / (after - before)
+        a, b = poses[before], poses[after]
+        R = _slerp(a.R, b.R, f)
+        c = (1 - f) * (-a.R.T @ a.t) + f * (-b.R.T @ b.t)
+        out.append(Pose(R, -R @ c, 0, 0))
+    near = sorted((j for j in (before, after) if j is not None), key=lambda j: abs(j - k))
+    return out + [poses[j] for j in near]
+
+
+def retry(poses: list[Pose], image_of, K: np.ndarray, render, caster, min_inliers: int = 15,
+          max_error: float | None = None, rounds: int = 1, max_gap: int = 4, skip=()) -> dict[int, Pose]:
+    """A second pass over the frames that did not register: render-and-compare (`refine`,
+    the same check as the first pass) from the poses `predict` gives from their registered
+    neighbours on both sides, repeated while it registers frames (one it registers gives its
+    failed neighbours new starts; a frame is tried again only with other neighbours).
+    `image_of(ks) -> {k: image}` gives the frames; `skip`: frames not to try (retried
+    before). Returns the frames it tried, each with its pose (registered, or not with the
+    first pass's reason and the second's)."""
+    tried: dict[int, Pose] = {}
+    used: dict[int, tuple] = {}
+    poses = list(poses)
+    while True:
+        todo = [k for k, p in enumerate(poses) if not p.ok and k not in skip
+                and _neighbours(poses, k, max_gap) != (None, None) and used.get(k) != _neighbours(poses, k, max_gap)]
+        if not todo:
+            return tried
+        images = image_of(todo)
+        progress = False
+        for k in todo:
+            used[k] = _neighbours(poses, k, max_gap)
+            pose = refine(images[k], K, predict(poses, k, max_gap), render, caster, min_inliers, max_error, rounds)
+            if pose.ok:
+                progress = True
+            else:
+                first = (tried[k] if k in tried else poses[k]).reason.split(" (second pass")[0]
+                pose = Pose(None, None, poses[k].inliers, poses[k].matches,
+                            f"{first} (second pass from its neighbours' poses: {pose.reason})")
+            tried[k] = poses[k] = pose
+        if not progress:
+            return tried
 
 
 def rotation_error_deg(A: np.ndarray, B: np.ndarray) -> float:

@@ -66,6 +66,13 @@ class RayCaster:
         self._scene = rtcore_scene.EmbreeScene()
         TriangleMesh(scene=self._scene, vertices=vertices, indices=faces)
 
+    def __getstate__(self) -> dict:
+        # an Embree scene does not pickle: the caster travels as its mesh (to worker processes)
+        return {"vertices": self.vertices, "faces": self.faces}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["vertices"], state["faces"])
+
     @classmethod
     def from_mesh(cls, mesh) -> "RayCaster":
         """From a `trimesh.Trimesh` (or anything with `.vertices` and `.faces`)."""

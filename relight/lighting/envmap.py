@@ -101,7 +101,21 @@ def _read_exr(path: Path) -> np.ndarray:
 
 
 def _read_cv2(path: Path) -> np.ndarray:
+    image = read_codes(path)
+    if image.dtype == np.uint8:
+        image = srgb_to_linear(image / 255.0)
+    elif image.dtype == np.uint16:
+        image = srgb_to_linear(image / 65535.0)
+    return np.ascontiguousarray(image, dtype=np.float32)
+
+
+def read_codes(path: str | os.PathLike) -> np.ndarray:
+    """An image as OpenCV stores it, RGB `[H, W, 3]` (grey repeated, alpha dropped): the
+    8/16-bit sRGB codes of a PNG/JPEG (uint8/uint16), the values of an HDR; `read_image`
+    decodes the codes to linear. `UserError` when unreadable."""
     import cv2
+
+    path = Path(path)
 
     # OpenCV logs its own decoder errors on stderr; the UserError below is the one line we want.
     level = cv2.utils.logging.getLogLevel()
@@ -119,12 +133,7 @@ def _read_cv2(path: Path) -> np.ndarray:
         image = np.repeat(image[..., None], 3, axis=-1)
     elif image.shape[2] == 4:
         image = image[..., :3]
-    image = image[..., ::-1]  # OpenCV is BGR
-    if image.dtype == np.uint8:
-        image = srgb_to_linear(image / 255.0)
-    elif image.dtype == np.uint16:
-        image = srgb_to_linear(image / 65535.0)
-    return np.ascontiguousarray(image, dtype=np.float32)
+    return np.ascontiguousarray(image[..., ::-1])  # OpenCV is BGR
 
 
 def validate(image: np.ndarray, name: str, nonfinite: str = "error") -> np.ndarray:

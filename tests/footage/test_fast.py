@@ -135,3 +135,18 @@ def test_runs_with_visibility_take_the_per_pixel_path(glossy_run):
     assert not uses_fast(Context(run, [new], [], Options(renderer="per-pixel"), True))
     with pytest.raises(ValueError):
         fast.FrameRenderer(shadowed, [new])
+
+
+def test_renderer_travels_pickled(glossy_run):
+    """`relight footage` builds the tables once and hands the renderer to its workers pickled
+    (its Embree caster travels as its mesh): the unpickled one renders the same bits."""
+    import pickle
+
+    run, new, views = glossy_run
+    renderer = fast.FrameRenderer(run, [run.light, new])
+    copy = pickle.loads(pickle.dumps(renderer, protocol=pickle.HIGHEST_PROTOCOL))
+    assert copy.caster is not renderer.caster
+    for camera in views[:2]:
+        (a, b), alpha = renderer.render(camera)
+        (c, d), beta = copy.render(camera)
+        assert alpha.any() and np.array_equal(alpha, beta) and np.array_equal(a, c) and np.array_equal(b, d)

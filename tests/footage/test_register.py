@@ -143,3 +143,86 @@ def test_frames_that_do_not_register_pass_through(tiny_footage, tmp_path, capsys
         name = f"{p['name']}.png"
         assert np.array_equal(cv2.imread(str(out / name)), cv2.imread(str(f.frames / name)))
     assert summary["frames_passed_through"] == summary["frames"] == 6 and summary["registered"] == 0
+
+
+def test_predict_from_both_neighbours():
+    """The start of a frame between two registered ones is their interpolation at its time
+    (on a steady orbit: its own pose to the chord's sag), then the nearer one's pose."""
+    truth, _ = _orbit_poses(9, step_deg=3.0)
+    poses = [register.Pose(R, t, 30, 40) for R, t in truth]
+    for k in (3, 4, 5):
+        poses[k] = register.Pose(None, None, 4, 20, "4 inliers")
+    starts = register.predict(poses, 4)
+    assert len(starts) == 3
+    assert register.rotation_error_deg(starts[0].R, truth[4][0]) < 1e-6
+    centre = -starts[0].R.T @ starts[0].t
+    assert np.linalg.norm(centre - (-truth[4][0].T @ truth[4][1])) < 0.02
+    assert starts[1] is poses[2] or starts[1] is poses[6]
+    # frame 3: nearer to 2 than to 6; beyond max_gap nothing is predicted
+    assert register.predict(poses, 3)[1] is poses[2]
+    assert register.predict(poses, 4, max_gap=1) == []
+
+
+def _truth_poses(clip):
+    return [register.Pose(c.R, c.t, 40, 50) for c in clip]
+
+
+def _refs_and_renderer(root):
+    from relight.geometry.rays import RayCaster
+    from relight.inverse.relighting import render_run
+    from relight.inverse.rundir import Run
+
+    run = Run.load(root / "run")
+    refs = register.build_references(run, 112)
+    caster = RayCaster(run.scene.mesh.vertices, run.scene.mesh.faces)
+    return refs, caster, lambda camera: render_run(run, [camera], [run.light], quality="draft")[0].images[0]
+
+
+def test_a_pose_the_render_contradicts_falls_back_to_tracking(textured_clip):
+    """References whose points are turned by 25° about the object's axis give RANSAC a
+    consistent but wrong pose with many inliers; render-and-compare must reject it (before,
+    a wrong pose with ≥ min_inliers inliers was kept when its check failed, and the previous
+    frame's pose was never tried), and the previous frame's pose must give the right one."""
+    from scipy.spatial.transform import Rotation
+
+    from relight.footage import frames as fio
+
+    root, clip = textured_clip
+    refs, caster, render = _refs_and_renderer(root)
+    turn = Rotation.from_rotvec([0.0, math.radians(25.0), 0.0]).as_matrix()
+    turned = register.References(refs.centres @ turn.T, refs.descriptors, refs.points @ turn.T, refs.owner)
+    images = dict(fio.open_source(root / "frames").frames())
+    k = 3
+    coarse = register.register_frame(images[k], clip[k].K, turned, None, min_inliers=15)
+    assert coarse.ok and register.rotation_error_deg(coarse.R, clip[k].R) > 10, "the setup needs a wrong hypothesis"
+    alone = register.register_frame(images[k], clip[k].K, turned, None, render=render, caster=caster)
+    assert not alone.ok and "render-and-compare" in alone.reason
+    tracked = register.register_frame(images[k], clip[k].K, turned, _truth_poses(clip)[k - 1], render=render,
+                                      caster=caster)
+    # one pixel is 0.36° at 112 px: the end-to-end test's bound for a single frame
+    assert tracked.ok and register.rotation_error_deg(tracked.R, clip[k].R) < 2.0
+
+
+def test_second_pass_registers_from_neighbours(textured_clip):
+    """Frames missed by the first pass are registered from their neighbours' poses on both
+    sides (a run of two, and the clip's last frame from one side); the noise frame is not."""
+    from relight.footage import frames as fio
+
+    root, clip = textured_clip
+    _, caster, render = _refs_and_renderer(root)
+    images = dict(fio.open_source(root / "frames").frames())
+    poses = _truth_poses(clip)
+    for k in (2, 3, 4, 7):
+        poses[k] = register.Pose(None, None, 5, 30, "5 inliers (< 15)")
+    asked = []
+
+    def image_of(ks):
+        asked.append(list(ks))
+        return {k: images[k] for k in ks}
+
+    tried = register.retry(poses, image_of, clip[0].K, render, caster)
+    assert sorted(tried) == [2, 3, 4, 7]
+    for k in (2, 3, 7):
+        assert tried[k].ok and register.rotation_error_deg(tried[k].R, clip[k].R) < 2.0, (k, tried[k].reason)
+    assert not tried[4].ok and tried[4].reason.startswith("5 inliers (< 15) (second pass")
+    assert register.retry(poses, image_of, clip[0].K, render, caster, skip={2, 3, 4, 7}) == {}
