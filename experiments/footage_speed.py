@@ -237,10 +237,18 @@ def _left(r: dict) -> list[str]:
            f"stage of {r['pipeline_frames']} frames, the tables' build included)" if one and two else "-")
         + ". 30 frames/s is not in reach of this design on these cores: the shading loop's table lookups "
         "(six per pixel, ~100 ns each of interpolation and exp) are ~0.15 s a frame.",
+        "- Under this load (two other CPU-bound jobs on the 2 cores) the 2-worker target is not met, and 2 workers "
+        "are slower than 1 process over a 48-frame stage: every process of ours shares the cores with the other "
+        "jobs, so a second worker adds little compute, while its start costs CPU that then is wall time (CPU s per "
+        "frame above: the workers' imports, the context's unpickling and the loops' load, ~6 CPU s over the clip). "
+        "A worker's steady rate is the relight step's CPU time; 2 × 1 / 0.32 s on two free cores would be above 5 "
+        "frames/s, which this machine did not have while measuring.",
         "- Done since: the tables built once (in `footage`'s process) and handed to the workers with the run, the "
         "loops warmed there, the workers started before the poses, frames sent as 8-bit codes (the table above "
         "against the one before it).",
-        "- Next: the G-buffer by a rasteriser (a z-buffer over the mesh's triangles in the loop, tested against "
+        "- Next: fork the workers after the tables are built and the loops loaded (no imports, no unpickling, the "
+        "tables shared copy-on-write; needs care with the decode thread and Embree's threads in the parent); the "
+        "parent relighting frames itself while the workers start. The G-buffer by a rasteriser (a z-buffer over the mesh's triangles in the loop, tested against "
         "`gbuffer.cast`) instead of Embree's primary rays. Decoding runs a few frames ahead in a thread (measured "
         "above without it: the split's decode row).",
         "- Runs with per-texel visibility take the per-pixel path: the fast path needs per-lobe visibility in its "
@@ -323,7 +331,11 @@ def markdown(r: dict) -> list[str]:
         "imports); the stage is everything after the poses: the tables' build, once, in this process (the tables "
         "column), with workers the compiled loops loaded here once (`pipeline.warm`) and the context (run + tables) "
         "pickled once and handed over (a file a local worker reads at its first frame, one object in Ray's store), "
-        "then the frames, sent as their 8-bit codes. Workers' start: the time `footage` took to start them (they go on "
+        "then the frames, sent as their 8-bit codes. Each row: the engine's median of "
+        f"{len(next(iter(r['pipeline'].values())).get('runs', [0]))} runs (by stage time), the engines run in turn "
+        "(1-minute load average at each run's start: "
+        + "; ".join(f"{label} " + ", ".join(f"{x['load_1min']:.1f}" for x in row.get("runs", []))
+                    for label, row in r["pipeline"].items()) + "). Workers' start: the time `footage` took to start them (they go on "
         "importing in the background). After the first result: (frames − workers) / (stage − first result's time). "
         "CPU s per frame: this process's and its finished children's (`getrusage`) over the run; Ray's workers are not "
         "this process's children, so Ray's rows count this process only. Whole job: `footage`'s `time_s` (loading, "
@@ -399,6 +411,7 @@ def main() -> None:
     parser.add_argument("--fast-frames", type=int, default=12)
     parser.add_argument("--old-frames", type=int, default=2)
     parser.add_argument("--pipeline-frames", type=int, default=48)
+    parser.add_argument("--repeats", type=int, default=3, help="rounds of the `footage` rows (engines in turn)")
     parser.add_argument("--levels", type=int, default=2, help="HEALPix levels of the lights (the bench's: 2)")
     parser.add_argument("--size", default="960x540")
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results"))
@@ -565,22 +578,30 @@ def main() -> None:
         import ray  # noqa: F401
 
         engines += [("Ray, 1 worker", 1, "auto"), ("Ray, 2 workers", 2, "auto")]
-        ray_note = "Ray started a local cluster per run (included)."
+        ray_note = ("Ray started a local cluster per run (`ray.init` blocks: in the workers' start and the whole "
+                    "job, before the stage).")
     except ImportError:
         ray_note = "Ray was not installed here: its rows were not measured."
-    pipeline = {}
-    for label, workers, ray_address in engines:
-        c0 = _children_cpu()
-        result = footage(Job(str(work / "run"), str(folder), str(work / "new.json"), str(work / f"out_{workers}_{ray_address}"),
-                             str(work / "cameras"), shade.Options(), workers=workers, ray=ray_address, progress=False))
-        n, first = args.pipeline_frames, result["relight_first_s"]
-        pipeline[label] = {"frames": n, "relight_s": result["relight_s"], "first_s": first,
-                           "engine_start_s": result.get("engine_start_s"), "tables_s": result.get("tables_s"),
-                           "time_s": result["time_s"],
-                           "relight_frames_per_s": result["relight_frames_per_s"], "renderer": result["renderer"],
-                           "steady_frames_per_s": (n - workers) / max(result["relight_s"] - first, 1e-9),
-                           "cpu_s_per_frame": (_children_cpu() - c0) / n}
-        log("pipeline", label, pipeline[label])
+    runs = {label: [] for label, _, _ in engines}
+    # the engines in turn, `--repeats` rounds: the other jobs' load drifts, so each engine sees
+    # about the same; the row is each engine's median run (by stage time)
+    for round_ in range(args.repeats):
+        for label, workers, ray_address in engines:
+            c0 = _children_cpu()
+            load = os.getloadavg()[0]
+            result = footage(Job(str(work / "run"), str(folder), str(work / "new.json"),
+                                 str(work / f"out_{workers}_{ray_address}_{round_}"), str(work / "cameras"),
+                                 shade.Options(), workers=workers, ray=ray_address, progress=False))
+            n, first = args.pipeline_frames, result["relight_first_s"]
+            runs[label].append({"frames": n, "relight_s": result["relight_s"], "first_s": first, "load_1min": load,
+                                "engine_start_s": result.get("engine_start_s"), "tables_s": result.get("tables_s"),
+                                "time_s": result["time_s"],
+                                "relight_frames_per_s": result["relight_frames_per_s"], "renderer": result["renderer"],
+                                "steady_frames_per_s": (n - workers) / max(result["relight_s"] - first, 1e-9),
+                                "cpu_s_per_frame": (_children_cpu() - c0) / n})
+            log("pipeline", label, runs[label][-1])
+    pipeline = {label: {**sorted(rows, key=lambda row: row["relight_s"])[len(rows) // 2], "runs": rows}
+                for label, rows in runs.items()}
 
     # the compiled loop's first call in a fresh process: numba's cache present, and empty
     with tempfile.TemporaryDirectory(prefix="numba-empty-") as empty:
