@@ -4,7 +4,8 @@ Stages (each frame's result is kept in a work folder beside the output, `.<OUT n
 1. Poses: from `--cameras` (a COLMAP model whose image stems are the frame names), or
    registered with pycolmap (`register`): the references once (`references.npz`), then one
    line per frame in `poses.jsonl` (flushed per frame; a line cut short by a kill is dropped),
-   smoothed over time when all are in.
+   then a second pass over the frames missed, from their neighbours' poses (`register.retry`;
+   the file rewritten, those lines marked `retried`), smoothed over time when all are in.
 2. Relight: every frame without `frames/NNNNN.npz` is relit (`shade`), in this process, in
    `workers` local processes, or as Ray tasks over chunks of frames (`ray`: "auto" starts a
    local cluster, anything else is an address to join). The workers are started before the

@@ -254,3 +254,22 @@ def test_frames_decoded_ahead_keep_order_and_errors():
     early = _ahead(iter(range(1000)), 2)
     assert next(early) == 0
     early.close()  # stops the thread (a join that would hang otherwise)
+
+
+def test_frames_as_codes_decode_to_the_same_values(tiny_footage, tmp_path):
+    """Workers get LDR frames as their sRGB codes (a quarter of the float frame) and decode
+    them: the same float32 values as reading the frames decoded, for 8- and 16-bit PNGs."""
+    import cv2
+
+    from relight.footage import frames as fio
+
+    source = fio.open_source(tiny_footage.frames)
+    for (k, want), (j, codes) in zip(source.frames(), source.frames(codes=True), strict=True):
+        assert k == j and codes.dtype == np.uint8 and np.array_equal(fio.decoded(codes), want)
+    deep = tmp_path / "deep"
+    deep.mkdir()
+    rng = np.random.default_rng(1)
+    cv2.imwrite(str(deep / "00000.png"), rng.integers(0, 65536, (8, 10, 3), dtype=np.uint16))
+    source = fio.open_source(deep)
+    (_, want), (_, codes) = next(source.frames()), next(source.frames(codes=True))
+    assert codes.dtype == np.uint16 and np.array_equal(fio.decoded(codes), want)
