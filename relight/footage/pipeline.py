@@ -10,9 +10,9 @@ Stages (each frame's result is kept in a work folder beside the output, `.<OUT n
    `workers` local processes, or as Ray tasks over chunks of frames (`ray`: "auto" starts a
    local cluster, anything else is an address to join). The workers are started before the
    poses (their imports run beside registration); the fast renderer's tables are built once,
-   here (`prepare`), and the context holding them is pickled once and handed over once: a
-   file in the work folder that each local worker reads at its first frame, one object in
-   Ray's store. With workers, the compiled loops are loaded (or compiled into numba's cache)
+   here (`prepare`), and the context holding them is handed over once per worker: through a
+   queue each local worker takes its copy from at its first frame, as one object in Ray's
+   store. With workers, the compiled loops are loaded (or compiled into numba's cache)
    here first (`warm`), so that workers never compile them side by side. Frames travel as
    their 8-bit codes (LDR) and are decoded by the worker. Workers return results and this
    process writes each atomically, so the work folder never holds half a frame; a frame that
@@ -406,8 +406,9 @@ def _passthrough(image: np.ndarray, ldr: bool, k: int) -> dict:
 _WORKER: dict = {}
 
 
-def _ready() -> None:
-    """A worker's start: the modules a frame needs imported, one torch thread."""
+def _ready(queue=None) -> None:
+    """A worker's start: the modules a frame needs imported, one torch thread; `queue`: where
+    a local worker takes its context from (`_Local.start`)."""
     import torch
 
     import relight.footage.fast  # noqa: F401
@@ -416,28 +417,34 @@ def _ready() -> None:
     import relight.inverse.rundir  # noqa: F401
 
     torch.set_num_threads(1)
+    _WORKER["queue"] = queue
+
+
+def _started() -> None:
+    """A task that makes the pool start a process."""
 
 
 def _context(key: str, load) -> Context:
-    """The job's context in this worker, `load()`ed (pickled bytes) at its first frame."""
+    """The job's context in this worker, `load()`ed at its first frame."""
     if key not in _WORKER:
-        import pickle
-
-        _WORKER.clear()
-        _WORKER[key] = pickle.loads(load())
+        _WORKER[key] = load()
     return _WORKER[key]
 
 
 def _work(args) -> dict:
-    path, key, *item = args
-    return relight_frame(_context(key, Path(path).read_bytes), *item)
+    key, *item = args
+    return relight_frame(_context(key, lambda: _WORKER["queue"].get()), *item)
 
 
 def _chunk_task(key: str, box: list, items: list) -> list[dict]:
     def load():
+        import copy
+
         import ray
 
-        return ray.get(box[0])
+        # a copy: Ray's arrays are read-only views of its store, and the compiled loops (warmed
+        # in the parent) take writable ones; a read-only array would compile them anew
+        return copy.deepcopy(ray.get(box[0]))
 
     ctx = _context(key, load)
     return [relight_frame(ctx, *item) for item in items]
@@ -448,27 +455,23 @@ class _Local:
     once; `start` hands them the context."""
 
     def __init__(self, workers: int):
-        self.ctx, self.pool, self.path = None, None, None
+        self.ctx, self.pool, self.queue, self.workers = None, None, None, workers
         if workers > 1:
             import multiprocessing
             from concurrent.futures import ProcessPoolExecutor
 
-            self.pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                            initializer=_ready)
+            spawn = multiprocessing.get_context("spawn")
+            self.queue = spawn.Queue()
+            self.pool = ProcessPoolExecutor(workers, mp_context=spawn, initializer=_ready, initargs=(self.queue,))
             for _ in range(workers):  # the pool starts a process per task it cannot place
-                self.pool.submit(_ready)
+                self.pool.submit(_started)
         self.limit = 2 * workers
 
     def start(self, ctx: Context, work: Path, total: int) -> None:
-        import pickle
-
-        from relight.files import atomic_output
-
         self.ctx = ctx
         if self.pool is not None:
-            self.path = work / "context.pickle"
-            with atomic_output(self.path) as tmp, open(tmp, "wb") as f:
-                pickle.dump(ctx, f, protocol=pickle.HIGHEST_PROTOCOL)
+            for _ in range(self.workers):  # one copy per worker process, taken at its first frame
+                self.queue.put(ctx)
 
     def map(self, items):
         if self.pool is None:
@@ -479,7 +482,7 @@ class _Local:
 
         pending = set()
         for item in items:
-            pending.add(self.pool.submit(_work, (str(self.path), self.ctx.key, *item)))
+            pending.add(self.pool.submit(_work, (self.ctx.key, *item)))
             if len(pending) >= self.limit:
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for f in done:
@@ -490,14 +493,13 @@ class _Local:
     def close(self):
         if self.pool is not None:
             self.pool.shutdown(cancel_futures=True)
-        if self.path is not None:
-            self.path.unlink(missing_ok=True)
+            self.queue.cancel_join_thread()  # copies no worker took (fewer frames than workers)
+            self.queue.close()
 
 
 class _Ray:
     """Frames relit as Ray tasks over chunks of `CHUNK` frames; the workers started at once,
-    the context put once (`start`: pickled bytes, which a worker unpickles at its first chunk
-    into writable arrays, as numba's compiled loops were compiled for)."""
+    the context put once (`start`), fetched by a worker at its first chunk."""
 
     def __init__(self, address: str, workers: int):
         try:
@@ -520,10 +522,8 @@ class _Ray:
         self.limit = 2 * workers
 
     def start(self, ctx: Context, work: Path, total: int) -> None:
-        import pickle
-
         self.key = ctx.key
-        self.box = [self.ray.put(pickle.dumps(ctx, protocol=pickle.HIGHEST_PROTOCOL))]  # in a list: not resolved
+        self.box = [self.ray.put(ctx)]  # in a list: Ray passes the reference, not the object
         # chunks of up to CHUNK frames, but at least two per worker so that none idles
         self.chunk = max(1, min(CHUNK, math.ceil(total / (2 * self.workers))))
 
