@@ -237,16 +237,19 @@ def _left(r: dict) -> list[str]:
            f"stage of {r['pipeline_frames']} frames, the tables' build included)" if one and two else "-")
         + ". 30 frames/s is not in reach of this design on these cores: the shading loop's table lookups "
         "(six per pixel, ~100 ns each of interpolation and exp) are ~0.15 s a frame.",
-        "- Under this load (two other CPU-bound jobs on the 2 cores) the 2-worker target is not met, and 2 workers "
-        "are slower than 1 process over a 48-frame stage: every process of ours shares the cores with the other "
-        "jobs, so a second worker adds little compute, while its start costs CPU that then is wall time (CPU s per "
-        "frame above: the workers' imports, the context's unpickling and the loops' load, ~6 CPU s over the clip). "
-        "A worker's steady rate is the relight step's CPU time; 2 × 1 / 0.32 s on two free cores would be above 5 "
-        "frames/s, which this machine did not have while measuring.",
+        *([f"- Not met here: 2 worker processes gave {two['relight_frames_per_s']:.2f} frames/s over the stage, "
+           f"1 process {one['relight_frames_per_s']:.2f} (load {r['load_average'][0][0]:.1f}–{r['load_average'][1][0]:.1f}: "
+           "other CPU-bound jobs shared the 2 cores). Every process of ours shares the cores with them, so a second "
+           "worker adds little compute, while the workers' start costs CPU that then is wall time: "
+           f"{two['cpu_s_per_frame']:.2f} against {one['cpu_s_per_frame']:.2f} CPU s per frame, "
+           f"{(two['cpu_s_per_frame'] - one['cpu_s_per_frame']) * r['pipeline_frames']:.1f} CPU s over the clip (the "
+           "workers' imports, the context's hand-over, the loops' load). On two free cores a worker's rate is the "
+           f"relight step's CPU time: 2 / {cpu_frame:.2f} s = {2 / cpu_frame:.1f} frames/s."]
+          if one and two and two["relight_frames_per_s"] < 5 else []),
         "- Done since: the tables built once (in `footage`'s process) and handed to the workers with the run, the "
         "loops warmed there, the workers started before the poses, frames sent as 8-bit codes (the table above "
         "against the one before it).",
-        "- Next: fork the workers after the tables are built and the loops loaded (no imports, no unpickling, the "
+        "- Next: fork the workers after the tables are built and the loops loaded (no imports, no copy of the context, the "
         "tables shared copy-on-write; needs care with the decode thread and Embree's threads in the parent); the "
         "parent relighting frames itself while the workers start. The G-buffer by a rasteriser (a z-buffer over the mesh's triangles in the loop, tested against "
         "`gbuffer.cast`) instead of Embree's primary rays. Decoding runs a few frames ahead in a thread (measured "
@@ -330,9 +333,10 @@ def markdown(r: dict) -> list[str]:
         "The workers start before the poses (here `--cameras`: read in a moment, so the stage waits for the workers' "
         "imports); the stage is everything after the poses: the tables' build, once, in this process (the tables "
         "column), with workers the compiled loops loaded here once (`pipeline.warm`) and the context (run + tables) "
-        "pickled once and handed over (a file a local worker reads at its first frame, one object in Ray's store), "
+        "handed over once per worker (through a queue a local worker takes its copy from at its first frame; one object in Ray's store), "
         "then the frames, sent as their 8-bit codes. Each row: the engine's median of "
-        f"{len(next(iter(r['pipeline'].values())).get('runs', [0]))} runs (by stage time), the engines run in turn "
+        f"{len(next(iter(r['pipeline'].values())).get('runs', [0]))} runs (by stage time; of an even count the slower "
+        "middle one), the engines run in turn "
         "(1-minute load average at each run's start: "
         + "; ".join(f"{label} " + ", ".join(f"{x['load_1min']:.1f}" for x in row.get("runs", []))
                     for label, row in r["pipeline"].items()) + "). Workers' start: the time `footage` took to start them (they go on "
