@@ -10,8 +10,16 @@ data:
   texture_resolution: 256
   # Mask erosion in pixels: silhouette pixels mix object and background.
   erode: 1
-  # Use only the first N views (0: all).
+  # Use only the first N views (0: all), after the held-out views below are taken away.
   max_views: 0
+  # Views left out of training, to score the run on photos it never saw: image stems (names
+  # without folder or suffix, e.g. ["000010", "000020"]) and/or every k-th view (0: none; k ≥ 2:
+  # the views 0, k, 2k, … of the cameras sorted by image name — 10 on DTU's 49 views holds out
+  # 000000, 000010, …, 000040 and trains on 44). A stem with no camera, or nothing left to
+  # train on, is an error naming the key. The run records them: run.json "held_out" (image
+  # names) and RUN/held_out/sparse (their cameras at the training scale, for `relight relight`).
+  hold_out: []
+  hold_out_every: 0
   # Per-view exposure / white balance of the photos (auto-exposure, auto-WB), recovered with the
   # light and materials: "off"; "gain": one positive scale per view; "rgb": one per view and
   # channel. The prediction of view v is g_v × render; the views' geometric mean is the reference

@@ -6,10 +6,14 @@
     RUN/run.json                    kind ("trained" | "known"), texture resolution, the basis
                                     α, lobe counts, summary numbers; with train's
                                     `data.exposure` on, `exposure`: the per-view gains by
-                                    view name (relight.inverse.exposure.describe)
+                                    view name (relight.inverse.exposure.describe);
+                                    `held_out`: the image names train's `data.hold_out*`
+                                    kept out of training (train only)
     RUN/scene/                      the scene it was trained on, a `relight.geometry.scene`
                                     folder: mesh.ply (UV atlas), sparse/ (training cameras),
                                     scene.json
+    RUN/held_out/sparse/            the held-out views' cameras at the training scale (train
+                                    with `data.hold_out*` only)
     RUN/light/light.json            the recovered light (fit-light's format)
     RUN/light/env.exr               the same light as a 256 × 512 lat-long map
     RUN/materials/materials.safetensors   the exact per-texel model (below)

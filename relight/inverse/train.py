@@ -71,6 +71,11 @@ class DataConfig:
     # "gain": one positive scale per view, "rgb": one per view and channel; the prediction of
     # view v is g_v ⊙ render(light, materials), the views' geometric mean is the reference 1
     exposure: Literal["off", "gain", "rgb"] = "off"
+    # views left out of training for held-out evaluation (`split_views`): image stems, and every
+    # k-th view of the cameras sorted by image name (0: none); the run records them (run.json
+    # "held_out", RUN/held_out/sparse at the training scale)
+    hold_out: tuple[str, ...] = ()
+    hold_out_every: int = 0
 
 
 @dataclass
@@ -127,6 +132,12 @@ class TrainConfig:
         need(0.05 <= self.data.image_scale <= 4, "data.image_scale", "must lie in [0.05, 4]")
         need(8 <= self.data.texture_resolution <= 8192, "data.texture_resolution", "must lie in [8, 8192]")
         need(self.data.erode >= 0 and self.data.max_views >= 0, "data.erode/max_views", "must be ≥ 0")
+        need(self.data.hold_out_every == 0 or self.data.hold_out_every >= 2, "data.hold_out_every",
+             f"must be 0 (none) or ≥ 2 (every k-th view), got {self.data.hold_out_every}")
+        need(all(stem and Path(stem).stem == stem for stem in self.data.hold_out), "data.hold_out",
+             f"expected image stems (names without folder or suffix), got {list(self.data.hold_out)}")
+        need(len(set(self.data.hold_out)) == len(self.data.hold_out), "data.hold_out",
+             f"names a view twice: {list(self.data.hold_out)}")
         need(1 <= self.light.levels <= 6, "light.levels", "must lie in 1..6")
         need(self.light.haar_size in (2, 4, 8, 16, 32, 64), "light.haar_size", "must be a power of two in 2..64")
         need(1 <= self.light.haar_quadrature <= 8, "light.haar_quadrature", "must lie in 1..8")
@@ -189,8 +200,29 @@ def _read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
     return data > 0
 
 
+def split_views(cameras: list, config: DataConfig) -> tuple[list, list]:
+    """(training cameras, held-out cameras) of `cameras` by `config.hold_out` (image stems) and
+    `config.hold_out_every` (k: the views 0, k, 2k, … of the cameras sorted by image name);
+    both keep the given order. Raises `UserError` naming the key for a stem with no camera or
+    when no view is left to train on."""
+    stems = [Path(c.name).stem for c in cameras]
+    missing = [s for s in config.hold_out if s not in stems]
+    if missing:
+        shown = ", ".join(sorted(stems)[:3]) + (", …" if len(stems) > 3 else "")
+        raise UserError(f"data.hold_out: no camera for image {missing[0]!r} (cameras: {shown})")
+    held = set(config.hold_out)
+    if config.hold_out_every:
+        held |= set(sorted(stems)[:: config.hold_out_every])
+    train = [c for c, s in zip(cameras, stems) if s not in held]
+    if not train:
+        raise UserError(f"data.hold_out/hold_out_every: all {len(cameras)} views are held out, none is left to train on")
+    return train, [c for c, s in zip(cameras, stems) if s in held]
+
+
 def load_views(capture: Path, cameras: list, config: DataConfig) -> list[View]:
-    """The capture's images (and masks) for `cameras`, resized by `image_scale`."""
+    """The capture's images (and masks) for the first `max_views` of `cameras` (full-size
+    cameras of the images), resized by `image_scale`, masks eroded by `erode`: images linear
+    RGB [H, W, 3] float32 (LDR sRGB-decoded), masks and saturated pixels [H, W] bool."""
     import cv2
 
     folder = capture / "images"
@@ -820,7 +852,7 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
         import shutil
 
         # cache/ stays: its files are keyed by what they were made for
-        for name in ("checkpoints", "metrics.jsonl", "report.md", "run.json"):
+        for name in ("checkpoints", "metrics.jsonl", "report.md", "run.json", "held_out"):
             path = run / name
             shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
         checkpoints = []
@@ -841,7 +873,15 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
 
     t0 = time.perf_counter()
     mesh, cameras, how = load_scene(capture, Path(scene) if scene else None, run, config.data)
+    cameras, held_out = split_views(cameras, config.data)
     views = load_views(capture, cameras, config.data)
+    if held_out:
+        from relight.geometry.cameras import write_colmap
+
+        scale = config.data.image_scale
+        write_colmap([c.scaled(scale) if scale != 1.0 else c for c in held_out], run / "held_out" / "sparse")
+        notes.append(f"held out: {len(held_out)} views ({', '.join(Path(c.name).stem for c in held_out)}), "
+                     f"cameras in held_out/sparse")
     samples = atlas.texel_samples(mesh)
     if not len(samples.texel):
         raise UserError(f"{capture}: the mesh's atlas covers no texel")
@@ -1021,6 +1061,7 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
         "time_s": round(state.elapsed + sum(v for k, v in stages.items() if k in ("alternation", "refine")), 3),
         "wall_s": round(time.perf_counter() - wall, 3), "peak_rss_gib": round(_peak_rss_gib(), 2),
         "stages_s": stages, "phases_s": {k: round(v, 3) for k, v in trainer.phases_s.items()}, "views": len(views),
+        "held_out": [c.name for c in held_out],
         "pixels": len(obs.rgb), "texels": T, "observed_texels": int(observed.sum()), "lobes": len(lam),
         "light_lobes_nonzero": int(keep.sum()), "transfer": transfer.report, "notes": notes,
     }
@@ -1036,6 +1077,7 @@ def train(capture: str | Path, out: str | Path, config: TrainConfig, scene: str 
                          + ", ".join(summary["exposure"]["left_out"]))
     write_run(run, mesh, [v.camera for v in views], light, materials, kind="trained",
               info={**{k: summary[k] for k in ("steps", "loss", "train_psnr", "time_s", "notes")},
+                    "held_out": summary["held_out"],
                     **({"exposure": summary["exposure"]} if "exposure" in summary else {}),
                     "visibility": "off" if V is None else ("shared" if config.visibility == "auto" else config.visibility)})
     from relight.inverse import report

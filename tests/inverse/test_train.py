@@ -97,6 +97,57 @@ def test_relight_cli_renders_the_run(tiny_capture, tmp_path):
     assert (relit / "truth_light" / "v07.exr").is_file() and (relit / "albedo" / "v00.exr").is_file()
 
 
+def test_split_views_holds_out_stems_and_every_kth_view():
+    from relight.errors import UserError
+    from relight.inverse.synthetic import orbit_cameras
+    from relight.inverse.train import DataConfig, split_views
+
+    cameras = orbit_cameras(8, 16, prefix="v")[::-1]  # v07 … v00: every k-th counts in name order
+    train, held = split_views(cameras, DataConfig(hold_out_every=4, hold_out=("v05",)))
+    assert [c.name[:3] for c in held] == ["v05", "v04", "v00"]  # the given order kept
+    assert [c.name[:3] for c in train] == ["v07", "v06", "v03", "v02", "v01"]
+    assert split_views(cameras, DataConfig()) == (cameras, [])
+    with pytest.raises(UserError, match=r"data\.hold_out: no camera for image 'v9'"):
+        split_views(cameras, DataConfig(hold_out=("v9",)))
+    with pytest.raises(UserError, match="none is left to train on"):
+        split_views(cameras[:2], DataConfig(hold_out=("v07", "v06")))
+
+
+def test_held_out_views_stay_out_of_training_and_are_recorded(tiny_capture, tmp_path, capsys):
+    from relight import config as cfg
+    from relight.geometry.cameras import read_colmap
+    from relight.inverse.train import TrainConfig
+
+    capture, _, _, _ = tiny_capture
+    out = tmp_path / "run"
+    assert _train(capture, out, "iterations=1", "refine.steps=0", "data.hold_out_every=4", "data.image_scale=0.5",
+                  'data.hold_out=["v03"]', extra=["--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    held = ["v00.png", "v03.png", "v04.png"]
+    assert summary["views"] == 5 and summary["held_out"] == held
+    assert json.loads((out / "run.json").read_text())["held_out"] == held
+    assert sorted(c.name for c in read_colmap(out / "held_out" / "sparse")) == held
+    trained = read_colmap(out / "scene" / "sparse")
+    assert not {c.name for c in trained} & set(held) and len(trained) == 5
+    assert {(c.width, c.height) for c in read_colmap(out / "held_out" / "sparse")} == {(20, 20)}  # training scale
+    saved = cfg.load(TrainConfig, out / "config.yaml")
+    assert saved.data.hold_out == ("v03",) and saved.data.hold_out_every == 4
+
+
+@pytest.mark.parametrize("override, message", [
+    ('data.hold_out=["v99"]', "data.hold_out: no camera for image 'v99'"),
+    ("data.hold_out_every=1", "data.hold_out_every: must be 0 (none) or ≥ 2"),
+    ('data.hold_out=["images/v01.exr"]', "data.hold_out: expected image stems"),
+    ("data.hold_out=[1]", "data.hold_out[0]: expected a string"),
+])
+def test_bad_hold_out_is_one_line_exit_2(tiny_capture, tmp_path, capsys, override, message):
+    capture, _, _, _ = tiny_capture
+    assert _train(capture, tmp_path / "run", "iterations=1", override) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+    assert not (tmp_path / "run" / "run.json").exists()
+
+
 @pytest.mark.parametrize("overrides", [
     ["material.prior_albedo=0", "material.prior_weights=0", "light.ridge=0", "light.chroma=0"],
     ["material.prior_albedo=1e6", "material.prior_weights=1e6", "light.ridge=1e6", "light.chroma=1e6"],
