@@ -25,6 +25,11 @@ mask `[H, W]` bool (True = object, e.g. `masks/NAME.png` nonzero). The steps:
    (so after step 2 it is the best constant colour). A PSNR is capped at `MAX_PSNR` when the
    MSE is 0 (a perfect prediction), so scores stay finite numbers for JSON.
 
+`photo_psnr` is the plainest comparison with a photograph, for real captures: no scale
+alignment, both images clipped to [0, 1] and sRGB-encoded (an 8-bit photo decoded to linear
+comes back to its own values), MSE over the mask's pixels, peak 1 — it charges the light's
+and the exposure's overall level as well as the shading.
+
 An empty mask, or one with nothing left after erosion, raises ValueError; so do shapes that
 differ or non-finite values.
 """
@@ -36,7 +41,7 @@ import math
 import numpy as np
 from jaxtyping import Bool, Float
 
-__all__ = ["MAX_PSNR", "albedo_scores", "channel_scale", "erode", "psnr", "relit_scores", "srgb"]
+__all__ = ["MAX_PSNR", "albedo_scores", "channel_scale", "erode", "photo_psnr", "psnr", "relit_scores", "srgb"]
 
 MAX_PSNR = 100.0  # dB, the score of a zero MSE
 ERODE = 5  # the mask erosion's square size (Stanford-ORB)
@@ -149,3 +154,11 @@ def albedo_scores(gt: Float[np.ndarray, "H W 3"], pred: Float[np.ndarray, "H W 3
     """Scores of an albedo image `pred` against the truth `gt` (linear [H, W, 3]) on `mask`:
     {albedo_psnr, albedo_psnr_masked} (module notes)."""
     return _floored(_albedo, *_check(gt, pred, mask, "albedo_scores"))
+
+
+def photo_psnr(gt: Float[np.ndarray, "H W 3"], pred: Float[np.ndarray, "H W 3"],
+               mask: Bool[np.ndarray, "H W"]) -> float:
+    """PSNR (dB) of `pred` against the photo `gt` (both linear [H, W, 3]) in sRGB without any
+    scale alignment, clipped to [0, 1], MSE over the pixels of `mask` [H, W] (module notes)."""
+    gt, pred, mask, _ = _check(gt, pred, mask, "photo_psnr")
+    return psnr(srgb(np.clip(gt, 0.0, 1.0)), srgb(np.clip(pred, 0.0, 1.0)), 1.0, mask)

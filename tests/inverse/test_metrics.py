@@ -144,3 +144,22 @@ def test_bad_inputs():
     bad[0, 0, 0] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         metrics.relit_scores(gt, bad, mask)
+
+
+def test_photo_psnr_is_unaligned_srgb_over_the_mask():
+    from relight.colour import srgb_to_linear
+
+    rng = np.random.default_rng(5)
+    codes = rng.integers(0, 256, (12, 10, 3))
+    photo = srgb_to_linear(codes / 255.0)  # an 8-bit photo, decoded
+    mask = np.zeros((12, 10), bool)
+    mask[2:10, 2:9] = True
+    off = np.clip(codes + np.where(mask[..., None], 4, 100), 0, 255)  # 4 codes off on the mask only
+    pred = srgb_to_linear(off / 255.0)
+    expected = 10 * math.log10(1.0 / np.mean(((off - codes)[mask] / 255.0) ** 2))
+    assert metrics.photo_psnr(photo, pred, mask) == pytest.approx(expected, rel=1e-9)
+    # no alignment: a prediction off by a factor loses what relit_scores' scale gives back
+    assert metrics.photo_psnr(photo, 0.5 * photo, mask) < 20.0
+    assert metrics.relit_scores(photo, 0.5 * photo, mask)["psnr_l_masked"] == metrics.MAX_PSNR
+    with pytest.raises(ValueError, match="photo_psnr"):
+        metrics.photo_psnr(photo, photo[:-1], mask)
