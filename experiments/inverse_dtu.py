@@ -28,7 +28,8 @@ Stages, each its own process where it is a command (wall time and `os.wait4`'s p
    light), and the recovered light as a lat-long map (RUN/light/env.exr, exposed so its 99th
    percentile is white).
 
-Writes experiments/results/inverse_dtu.{md,json} and experiments/results/inverse_dtu/*.png.
+Writes experiments/results/NAME.{md,json} and experiments/results/NAME/*.png (`--name`,
+default inverse_dtu).
 
     .venv/bin/python experiments/inverse_dtu.py [--work /tmp/relight-dtu37-inverse] [--scene SCENE]
         [--image-scale 0.175] [--texture 512] [--hold-out-every 10] [--set key=value ...]
@@ -175,6 +176,7 @@ def main() -> None:
     parser.add_argument("--hold-out-every", type=int, default=10, help="hold out every k-th view (default %(default)s)")
     parser.add_argument("--set", dest="overrides", nargs="*", default=[], help="more train config overrides")
     parser.add_argument("--reuse-run", action="store_true", help="score WORK/run as it is, do not train")
+    parser.add_argument("--name", default="inverse_dtu", help="results name: NAME.{md,json}, NAME/*.png (default %(default)s)")
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = parser.parse_args()
     if not DTU.is_dir():
@@ -253,7 +255,7 @@ def main() -> None:
     held_rows = {n: scores(v, r.images[0], r.alpha, 1.0) for n, v, r in zip(held, views, rendered)}
     seen_rows = {n: scores(v, r.images[0], r.alpha, 1.0 if gains.get(n) is None else gains[n])
                  for n, v, r in zip(seen, train_views, train_rendered)}
-    images_dir = Path(args.out) / "inverse_dtu"
+    images_dir = Path(args.out) / args.name
     figures = write_figures(images_dir, views, rendered, list(maps), envmap.read(run_dir / "light" / "env.exr"))
     stages["evaluate"] = {"wall_s": time.perf_counter() - t0, "fit_maps_s": fit_s, "held_out_render_s": held_s,
                           "train_views_render_s": seen_s, "peak_rss_gib": _self_rss_gib(),
@@ -328,9 +330,9 @@ def main() -> None:
         f"Each row: input photo | render under the recovered light | relit under {', '.join(MAPS)} "
         "(fit-light's defaults: 4 levels, peaks auto; each map's renders share one exposure, their mean object "
         "luminance equal to the recovered-light renders'; black = not covered by the mesh).", "",
-        "![held-out views: input, recovered light, relit ×3](inverse_dtu/held_out.png)", "",
+        f"![held-out views: input, recovered light, relit ×3]({args.name}/held_out.png)", "",
         "Recovered light (RUN/light/env.exr, lat-long, DESIGN.md's mapping, 99th percentile = white):", "",
-        "![recovered light](inverse_dtu/light.png)", "",
+        f"![recovered light]({args.name}/light.png)", "",
         "## Time and memory", "",
         f"Whole run {total:.0f} s wall ({total / 60:.1f} min).", "",
         "| stage | wall s | peak RSS | parts (s) |", "|---|---|---|---|", *stage_lines, "",
@@ -343,7 +345,7 @@ def main() -> None:
         g = np.asarray(g, np.float64).reshape(len(g), -1).mean(1)
         lines += [f"Recovered exposure gains ({t['exposure']['mode']}): min {g.min():.3f}, median {np.median(g):.3f}, "
                   f"max {g.max():.3f}; left out at the clamp: {t['exposure']['left_out'] or 'none'}.", ""]
-    files = write_results(args.out, "inverse_dtu", data, "\n".join(lines))
+    files = write_results(args.out, args.name, data, "\n".join(lines))
     for path in files + figures:
         print(path, file=sys.stderr)
     print("\n".join(lines))
