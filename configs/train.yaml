@@ -20,6 +20,12 @@ data:
   # names) and RUN/held_out/sparse (their cameras at the training scale, for `relight relight`).
   hold_out: []
   hold_out_every: 0
+  # ε of the data term's pixel weights ω = 1/(lum + ε)², as a fraction of the mean luminance
+  # (relight/inverse/solve.py pixel_weights). 0.05: each residual relative to its pixel, so a
+  # highlight does not outweigh the rest; large (e.g. 1e3): plain least squares. With
+  # observations that disagree (real photos on an approximate mesh) the relative weights favour
+  # the darkest: experiments/results/inverse_dtu_notes.md.
+  weight_eps: 0.05
   # Per-view exposure / white balance of the photos (auto-exposure, auto-WB), recovered with the
   # light and materials: "off"; "gain": one positive scale per view; "rgb": one per view and
   # channel. The prediction of view v is g_v × render; the views' geometric mean is the reference

@@ -76,6 +76,9 @@ class DataConfig:
     # "held_out", RUN/held_out/sparse at the training scale)
     hold_out: tuple[str, ...] = ()
     hold_out_every: int = 0
+    # ε of the data weights ω = 1/(lum + ε)², as a fraction of the mean luminance
+    # (solve.pixel_weights): small = residuals relative to each pixel, large = plain least squares
+    weight_eps: float = 0.05
 
 
 @dataclass
@@ -136,6 +139,7 @@ class TrainConfig:
              f"must be 0 (none) or ≥ 2 (every k-th view), got {self.data.hold_out_every}")
         need(all(stem and Path(stem).stem == stem for stem in self.data.hold_out), "data.hold_out",
              f"expected image stems (names without folder or suffix), got {list(self.data.hold_out)}")
+        need(0 < self.data.weight_eps <= 1e6, "data.weight_eps", f"must lie in (0, 1e6], got {self.data.weight_eps}")
         need(len(set(self.data.hold_out)) == len(self.data.hold_out), "data.hold_out",
              f"names a view twice: {list(self.data.hold_out)}")
         need(1 <= self.light.levels <= 6, "light.levels", "must lie in 1..6")
@@ -544,7 +548,7 @@ class Trainer:
         m = config.material
         self.rho = torch.tensor([m.prior_albedo] * 3 + [m.prior_weights] * len(m.alphas))
         self.upper = torch.tensor([m.albedo_max] * 3 + [m.weight_max] * len(m.alphas))
-        self.weight = solve.pixel_weights(obs.rgb)
+        self.weight = solve.pixel_weights(obs.rgb, config.data.weight_eps)
         # what the solvers fit: the observations and weights, divided by / times the squared
         # exposure gains when data.exposure is on (set_gains)
         self.exposure = config.data.exposure
