@@ -52,9 +52,10 @@ from relight.files import shared_data
 ROOT = Path(__file__).resolve().parents[1]
 DTU = shared_data("capture", "dtu_scan37")
 MAPS = ("noon_grass_1k", "studio_small_05_1k", "hilly_terrain_01_1k")
-# the defaults below are sized for a 2-core machine shared with other jobs and ≤ 9 GiB: see
-# experiments/results/inverse_dtu.md for the measured time and memory
-TRAIN_SET = ("light.levels=3", "data.exposure=gain")
+# sized for a 2-core machine shared with other jobs and ≤ 9 GiB (3 light levels: 4 would need
+# ~4 × the transfer), with plain least squares and per-view gains, which scored best on the
+# held-out photos: experiments/results/inverse_dtu_notes.md (the measurements and the variants)
+TRAIN_SET = ("light.levels=3", "data.exposure=gain", "data.weight_eps=1000")
 PANEL = 200  # width of one figure panel (px)
 
 
@@ -308,6 +309,7 @@ def main() -> None:
     t = data["train"]
     lines = [
         "# Inverse rendering on real photos: DTU scan 37 (experiments/inverse_dtu.py)", "",
+        "The setup's reasons, the variants side by side and what limits quality: inverse_dtu_notes.md.", "",
         f"{machine_line(m, loads['end'], loads['start'])} (shared with other jobs; load after the scene "
         f"{loads['after_scene'][0]:.1f}, after training {loads['after_train'][0]:.1f}).", "",
         f"Capture: 49 LDR JPEG photos 1600×1200 with masks. Held out every {k}th view by name "
@@ -345,10 +347,22 @@ def main() -> None:
         g = np.asarray(g, np.float64).reshape(len(g), -1).mean(1)
         lines += [f"Recovered exposure gains ({t['exposure']['mode']}): min {g.min():.3f}, median {np.median(g):.3f}, "
                   f"max {g.max():.3f}; left out at the clamp: {t['exposure']['left_out'] or 'none'}.", ""]
-    files = write_results(args.out, args.name, data, "\n".join(lines))
+    # the results name no folder of this machine: WORK, SCENE (the --scene given) and DTU instead
+    names = {str(work.resolve()): "WORK", str(work): "WORK", str(DTU): "DTU"}
+    if args.scene:
+        names.update({str(Path(args.scene).resolve()): "SCENE", str(Path(args.scene)): "SCENE"})
+    data = json.loads(_portable(json.dumps(data), names))
+    files = write_results(args.out, args.name, data, _portable("\n".join(lines), names))
     for path in files + figures:
         print(path, file=sys.stderr)
     print("\n".join(lines))
+
+
+def _portable(text: str, names: dict[str, str]) -> str:
+    """`text` with each folder in `names` replaced by its placeholder, the longest first."""
+    for folder in sorted(names, key=len, reverse=True):
+        text = text.replace(folder, names[folder])
+    return text
 
 
 def _self_rss_gib() -> float:

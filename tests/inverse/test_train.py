@@ -139,8 +139,9 @@ def test_held_out_views_stay_out_of_training_and_are_recorded(tiny_capture, tmp_
     ("data.hold_out_every=1", "data.hold_out_every: must be 0 (none) or ≥ 2"),
     ('data.hold_out=["images/v01.exr"]', "data.hold_out: expected image stems"),
     ("data.hold_out=[1]", "data.hold_out[0]: expected a string"),
+    ("data.weight_eps=0", "data.weight_eps: must lie in (0, 1e6]"),
 ])
-def test_bad_hold_out_is_one_line_exit_2(tiny_capture, tmp_path, capsys, override, message):
+def test_bad_data_keys_are_one_line_exit_2(tiny_capture, tmp_path, capsys, override, message):
     capture, _, _, _ = tiny_capture
     assert _train(capture, tmp_path / "run", "iterations=1", override) == 2
     err = capsys.readouterr().err
