@@ -5,7 +5,8 @@ Stages, each reported on stderr and in `report.md`:
 1. Scene: a `relight reconstruct` scene folder (`--scene`), or the capture's own `mesh.ply`
    (UVs in the atlas convention, as the scene folder keeps them) / `mesh.obj` (OBJ's v-up UVs,
    flipped; a mesh without UVs gets an xatlas atlas) with its `sparse/` model, or else the
-   reconstruction run into `RUN/scene`.
+   reconstruction run into `RUN/scene`. The views named by `data.hold_out` / `data.hold_out_every`
+   are set aside (`split_views`: run.json "held_out", their cameras in RUN/held_out/sparse).
 2. Observations: every training pixel that the mesh covers, the (eroded) mask keeps and is not
    saturated (LDR: any channel ≥ `SATURATED` of full scale; counted and left out), with its
    texel, shading normal and view direction (`relight.geometry.gbuffer`).
