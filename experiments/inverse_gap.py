@@ -64,6 +64,33 @@ def _train_psnr(run_dir: Path, capture: Path, scale: float, views: int) -> float
     return _psnr(torch.from_numpy(np.concatenate(pred)), torch.from_numpy(np.concatenate(target)))
 
 
+def write_report(results: dict) -> None:
+    """experiments/results/inverse_gap.md from the results' rows."""
+    from relight.report import machine_line
+
+    lines = ["# Where bench inverse's gap to the oracle comes from (experiments/inverse_gap.py)", "",
+             machine_line(results["machine"], [max(r["load"][0] for r in results["rows"])])
+             + " (the highest of the rows'; each row's, at its end, is in its column; the machine was shared).", "",
+             "Rows: oracle = true materials and the fitted training map; oracle_half = the same materials averaged "
+             "to the training atlas (half the resolution); known = trained with the light fixed to the fitted "
+             "training map; the rest trained with the light unknown. Held-out scores as `bench inverse` (3 views × "
+             "the capture's 2 test maps, 0.5 × size); training-view PSNR: sRGB, masked, 6 training views, the "
+             "row's render against the Mitsuba images.", "",
+             "| capture | mesh | training map (24 views) | test maps (3 views scored) | spp train / test | size |",
+             "|---|---|---|---|---|---|",
+             *[f"| {c} | {i.get('mesh')} | {i.get('train_map')} | {', '.join(i.get('test_maps') or [])} | "
+               f"{i.get('spp')} / {i.get('test_spp')} | {i.get('size')} |"
+               for c, i in {r["capture"]: r.get("capture_info", {}) for r in results["rows"]}.items()], "",
+             "| capture | row | overrides | relit PSNR-H | masked PSNR-H | albedo PSNR | training-view PSNR | train (s) | load |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in results["rows"]:
+        t = "-" if r["train_s"] is None else f"{r['train_s']:.0f}"
+        lines.append(f"| {r['capture']} | {r['row']} | {' '.join(r['overrides']) or '-'} | {r['psnr_h']:.2f} | "
+                     f"{r['psnr_h_masked']:.2f} | {r['albedo_psnr']:.2f} | {r['train_view_psnr']:.2f} | {t} | "
+                     f"{r['load'][0]:.1f} |")
+    (RESULTS / "inverse_gap.md").write_text("\n".join(lines) + "\n")
+
+
 def main() -> int:
     sys.path.insert(0, str(ROOT))
     from relight import config as cfg
@@ -75,15 +102,21 @@ def main() -> int:
     from relight.inverse import rundir
     from relight.inverse.train import TrainConfig, train
     from relight.lighting import envmap, fit
-    from relight.report import machine, machine_line
+    from relight.report import machine
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("capture", type=Path)
-    parser.add_argument("--work", type=Path, required=True)
-    parser.add_argument("--row", action="append", required=True)
+    parser.add_argument("capture", type=Path, nargs="?")
+    parser.add_argument("--work", type=Path)
+    parser.add_argument("--row", action="append", default=[])
+    parser.add_argument("--report-only", action="store_true", help="rewrite inverse_gap.md from inverse_gap.json")
     parser.add_argument("--image-scale", type=float, default=0.5)
     parser.add_argument("--train-views", type=int, default=6, help="training views of the training-PSNR check")
     args = parser.parse_args()
+    if args.report_only:
+        write_report(json.loads((RESULTS / "inverse_gap.json").read_text()))
+        return 0
+    if args.capture is None or args.work is None or not args.row:
+        parser.error("give CAPTURE, --work and at least one --row (or --report-only)")
     torch.set_num_threads(1)
     capture = args.capture
     info = json.loads((capture / "truth" / "truth.json").read_text())
@@ -116,6 +149,7 @@ def main() -> int:
                **_score(run_dir, truth, maps),
                "train_view_psnr": _train_psnr(run_dir, capture, args.image_scale, args.train_views),
                "wall_s": time.perf_counter() - t0, "load": [round(x, 2) for x in os.getloadavg()]}
+        row["capture_info"] = {k: info.get(k) for k in ("mesh", "train_map", "test_maps", "spp", "test_spp", "views", "size")}
         mine.append(row)
         print(json.dumps(row), flush=True)
     # read again just before writing: another capture's run may have written meanwhile
@@ -124,21 +158,7 @@ def main() -> int:
     results["rows"] = [r for r in results["rows"] if (r["capture"], r["row"]) not in done] + mine
     results["machine"] = machine()
     path.write_text(json.dumps(results, indent=1) + "\n")
-    lines = ["# Where bench inverse's gap to the oracle comes from (experiments/inverse_gap.py)", "",
-             machine_line(results["machine"], None) + "; the load average at each row's end is in its column.", "",
-             "Rows: oracle = true materials and the fitted training map; oracle_half = the same materials averaged "
-             "to the training atlas (half the resolution); known = trained with the light fixed to the fitted "
-             "training map; the rest trained with the light unknown. Held-out scores as `bench inverse` (3 views × "
-             "the capture's 2 test maps, 0.5 × size); training-view PSNR: sRGB, masked, 6 training views, the "
-             "row's render against the Mitsuba images.", "",
-             "| capture | row | overrides | relit PSNR-H | masked PSNR-H | albedo PSNR | training-view PSNR | train (s) | load |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for r in results["rows"]:
-        t = "-" if r["train_s"] is None else f"{r['train_s']:.0f}"
-        lines.append(f"| {r['capture']} | {r['row']} | {' '.join(r['overrides']) or '-'} | {r['psnr_h']:.2f} | "
-                     f"{r['psnr_h_masked']:.2f} | {r['albedo_psnr']:.2f} | {r['train_view_psnr']:.2f} | {t} | "
-                     f"{r['load'][0]:.1f} |")
-    (RESULTS / "inverse_gap.md").write_text("\n".join(lines) + "\n")
+    write_report(results)
     return 0
 
 
