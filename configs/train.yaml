@@ -42,8 +42,8 @@ data:
   # least squares). The model shades a pixel's centre, so a pixel whose footprint mixes two
   # albedos or two surfaces (patch borders, occlusion edges) is one it cannot explain; least
   # squares lets such pixels bias their texels. On the
-  # Mitsuba captures (experiments/results/inverse_gap.md) it raised the held-out relit PSNR-H
-  # by about 1 dB and the albedo PSNR by about 1.5 dB.
+  # three Mitsuba captures (experiments/results/inverse_gap.md) it raised the held-out relit
+  # PSNR-H by 0.3–1.5 dB (mean 0.9) and the albedo PSNR by 1.2–2.7 dB (mean 1.8).
   robust: 2.385
 light:
   # HEALPix levels 0..levels-1 of the SRBF basis (fit-light's grid: 4 levels = 1020 lobes).
