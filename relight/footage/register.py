@@ -306,24 +306,24 @@ def retry(poses: list[Pose], image_of, K: np.ndarray, render, caster, min_inlier
     before). Returns the frames it tried, each with its pose (registered, or not with the
     first pass's reason and the second's)."""
     tried: dict[int, Pose] = {}
-    used: dict[int, tuple] = {}
+    used: dict[int, tuple] = {}  # frame → the neighbours it was last tried from
+    first_reason = {k: p.reason for k, p in enumerate(poses) if not p.ok}
     poses = list(poses)
     while True:
-        todo = [k for k, p in enumerate(poses) if not p.ok and k not in skip
-                and _neighbours(poses, k, max_gap) != (None, None) and used.get(k) != _neighbours(poses, k, max_gap)]
+        near = {k: _neighbours(poses, k, max_gap) for k, p in enumerate(poses) if not p.ok and k not in skip}
+        todo = [k for k, n in near.items() if n != (None, None) and used.get(k) != n]
         if not todo:
             return tried
         images = image_of(todo)
         progress = False
         for k in todo:
-            used[k] = _neighbours(poses, k, max_gap)
+            used[k] = _neighbours(poses, k, max_gap)  # as `predict` sees them now (the sweep may have added one)
             pose = refine(images[k], K, predict(poses, k, max_gap), render, caster, min_inliers, max_error, rounds)
             if pose.ok:
                 progress = True
             else:
-                first = (tried[k] if k in tried else poses[k]).reason.split(" (second pass")[0]
                 pose = Pose(None, None, poses[k].inliers, poses[k].matches,
-                            f"{first} (second pass from its neighbours' poses: {pose.reason})")
+                            f"{first_reason[k]} (second pass from its neighbours' poses: {pose.reason})")
             tried[k] = poses[k] = pose
         if not progress:
             return tried
