@@ -467,7 +467,7 @@ class _Local:
                 self.pool.submit(_started)
         self.limit = 2 * workers
 
-    def start(self, ctx: Context, work: Path, total: int) -> None:
+    def start(self, ctx: Context, total: int) -> None:
         self.ctx = ctx
         if self.pool is not None:
             for _ in range(self.workers):  # one copy per worker process, taken at its first frame
@@ -521,7 +521,7 @@ class _Ray:
         self.warming = [ray.remote(num_cpus=1)(_ready).remote() for _ in range(workers)]
         self.limit = 2 * workers
 
-    def start(self, ctx: Context, work: Path, total: int) -> None:
+    def start(self, ctx: Context, total: int) -> None:
         self.key = ctx.key
         self.box = [self.ray.put(ctx)]  # in a list: Ray passes the reference, not the object
         # chunks of up to CHUNK frames, but at least two per worker so that none idles
@@ -682,7 +682,7 @@ def footage(job: Job) -> dict:
             times["tables_s"] = time.perf_counter() - t0
             if job.workers > 1:
                 warm(ctx, cameras[posed[0]])
-            engine.start(ctx, work, len(todo))
+            engine.start(ctx, len(todo))
 
         def items():
             for k, image in _ahead(source.frames(codes=True)):
