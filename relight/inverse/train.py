@@ -582,12 +582,18 @@ class Trainer:
             self._responses = (mu, mu._version, value)
         return value
 
+    def prediction(self, s: State) -> Tensor:
+        """The model's radiance at every training pixel for the light and materials of `s`
+        [P, 3] (before any exposure gain), without autograd."""
+        d, sp = self.responses(s.mu)
+        with torch.no_grad():
+            return self.transfer.combine(d, sp, s.albedo[self.obs.texel], s.weights[self.obs.texel])
+
     def terms(self, s: State, psnr: bool = True) -> dict[str, float]:
         """Each term of the objective at `s` (and the training PSNR unless `psnr` is False)."""
         c = self.config
-        d, sp = self.responses(s.mu)
+        pred = self.prediction(s)
         with torch.no_grad():
-            pred = self.transfer.combine(d, sp, s.albedo[self.obs.texel], s.weights[self.obs.texel])
             t = solve.objective(pred, s.mu, s.albedo, s.weights, self.rgb, self.w, self.groups[-1],
                                 self.rho * s.gbar, self.mu0, c.light.ridge, c.light.chroma, self.ridge_level)
         out = {k: float(v) for k, v in t.items()}
@@ -605,9 +611,8 @@ class Trainer:
         model shades its centre), a highlight or shadow edge a little off — then pulls
         with a bounded force instead of its squared residual. The factor is kept in the state
         (and its checkpoints, so `--resume` continues with the same weights)."""
-        d, sp = self.responses(s.mu)
+        pred = self.prediction(s)
         with torch.no_grad():
-            pred = self.transfer.combine(d, sp, s.albedo[self.obs.texel], s.weights[self.obs.texel])
             if s.gain is not None:
                 pred = pred * s.gain[self.obs.view]
             r = (self.base_weight.double() * (pred - self.obs.rgb).double().square().sum(-1)).sqrt()
