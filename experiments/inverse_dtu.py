@@ -134,11 +134,11 @@ def mean_scores(rows: list[dict]) -> dict:
     return out
 
 
-def to_png(image: np.ndarray) -> np.ndarray:
-    """Linear [H, W, 3] → 8-bit sRGB BGR for cv2 (clipped)."""
-    from relight.inverse.metrics import srgb
+def to_png(image: np.ndarray, white: float = 1.0) -> np.ndarray:
+    """Linear [H, W, 3] / `white` → 8-bit sRGB BGR for cv2 (clipped; `report.tonemap`)."""
+    from relight.inverse.report import tonemap
 
-    return np.ascontiguousarray((np.round(srgb(np.clip(image, 0, 1)) * 255).astype(np.uint8))[..., ::-1])
+    return np.ascontiguousarray(tonemap(image, white)[..., ::-1])
 
 
 def write_figures(out: Path, views, rendered, map_names: list[str], env: np.ndarray) -> list[str]:
@@ -163,8 +163,8 @@ def write_figures(out: Path, views, rendered, map_names: list[str], env: np.ndar
     paths = [out / "held_out.png", out / "light.png"]
     cv2.imwrite(str(paths[0]), np.concatenate(rows, 0), [cv2.IMWRITE_PNG_COMPRESSION, 9])
     white = float(np.quantile(env @ lum, 0.99))
-    small = cv2.resize(env / max(white, 1e-12), (256, 128), interpolation=cv2.INTER_AREA)
-    cv2.imwrite(str(paths[1]), to_png(small), [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    small = cv2.resize(env, (256, 128), interpolation=cv2.INTER_AREA)
+    cv2.imwrite(str(paths[1]), to_png(small, white), [cv2.IMWRITE_PNG_COMPRESSION, 9])
     return [str(p) for p in paths]
 
 

@@ -94,7 +94,7 @@ def write_report(results: dict) -> None:
 def main() -> int:
     sys.path.insert(0, str(ROOT))
     from relight import config as cfg
-    from relight.bench.inverse import _score, _truth_views
+    from relight.bench.inverse import _score, _truth_views, base_overrides
     from relight.files import shared_data
     from relight.geometry import atlas
     from relight.geometry.cameras import read_colmap
@@ -139,8 +139,7 @@ def main() -> int:
             rundir.write_run(run_dir, mesh, read_colmap(capture / "sparse"), train_light, m, kind="known",
                              info={"visibility": "shared"})
         else:
-            base = [f"data.image_scale={args.image_scale}", f"data.texture_resolution={materials.resolution // 2}",
-                    f"material.alphas=[{', '.join(str(a) for a in info['alphas'])}]"]
+            base = base_overrides(info, materials.resolution, args.image_scale)
             if name.startswith("known"):
                 base.append(f"light.fixed={hdri / (info['train_map'] + '.hdr')}")
             summary = train(capture, run_dir, cfg.load(TrainConfig, None, base + overrides), force=True)

@@ -60,6 +60,13 @@ def _truth_views(capture: Path, maps: list[str], scale: float, count: int):
     return out
 
 
+def base_overrides(info: dict, resolution: int, scale: float) -> list[str]:
+    """The train overrides every trained row shares: the scale, half the truth's atlas
+    `resolution`, the capture's basis α (`info`: its truth.json)."""
+    return [f"data.image_scale={scale}", f"data.texture_resolution={resolution // 2}",
+            f"material.alphas=[{', '.join(str(a) for a in info['alphas'])}]"]
+
+
 def _score(run_dir: Path, truth, lights: dict) -> dict:
     import numpy as np
 
@@ -153,8 +160,7 @@ def run(args: argparse.Namespace) -> dict:
         rows.append({"capture": name, "row": "oracle", "train_s": time.perf_counter() - t0,
                      **_score(oracle_dir, truth, maps)})
         print(f"  oracle {rows[-1]}", file=sys.stderr, flush=True)
-        base = [f"data.image_scale={args.image_scale}", f"data.texture_resolution={materials.resolution // 2}",
-                f"material.alphas=[{', '.join(str(a) for a in info['alphas'])}]"]
+        base = base_overrides(info, materials.resolution, args.image_scale)
         constant = work / name / "constant_light.json"
         fit.save(constant, fit.Light(*fit.level_lobes(0), torch.ones(12, 3, dtype=torch.float64)))
         configs = {
