@@ -229,26 +229,28 @@ def _left(r: dict) -> list[str]:
         "## What is left",
         "",
         f"- The issue's target is ≥ 5 frames/s at 960 × 540 (aim 30). A frame now costs {cpu_frame:.2f} CPU s end to "
-        f"end ({step['cpu_s']:.2f} the relight step; before: 0.49 + 0.03 decode), i.e. {1 / cpu_frame:.1f} frames/s on "
-        f"an idle core and {2 / cpu_frame:.1f} with `--workers 2` on both cores, once the tables are built. Measured "
-        f"here (load {r['load_average'][0][0]:.1f}–{r['load_average'][1][0]:.1f}): "
-        + (f"{one['steady_frames_per_s']:.2f} frames/s with 1 process and {two['steady_frames_per_s']:.2f} with 2 after "
-           f"the first result ({one['relight_frames_per_s']:.2f} / {two['relight_frames_per_s']:.2f} over the whole "
-           f"stage of {r['pipeline_frames']} frames, the tables' build included)" if one and two else "-")
+        f"end ({step['cpu_s']:.2f} the relight step, {step['wall_s']:.2f} s of wall time with its shading in "
+        f"{r.get('threads', 1)} threads; before the compiled loops: 0.49 + 0.03 decode). Measured here (load "
+        f"{r['load_average'][0][0]:.1f}–{r['load_average'][1][0]:.1f}): "
+        + (f"{one['relight_frames_per_s']:.2f} frames/s with 1 process and {two['relight_frames_per_s']:.2f} with 2 "
+           f"worker processes over the whole stage of {r['pipeline_frames']} frames, the tables' build included "
+           f"({one['steady_frames_per_s']:.2f} / {two['steady_frames_per_s']:.2f} after the first result): the target "
+           + ("is met by the default (1 process)" if one["relight_frames_per_s"] >= 5 else "is not met over the stage")
+           if one and two else "-")
         + ". 30 frames/s is not in reach of this design on these cores: the shading loop's table lookups "
-        "(six per pixel, ~100 ns each of interpolation and exp) are ~0.15 s a frame.",
-        *([f"- Not met over the stage: 2 worker processes gave {two['relight_frames_per_s']:.2f} frames/s, "
-           f"1 process {one['relight_frames_per_s']:.2f} (load {r['load_average'][0][0]:.1f}–{r['load_average'][1][0]:.1f}). "
-           "The stage includes the first result's wait (the tables' build, the workers' first frames); and "
-           "the workers' start costs CPU, which on 2 cores (shared with any other job) is wall time: "
-           f"{two['cpu_s_per_frame']:.2f} against {one['cpu_s_per_frame']:.2f} CPU s per frame, "
-           f"{(two['cpu_s_per_frame'] - one['cpu_s_per_frame']) * r['pipeline_frames']:.1f} CPU s over the clip (the "
-           "workers' imports, the context's hand-over, the loops' load). On two free cores a worker's rate is the "
-           f"relight step's CPU time: 2 / {cpu_frame:.2f} s = {2 / cpu_frame:.1f} frames/s."]
-          if one and two and two["relight_frames_per_s"] < 5 else []),
-        "- Done since: the tables built once (in `footage`'s process) and handed to the workers with the run, the "
-        "loops warmed there, the workers started before the poses, frames sent as 8-bit codes (the table above "
-        "against the one before it).",
+        "(six per pixel, ~100 ns each of interpolation and exp) are ~0.15 CPU s a frame.",
+        *([f"- 2 worker processes ({two['relight_frames_per_s']:.2f} frames/s) are slower than 1 process "
+           f"({one['relight_frames_per_s']:.2f}), which shades each frame in both cores' threads: the workers' start "
+           f"costs CPU, which on 2 cores is wall time ({two['cpu_s_per_frame']:.2f} against "
+           f"{one['cpu_s_per_frame']:.2f} CPU s per frame, "
+           f"{(two['cpu_s_per_frame'] - one['cpu_s_per_frame']) * r['pipeline_frames']:.1f} CPU s over the clip: the "
+           "workers' imports, the context's hand-over, the loops' load), and the first result waits for them. "
+           "Workers pay on more cores, or where the per-pixel path (runs with visibility) makes a frame seconds long."]
+          if one and two and two["relight_frames_per_s"] < one["relight_frames_per_s"] else []),
+        "- Done since: the shading of a frame split over the process's cores (`FrameRenderer.render(camera, "
+        "threads)`: the compiled loop releases the GIL; the same bits), the tables built once (in `footage`'s "
+        "process) and handed to the workers with the run, the loops warmed there, the workers started before the "
+        "poses, frames sent as 8-bit codes.",
         "- Next: fork the workers after the tables are built and the loops loaded (no imports, no copy of the context, the "
         "tables shared copy-on-write; needs care with the decode thread and Embree's threads in the parent); the "
         "parent relighting frames itself while the workers start. The G-buffer by a rasteriser (a z-buffer over the mesh's triangles in the loop, tested against "
@@ -310,7 +312,8 @@ def markdown(r: dict) -> list[str]:
         "",
         *_first_call_lines(r),
         "",
-        "## Split of a frame's relight step (compiled path, first frames, medians)",
+        f"## Split of a frame's relight step (compiled path, {r.get('threads', 1)} shading thread(s) as `footage` in "
+        "1 process, first frames, medians)",
         "",
         "| part | wall (s) | CPU (s) |",
         "|---|---|---|",
@@ -400,7 +403,7 @@ def main() -> None:
     from relight.files import atomic_savez
     from relight.footage import fast, shade
     from relight.footage import frames as fio
-    from relight.footage.pipeline import Context, Job, footage, relight_frame
+    from relight.footage.pipeline import Context, Job, footage, relight_frame, usable_cores
     from relight.geometry import gbuffer
     from relight.geometry.atlas import parametrize
     from relight.geometry.cameras import write_colmap
@@ -428,6 +431,7 @@ def main() -> None:
         write_results(args.out, "footage_speed", result, "\n".join(markdown(result)) + "\n")
         return
     torch.set_num_threads(1)
+    cores = usable_cores()
     load_start = os.getloadavg()
     width, height = (int(v) for v in args.size.split("x"))
     import trimesh
@@ -467,9 +471,11 @@ def main() -> None:
              "specular_s": renderer.specular_s, "lobes": int(sum(len(lt) for lt in lights)),
              "bright_lobes": int(len(renderer.bright[1]))}
     log("build", build)
+    threaded = f"3 SG lobes, {cores} threads (what `footage` uses in 1 process)"
     renders = {**{label: r.render for label, r in renderers.items()},
+               threaded: lambda camera: renderer.render(camera, cores),
                before: lambda camera: renderer.render_reference(camera, torch.float32)}
-    builds[before] = builds[default]
+    builds[before] = builds[threaded] = builds[default]
     times = {label: [] for label in renders}
     cpu = {label: [] for label in renders}
     fast_out = {}
@@ -540,7 +546,7 @@ def main() -> None:
     folder = work / "frames"
     for k in range(args.pipeline_frames):
         fio.write_frame(folder / f"{k:05d}.png", fio.srgb_encode(exposure * renderer.render(clip[k])[0][0]))
-    ctx = Context(run, [new], [None], shade.Options(), True, "speed")
+    ctx = Context(run, [new], [None], shade.Options(), True, "speed", threads=cores)
     source = fio.open_source(folder)
     relight_frame(ctx, 0, next(source.frames())[1], clip[0])  # the context's tables, built once
     parts = {p: {"wall_s": [], "cpu_s": []} for p in
@@ -559,7 +565,7 @@ def main() -> None:
         add("decode (PNG read, sRGB decode)", wall, c)
         camera = clip[k]
         _, wall_h, c_h = _timed(gbuffer.primary_hits, renderer.mesh, camera, renderer.caster)
-        (imgs, alpha), wall, c = _timed(renderer.render, camera)
+        (imgs, alpha), wall, c = _timed(renderer.render, camera, cores)
         add("G-buffer (Embree primary rays)", wall_h, c_h)
         add("shading (compiled loop)", max(wall - wall_h, 0.0), max(c - c_h, 0.0))
         r_, wall, c = _timed(shade.combine, image, imgs[0], imgs[1], alpha > 0, True, shade.Options())
@@ -617,7 +623,7 @@ def main() -> None:
     info = machine()
     light_video_fps = 1.0 / (build["total_s"] + float(np.median(fast_s)))
     result = {
-        "machine": info, "load_average": [list(load_start), list(load_end)], "size": [width, height],
+        "machine": info, "load_average": [list(load_start), list(load_end)], "size": [width, height], "threads": cores,
         "light_levels": args.levels, "lights": {"capture": len(run.light), name: len(new)},
         "covered_pixels": int((fast_out[(0, default)][1] > 0).sum()),
         "build": build, "first_call_s": first_call_s, "first_call": first_call, "fast_render_s": fast_s, "per_pixel_render_s": old_s,

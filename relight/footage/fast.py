@@ -78,6 +78,19 @@ BRIGHT_SHARE = 0.02
 BRIGHT_MAX = 4
 
 
+_POOLS: dict = {}
+
+
+def _pool(threads: int):
+    """This process's thread pool of `threads` threads for `FrameRenderer.render` (kept: a
+    pool per frame would cost its start every frame; threads are not pickled with a renderer)."""
+    if threads not in _POOLS:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="relight-shade")
+    return _POOLS[threads]
+
+
 def supported(run) -> bool:
     """Whether the fast path renders `run` (it has no per-texel visibility; module notes)."""
     return run.info.get("visibility", "off") == "off"
@@ -472,9 +485,11 @@ class FrameRenderer:
             out.index_add_(0, on, w[on, None] * spec)
         return out
 
-    def render(self, camera) -> tuple[list[np.ndarray], np.ndarray]:
+    def render(self, camera, threads: int = 1) -> tuple[list[np.ndarray], np.ndarray]:
         """(per light a linear `[H, W, 3]` float32 image, coverage `[H, W]` float32), by the
-        compiled loop (`_kernels.shade`)."""
+        compiled loop (`_kernels.shade`); `threads` > 1 splits the covered pixels into that
+        many runs of the loop side by side (it releases the GIL; every pixel is computed alone,
+        so the images are the same bit for bit)."""
         from relight.footage import _kernels
         from relight.geometry import gbuffer
 
@@ -482,7 +497,20 @@ class FrameRenderer:
         hw = camera.height * camera.width
         images = np.zeros((len(self.lights), hw, 3), np.float32)
         a = self._kernel_args
-        _kernels.shade(hits.face, hits.bary, hits.pixel, *a[:3], np.asarray(camera.center, np.float64), *a[3:], images)
+        centre = np.asarray(camera.center, np.float64)
+
+        def part(lo: int, hi: int) -> None:
+            _kernels.shade(hits.face[lo:hi], hits.bary[lo:hi], hits.pixel[lo:hi], *a[:3], centre, *a[3:], images)
+
+        n = len(hits.pixel)
+        threads = max(1, min(int(threads), n // 4096))  # a small frame is not worth a thread
+        if threads == 1:
+            part(0, n)
+        else:
+            bounds = np.linspace(0, n, threads + 1).astype(np.int64)
+            futures = [_pool(threads).submit(part, int(lo), int(hi)) for lo, hi in zip(bounds[:-1], bounds[1:])]
+            for f in futures:
+                f.result()
         alpha = np.zeros(hw, np.float32)
         alpha[hits.pixel] = 1.0
         return list(images.reshape(len(self.lights), camera.height, camera.width, 3)), \

@@ -17,7 +17,9 @@ Stages (each frame's result is kept in a work folder beside the output, `.<OUT n
    their 8-bit codes (LDR) and are decoded by the worker. Workers return results and this
    process writes each atomically, so the work folder never holds half a frame; a frame that
    has no pose is passed through unchanged (and reported). Frames are read a few ahead in a
-   thread.
+   thread. The fast renderer shades each frame in as many threads as the process has cores
+   to itself (the cores ÷ `workers`; its loop releases the GIL), which leaves the output
+   bit for bit the same.
 3. Output: the per-frame results in order → H.264 MP4 (the input's frame rate, its audio
    copied) or PNG (LDR input) / EXR (EXR input) frames, under a temporary name, then renamed.
    The work folder is removed afterwards (`keep_work` keeps it).
@@ -320,6 +322,7 @@ class Context:
     ldr: bool
     key: str = ""
     renderers: dict | None = None  # light index → fast.FrameRenderer, built once (`prepare`)
+    threads: int = 1  # threads the fast renderer shades a frame in (`FrameRenderer.render`)
 
 
 # the fast renderer of the light last used in this process: (job key, light index) → renderer;
@@ -351,7 +354,7 @@ def render_frame(ctx: Context, k: int, camera) -> tuple[np.ndarray, np.ndarray, 
                 _RENDERER.clear()
                 _RENDERER[key] = fast.FrameRenderer(ctx.run, [ctx.run.light, light], ctx.options.quality)
             renderer = _RENDERER[key]
-        (old, new), alpha = renderer.render(camera)
+        (old, new), alpha = renderer.render(camera, ctx.threads)
         return old, new, alpha > 0
     from relight.inverse.relighting import render_run
 
@@ -607,6 +610,11 @@ def _store(path: Path, result: dict) -> None:
                  passed=np.asarray(bool(result.get("passed", False))))
 
 
+def usable_cores() -> int:
+    """The cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def _encoded(image: np.ndarray, ldr: bool) -> np.ndarray:
     return image.astype(np.float32) / 255.0 if ldr else image.astype(np.float32)
 
@@ -672,7 +680,8 @@ def footage(job: Job) -> dict:
 
         t0 = time.perf_counter()
         ctx = Context(run, lights, envs, job.options, source.ldr,
-                      hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest())
+                      hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest(),
+                      threads=max(1, usable_cores() // workers))
         bar = _Progress("relight", len(source.names), job.progress)
         bar.step(len(done))
         relit_now = 0

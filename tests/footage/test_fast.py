@@ -150,3 +150,16 @@ def test_renderer_travels_pickled(glossy_run):
         (a, b), alpha = renderer.render(camera)
         (c, d), beta = copy.render(camera)
         assert alpha.any() and np.array_equal(alpha, beta) and np.array_equal(a, c) and np.array_equal(b, d)
+
+
+def test_threads_render_the_same_bits(glossy_run):
+    """`render(camera, threads)` splits the covered pixels over threads; each pixel is shaded
+    alone, so any split gives the single thread's image bit for bit."""
+    run, new, views = glossy_run
+    renderer = fast.FrameRenderer(run, [run.light, new])
+    camera = views[1].scaled(4.0)  # 256²: enough covered pixels to split (≥ 4096 per thread)
+    (a, b), alpha = renderer.render(camera)
+    assert (alpha > 0).sum() >= 3 * 4096
+    for threads in (2, 3):
+        (c, d), beta = renderer.render(camera, threads)
+        assert np.array_equal(alpha, beta) and np.array_equal(a, c) and np.array_equal(b, d)
