@@ -17,8 +17,10 @@ registered poses drive `ratio` and `replace` under every map (the same functions
 [0, 1] as an 8-bit output must be) over the object's mask, beside the unrelit input; flicker
 as `footage.pipeline` defines it; pose error against the true poses; frames/s of
 `--speed-frames` frames with known poses without Ray, with 1 and with 2 Ray workers.
-Left out: Mitsuba 3 renders (the renderer is the truth here, so the scores measure the
-footage path — registration, the ratio's floors, 8-bit and H.264 — not the SG model's error).
+The renderer is the truth here, so the scores measure the footage path — registration, the
+ratio's floors, 8-bit and H.264 — not the SG model's error; `--capture CAPTURE [--run RUN]`
+makes the clip and its truth with Mitsuba 3 from a capture of tools/make_capture.py instead
+(`bench.footage_mitsuba`, results in footage_mitsuba.{md,json}).
 """
 
 from __future__ import annotations
@@ -35,16 +37,40 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
+SG_SIZE = "256x144"
+SG_MAPS = "noon_grass_1k,studio_small_05_1k"
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--size", default="256x144", help="clip WIDTHxHEIGHT (default: %(default)s)")
+    parser.add_argument("--size", default=None,
+                        help=f"clip WIDTHxHEIGHT (default: {SG_SIZE}; with --capture 128x128, square as its views)")
     parser.add_argument("--frames", type=int, default=60, help="clip frames (default: %(default)s)")
     parser.add_argument("--arc", type=float, default=120.0, help="degrees of azimuth the clip covers (default: %(default)s)")
     parser.add_argument("--atlas", type=int, default=128, help="atlas resolution (default: %(default)s)")
     parser.add_argument("--patches", type=int, default=200, help="material patches (default: %(default)s)")
     parser.add_argument("--levels", type=int, default=2, help="HEALPix levels of the lights (default: %(default)s)")
-    parser.add_argument("--maps", default="noon_grass_1k,studio_small_05_1k", help="new lights (default: %(default)s)")
+    parser.add_argument("--maps", default=None,
+                        help=f"new lights (default: {SG_MAPS}; with --capture the capture's held-out maps)")
     parser.add_argument("--quality", default="default", help="SG renderer preset for relighting (default: %(default)s)")
     parser.add_argument("--speed-frames", type=int, default=8, help="frames of the speed rows (default: %(default)s)")
+    mitsuba = parser.add_argument_group("Mitsuba 3 clip (relight.bench.footage_mitsuba)")
+    mitsuba.add_argument("--capture", default=None,
+                         help="a capture made by tools/make_capture.py: the clip and its truth are Mitsuba 3 renders "
+                              "of its object; results go to footage_mitsuba.{md,json}")
+    mitsuba.add_argument("--run", default=None,
+                         help="a run trained on --capture, copied into --work (default: train one there with train's defaults)")
+    mitsuba.add_argument("--work", default="runs/bench_footage",
+                         help="with --capture: the Mitsuba renders (cached), the clip, the run copied or trained (default: %(default)s)")
+    mitsuba.add_argument("--image-scale", type=float, default=0.5,
+                         help="with --capture and no --run: the training scale (default: %(default)s)")
+    mitsuba.add_argument("--spp", type=int, default=128, help="with --capture: spp of the clip (default: %(default)s)")
+    mitsuba.add_argument("--truth-spp", type=int, default=256,
+                         help="with --capture: spp of the held-out maps' truth (default: %(default)s)")
+    mitsuba.add_argument("--hdri", default=None, help="with --capture: folder of its maps (default: the shared data's hdri/)")
+    mitsuba.add_argument("--model-every", type=int, default=4,
+                         help="with --capture: the `model (true pose)` row's frame step (default: %(default)s)")
+    mitsuba.add_argument("--reference-psnr", type=float, default=None,
+                         help="with --capture: the inverse bench's relit PSNR-H of the run, quoted beside the means")
 
 
 def _look_at(name, centre, width, height, fov_deg=40.0):
@@ -115,9 +141,13 @@ def run(args: argparse.Namespace) -> dict:
     from relight.lighting import fit
     from relight.render.scene import demo_sky
 
+    if getattr(args, "capture", None):
+        from relight.bench import footage_mitsuba
+
+        return footage_mitsuba.run(args)
     torch.set_num_threads(1)
     load_start = os.getloadavg()
-    width, height = parse_size(args.size, "--size")
+    width, height = parse_size(args.size or SG_SIZE, "--size")
     if args.frames < 3 or args.speed_frames < 1:
         raise UserError("--frames must be ≥ 3 and --speed-frames ≥ 1")
     wall = time.perf_counter()
@@ -136,7 +166,7 @@ def run(args: argparse.Namespace) -> dict:
              for i in range(16)]
     write_run(work / "run", am, train, capture, materials)
     run_dir = Run.load(work / "run")
-    maps = _lights([m for m in args.maps.split(",") if m], args.levels)
+    maps = _lights([m for m in (args.maps or SG_MAPS).split(",") if m], args.levels)
     clip = [_look_at(f"{k:05d}.png", _spherical(10.0 + args.arc * k / (args.frames - 1),
                                                 12.0 + 4.0 * math.sin(2 * math.pi * k / (args.frames - 1)), 2.6),
                      width, height) for k in range(args.frames)]
