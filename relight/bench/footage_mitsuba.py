@@ -447,8 +447,9 @@ def _mean_of(rows: list[dict], mode: str) -> float | None:
 
 def targets(result: dict) -> dict:
     """Issue 19's targets, each {value, target, met}: `ratio`'s relit PSNR-H (mean over the
-    maps) within 1 dB of the inverse bench's (when `--reference-psnr` was given), the relit
-    output's flicker no higher than the input's (each of `ratio` / `replace` and map),
+    maps) within 1 dB of the inverse bench's (when `--reference-psnr` was given), `ratio`'s
+    flicker — the frame-to-frame change of output − input — no higher than the input's own
+    frame-to-frame change (each map),
     registration of ≥ 95 % of the frames with median rotation error ≤ 0.5°."""
     rows, reg = result["relit"], result["registration"]
     ratio = _mean_of(rows, "ratio")
@@ -457,11 +458,13 @@ def targets(result: dict) -> dict:
     if reference is not None and ratio is not None:
         out["ratio_psnr_h_within_1db"] = {"value": ratio, "target": f"≥ {reference - 1.0:.2f}",
                                           "met": bool(ratio >= reference - 1.0)}
-    truth = {r["map"]: r["flicker_output"] for r in rows if r["mode"] == "truth"}
-    flick = {f"{r['mode']}/{r['map']}": [r["flicker_output"], r["flicker_input"], truth.get(r["map"])] for r in rows
-             if r["mode"] in ("ratio", "replace") and r["flicker_output"] is not None}
-    out["flicker_not_above_input"] = {"value": flick, "target": "output ≤ input",
-                                      "met": bool(flick) and all(o <= i for o, i, _ in flick.values())}
+    # the issue's flicker: the frame-to-frame change of what relighting did (output − input)
+    # against the input's own; `ratio` keeps the footage, so that is its target (`replace`
+    # draws the render instead, whose change is the new shading's: reported, with the truth's)
+    flick = {r["map"]: [r["flicker_relight"], r["flicker_input"]] for r in rows
+             if r["mode"] == "ratio" and r["flicker_relight"] is not None}
+    out["ratio_flicker_not_above_input"] = {"value": flick, "target": "relight change ≤ input's change",
+                                            "met": bool(flick) and all(o <= i for o, i in flick.values())}
     out["registration_rate"] = {"value": reg["rate"], "target": "≥ 0.95", "met": bool(reg["rate"] >= 0.95)}
     median = reg["rotation_error_deg"]["median"] if reg["rotation_error_deg"] else None
     out["rotation_error_median_deg"] = {"value": median, "target": "≤ 0.5",
@@ -544,13 +547,13 @@ def _markdown(result: dict, args) -> str:
               "frames): input = mean |I_t − I_t−1|, output = mean |O_t − O_t−1|, relight change = mean "
               "|(O_t − I_t) − (O_t−1 − I_t−1)|; the camera moves, so most of the first two is motion. `truth`: the "
               "truth clip as 8-bit frames, the flicker a perfect relight would have (the new light's contrast "
-              "moving with the camera).", ""]
+              "moving with the camera). The issue's flicker is the relight change against the input's: "
+              "what relighting adds from frame to frame, against the footage's own change.", ""]
     lines += ["## Targets (issue 19)", "", "| target | value | wanted | met |", "|---|---|---|---|"]
     for name, t in result["targets"].items():
         value = t["value"]
         if isinstance(value, dict):
-            value = "; ".join(f"{k} {_f(o, '.4f')} vs {_f(i, '.4f')} (truth {_f(tr, '.4f')})"
-                              for k, (o, i, tr) in value.items())
+            value = "; ".join(f"{k} {_f(o, '.4f')} vs {_f(i, '.4f')}" for k, (o, i) in value.items())
         elif isinstance(value, float):
             value = _f(value, ".3f")
         lines.append(f"| {name} | {value} | {t['target']} | {'yes' if t['met'] else 'no'} |")

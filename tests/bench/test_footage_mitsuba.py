@@ -152,3 +152,18 @@ def test_bad_inputs_are_one_line_errors(tmp_path, capsys):
     assert _bench([*common, "--run", str(tmp_path / "no_run"), "--frames", "2"]) == 2
     assert "--frames" in capsys.readouterr().err
     assert not (tmp_path / "w").exists()  # nothing was made
+
+
+@pytest.mark.parametrize("relight_change, met", [(0.02, True), (0.04, False)])
+def test_flicker_target_is_ratios_relight_change_against_the_inputs(relight_change, met):
+    """The issue's flicker: the frame-to-frame change of output − input against the input's
+    own change; `ratio`'s is judged, `replace`'s (whose output is the render) is not."""
+    def row(mode, m, change):
+        return {"mode": mode, "map": m, "psnr_h": {"mean": 30.0}, "flicker_input": 0.03,
+                "flicker_output": 0.05, "flicker_relight": change}
+
+    result = {"relit": [row("ratio", "a", 0.01), row("ratio", "b", relight_change), row("replace", "a", 0.09)],
+              "registration": {"rate": 1.0, "rotation_error_deg": {"median": 0.1}},
+              "reference": {"inverse_bench_psnr_h": None}}
+    t = fm.targets(result)["ratio_flicker_not_above_input"]
+    assert t["met"] is met and set(t["value"]) == {"a", "b"}
