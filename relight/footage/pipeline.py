@@ -5,7 +5,11 @@ Stages (each frame's result is kept in a work folder beside the output, `.<OUT n
    registered with pycolmap (`register`): the references once (`references.npz`), then one
    line per frame in `poses.jsonl` (flushed per frame; a line cut short by a kill is dropped),
    then a second pass over the frames missed, from their neighbours' poses (`register.retry`;
-   the file rewritten, those lines marked `retried`), smoothed over time when all are in.
+   the file rewritten, those lines marked `retried`), then a third over the frames whose poses
+   disagree with their neighbours' (`register.recheck`: render-and-compare from the
+   neighbours' poses, kept only if confirmed and in agreement; those lines marked
+   `rechecked`), smoothed over time when all are in. A resumed job redoes no pass a line
+   is marked with.
 2. Relight: every frame without `frames/NNNNN.npz` is relit (`shade`), in this process, in
    `workers` local processes, or as Ray tasks over chunks of frames (`ray`: "auto" starts a
    local cluster, anything else is an address to join). The workers are started before the
@@ -243,7 +247,11 @@ def register_all(run, source: fio.Source, work: Path, job: Job) -> list[Pose]:
     """Raw (unsmoothed) poses of every frame, resumed from `work/poses.jsonl`: the first
     pass frame by frame (`register.register_frame`, tracking from the previous frame), then
     the second over the frames it missed (`register.retry`, from their neighbours on both
-    sides), whose lines are rewritten marked `retried`."""
+    sides), whose lines are rewritten marked `retried`, then the third over the frames whose
+    poses are outliers (`register.recheck`, the same rule as `register.smooth`'s), whose lines
+    are rewritten marked `rechecked` (registered with a pose that agrees with the neighbours',
+    or not registered). A frame marked is not tried again by that pass (nor, once rechecked,
+    by the second) when the job resumes."""
     from relight.files import atomic_savez, atomic_write_text
     from relight.footage import register
 
@@ -263,7 +271,9 @@ def register_all(run, source: fio.Source, work: Path, job: Job) -> list[Pose]:
     atomic_write_text(path, "".join(json.dumps(line) + "\n" for line in lines))
     poses = [Pose.from_dict(line) for line in lines]
     retried = {line["frame"] for line in lines if line.get("retried")}
-    if len(poses) == len(source.names) and all(p.ok for p in poses):
+    rechecked = {line["frame"] for line in lines if line.get("rechecked")}
+    if (len(poses) == len(source.names) and all(p.ok or k in retried | rechecked for k, p in enumerate(poses))
+            and set(register.outliers(poses)) <= rechecked):
         return poses
     from relight.geometry.rays import RayCaster
     from relight.inverse.relighting import render_run
@@ -293,15 +303,28 @@ def register_all(run, source: fio.Source, work: Path, job: Job) -> list[Pose]:
         wanted = set(ks)
         return {k: image for k, image in source.frames() if k in wanted}
 
+    def write():
+        atomic_write_text(path, "".join(json.dumps({"frame": k, **p.to_dict(), **({"retried": True} if k in retried else {}),
+                                                    **({"rechecked": True} if k in rechecked else {})})
+                                        + "\n" for k, p in enumerate(poses)))
+
+    # a frame the third pass rejected is not registered, and not the second pass's to try again
     tried = register.retry(poses, image_of, K, render, caster, job.min_inliers, rounds=job.refine_rounds,
-                           skip=retried)
+                           skip=retried | rechecked)
     if tried:
         for k, pose in tried.items():
             poses[k] = pose
         retried |= set(tried)
-        atomic_write_text(path, "".join(json.dumps({"frame": k, **p.to_dict(), **({"retried": True} if k in retried else {})})
-                                        + "\n" for k, p in enumerate(poses)))
+        write()
         log.info("footage: the second pass registered %d of %d frames", sum(p.ok for p in tried.values()), len(tried))
+    tried = register.recheck(poses, image_of, K, render, caster, job.min_inliers, rounds=job.refine_rounds,
+                             skip=rechecked)
+    if tried:
+        for k, pose in tried.items():
+            poses[k] = pose
+        rechecked |= set(tried)
+        write()
+        log.info("footage: the third pass re-registered %d of %d outliers", sum(p.ok for p in tried.values()), len(tried))
     return poses
 
 

@@ -15,13 +15,19 @@ render-and-compare (`refine`) must confirm with `min_inliers` inliers against th
 from it; when it gives none or the render contradicts it, the previous frame's pose is the
 start (tracking). A second pass (`retry`) starts render-and-compare for each frame still
 missing from its registered neighbours' poses on both sides (their interpolation first).
-A frame that no start confirms is not registered.
+A third pass (`recheck`) does the same for each frame whose pose is an outlier (`outliers`:
+it disagrees with the interpolation of its two temporal neighbours, the rule `smooth` drops
+poses by; a wrong pose that RANSAC or render-and-compare settled on), from its neighbours
+with the outliers taken out, and keeps a pose only when the render confirms it and it
+agrees with them; otherwise the frame is not registered. A frame that no start confirms is
+not registered. The passes register frames; none lowers what confirms a pose.
 
 Smoothing (`smooth`): registered poses that disagree with the interpolation of their two
-temporal neighbours (an outlier RANSAC accepted) are dropped; the rest are filtered by a Gaussian
-over frame index (σ = `sigma` frames, a local linear fit of the centres and of the rotations'
-tangent vectors, so steady camera motion is not biased), using registered neighbours only,
-so a failure never drags its neighbours.
+temporal neighbours (`outliers`; the pipeline smooths after `recheck`, which normally
+leaves none) are dropped; the rest are filtered by a Gaussian over frame index (σ = `sigma`
+frames, a local linear fit of the centres and of the rotations' tangent vectors, so steady
+camera motion is not biased), using registered neighbours only, so a failure never drags
+its neighbours.
 """
 
 from __future__ import annotations
@@ -341,40 +347,106 @@ def _slerp(A: np.ndarray, B: np.ndarray, f: float) -> np.ndarray:
     return Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([A, B])))([f]).as_matrix()[0]
 
 
-def smooth(poses: list[Pose], sigma: float = 1.0, max_jump_deg: float = 3.0, max_jump_rel: float = 0.05) -> list[Pose]:
-    """Poses with outliers dropped and the rest Gaussian-filtered over time (module notes).
+def _badness(poses: list[Pose], k: int, a: int, b: int, max_jump_deg: float = 3.0,
+             max_jump_rel: float = 0.05) -> float:
+    """How far pose k is outside the tolerance of the interpolation of registered poses a < k < b
+    at its time (> 1: an outlier; `outliers`' rule)."""
+    centre = {j: -poses[j].R.T @ poses[j].t for j in (a, k, b)}
+    f = (k - a) / (b - a)
+    R = _slerp(poses[a].R, poses[b].R, f)
+    c = (1 - f) * centre[a] + f * centre[b]
+    room = 0.5 * np.linalg.norm(centre[b] - centre[a]) + max_jump_rel * np.linalg.norm(centre[k])
+    return max(rotation_error_deg(poses[k].R, R) / max_jump_deg, np.linalg.norm(centre[k] - c) / room)
 
-    A pose between two registered neighbours (the nearest on each side, at most 3 frames away)
-    is an outlier when its rotation is more than `max_jump_deg` from their slerp at its time,
-    or its centre farther from their linear interpolation than half their distance plus
-    `max_jump_rel` × its distance from the origin (the chord of an orbit, with room). A pose
-    with a neighbour on one side only is kept. σ = 0 keeps the poses (outliers still dropped)."""
-    ok = [k for k, p in enumerate(poses) if p.ok]
-    centres = {k: -poses[k].R.T @ poses[k].t for k in ok}
-    out = list(poses)
 
-    def badness(i: int, keep: list[int]) -> float:
-        """How far pose keep[i] is outside the tolerance of its neighbours' interpolation (> 1: out)."""
+def outliers(poses: list[Pose], max_jump_deg: float = 3.0, max_jump_rel: float = 0.05,
+             max_gap: int = 3) -> list[int]:
+    """The registered frames whose poses disagree with their neighbours' (sorted; what `smooth`
+    drops). A pose between two registered neighbours (the nearest on each side, at most
+    `max_gap` frames away) is an outlier when its rotation is more than `max_jump_deg` from
+    their slerp at its time, or its centre farther from their linear interpolation than half
+    their distance plus `max_jump_rel` × its distance from the origin (the chord of an orbit,
+    with room). A pose with a neighbour on one side only is kept. The worst offender is
+    dropped first and the rest looked at again (an outlier makes its neighbours look bad too)."""
+    keep = [k for k, p in enumerate(poses) if p.ok]
+    dropped = []
+
+    def badness(i: int) -> float:
         k = keep[i]
-        a = keep[i - 1] if i > 0 and k - keep[i - 1] <= 3 else None
-        b = keep[i + 1] if i + 1 < len(keep) and keep[i + 1] - k <= 3 else None
-        if a is None or b is None:
-            return 0.0
-        f = (k - a) / (b - a)
-        R = _slerp(poses[a].R, poses[b].R, f)
-        c = (1 - f) * centres[a] + f * centres[b]
-        room = 0.5 * np.linalg.norm(centres[b] - centres[a]) + max_jump_rel * np.linalg.norm(centres[k])
-        return max(rotation_error_deg(poses[k].R, R) / max_jump_deg, np.linalg.norm(centres[k] - c) / room)
+        a = keep[i - 1] if i > 0 and k - keep[i - 1] <= max_gap else None
+        b = keep[i + 1] if i + 1 < len(keep) and keep[i + 1] - k <= max_gap else None
+        return 0.0 if a is None or b is None else _badness(poses, k, a, b, max_jump_deg, max_jump_rel)
 
-    # drop the worst offender first and look again: an outlier makes its neighbours look bad too
-    keep = list(ok)
     while keep:
-        scores = [badness(i, keep) for i in range(len(keep))]
+        scores = [badness(i) for i in range(len(keep))]
         worst = int(np.argmax(scores))
         if scores[worst] <= 1.0:
             break
-        k = keep.pop(worst)
-        out[k] = Pose(None, None, poses[k].inliers, poses[k].matches, "pose disagrees with its neighbours'")
+        dropped.append(keep.pop(worst))
+    return sorted(dropped)
+
+
+OUTLIER = "pose disagrees with its neighbours'"
+
+
+def recheck(poses: list[Pose], image_of, K: np.ndarray, render, caster, min_inliers: int = 15,
+            max_error: float | None = None, rounds: int = 1, max_gap: int = 4, skip=(),
+            max_jump_deg: float = 3.0, max_jump_rel: float = 0.05) -> dict[int, Pose]:
+    """A third pass over the frames whose registered poses are `outliers` (RANSAC or the
+    render-and-compare of the first passes settled on a wrong pose): render-and-compare
+    (`refine`, the same check as the other passes) from each pose `predict` gives from their
+    neighbours with the outliers taken out (their interpolation first). A start's result is
+    kept only when the render confirms it AND it agrees with those neighbours (`outliers`'
+    rule against its nearest kept neighbours, at most 3 frames away on each side, both
+    needed); else the frame is not registered (reason: the outlier's, then why each start
+    failed). Repeated while the poses it gives make other frames outliers. `image_of(ks) -> {k: image}` gives
+    the frames; `skip`: frames not to try (rechecked before). Returns the frames it tried,
+    each with its new pose (registered or not)."""
+    tried: dict[int, Pose] = {}
+    poses = list(poses)
+    while True:
+        bad = outliers(poses, max_jump_deg, max_jump_rel)
+        todo = [k for k in bad if k not in skip and k not in tried]
+        if not todo:
+            return tried
+        clean = list(poses)
+        for k in bad:
+            clean[k] = Pose(None, None, poses[k].inliers, poses[k].matches, OUTLIER)
+        images = image_of(todo)
+        for k in todo:
+            why = []
+            result = Pose(None, None, poses[k].inliers, poses[k].matches, OUTLIER)
+            for start in predict(clean, k, max_gap):
+                pose = refine(images[k], K, [start], render, caster, min_inliers, max_error, rounds)
+                if not pose.ok:
+                    why.append(f"render-and-compare failed ({pose.reason})")
+                    continue
+                trial = list(clean)
+                trial[k] = pose
+                a, b = _neighbours(trial, k, 3)
+                if a is None or b is None:
+                    why.append("no registered neighbours on both sides to check it against")
+                    continue
+                if _badness(trial, k, a, b, max_jump_deg, max_jump_rel) > 1.0:
+                    why.append("its pose still disagrees")
+                    continue
+                result = pose
+                break
+            if not result.ok:
+                result.reason = f"{OUTLIER} (rechecked from their poses: {'; '.join(why) or 'no start'})"
+            tried[k] = poses[k] = clean[k] = result
+
+
+def smooth(poses: list[Pose], sigma: float = 1.0, max_jump_deg: float = 3.0, max_jump_rel: float = 0.05) -> list[Pose]:
+    """Poses with `outliers` dropped (reason: `OUTLIER`) and the rest Gaussian-filtered over
+    time (module notes). σ = 0 keeps the poses (outliers still dropped)."""
+    ok = [k for k, p in enumerate(poses) if p.ok]
+    centres = {k: -poses[k].R.T @ poses[k].t for k in ok}
+    out = list(poses)
+    dropped = outliers(poses, max_jump_deg, max_jump_rel)
+    for k in dropped:
+        out[k] = Pose(None, None, poses[k].inliers, poses[k].matches, OUTLIER)
+    keep = [k for k in ok if k not in set(dropped)]
     if sigma <= 0:
         return out
     from scipy.spatial.transform import Rotation

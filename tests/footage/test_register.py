@@ -226,3 +226,133 @@ def test_second_pass_registers_from_neighbours(textured_clip):
         assert tried[k].ok and register.rotation_error_deg(tried[k].R, clip[k].R) < 2.0, (k, tried[k].reason)
     assert not tried[4].ok and tried[4].reason.startswith("5 inliers (< 15) (second pass")
     assert register.retry(poses, image_of, clip[0].K, render, caster, skip={2, 3, 4, 7}) == {}
+
+
+def test_outliers_is_smooths_rule():
+    """`outliers` names the frames `smooth` drops (one rule, factored out), worst first: the
+    neighbours of a wrong pose are not dropped with it."""
+    truth, Rotation = _orbit_poses(12)
+    poses = [register.Pose(R, t, 30, 40) for R, t in truth]
+    turned = Rotation.from_rotvec([0.0, math.radians(6.0), 0.0]).as_matrix() @ truth[5][0]
+    poses[5] = register.Pose(turned, truth[5][1], 30, 40)
+    assert register.outliers(poses) == [5]
+    out = register.smooth(poses, sigma=0)
+    assert [k for k, p in enumerate(out) if not p.ok] == [5] and out[5].reason == register.OUTLIER
+
+
+def test_recheck_keeps_only_confirmed_poses_that_agree(monkeypatch):
+    """The third pass tries an outlier from its neighbours' poses; a pose the render confirms
+    but that still disagrees with the neighbours is not kept (nor is an unconfirmed one)."""
+    from scipy.spatial.transform import Rotation
+
+    truth, _ = _orbit_poses(12)
+    poses = [register.Pose(R, t, 30, 40) for R, t in truth]
+    wrong = Rotation.from_rotvec([0.0, math.radians(8.0), 0.0]).as_matrix() @ truth[5][0]
+    poses[5] = register.Pose(wrong, truth[5][1], 30, 40)
+    starts_seen = []
+
+    def confirms(answer):
+        def fake(image, K, starts, render, caster, *args, **kwargs):
+            starts_seen.append(starts[0])
+            return answer(starts[0])
+        return fake
+
+    image_of = lambda ks: {k: None for k in ks}  # noqa: E731
+    # the render confirms the neighbours' interpolation: kept, close to the truth
+    monkeypatch.setattr(register, "refine", confirms(lambda s: register.Pose(s.R, s.t, 30, 40)))
+    tried = register.recheck(poses, image_of, np.eye(3), None, None)
+    assert list(tried) == [5] and tried[5].ok
+    assert register.rotation_error_deg(tried[5].R, truth[5][0]) < 0.1
+    assert register.rotation_error_deg(starts_seen[0].R, truth[5][0]) < 0.1  # the interpolation first
+    # the render "confirms" the wrong pose again from every start: not kept, not registered
+    monkeypatch.setattr(register, "refine", confirms(lambda s: register.Pose(wrong, truth[5][1], 30, 40)))
+    tried = register.recheck(poses, image_of, np.eye(3), None, None)
+    assert not tried[5].ok and tried[5].reason.startswith(register.OUTLIER) and "still disagrees" in tried[5].reason
+    # the render confirms nothing
+    monkeypatch.setattr(register, "refine", confirms(lambda s: register.Pose(None, None, 0, 9, "9 matches (< 15)")))
+    tried = register.recheck(poses, image_of, np.eye(3), None, None)
+    assert not tried[5].ok and "9 matches" in tried[5].reason
+    assert register.recheck(poses, image_of, np.eye(3), None, None, skip={5}) == {}
+
+
+def test_recheck_recovers_an_outlier_by_render_and_compare(textured_clip):
+    """Real render-and-compare: frame 3's first-pass pose is 6° off (an outlier), the noise
+    frame 4 has a wrong pose too; the third pass registers frame 3 from its neighbours' poses
+    and leaves frame 4 unregistered; smoothing then keeps frame 3."""
+    from scipy.spatial.transform import Rotation
+
+    from relight.footage import frames as fio
+
+    root, clip = textured_clip
+    _, caster, render = _refs_and_renderer(root)
+    images = dict(fio.open_source(root / "frames").frames())
+    poses = _truth_poses(clip)
+    for k, deg in ((3, 6.0), (4, -9.0)):
+        R = Rotation.from_rotvec([0.0, math.radians(deg), 0.0]).as_matrix() @ clip[k].R
+        poses[k] = register.Pose(R, clip[k].t, 20, 30)
+    assert register.outliers(poses) == [3, 4]
+    tried = register.recheck(poses, lambda ks: {k: images[k] for k in ks}, clip[0].K, render, caster)
+    assert sorted(tried) == [3, 4]
+    assert tried[3].ok and register.rotation_error_deg(tried[3].R, clip[3].R) < 2.0, tried[3].reason
+    assert not tried[4].ok and tried[4].reason.startswith(register.OUTLIER + " (rechecked")
+    poses[3], poses[4] = tried[3], tried[4]
+    assert register.smooth(poses, 1.0)[3].ok
+
+
+def test_register_all_resumes_without_redoing_passes(tmp_path, monkeypatch):
+    """poses.jsonl marks the second (`retried`) and third (`rechecked`) passes' frames: a
+    job resumed after them tries nothing again; one cut after the second runs only the third
+    (before, a job whose frames were all registered returned at once, outliers and all); a
+    frame the third pass rejected stays unregistered when resumed."""
+    import types
+
+    import trimesh
+
+    from relight.footage import pipeline
+
+    truth, _ = _orbit_poses(10)
+    poses = [register.Pose(R, t, 30, 40) for R, t in truth]
+    poses[2] = register.Pose(None, None, 5, 12, "12 matches (< 15)")
+    from scipy.spatial.transform import Rotation
+
+    poses[6] = register.Pose(Rotation.from_rotvec([0.0, 0.2, 0.0]).as_matrix() @ truth[6][0], truth[6][1], 30, 40)
+    work = tmp_path / "work"
+    work.mkdir()
+    (work / "poses.jsonl").write_text("".join(json.dumps({"frame": k, **p.to_dict()}) + "\n"
+                                              for k, p in enumerate(poses)))
+    np.savez(work / "references.npz", centres=np.zeros((1, 3)), descriptors=np.zeros((0, 128), np.float32),
+             points=np.zeros((0, 3)), owner=np.zeros(0, np.int64))
+    box = trimesh.creation.box()
+    camera = types.SimpleNamespace(width=64, height=64, K=np.diag([60.0, 60.0, 1.0]))
+    run = types.SimpleNamespace(scene=types.SimpleNamespace(mesh=box, cameras=[camera]), light=None)
+    source = types.SimpleNamespace(names=[f"{k:05d}" for k in range(10)], size=(64, 64),
+                                   frames=lambda: ((k, np.zeros((64, 64, 3), np.float32)) for k in range(10)))
+    job = pipeline.Job("run", "in", "light", "out", progress=False)
+    calls = []
+    accept = {"on": True}
+
+    def fake_refine(image, K, starts, render, caster, *args, **kwargs):
+        calls.append(starts[0])
+        if accept["on"]:
+            return register.Pose(starts[0].R, starts[0].t, 30, 40)
+        return register.Pose(None, None, 0, 9, "9 matches (< 15)")
+
+    monkeypatch.setattr(register, "refine", fake_refine)
+    out = pipeline.register_all(run, source, work, job)
+    assert len(calls) == 2 and out[2].ok and out[6].ok
+    assert register.rotation_error_deg(out[6].R, truth[6][0]) < 0.1
+    lines = [json.loads(t) for t in (work / "poses.jsonl").read_text().splitlines()]
+    assert [k for k, d in enumerate(lines) if d.get("retried")] == [2]
+    assert [k for k, d in enumerate(lines) if d.get("rechecked")] == [6]
+    calls.clear()
+    again = pipeline.register_all(run, source, work, job)
+    assert calls == [] and all(np.allclose(a.R, b.R) for a, b in zip(out, again))
+    # cut after the second pass: only the third runs, and it rejects frame 6
+    lines[6] = {"frame": 6, **register.Pose(poses[6].R, poses[6].t, 30, 40).to_dict()}
+    (work / "poses.jsonl").write_text("".join(json.dumps(d) + "\n" for d in lines))
+    accept["on"] = False
+    out = pipeline.register_all(run, source, work, job)
+    assert len(calls) >= 1 and out[2].ok and not out[6].ok and "rechecked" in out[6].reason
+    calls.clear()
+    out = pipeline.register_all(run, source, work, job)
+    assert calls == [] and not out[6].ok
