@@ -68,12 +68,18 @@ def write_report(results: dict) -> None:
     """experiments/results/inverse_gap.md from the results' rows."""
     from relight.report import machine_line
 
+    cpus = list(dict.fromkeys(r.get("cpu") or results["machine"]["cpu"] for r in results["rows"]))
+    label = {c: chr(ord("A") + i) for i, c in enumerate(cpus)}
     lines = ["# Where bench inverse's gap to the oracle comes from (experiments/inverse_gap.py)", "",
              machine_line(results["machine"], [max(r["load"][0] for r in results["rows"])])
-             + " (the highest of the rows'; each row's, at its end, is in its column; the machine was shared).", "",
+             + " (the latest row's machine; the highest load of the rows'; each row's machine and load, at its end, "
+             "are in its column; the machines were shared). Machines: "
+             + "; ".join(f"{label[c]} = {c}, {results['machine']['cores']} cores" for c in cpus)
+             + ". The scores are deterministic; only the times depend on the machine and its load.", "",
              "Rows: oracle = true materials and the fitted training map; oracle_half = the same materials averaged "
              "to the training atlas (half the resolution); known = trained with the light fixed to the fitted "
-             "training map; the rest trained with the light unknown. Held-out scores as `bench inverse` (3 views × "
+             "training map; the rest trained with the light unknown. Trained rows train at 0.5 × the capture's size unless "
+             "their overrides say otherwise (data.image_scale=1.0: train's default, what `bench inverse` trains at). Held-out scores as `bench inverse` (3 views × "
              "the capture's 2 test maps, 0.5 × size); training-view PSNR: sRGB, masked, 6 training views, the "
              "row's render against the Mitsuba images.", "",
              "| capture | mesh | training map (24 views) | test maps (3 views scored) | spp train / test | size |",
@@ -81,13 +87,13 @@ def write_report(results: dict) -> None:
              *[f"| {c} | {i.get('mesh')} | {i.get('train_map')} | {', '.join(i.get('test_maps') or [])} | "
                f"{i.get('spp')} / {i.get('test_spp')} | {i.get('size')} |"
                for c, i in {r["capture"]: r.get("capture_info", {}) for r in results["rows"]}.items()], "",
-             "| capture | row | overrides | relit PSNR-H | masked PSNR-H | albedo PSNR | training-view PSNR | train (s) | load |",
+             "| capture | row | overrides | relit PSNR-H | masked PSNR-H | albedo PSNR | training-view PSNR | train (s) | machine, load |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in results["rows"]:
         t = "-" if r["train_s"] is None else f"{r['train_s']:.0f}"
         lines.append(f"| {r['capture']} | {r['row']} | {' '.join(r['overrides']) or '-'} | {r['psnr_h']:.2f} | "
                      f"{r['psnr_h_masked']:.2f} | {r['albedo_psnr']:.2f} | {r['train_view_psnr']:.2f} | {t} | "
-                     f"{r['load'][0]:.1f} |")
+                     f"{label[r.get('cpu') or results['machine']['cpu']]}, {r['load'][0]:.1f} |")
     (RESULTS / "inverse_gap.md").write_text("\n".join(lines) + "\n")
 
 
@@ -147,12 +153,15 @@ def main() -> int:
         row = {"capture": capture.name, "row": name, "overrides": overrides, "train_s": train_s,
                **_score(run_dir, truth, maps),
                "train_view_psnr": _train_psnr(run_dir, capture, args.image_scale, args.train_views),
-               "wall_s": time.perf_counter() - t0, "load": [round(x, 2) for x in os.getloadavg()]}
+               "wall_s": time.perf_counter() - t0, "load": [round(x, 2) for x in os.getloadavg()],
+               "cpu": machine()["cpu"]}
         row["capture_info"] = {k: info.get(k) for k in ("mesh", "train_map", "test_maps", "spp", "test_spp", "views", "size")}
         mine.append(row)
         print(json.dumps(row), flush=True)
     # read again just before writing: another capture's run may have written meanwhile
     results = json.loads(path.read_text()) if path.is_file() else {"rows": []}
+    for r in results["rows"]:  # rows from before the machine was kept per row: the file's machine
+        r.setdefault("cpu", results.get("machine", {}).get("cpu"))
     done = {(r["capture"], r["row"]) for r in mine}
     results["rows"] = [r for r in results["rows"] if (r["capture"], r["row"]) not in done] + mine
     results["machine"] = machine()

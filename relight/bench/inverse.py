@@ -14,7 +14,8 @@ Rows per capture:
 - haar 1024: ours with the light on the Haar basis (`light.basis: haar`, 32 × 32 cells) instead
   of the SRBF one — the thesis's wavelet comparison in the same optimiser.
 Every row is relit under the capture's test maps (fitted with `fit-light`'s defaults) for its
-held-out cameras. `--image-scale` trains (and scores) on resized images to fit a session.
+held-out cameras, scored at `--image-scale` (resized truth, to fit a session); the trained rows
+train at `--train-scale`, by default train's own scale (the default config's row).
 """
 
 from __future__ import annotations
@@ -32,7 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--merge", nargs="+", default=[], metavar="INVERSE_JSON",
                         help="write one table from the rows of earlier results files (e.g. captures run apart)")
     parser.add_argument("--work", default="runs/bench_inverse", help="run directories (default: %(default)s)")
-    parser.add_argument("--image-scale", type=float, default=0.5, help="training and scoring scale (default: %(default)s)")
+    parser.add_argument("--image-scale", type=float, default=0.5, help="scale the held-out views are scored at (default: %(default)s)")
+    parser.add_argument("--train-scale", type=float, default=None,
+                        help="scale the trained rows train at (default: train's own, data.image_scale)")
     parser.add_argument("--set", dest="overrides", nargs="*", default=[], help="train config overrides for our rows")
     parser.add_argument("--test-views", type=int, default=3, help="held-out views scored (default: %(default)s)")
     parser.add_argument("--maps", default=None, help="folder of the captures' HDR maps (default: the shared data's hdri/)")
@@ -138,6 +141,7 @@ def run(args: argparse.Namespace) -> dict:
     if bool(args.captures) == bool(args.merge):
         raise UserError("bench inverse: give --captures (run them) or --merge (earlier results), not both")
     work = Path(args.work)
+    train_scale = args.train_scale if args.train_scale is not None else TrainConfig().data.image_scale
     rows, parts = _merged(args.merge) if args.merge else ([], [])
     for capture in map(Path, args.captures):
         info_path = capture / "truth" / "truth.json"
@@ -160,7 +164,7 @@ def run(args: argparse.Namespace) -> dict:
         rows.append({"capture": name, "row": "oracle", "train_s": time.perf_counter() - t0,
                      **_score(oracle_dir, truth, maps)})
         print(f"  oracle {rows[-1]}", file=sys.stderr, flush=True)
-        base = base_overrides(info, materials.resolution, args.image_scale)
+        base = base_overrides(info, materials.resolution, train_scale)
         constant = work / name / "constant_light.json"
         fit.save(constant, fit.Light(*fit.level_lobes(0), torch.ones(12, 3, dtype=torch.float64)))
         configs = {
@@ -202,7 +206,8 @@ def run(args: argparse.Namespace) -> dict:
     markdown = "\n".join([
         "# bench inverse", "",
         *(["Merged from runs made apart:", *parts, ""] if parts else [machine_line(m, load) + "."]),
-        f"Captures: Mitsuba 3 renders (tools/make_capture.py); trained and scored at {args.image_scale} × their size, "
+        f"Captures: Mitsuba 3 renders (tools/make_capture.py); trained at {train_scale} × their size and scored at "
+        f"{args.image_scale} ×, "
         f"{args.test_views} held-out views × the capture's test maps. Scores per Stanford-ORB (relight.inverse.metrics).",
         "", *table, "",
         "Means over the captures (targets: within 1.5 dB of the oracle, albedo ≥ 30 dB):", "", *means, "",
@@ -213,6 +218,7 @@ def run(args: argparse.Namespace) -> dict:
     for r in rows:
         series.setdefault(r["row"], []).append((max(r["train_s"], 1e-2), r["psnr_h"], ""))
     plot_panels(out / "inverse.png", [("training time (s)", "relit PSNR-H (dB)", series)])
-    files = write_results(out, "inverse", {"machine": m, "load": load, "image_scale": args.image_scale, "rows": rows},
+    files = write_results(out, "inverse", {"machine": m, "load": load, "image_scale": args.image_scale,
+                                            "train_scale": train_scale, "rows": rows},
                           markdown + "\n")
     return {"rows": rows, "files": files, "table": "\n".join(table)}
