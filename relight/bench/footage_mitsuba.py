@@ -288,7 +288,7 @@ def run(args) -> dict:
     # the run: given (copied into the work folder), or trained here with train's defaults
     t = time.perf_counter()
     if args.run:
-        run_root, run_info = work / "run", {"trained_here": False, "given": str(Path(args.run).resolve())}
+        run_root, run_info = work / "run", {"trained_here": False, "given": Path(args.run).resolve().name}
         _copy_run(Path(args.run), run_root)
     else:
         say("training a run (no --run)")
@@ -408,8 +408,8 @@ def run(args) -> dict:
     result = {
         "renderer": "Mitsuba 3 scalar_rgb (inverse.captures.MitsubaScene)",
         "machine": machine(), "load_start": list(load_start), "load_end": list(load_end),
-        "capture": str(capture), "object": info.get("mesh"), "run": run_info,
-        "setup": {"work": str(work), "size": [width, height], "frames": args.frames, "arc_deg": args.arc, "distance": DISTANCE,
+        "capture": capture.name, "object": info.get("mesh"), "run": run_info,
+        "setup": {"work": "--work", "size": [width, height], "frames": args.frames, "arc_deg": args.arc, "distance": DISTANCE,
                   "elevation_deg": list(ELEVATION), "fov_deg": fov, "train_map": info["train_map"], "maps": names,
                   "spp": {m: r["spp"] for m, r in renders.items()}, "map_scales": scales, "exposure": exposure,
                   "quality": args.quality, "separation_from_training_cameras_deg": {
@@ -494,7 +494,8 @@ def _markdown(result: dict, args) -> str:
         f"{s['capture_cameras']['views']} training views at distance {s['capture_cameras']['distance']}, "
         f"{s['capture_cameras']['fov_deg']}° field of view, under {s['train_map']}); run "
         + (f"{result['run']['given']} (given; per-texel visibility: {result['run']['visibility']})."
-           if not result["run"]["trained_here"] else f"{result['run']['path']} (trained here with train's defaults)."),
+           if not result["run"]["trained_here"] else "trained here with train's defaults and "
+           f"{' '.join(result['run']['overrides']) or 'no overrides'}."),
         "",
         f"Clip: {s['frames']} frames of {width}×{height} rendered by Mitsuba 3 (scalar_rgb, the capture's BSDF, "
         f"direct light) on a {s['arc_deg']:.0f}° arc at elevation {s['elevation_deg'][0]:.0f}° ± "
