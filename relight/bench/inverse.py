@@ -128,7 +128,6 @@ def run(args: argparse.Namespace) -> dict:
 
     from relight import config as cfg
     from relight.files import shared_data
-    from relight.report import machine, machine_line, plot_panels, write_results
     from relight.errors import UserError
     from relight.geometry import atlas
     from relight.geometry.cameras import read_colmap
@@ -164,6 +163,7 @@ def run(args: argparse.Namespace) -> dict:
         rows.append({"capture": name, "row": "oracle", "train_s": time.perf_counter() - t0,
                      **_score(oracle_dir, truth, maps)})
         print(f"  oracle {rows[-1]}", file=sys.stderr, flush=True)
+        _write(rows, parts, args, train_scale)
         base = base_overrides(info, materials.resolution, train_scale)
         constant = work / name / "constant_light.json"
         fit.save(constant, fit.Light(*fit.level_lobes(0), torch.ones(12, 3, dtype=torch.float64)))
@@ -187,6 +187,16 @@ def run(args: argparse.Namespace) -> dict:
             rows.append({"capture": name, "row": row, "train_s": summary["time_s"], "wall_s": summary["wall_s"],
                          "train_psnr": summary["train_psnr"], **_score(run_dir, truth, maps)})
             print(f"  {row} {rows[-1]}", file=sys.stderr, flush=True)
+            _write(rows, parts, args, train_scale)
+    files, table = _write(rows, parts, args, train_scale)
+    return {"rows": rows, "files": files, "table": "\n".join(table)}
+
+
+def _write(rows: list[dict], parts: list[str], args, train_scale: float) -> tuple[dict, list[str]]:
+    """Write inverse.{md,json,png} from the rows so far (after every row: a bench stopped
+    midway keeps what it measured); returns the files and the table's lines."""
+    from relight.report import machine, machine_line, plot_panels, write_results
+
     m = machine()
     table = ["| capture | row | train (s) | relit PSNR-H | PSNR-L | SSIM | masked PSNR-H | albedo PSNR |",
              "|---|---|---|---|---|---|---|---|"]
@@ -221,4 +231,4 @@ def run(args: argparse.Namespace) -> dict:
     files = write_results(out, "inverse", {"machine": m, "load": load, "image_scale": args.image_scale,
                                             "train_scale": train_scale, "rows": rows},
                           markdown + "\n")
-    return {"rows": rows, "files": files, "table": "\n".join(table)}
+    return files, table
