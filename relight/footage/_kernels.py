@@ -247,9 +247,37 @@ def _sg_specular(n, b, lam_k, mu_k, xi, lam_j):
     return total
 
 
+@_jit
+def _texel_visibility(table, r, x, y, z, out):
+    """out[l] ← texel row `r`'s specular visibility (`table [T, H, 2H, L]` uint8 /255, lat-long
+    cell centres, no wrap columns) bilinear towards unit (x, y, z), as `fast.bilinear`; 1 where
+    r < 0."""
+    if r < 0:
+        out[:] = 1.0
+        return
+    H = table.shape[1]
+    W = table.shape[2]
+    c = min(max(y, -1.0), 1.0)
+    v = atan2(math.sqrt(1.0 - c * c), c) / math.pi
+    u = (atan2(x, -z) / (2 * math.pi)) % 1.0
+    yy = max(v * H - 0.5, 0.0)
+    y0 = min(int(math.floor(yy)), H - 1)
+    fy = min(max(yy - y0, 0.0), 1.0)
+    y1 = min(y0 + 1, H - 1)
+    xx = u * W - 0.5
+    x0 = int(math.floor(xx))
+    fx = xx - x0
+    x0 = x0 % W
+    x1 = (x0 + 1) % W
+    for i in range(table.shape[3]):
+        top = table[r, y0, x0, i] + fx * (np.float64(table[r, y0, x1, i]) - table[r, y0, x0, i])
+        bottom = table[r, y1, x0, i] + fx * (np.float64(table[r, y1, x1, i]) - table[r, y1, x0, i])
+        out[i] = (top + fy * (bottom - top)) / 255.0
+
+
 @numba.njit(cache=True, nogil=True)
 def shade(face, bary, pixel, corners, uv_corners, resolution, center, albedo, weights,
-          irradiance, d_xi, d_lam, d_mu,
+          irradiance, d_xi, d_lam, d_mu, shadow_d, shadow_b, shadow_row, shadow_s,
           alphas, slices, flat, meta,
           s_xi, s_lam, s_mu, coarse_nodes, coarse_weights, fine_nodes, fine_weights, exact_ratio, fine_ratio,
           images):
@@ -269,6 +297,9 @@ def shade(face, bary, pixel, corners, uv_corners, resolution, center, albedo, we
     o = np.empty((1, 3))
     alpha1 = np.empty(1)
     S = np.empty(J)
+    shadowed = shadow_d.shape[0] > 0
+    part = np.empty(C)
+    seen = np.ones(C // 3)
     for i in range(len(face)):
         f = face[i]
         u, v = np.float64(bary[i, 0]), np.float64(bary[i, 1])
@@ -291,9 +322,14 @@ def shade(face, bary, pixel, corners, uv_corners, resolution, center, albedo, we
         E[:] = 0.0
         x, y = _lat_long(nx, ny, nz, irradiance.shape[0], irradiance.shape[1])
         _bilinear_add(irradiance, x, y, 1.0, E)
+        if shadowed:
+            for ch in range(C):
+                E[ch] *= shadow_d[texel, ch]
         for j in range(len(d_lam)):
             c = min(max(d_xi[j, 0] * nx + d_xi[j, 1] * ny + d_xi[j, 2] * nz, -1.0), 1.0)
             value = clamped_cosine(c, d_lam[j])
+            if shadowed:
+                value *= shadow_b[texel, j]
             for ch in range(C):
                 E[ch] += value * d_mu[j, ch]
         p = pixel[i]
@@ -319,7 +355,14 @@ def shade(face, bary, pixel, corners, uv_corners, resolution, center, albedo, we
                 b[k, 0] = row[0, k] * nx + row[1, k] * sx
                 b[k, 1] = row[0, k] * ny + row[1, k] * sy
                 b[k, 2] = row[0, k] * nz + row[1, k] * sz
-                _prefiltered_add(flat, meta, m, b[k, 0], b[k, 1], b[k, 2], row[4, k], row[5, k], spec)
+                if shadowed:  # × the texel's visibility of the light around the lobe's axis
+                    part[:] = 0.0
+                    _prefiltered_add(flat, meta, m, b[k, 0], b[k, 1], b[k, 2], row[4, k], row[5, k], part)
+                    _texel_visibility(shadow_s, shadow_row[texel], b[k, 0], b[k, 1], b[k, 2], seen)
+                    for ch in range(C):
+                        spec[ch] += part[ch] * seen[ch // 3]
+                else:
+                    _prefiltered_add(flat, meta, m, b[k, 0], b[k, 1], b[k, 2], row[4, k], row[5, k], spec)
             if J:
                 alpha = alphas[m]
                 core = 1.0 / (alpha * alpha)
@@ -340,6 +383,8 @@ def shade(face, bary, pixel, corners, uv_corners, resolution, center, albedo, we
                     else:
                         S[j] = _sg_specular(n, b, row[2], row[3], s_xi[j], s_lam[j])
                 for j in range(J):
+                    if shadowed:
+                        S[j] *= shadow_b[texel, j]
                     for ch in range(C):
                         spec[ch] += S[j] * s_mu[j, ch]
             for ch in range(C):

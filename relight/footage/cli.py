@@ -46,7 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="SG renderer tolerances (default: %(default)s)")
     parser.add_argument("--renderer", default="fast",
                         help="fast (per-light tables, a G-buffer and gathers per frame) or per-pixel (the renderer's "
-                             "transfer per frame, the reference; runs with per-texel visibility always take it) "
+                             "transfer per frame, the reference; per-texel visibility: per-texel shadowing factors in fast) "
                              "(default: %(default)s)")
     parser.add_argument("--floor", type=float, default=0.05, help="ratio floor, × the render's mean (default: %(default)s)")
     parser.add_argument("--max-ratio", type=float, default=8.0, help="ratio clamp (default: %(default)s)")

@@ -22,9 +22,7 @@ and a few gathers and closed forms per pixel. The per-pixel path it replaces,
   texel-space pass (`albedo · D μ` per texel sample, gathered nearest): the per-pixel path
   shades every pixel with its own interpolated normal, which a texel value cannot follow — a
   texel spans ~7 pixels at 960 × 540 — while the normal-indexed table can (errors in
-  experiments/results/footage_speed.md). A run with per-texel visibility needs the texel
-  pass and per-lobe visibility in the specular term: such runs take the per-pixel path
-  (`supported`).
+  experiments/results/footage_speed.md).
 - Specular, the rest of the light, per pixel: the slice of each basis α as the quality
   preset's SG lobes (b_k, λ_k, μ_k) (`brdf.CookTorrance.to_sg`, as the renderer), the light
   prefiltered once: `F(b, λ) = Σ_j μ_j ∫ G(ω; b, λ) G_j(ω) dω` on lat-long grids of b at
@@ -39,6 +37,20 @@ and a few gathers and closed forms per pixel. The per-pixel path it replaces,
   F(b_k, λ_k). Chosen over per-texel view-direction samples: the slice of α = 0.12 is ~5°
   wide, so tabulating the view per texel needs thousands of samples per texel (a precompute
   of many frames), while F has two directions and a sharpness for the whole object.
+- Per-texel visibility (run.json "visibility" not "off"): the renderer's V [texels, lobes]
+  (`train.scene_visibility`, as the per-pixel path; cached in the run's cache/) is reduced
+  once per light to per-texel factors (`shadowing`, `Shadowing`) and V is not kept: the
+  diffuse table × the texel's ratio of shadowed to unshadowed irradiance at its normal (per
+  channel), each prefiltered specular lobe × the texel's visible fraction of the light around
+  the lobe's axis (per light, a 12 × 24 lat-long grid of directions smoothed by a kernel as
+  wide as its spacing, 8 bits), and each bright lobe × its own V at the texel (exact as the
+  renderer). Approximations: the diffuse ratio is taken at the texel's normal, not the pixel's,
+  and the specular visibility is smoothed over ~15°, where the renderer weights each lobe's
+  V by the slice at the pixel. Against the per-pixel path (which is exact for the SG model
+  with visibility) on a torus, under a sky and a sun, tests/footage/test_fast.py bounds the
+  error at mean 2 %, 99th percentile 15 % of the mean (the measure of the unoccluded test);
+  on a trained run's mesh the error is about twice the fast path's own without visibility.
+  Without visibility there are no factors and the loop is today's, bit for bit.
 - A frame (`render`) is one compiled loop over the covered pixels (`footage._kernels`: the
   geometry, the tables and the bright lobes per pixel, float64 arithmetic on float32 tables);
   `view` + `radiance`, the same formulas as eager torch in any float dtype, are its reference
@@ -92,8 +104,82 @@ def _pool(threads: int):
 
 
 def supported(run) -> bool:
-    """Whether the fast path renders `run` (it has no per-texel visibility; module notes)."""
-    return run.info.get("visibility", "off") == "off"
+    """Whether the fast path renders `run`: every run, with or without per-texel visibility
+    (module notes)."""
+    return True
+
+
+SHADOW_ROWS = 12  # the per-texel specular visibility's lat-long grid: 12 × 24 directions
+
+
+@dataclass
+class Shadowing:
+    """A visibility run's per-texel factors (`shadowing`; module notes), by texel id over the
+    atlas: `diffuse [R², C]` float32, `bright [R², Jb]` float32, and the specular visibility
+    `row [R²]` int64 (−1: none, factor 1) into `specular [T, SHADOW_ROWS, 2 SHADOW_ROWS, L]`
+    uint8 (/255; L lights)."""
+
+    diffuse: Tensor
+    bright: Tensor
+    row: Tensor
+    specular: Tensor
+
+    def specular_at(self, texel: Tensor, d: Float[Tensor, "P 3"]) -> Float[Tensor, "P L"]:
+        """The specular factor per light at the points' texels `texel [P]` towards `d [P, 3]`."""
+        row = self.row[texel]
+        H = self.specular.shape[1]
+        values = self.specular.reshape(-1, self.specular.shape[-1]).to(d.dtype) / 255.0
+        offset = row.clamp_min(0) * (H * 2 * H)
+        out = bilinear(values, offset, torch.full_like(row, H), d)
+        return torch.where((row >= 0)[:, None], out, torch.ones_like(out))
+
+
+def shadowing(samples, texels: int, V: Float[Tensor, "T J"], xi: Tensor, lam: Tensor, mu: Float[Tensor, "J C"],
+              bright: Tensor) -> Shadowing:
+    """The per-texel shadowing factors (`Shadowing`) from the visibility `V [T, J]` of the lobes
+    (unit axes `xi`, sharpness `lam`, amplitudes `mu [J, C]`, C = 3 per light) at the texel
+    `samples`; 1 where a texel has no sample:
+    - diffuse: Σ_j V_tj μ_j D_j(n_t) / Σ_j μ_j D_j(n_t) per channel over the lobes that are not
+      `bright`, D_j the clamped-cosine integral at the texel's normal;
+    - specular, per light, towards each direction d of a `SHADOW_ROWS` × 2 `SHADOW_ROWS` lat-long
+      grid: Σ_j V_tj w_j K_j(d) / Σ_j w_j K_j(d) over the same lobes, w_j the lobe's luminance,
+      K_j(d) = ∫ G(ω; d, λ_s) G_j(ω) dω with λ_s = (SHADOW_ROWS/π)² (a kernel as wide as the
+      grid's spacing): the light's visible fraction around d;
+    - bright: V_tj of each bright lobe itself."""
+    from relight.colour import LUMINANCE
+    from relight.sphere import sg
+
+    rest = ~bright
+    xi_r, lam_r, mu_r = xi[rest].double(), lam[rest].double(), mu[rest].double()
+    C = mu.shape[1]
+    L = C // 3
+    diffuse = torch.ones(texels, C, dtype=torch.float32)
+    shadow_b = torch.ones(texels, int(bright.sum()), dtype=torch.float32)
+    ids = torch.from_numpy(np.asarray(samples.texel, np.int64))
+    normals = torch.from_numpy(np.asarray(samples.normal, np.float64))
+    one = torch.ones((), dtype=torch.float64)
+    H = SHADOW_ROWS
+    d = grid_directions(H)  # [G, 3]
+    lum = mu_r.reshape(len(lam_r), L, 3) @ torch.tensor(LUMINANCE, dtype=torch.float64)  # [J', L]
+    K = _kernel((H / math.pi) ** 2, d[:, None], lam_r[None], xi_r[None])  # [G, J']
+    A = (K.T[:, :, None] * lum[:, None]).reshape(len(lam_r), -1)  # [J', G·L]
+    den = A.sum(0).clamp_min(1e-300)
+    A = (A / den).float()  # the texels' product in float32 (the factors are stored in 8 bits)
+    specular = torch.zeros(len(ids), H * 2 * H * L, dtype=torch.uint8)
+    step = max(1, BUILD_CHUNK // max(int(rest.sum()), 1))
+    for s in range(0, len(ids), step):
+        n = normals[s:s + step, None]
+        v = V[s:s + step].double()
+        vr = v[:, rest]
+        D = sg.clamped_cosine_integral(xi_r[None], lam_r[None], one, n)  # [t, J']
+        num, dd = (vr * D) @ mu_r, D @ mu_r
+        diffuse[ids[s:s + step]] = torch.where(dd > 0, num / dd.clamp_min(1e-300), one).float()
+        ratio = (V[s:s + step][:, rest].float() @ A).clamp(0.0, 1.0)
+        specular[s:s + step] = torch.round(ratio * 255.0).to(torch.uint8)
+        shadow_b[ids[s:s + step]] = v[:, bright].float()
+    row = torch.full((texels,), -1, dtype=torch.long)
+    row[ids] = torch.arange(len(ids))
+    return Shadowing(diffuse, shadow_b, row, specular.reshape(len(ids), H, 2 * H, L))
 
 
 @dataclass
@@ -274,7 +360,8 @@ class FrameRenderer:
     """The run's object under fixed lights for any camera (module notes).
 
     `FrameRenderer(run, lights, quality, lobes)`: the per-light work (diffuse table,
-    prefiltered specular, the bright lobes' ring rules) is done here, for the quality
+    prefiltered specular, the bright lobes' ring rules, a visibility run's per-texel factors
+    `shadow`, else None) is done here, for the quality
     preset's tolerances and `lobes` SG lobes per slice (default: the preset's); `render(camera)` then returns per
     light a linear `[H, W, 3]` float32 image and the coverage `[H, W]` float32, like
     `relighting.render_run` (`render_reference`: the same by the eager formulas)."""
@@ -285,8 +372,6 @@ class FrameRenderer:
         from relight.render import shading
         from relight.sphere import sg
 
-        if not supported(run):
-            raise ValueError("fast path: the run has per-texel visibility (use relighting.render_run)")
         t0 = time.perf_counter()
         self.run, self.lights = run, list(lights)
         self.quality = shading.PRESETS[quality]
@@ -307,6 +392,7 @@ class FrameRenderer:
         self.alphas = [float(a) for a in run.materials.alphas]
         xi, lam, amplitudes, _ = shading.lobe_union([(lt.axes, lt.sharpness, lt.amplitudes) for lt in self.lights],
                                                     self.quality.energy_tol)
+        union_xi = xi  # as `relighting.relight_views` passes it to `scene_visibility` (its cache key)
         xi = xi / xi.norm(dim=-1, keepdim=True)
         mu = torch.cat(amplitudes, 1)  # [J, 3L]
         # the bright lobes (`bright_lobes`) are evaluated per pixel as the renderer does; the
@@ -353,6 +439,22 @@ class FrameRenderer:
             rows = [b[..., 2], b[..., 0], lk, mk, table.level(lk), mk * clip / full * ratio[:, None]]
             self.specular.append(Specular(table, torch.stack(rows, 1).float()))
         self.specular_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        # per-texel visibility (the run's "visibility"): reduced at once to per-texel factors
+        # (`shadowing`); V itself is not kept
+        self.shadow = None
+        if run.info.get("visibility", "off") != "off":
+            from relight import memory
+            from relight.geometry import atlas
+            from relight.inverse.train import scene_visibility
+
+            samples = atlas.texel_samples(mesh)
+            memory.check_fits(memory.relight_estimate(len(samples.texel), len(lam), 0, 0))  # as the per-pixel path
+            V, _ = scene_visibility(mesh, samples, union_xi, lam, run.info["visibility"], run.root / "cache")
+            if V is not None:
+                self.shadow = shadowing(samples, int(mesh.resolution) ** 2, V, xi, lam, mu, bright)
+            del V
+        self.shadow_s = time.perf_counter() - t0
         self._kernel_args = self._compiled()
 
     def _compiled(self) -> tuple:
@@ -374,9 +476,16 @@ class FrameRenderer:
         J = len(s_lam)
         coarse = self.bright_coarse if J else (torch.zeros(0, 1, 3), torch.zeros(0, 1))
         fine = self.bright_fine if J else (torch.zeros(0, 1, 3), torch.zeros(0, 1))
+        C = self.irradiance.shape[1]
+        if self.shadow is None:  # unoccluded: empty factors, which the loop skips
+            shadow = (np.ones((0, C), np.float32), np.ones((0, J), np.float32), np.zeros(0, np.int64),
+                      np.zeros((0, 1, 2, C // 3), np.uint8))
+        else:
+            sh = self.shadow
+            shadow = (arr(sh.diffuse), arr(sh.bright), arr(sh.row, np.int64), arr(sh.specular, np.uint8))
         return (arr(self.corners), arr(self.uv_corners, np.float64), int(self.mesh.resolution),
                 arr(self.albedo), arr(self.weights), arr(self.irradiance[0, :].permute(1, 2, 0)),
-                arr(d_xi, np.float64), arr(d_lam, np.float64), arr(d_mu, np.float64),
+                arr(d_xi, np.float64), arr(d_lam, np.float64), arr(d_mu, np.float64), *shadow,
                 np.asarray(self.alphas, np.float64), arr(torch.stack([sp.slice for sp in self.specular])),
                 np.concatenate(flat) if flat else np.zeros(0, np.float32), np.asarray(meta, np.int64).reshape(-1, 5),
                 arr(s_xi, np.float64), arr(s_lam, np.float64), arr(s_mu, np.float64),
@@ -459,9 +568,14 @@ class FrameRenderer:
 
         dtype = v.normal.dtype
         E = lat_long_sample(self.irradiance.to(dtype), v.normal)
+        sh = self.shadow
+        if sh is not None:
+            E = E * sh.diffuse.to(dtype)[v.texel]
+            shadow_b = sh.bright.to(dtype)[v.texel]
         xi, lam, mu = (t.to(dtype) for t in self.diffuse_lobes)
         if len(lam):
-            E = E + sg.clamped_cosine_integral(xi[None], lam[None], torch.ones((), dtype=dtype), v.normal[:, None]) @ mu
+            D = sg.clamped_cosine_integral(xi[None], lam[None], torch.ones((), dtype=dtype), v.normal[:, None])
+            E = E + (D if sh is None else D * shadow_b) @ mu
         P = len(v.texel)
         out = (E.view(P, -1, 3) * (self.albedo.to(dtype)[v.texel] * v.front[:, None])[:, None]).view(P, -1)
         weights = self.weights.to(dtype)[v.texel]
@@ -479,9 +593,13 @@ class FrameRenderer:
             b = cos[..., None] * n[:, None] + sin[..., None] * side[:, None]  # [p, K, 3]
             K = b.shape[1]
             F = table.table.lookup_level(b.reshape(-1, 3), level.reshape(-1)).reshape(len(on), K, -1)
+            if sh is not None:  # × the texel's visibility of the light around each lobe's axis
+                ratio = sh.specular_at(v.texel[on].repeat_interleave(K), b.reshape(-1, 3))
+                F = F * ratio.reshape(len(on), K, -1).repeat_interleave(3, -1)
             spec = (scale[..., None] * F).sum(1)
             if len(self.bright[1]):
-                spec = spec + self._bright_specular(n, wo, alpha, b, lam, mu) @ self.bright[2].to(dtype)
+                S = self._bright_specular(n, wo, alpha, b, lam, mu)
+                spec = spec + (S if sh is None else S * shadow_b[on]) @ self.bright[2].to(dtype)
             out.index_add_(0, on, w[on, None] * spec)
         return out
 

@@ -354,8 +354,8 @@ _RENDERER: dict = {}
 
 
 def uses_fast(ctx: Context) -> bool:
-    """Whether frames are rendered by `footage.fast` (asked for, and the run has no per-texel
-    visibility: `fast.supported`)."""
+    """Whether frames are rendered by `footage.fast` (asked for, and `fast.supported`: every
+    run, per-texel visibility included)."""
     from relight.footage import fast
 
     return ctx.options.renderer == "fast" and fast.supported(ctx.run)

@@ -1,8 +1,9 @@
 """Relight one registered frame: the run's object rendered from the frame's pose under the
 recovered light (`old`) and the new light (`new`) — by `footage.fast` (`renderer="fast"`, the
 default: per-light tables built once, a G-buffer and gathers per frame) or by
-`relighting.render_run` (`"per-pixel"`: the renderer's transfer per frame; also what a run
-with per-texel visibility takes) — then
+`relighting.render_run` (`"per-pixel"`: the renderer's transfer per frame, the reference; a
+run with per-texel visibility takes either, the fast one with per-texel shadowing factors)
+— then
 
 - `ratio`: out = frame × R, R = (new + ε) / (old + ε), clamped to [0, `max_ratio`], so the
   footage's own texture, fine geometry and noise survive and only the shading changes;

@@ -120,21 +120,102 @@ def test_bilinear_reproduces_a_linear_function_of_direction():
     np.testing.assert_allclose(got.numpy(), (q.double() @ a.T).numpy(), atol=2e-3)
 
 
-def test_runs_with_visibility_take_the_per_pixel_path(glossy_run):
+@pytest.fixture(scope="module")
+def concave_run(tmp_path_factory, glossy_run):
+    """A torus (it shadows itself: the hole, the inner rim) with per-texel visibility
+    ("shared"), the glossy run's materials recipe and lights, and views of 64²."""
+    import trimesh
+
+    from relight.geometry import atlas
+    from relight.inverse import rundir, synthetic
+
+    _, new, views = glossy_run
+    root = tmp_path_factory.mktemp("concave")
+    mesh = trimesh.creation.torus(1.0, 0.45, major_sections=48, minor_sections=24)
+    mesh.apply_transform(trimesh.transformations.rotation_matrix(0.6, [1, 0, 0]))
+    mesh.vertices *= 0.9
+    am, _ = atlas.parametrize(mesh, 48)
+    materials = synthetic.procedural_materials(am, seed=5, patches=12, alphas=(0.12, 0.35), specular_range=(0.2, 0.8))
+    old = glossy_run[0].light
+    rundir.write_run(root / "run", am, synthetic.orbit_cameras(4, 32, prefix="v", distance=3.0), old, materials)
+    run = rundir.Run.load(root / "run")
+    run.info = {**run.info, "visibility": "shared"}
+    return run, new, views
+
+
+def _unshadowed(run):
     import copy
 
+    plain = copy.copy(run)
+    plain.info = {**run.info, "visibility": "off"}
+    return plain
+
+
+def test_frames_with_visibility_match_the_per_pixel_path(concave_run):
+    """A self-shadowing object: the per-texel factors (diffuse ratio, specular visibility around
+    each slice lobe's axis, the bright lobes' own V) against the per-pixel path, which is exact
+    for the SG model with visibility; and the same frames unshadowed are far off (the shadows
+    matter here)."""
+    from relight.inverse.relighting import render_run
+
+    run, new, views = concave_run
+    renderer = fast.FrameRenderer(run, [run.light, new])
+    plain = fast.FrameRenderer(_unshadowed(run), [run.light, new])
+    assert renderer.shadow is not None and plain.shadow is None
+    assert (renderer.bright[1] >= 3000).any(), "the sun should be evaluated per pixel"
+    errors, unshadowed = [], []
+    for camera in views:
+        reference = render_run(run, [camera], [run.light, new])[0]
+        images, alpha = renderer.render(camera)
+        assert np.array_equal(alpha > 0, reference.alpha > 0)
+        covered = reference.alpha > 0
+        for got, bare, want in zip(images, plain.render(camera)[0], reference.images, strict=True):
+            scale = want[covered].mean()
+            errors.append(np.abs(got - want)[covered].max(-1) / scale)
+            unshadowed.append(np.abs(bare - want)[covered].max(-1) / scale)
+    errors, unshadowed = np.concatenate(errors), np.concatenate(unshadowed)
+    # measured: mean 0.8 %, 99th percentile 8.6 % (unshadowed: 5.6 %, 91 %)
+    assert errors.mean() < 0.02 and np.percentile(errors, 99) < 0.15, (errors.mean(), np.percentile(errors, 99))
+    assert np.percentile(unshadowed, 99) > 0.3
+
+
+def test_shadowed_pixels_are_darker(concave_run):
+    """Where the per-pixel path finds a lit pixel strongly shadowed (under 0.6 × its
+    unshadowed fast render: the hole, the inner rim, the sun hidden), the fast render with
+    visibility is darker than without there too; and the compiled loop matches its eager
+    reference with the factors."""
+    from relight.inverse.relighting import render_run
+
+    run, new, views = concave_run
+    renderer = fast.FrameRenderer(run, [new])
+    plain = fast.FrameRenderer(_unshadowed(run), [new])
+    dark, darker = 0, 0
+    for camera in views:
+        (got,), alpha = renderer.render(camera)
+        (bare,), _ = plain.render(camera)
+        (want,), _ = renderer.render_reference(camera, torch.float64)
+        covered = alpha > 0
+        assert (np.abs(got - want)[covered].max(-1) / want[covered].mean()).max() < 1e-4
+        reference = render_run(run, [camera], [new])[0].images[0]
+        lit = covered & (bare.sum(-1) > 0.05 * bare[covered].sum(-1).mean())
+        shadowed = lit & (reference.sum(-1) < 0.6 * bare.sum(-1))
+        dark += int(shadowed.sum())
+        darker += int((got.sum(-1)[shadowed] < 0.75 * bare.sum(-1)[shadowed]).sum())
+    assert dark > 20, "the views should hold shadowed pixels"
+    assert darker > 0.9 * dark, (darker, dark)
+
+
+def test_runs_with_visibility_take_the_fast_path(glossy_run, concave_run):
     from relight.footage.pipeline import Context, uses_fast
     from relight.footage.shade import Options
 
     run, new, _ = glossy_run
-    shadowed = copy.copy(run)
-    shadowed.info = {**run.info, "visibility": "rays"}
-    assert fast.supported(run) and not fast.supported(shadowed)
+    shadowed = concave_run[0]
+    assert fast.supported(run) and fast.supported(shadowed)
     assert uses_fast(Context(run, [new], [], Options(), True))
-    assert not uses_fast(Context(shadowed, [new], [], Options(), True))
-    assert not uses_fast(Context(run, [new], [], Options(renderer="per-pixel"), True))
-    with pytest.raises(ValueError):
-        fast.FrameRenderer(shadowed, [new])
+    assert uses_fast(Context(shadowed, [new], [], Options(), True))
+    assert not uses_fast(Context(shadowed, [new], [], Options(renderer="per-pixel"), True))
+    assert fast.FrameRenderer(run, [new]).shadow is None  # unoccluded: no factors, today's loop
 
 
 def test_renderer_travels_pickled(glossy_run):
