@@ -103,7 +103,8 @@ DECISIONS = [
     "bilinear) × the texel's albedo, not the texel-space pass `albedo · D μ` gathered nearest: the per-pixel path "
     "shades each pixel with its own interpolated normal and a texel spans several pixels at 960 × 540, so the texel "
     "pass is off by the normal's change inside a texel (largest at a sun's terminator; table above). The texel pass "
-    "would carry per-texel visibility; runs with visibility take the per-pixel path instead (`fast.supported`).",
+    "would carry per-texel visibility; runs with visibility instead scale the table by a per-texel shadowing factor "
+    "(experiments/results/footage_visibility.md).",
     "- Specular: the light prefiltered by the slice's own SG lobes, F(b, λ) on lat-long grids over √2-spaced "
     "sharpness levels (trilinear in log F per lobe), × each lobe's horizon clip × the ratio of "
     "the exact slice's directional albedo to the lobes' at n·ωo (without it the table path was 1–4 % low in development runs: the "
@@ -245,7 +246,7 @@ def _left(r: dict) -> list[str]:
            f"{one['cpu_s_per_frame']:.2f} CPU s per frame, "
            f"{(two['cpu_s_per_frame'] - one['cpu_s_per_frame']) * r['pipeline_frames']:.1f} CPU s over the clip: the "
            "workers' imports, the context's hand-over, the loops' load), and the first result waits for them. "
-           "Workers pay on more cores, or where the per-pixel path (runs with visibility) makes a frame seconds long."]
+           "Workers pay on more cores, or where the per-pixel path (`--renderer per-pixel`) makes a frame seconds long."]
           if one and two and two["relight_frames_per_s"] < one["relight_frames_per_s"] else []),
         "- Done since: the shading of a frame split over the process's cores (`FrameRenderer.render(camera, "
         "threads)`: the compiled loop releases the GIL; the same bits), the tables built once (in `footage`'s "
@@ -256,8 +257,8 @@ def _left(r: dict) -> list[str]:
         "parent relighting frames itself while the workers start. The G-buffer by a rasteriser (a z-buffer over the mesh's triangles in the loop, tested against "
         "`gbuffer.cast`) instead of Embree's primary rays. Decoding runs a few frames ahead in a thread (measured "
         "above without it: the split's decode row).",
-        "- Runs with per-texel visibility take the per-pixel path: the fast path needs per-lobe visibility in its "
-        "specular tables (a texel-space diffuse pass would carry it for the diffuse term).",
+        "- Runs with per-texel visibility take the fast path too, with per-texel shadowing factors built once per "
+        "light (`fast.shadowing`): their error and frame time are in experiments/results/footage_visibility.md.",
         "",
     ]
     return lines
