@@ -125,6 +125,7 @@ def _stats(values):
 def run(args: argparse.Namespace) -> dict:
     import torch
 
+    from relight.bench.footage_tables import registration_lines
     from relight.bench.report import machine, write_results
     from relight.config import parse_size
     from relight.errors import UserError
@@ -314,18 +315,8 @@ def run(args: argparse.Namespace) -> dict:
         "The renderer is the truth, so these scores measure the footage path (registration, the ratio's floor and "
         "clamp, soft edges, 8-bit, H.264), not the SG model's error (Mitsuba 3 clips were left out for time).",
         "",
-        "## Registration (pycolmap, render-and-compare, poses smoothed)",
-        "",
-        "| registered | rotation error median / max (°) | centre error median / max | inliers (median) | time (s) |",
-        "|---|---|---|---|---|",
+        *registration_lines(result["registration"], args.frames, result["registration"]["poses_s"]),
     ]
-    reg = result["registration"]
-    if rot_err:
-        lines.append(f"| {reg['registered']}/{args.frames} | {reg['rotation_error_deg']['median']:.3f} / "
-                     f"{reg['rotation_error_deg']['max']:.3f} | {reg['centre_error']['median']:.4f} / "
-                     f"{reg['centre_error']['max']:.4f} | {reg['inliers_median']:.0f} | {reg['poses_s']:.1f} |")
-    else:
-        lines.append(f"| 0/{args.frames} | - | - | - | {reg['poses_s']:.1f} |")
     lines += ["", f"Registered before smoothing: {e2e['registered']}/{args.frames}."]
     lines += [f"Not registered: frame {p['frame']}: {p['reason']}." for p in e2e["passed_through"]]
     lines += ["", "## Relit PSNR-H per frame (registered frames) and flicker", "",

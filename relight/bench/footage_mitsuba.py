@@ -473,6 +473,7 @@ def targets(result: dict) -> dict:
 
 
 def _markdown(result: dict, args) -> str:
+    from relight.bench.footage_tables import registration_lines
     from relight.report import machine_line
 
     s = result["setup"]
@@ -513,18 +514,9 @@ def _markdown(result: dict, args) -> str:
         + ", ".join(f"{m} {n['pair']['psnr_h']:.2f} dB ({n['est_vs_converged']['psnr_h']:.1f})"
                     for m, n in result["noise"].items()) + ".",
         "",
-        "## Registration (pycolmap, render-and-compare, poses smoothed)",
-        "",
-        "| registered | rotation error median / max (°) | centre error median / max | inliers (median) | time (s) |",
-        "|---|---|---|---|---|",
+        *registration_lines(result["registration"], s["frames"], result["registration"]["time_s"]),
     ]
     reg = result["registration"]
-    if reg["rotation_error_deg"]:
-        lines.append(f"| {reg['registered']}/{s['frames']} | {reg['rotation_error_deg']['median']:.3f} / "
-                     f"{reg['rotation_error_deg']['max']:.3f} | {reg['centre_error']['median']:.4f} / "
-                     f"{reg['centre_error']['max']:.4f} | {reg['inliers_median']:.0f} | {reg['time_s']:.1f} |")
-    else:
-        lines.append(f"| 0/{s['frames']} | - | - | - | {reg['time_s']:.1f} |")
     lines += ["", f"Registered before smoothing: {reg['raw_registered']}/{s['frames']}."]
     lines += [f"Not registered: frame {p['frame']}: {p['reason']}." for p in reg["not_registered"]]
     lines += ["", "## Relit PSNR-H per frame and flicker", "",
