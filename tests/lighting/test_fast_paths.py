@@ -79,7 +79,9 @@ def test_error_quadrature_matches_the_float64_prefilter(block):
         torch.testing.assert_close(got[f"glossy_{alpha:g}"], ref, rtol=2e-5, atol=0)
     w = envmap.solid_angles(32, 64).reshape(-1)
     ref = ((dirs @ envmap.directions(32, 64).reshape(-1, 3).T).clamp_min(0) * w) @ image.reshape(-1, 3)
-    torch.testing.assert_close(got["irradiance"], ref, rtol=0, atol=1e-6 * float(ref.max()))
+    # float32 sums of 2048 pixels, in an order the BLAS kernel picks: ~1e-6 of the maximum
+    # (1.25e-6 measured on an AMD EPYC; float32's ε is 1.2e-7); a wrong rule is off by ≫ 1e-3
+    torch.testing.assert_close(got["irradiance"], ref, rtol=0, atol=1e-5 * float(ref.max()))
 
 
 def test_lobe_rhs_matches_the_dense_design():
