@@ -119,7 +119,10 @@ def _merged(paths: list[str]) -> tuple[list[dict], list[str]]:
             raise UserError(f"{path}: not a bench inverse results file (no rows)")
         rows += data["rows"]
         names = sorted({r["capture"] for r in data["rows"]})
-        lines.append(f"- {', '.join(names)}: " + machine_line(data["machine"], data.get("load")) + ".")
+        # rows measured by another script with the bench's config say so ("source")
+        sources = sorted({r["source"] for r in data["rows"] if r.get("source")})
+        lines.append(f"- {', '.join(names)}" + (f" ({'; '.join(sources)})" if sources else "") + ": "
+                     + machine_line(data["machine"], data.get("load")) + ".")
     return rows, lines
 
 
