@@ -157,12 +157,19 @@ def atan2(y, x):
 
 
 @_jit
-def _lat_long(x, y, z, rows, cols2):
-    """(column, row) pixel coordinates of direction (x, y, z) on a lat-long grid of `rows` ×
-    2 `rows` cell centres with one column of wrap each side (`fast.lat_long_sample`)."""
+def _lat_long_uv(x, y, z):
+    """(u, v) ∈ [0, 1)² of direction (x, y, z) on the `envmap` lat-long mapping."""
     c = min(max(y, -1.0), 1.0)
     v = atan2(math.sqrt(1.0 - c * c), c) / math.pi  # acos(c)
     u = (atan2(x, -z) / (2 * math.pi)) % 1.0
+    return u, v
+
+
+@_jit
+def _lat_long(x, y, z, rows, cols2):
+    """(column, row) pixel coordinates of direction (x, y, z) on a lat-long grid of `rows` ×
+    2 `rows` cell centres with one column of wrap each side (`fast.lat_long_sample`)."""
+    u, v = _lat_long_uv(x, y, z)
     return u * (cols2 - 2) + 0.5, v * rows - 0.5
 
 
@@ -257,9 +264,7 @@ def _texel_visibility(table, r, x, y, z, out):
         return
     H = table.shape[1]
     W = table.shape[2]
-    c = min(max(y, -1.0), 1.0)
-    v = atan2(math.sqrt(1.0 - c * c), c) / math.pi
-    u = (atan2(x, -z) / (2 * math.pi)) % 1.0
+    u, v = _lat_long_uv(x, y, z)
     yy = max(v * H - 0.5, 0.0)
     y0 = min(int(math.floor(yy)), H - 1)
     fy = min(max(yy - y0, 0.0), 1.0)
