@@ -443,10 +443,10 @@ def smooth(poses: list[Pose], sigma: float = 1.0, max_jump_deg: float = 3.0, max
     ok = [k for k, p in enumerate(poses) if p.ok]
     centres = {k: -poses[k].R.T @ poses[k].t for k in ok}
     out = list(poses)
-    dropped = outliers(poses, max_jump_deg, max_jump_rel)
+    dropped = set(outliers(poses, max_jump_deg, max_jump_rel))
     for k in dropped:
         out[k] = Pose(None, None, poses[k].inliers, poses[k].matches, OUTLIER)
-    keep = [k for k in ok if k not in set(dropped)]
+    keep = [k for k in ok if k not in dropped]
     if sigma <= 0:
         return out
     from scipy.spatial.transform import Rotation
