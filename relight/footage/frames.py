@@ -92,16 +92,20 @@ class Source:
     audio: bool = False
     files: list[Path] | None = None
 
-    def frames(self, codes: bool = False) -> Iterator[tuple[int, np.ndarray]]:
-        """(index, linear float32 [H, W, 3]) for every frame in order. With `codes`, an LDR
-        frame comes as its stored 8/16-bit sRGB codes (uint8/uint16 [H, W, 3], a quarter / half
-        of the float frame to hand to a worker); `decoded` turns it into the same float32
-        values as without."""
+    def frames(self, codes: bool = False, only=None) -> Iterator[tuple[int, np.ndarray]]:
+        """(index, linear float32 [H, W, 3]) for every frame in order, or for the indices in
+        `only` (the others are not read: a folder's files are skipped, a video is not
+        converted there and stops after the last). With `codes`, an LDR frame comes as its
+        stored 8/16-bit sRGB codes (uint8/uint16 [H, W, 3], a quarter / half of the float
+        frame to hand to a worker); `decoded` turns it into the same float32 values as
+        without."""
+        wanted = None if only is None else set(only)
         if self.video:
-            yield from _decode_video(self.path, self.size, codes)
+            yield from _decode_video(self.path, self.size, codes, wanted)
             return
         for k, file in enumerate(self.files):
-            yield k, _read_frame(file, self.size, codes)
+            if wanted is None or k in wanted:
+                yield k, _read_frame(file, self.size, codes)
 
 
 def decoded(image: np.ndarray) -> np.ndarray:
@@ -123,8 +127,10 @@ def _read_frame(file: Path, size: tuple[int, int] | None, codes: bool = False) -
     return image
 
 
-def _decode_video(path: Path, size, codes: bool = False) -> Iterator[tuple[int, np.ndarray]]:
+def _decode_video(path: Path, size, codes: bool = False, wanted: set | None = None) -> Iterator[tuple[int, np.ndarray]]:
     import av
+
+    last = None if wanted is None else max(wanted, default=-1)
 
     try:
         container = av.open(str(path))
@@ -133,6 +139,11 @@ def _decode_video(path: Path, size, codes: bool = False) -> Iterator[tuple[int, 
     with container:
         try:
             for k, frame in enumerate(container.decode(video=0)):
+                if wanted is not None:
+                    if k > last:
+                        break
+                    if k not in wanted:
+                        continue
                 pixels = frame.to_ndarray(format="rgb24")
                 if size is not None and pixels.shape[:2] != tuple(size):
                     raise UserError(f"{path}: frame {k} is {pixels.shape[1]}×{pixels.shape[0]}, expected {size[1]}×{size[0]}")

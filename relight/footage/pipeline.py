@@ -300,8 +300,7 @@ def register_all(run, source: fio.Source, work: Path, job: Job) -> list[Pose]:
         bar.close()
 
     def image_of(ks):
-        wanted = set(ks)
-        return {k: image for k, image in source.frames() if k in wanted}
+        return dict(source.frames(only=ks))
 
     def write():
         atomic_write_text(path, "".join(json.dumps({"frame": k, **p.to_dict(), **({"retried": True} if k in retried else {}),

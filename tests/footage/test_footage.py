@@ -273,3 +273,24 @@ def test_frames_as_codes_decode_to_the_same_values(tiny_footage, tmp_path):
     source = fio.open_source(deep)
     (_, want), (_, codes) = next(source.frames()), next(source.frames(codes=True))
     assert codes.dtype == np.uint16 and np.array_equal(fio.decoded(codes), want)
+
+
+def test_frames_only_reads_the_frames_asked_for(tiny_footage, tmp_path):
+    """`frames(only=…)` gives exactly those frames, the same arrays as reading them all, from
+    a folder and from a video (which stops after the last one asked for)."""
+    from relight.footage import frames as fio
+
+    folder = fio.open_source(tiny_footage.frames)
+    every = dict(folder.frames())
+    clip = tmp_path / "clip.mp4"
+    writer = fio.VideoWriter(clip, fio.fractions.Fraction(24), folder.size)
+    for k in range(len(every)):
+        writer.write(fio.srgb_encode(every[k]))
+    writer.close()
+    video = fio.open_source(clip)
+    for source, want in ((folder, every), (video, dict(video.frames()))):
+        wanted = [len(want) - 1, 1]
+        got = list(source.frames(only=wanted))
+        assert [k for k, _ in got] == sorted(wanted)
+        assert all(np.array_equal(image, want[k]) for k, image in got)
+        assert list(source.frames(only=[])) == []

@@ -326,7 +326,8 @@ def test_register_all_resumes_without_redoing_passes(tmp_path, monkeypatch):
     camera = types.SimpleNamespace(width=64, height=64, K=np.diag([60.0, 60.0, 1.0]))
     run = types.SimpleNamespace(scene=types.SimpleNamespace(mesh=box, cameras=[camera]), light=None)
     source = types.SimpleNamespace(names=[f"{k:05d}" for k in range(10)], size=(64, 64),
-                                   frames=lambda: ((k, np.zeros((64, 64, 3), np.float32)) for k in range(10)))
+                                   frames=lambda only=None: ((k, np.zeros((64, 64, 3), np.float32)) for k in range(10)
+                                                             if only is None or k in only))
     job = pipeline.Job("run", "in", "light", "out", progress=False)
     calls = []
     accept = {"on": True}
