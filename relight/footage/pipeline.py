@@ -307,23 +307,21 @@ def register_all(run, source: fio.Source, work: Path, job: Job) -> list[Pose]:
                                                     **({"rechecked": True} if k in rechecked else {})})
                                         + "\n" for k, p in enumerate(poses)))
 
+    def adopt(tried: dict, marked: set, message: str) -> None:
+        """A pass's poses into `poses`, their frames marked, the file rewritten, `message`
+        logged with the frames registered and tried."""
+        if tried:
+            for k, pose in tried.items():
+                poses[k] = pose
+            marked.update(tried)
+            write()
+            log.info(message, sum(p.ok for p in tried.values()), len(tried))
+
     # a frame the third pass rejected is not registered, and not the second pass's to try again
-    tried = register.retry(poses, image_of, K, render, caster, job.min_inliers, rounds=job.refine_rounds,
-                           skip=retried | rechecked)
-    if tried:
-        for k, pose in tried.items():
-            poses[k] = pose
-        retried |= set(tried)
-        write()
-        log.info("footage: the second pass registered %d of %d frames", sum(p.ok for p in tried.values()), len(tried))
-    tried = register.recheck(poses, image_of, K, render, caster, job.min_inliers, rounds=job.refine_rounds,
-                             skip=rechecked)
-    if tried:
-        for k, pose in tried.items():
-            poses[k] = pose
-        rechecked |= set(tried)
-        write()
-        log.info("footage: the third pass re-registered %d of %d outliers", sum(p.ok for p in tried.values()), len(tried))
+    adopt(register.retry(poses, image_of, K, render, caster, job.min_inliers, rounds=job.refine_rounds,
+                         skip=retried | rechecked), retried, "footage: the second pass registered %d of %d frames")
+    adopt(register.recheck(poses, image_of, K, render, caster, job.min_inliers, rounds=job.refine_rounds,
+                           skip=rechecked), rechecked, "footage: the third pass re-registered %d of %d outliers")
     return poses
 
 
