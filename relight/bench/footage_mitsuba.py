@@ -28,9 +28,10 @@ Rows: the registration stage of `relight footage` (`pipeline.register_all`: pyco
 references rendered from the run's training views, render-and-compare; `register.smooth`), its
 poses scored against the true ones (registration rate, rotation and centre errors). From those
 poses the relight stage of `relight footage` for every held-out map at once: the per-pixel
-renders of `relighting.relight_views` (what `pipeline.render_frame` takes for a run with
-per-texel visibility, which loads the visibility table again for every frame; here it is
-loaded once) and `shade.combine` in `ratio` and `replace` mode, encoded to 8 bits; the `ratio`
+renders of `relighting.relight_views` (the reference renderer, `--renderer per-pixel`; the
+command's default fast path approximates a run's per-texel visibility, its error against
+these renders in experiments/results/footage_visibility.md) and `shade.combine` in `ratio`
+and `replace` mode, encoded to 8 bits; the `ratio`
 clip under the first map is written as the command would (`--work`/ratio.mp4, unregistered
 frames as they are). Scores per registered frame: `inverse.metrics.relit_scores` (PSNR-H)
 against the truth × exposure clipped to [0, 1] (what an 8-bit output can reach) over the
@@ -293,7 +294,7 @@ def run(args) -> dict:
     else:
         say("training a run (no --run)")
         run_root, run_info = _train(capture, info, work, args.image_scale)
-    run_info["path"] = str(run_root)
+    run_info["path"] = f"--work/{run_root.name}"  # results name no machine path
     run_info["prepare_s"] = time.perf_counter() - t
     run_dir = Run.load(run_root)
     run_info["visibility"] = run_dir.info.get("visibility", "off")
